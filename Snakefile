@@ -1,0 +1,24 @@
+# The whole pipeline: raw driver logs -> human-driver model -> GP correction -> evaluation
+# -> closed-loop platoon control -> report. Rules live in workflow/rules/*.smk; the config is
+# workflow/config.yaml, validated against workflow/schemas/config.schema.yaml at start.
+#
+#   snakemake --cores 2 --config raw_mat=../shared/data/G1.mat     # everything, every variant
+#   snakemake --cores 2 results/reference/identify/arx.json        # one stage of one variant
+
+from snakemake.utils import min_version
+
+min_version("9.14.8")
+
+
+configfile: "workflow/config.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/ingest.smk"
+include: "workflow/rules/identify.smk"
+
+
+rule all:
+    default_target: True
+    input:
+        all_targets(),

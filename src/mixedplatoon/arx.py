@@ -1,0 +1,105 @@
+"""The human-driver model's fixed part: transfer function with delay (eq. 1) and its ARX (eq. 2).
+
+The ARX convention is the paper's::
+
+    v[k] = -sum_{i=1..4} c_i v[k-i] + sum_{i=1..4} b_i u[k-i]
+
+with ``v`` the HV velocity and ``u`` the velocity of the AV it follows (both m/s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import control
+import numpy as np
+from scipy.signal import lfilter
+
+ARX_ORDER = 4
+PADE_ORDER = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferFunction:
+    """Eq. (1): ``K (1 + Tz s) / (1 + 2 gamma Tw s + Tw^2 s^2) exp(-Td s)``; times in seconds."""
+
+    K: float
+    Tz: float
+    Tw: float
+    gamma: float
+    Td: float
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.K, self.Tz, self.Tw, self.gamma, self.Td], dtype=np.float64)
+
+    @classmethod
+    def from_array(cls, values) -> "TransferFunction":
+        return cls(*(float(v) for v in values))
+
+    @classmethod
+    def from_mapping(cls, mapping) -> "TransferFunction":
+        return cls(*(float(mapping[f.name]) for f in dataclasses.fields(cls)))
+
+    def rational_part(self) -> control.TransferFunction:
+        """The delay-free factor ``K (1 + Tz s) / (1 + 2 gamma Tw s + Tw^2 s^2)``."""
+        return control.tf(
+            [self.K * self.Tz, self.K], [self.Tw**2, 2.0 * self.gamma * self.Tw, 1.0]
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class ArxModel:
+    """Eq. (2) at sample time ``dt_s``: auto-regressive ``c`` and exogenous ``b``, 4 each."""
+
+    dt_s: float
+    c: tuple[float, ...]
+    b: tuple[float, ...]
+
+    def to_json(self) -> dict:
+        return {"dt": self.dt_s, "c": list(self.c), "b": list(self.b)}
+
+    @classmethod
+    def from_json(cls, obj: dict) -> "ArxModel":
+        c, b = tuple(float(x) for x in obj["c"]), tuple(float(x) for x in obj["b"])
+        if len(c) != ARX_ORDER or len(b) != ARX_ORDER:
+            raise ValueError(f"ARX model: expected {ARX_ORDER} c and b coefficients, got {obj}")
+        return cls(float(obj["dt"]), c, b)
+
+    @classmethod
+    def read(cls, path: str | Path) -> "ArxModel":
+        return cls.from_json(json.loads(Path(path).read_text()))
+
+
+def discretise(tf: TransferFunction, dt_s: float) -> ArxModel:
+    """Second-order Pade of the delay times the rational part, zero-order hold at ``dt_s``.
+
+    The product is strictly proper of order 4, so its ZOH discretisation is
+    ``(b1 z^3 + ... + b4) / (z^4 + c1 z^3 + ... + c4)``, which is eq. (2).
+    """
+    pade_num, pade_den = control.pade(tf.Td, PADE_ORDER)
+    continuous = control.tf(pade_num, pade_den) * tf.rational_part()
+    discrete = control.c2d(continuous, dt_s, method="zoh")
+    num = np.atleast_1d(np.squeeze(discrete.num[0][0])).astype(np.float64)
+    den = np.atleast_1d(np.squeeze(discrete.den[0][0])).astype(np.float64)
+    num, den = num / den[0], den / den[0]
+    if len(den) != ARX_ORDER + 1 or len(num) > ARX_ORDER:
+        raise ValueError(f"discretised model is not of ARX order {ARX_ORDER}: num {num}, den {den}")
+    num = np.concatenate([np.zeros(ARX_ORDER - len(num)), num])
+    return ArxModel(float(dt_s), tuple(den[1:].tolist()), tuple(num.tolist()))
+
+
+def free_run(model: ArxModel, u_mps: np.ndarray) -> np.ndarray:
+    """ARX velocity driven by ``u_mps`` from a zero history (v and u zero before sample 0)."""
+    return lfilter(np.concatenate([[0.0], model.b]), np.concatenate([[1.0], model.c]), u_mps)
+
+
+def step(model: ArxModel, v_hist_mps: np.ndarray, u_hist_mps: np.ndarray) -> float:
+    """One ARX step from the last four HV and AV velocities, most recent first."""
+    return float(-np.dot(model.c, v_hist_mps) + np.dot(model.b, u_hist_mps))
+
+
+def rmse(prediction: np.ndarray, measured: np.ndarray) -> float:
+    """Eq. (8): root mean square error over all samples."""
+    return float(np.sqrt(np.mean((np.asarray(prediction) - np.asarray(measured)) ** 2)))

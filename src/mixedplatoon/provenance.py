@@ -1,0 +1,162 @@
+"""Atomic writes and per-stage manifests.
+
+Every stage writes its outputs through :func:`atomic_outputs`, so a stage that fails leaves
+nothing half-written, and finishes with :func:`write_manifest`, which records the sha256 of each
+input and output, the parameters, the package version, the git commit and the versions of the
+numerical libraries. ``python -m mixedplatoon.provenance verify results`` checks that every file
+still matches its manifest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from importlib import metadata
+from pathlib import Path
+from typing import Iterable, Iterator, Mapping
+
+from mixedplatoon import __version__
+
+TRACKED_LIBRARIES = ("numpy", "scipy", "torch", "gpytorch", "casadi", "control", "pandas")
+MANIFEST_NAME = "manifest.json"
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_outputs(*paths: str | os.PathLike) -> Iterator[list[Path]]:
+    """Yield temporary paths beside ``paths``; move them into place only if the block succeeds.
+
+    On any exception the temporary files are removed and the final paths are left untouched,
+    so a failed stage never leaves a partial artifact behind.
+    """
+    finals = [Path(p) for p in paths]
+    temps = []
+    for final in finals:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=final.suffix, dir=final.parent)
+        os.close(fd)
+        temps.append(Path(tmp))
+    try:
+        yield temps
+    except BaseException:
+        for tmp in temps:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, final in zip(temps, finals):
+        os.replace(tmp, final)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_outputs(path) as (tmp,):
+        tmp.write_text(text)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: object) -> None:
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def library_versions() -> dict[str, str]:
+    """Installed versions of the numerical libraries (read from metadata, nothing is imported)."""
+    versions = {"python": sys.version.split()[0]}
+    for name in TRACKED_LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def git_commit(cwd: str | os.PathLike = ".") -> str:
+    """Current commit of the working tree, ``+dirty`` when it has uncommitted changes."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd, capture_output=True, text=True, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit + ("+dirty" if dirty else "")
+
+
+def write_manifest(
+    stage_dir: str | os.PathLike,
+    stage: str,
+    inputs: Iterable[str | os.PathLike],
+    outputs: Iterable[str | os.PathLike],
+    params: Mapping[str, object],
+) -> Path:
+    """Record the inputs, outputs, parameters and software of one stage run.
+
+    One job writes one stage folder's manifest (a stage that runs as several jobs gets its
+    manifest from the job that collects them), so manifests are never written concurrently.
+    """
+    path = Path(stage_dir) / MANIFEST_NAME
+    manifest = {
+        "stage": stage,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "package_version": __version__,
+        "git_commit": git_commit(),
+        "versions": library_versions(),
+        "params": dict(params),
+        "inputs": {str(p): sha256_of(p) for p in inputs},
+        "outputs": {str(p): sha256_of(p) for p in outputs},
+    }
+    write_json_atomic(path, manifest)
+    return path
+
+
+def verify_manifests(root: str | os.PathLike) -> list[str]:
+    """Check every output listed in the manifests under ``root``; return one line per mismatch."""
+    problems = []
+    manifests = sorted(Path(root).rglob(MANIFEST_NAME))
+    if not manifests:
+        problems.append(f"no {MANIFEST_NAME} found under {root}")
+    for manifest_path in manifests:
+        manifest = json.loads(manifest_path.read_text())
+        for out, expected in manifest.get("outputs", {}).items():
+            if not Path(out).exists():
+                problems.append(f"{manifest_path}: output {out} is missing")
+            elif (actual := sha256_of(out)) != expected:
+                problems.append(
+                    f"{manifest_path}: output {out} has sha256 {actual[:12]}..., "
+                    f"the manifest recorded {expected[:12]}... (file altered after the stage ran)"
+                )
+    return problems
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.provenance", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    verify = sub.add_parser("verify", help="check results on disk against their manifests")
+    verify.add_argument("root", nargs="?", default="results")
+    args = parser.parse_args(argv)
+    problems = verify_manifests(args.root)
+    for line in problems:
+        print(line, file=sys.stderr)
+    n = len(list(Path(args.root).rglob(MANIFEST_NAME)))
+    print(f"verified {n} manifests under {args.root}: {len(problems)} problem(s)")
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,74 @@
+# Helpers shared by the rules: config validation, per-variant parameters, target lists.
+
+import copy
+import json
+
+from snakemake.utils import validate
+
+validate(config, schema="../schemas/config.schema.yaml")
+
+PACKAGE = "src/mixedplatoon"
+VARIANTS = list(config["run_variants"])
+DATASET = config["dataset"]
+DATASET_DIR = f"data/raw/{DATASET['name']}"
+LOG_IDS = sorted(set(DATASET["train"]) | set(DATASET["test"]))
+
+unknown_variants = sorted(set(VARIANTS) - set(config["variants"]))
+if unknown_variants:
+    raise ValueError(
+        f"config run_variants: {unknown_variants} not defined under 'variants' "
+        f"(defined: {sorted(config['variants'])})"
+    )
+
+
+wildcard_constraints:
+    variant="|".join(VARIANTS),
+
+
+def _merge(base, override):
+    """Deep merge of two config mappings; values of ``override`` win."""
+    merged = copy.deepcopy(base)
+    for key, value in (override or {}).items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def stage_params(variant, stage):
+    """The parameters of one stage for one variant: defaults, then the variant's overrides."""
+    return _merge(config["defaults"][stage], config["variants"][variant].get(stage, {}))
+
+
+def stage_params_json(stage):
+    """A params function for a rule: the stage's parameters as canonical JSON.
+
+    Snakemake reruns a job whose params changed, so each rule sees only its own stage's keys.
+    """
+    return lambda wildcards: json.dumps(stage_params(wildcards.variant, stage), sort_keys=True)
+
+
+def module_files(*names):
+    """Source files of the package a rule runs: listed as inputs so code changes rerun it."""
+    return [f"{PACKAGE}/{name}.py" for name in ("provenance", *names)]
+
+
+def dataset_files():
+    return [f"{DATASET_DIR}/dataset.json"] + [f"{DATASET_DIR}/{i}.csv" for i in LOG_IDS]
+
+
+def rule_log(stage):
+    return f"results/{{variant}}/logs/{stage}.log"
+
+
+def rule_benchmark(stage):
+    return f"results/{{variant}}/benchmarks/{stage}.tsv"
+
+
+def all_targets():
+    targets = []
+    for variant in VARIANTS:
+        targets += expand("results/{v}/identify/{f}", v=variant,
+                          f=["tf.json", "arx.json", "arx_rmse.csv"])
+    return targets

@@ -1,0 +1,25 @@
+# Human-driver model: driver-mean profiles, transfer-function fit (eq. 1), ARX (eq. 2),
+# free-running ARX RMSE on the test logs.
+
+
+rule identify_driver_model:
+    output:
+        tf="results/{variant}/identify/tf.json",
+        arx="results/{variant}/identify/arx.json",
+        rmse="results/{variant}/identify/arx_rmse.csv",
+        manifest="results/{variant}/identify/manifest.json",
+        figures=expand("results/{{variant}}/figures/{name}.{ext}",
+                       name=["identify_profiles", "identify_arx_test_logs"], ext=["png", "pdf"]),
+    input:
+        data=dataset_files(),
+        code=module_files("identify", "arx", "logs", "plotting"),
+    params:
+        json=stage_params_json("identify"),
+    log:
+        rule_log("identify"),
+    benchmark:
+        rule_benchmark("identify")
+    shell:
+        "python -m mixedplatoon.identify --dataset " + DATASET_DIR + " --params {params.json:q}"
+        " --out-dir results/{wildcards.variant}/identify"
+        " --fig-dir results/{wildcards.variant}/figures 2>&1 | tee {log}"

@@ -1,0 +1,39 @@
+# Raw data: place G1.mat (copied from config raw_mat, else downloaded; sha256 verified) and
+# convert its nine arrays into validated CSV logs plus the dataset description.
+
+if DATASET["source"] == "g1_mat":
+
+    rule fetch_raw_data:
+        output:
+            "data/raw/G1.mat",
+        input:
+            module_files("ingest", "logs"),
+        params:
+            source=f"--source {config['raw_mat']}" if config.get("raw_mat") else "",
+            url=config["raw_url"],
+            sha256=config["raw_sha256"],
+        log:
+            "results/logs/fetch_raw_data.log",
+        benchmark:
+            "results/benchmarks/fetch_raw_data.tsv"
+        shell:
+            "python -m mixedplatoon.ingest fetch --out {output} --sha256 {params.sha256}"
+            " {params.source} --url {params.url} 2>&1 | tee {log}"
+
+    rule convert_raw_data:
+        output:
+            dataset_files(),
+        input:
+            mat="data/raw/G1.mat",
+            code=module_files("ingest", "logs"),
+        params:
+            name=DATASET["name"],
+            train=" ".join(DATASET["train"]),
+            test=" ".join(DATASET["test"]),
+        log:
+            "results/logs/convert_raw_data.log",
+        benchmark:
+            "results/benchmarks/convert_raw_data.tsv"
+        shell:
+            "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir " + DATASET_DIR
+            + " --name {params.name} --train {params.train} --test {params.test} 2>&1 | tee {log}"

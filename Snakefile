@@ -21,4 +21,4 @@ include: "workflow/rules/identify.smk"
 rule all:
     default_target: True
     input:
-        all_targets(),
+        FINAL_TARGETS,

@@ -66,9 +66,5 @@ def rule_benchmark(stage):
     return f"results/{{variant}}/benchmarks/{stage}.tsv"
 
 
-def all_targets():
-    targets = []
-    for variant in VARIANTS:
-        targets += expand("results/{v}/identify/{f}", v=variant,
-                          f=["tf.json", "arx.json", "arx_rmse.csv"])
-    return targets
+# Each rules file appends the final artifacts of its stage; rule `all` asks for all of them.
+FINAL_TARGETS = []

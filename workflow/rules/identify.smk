@@ -23,3 +23,6 @@ rule identify_driver_model:
         "python -m mixedplatoon.identify --dataset " + DATASET_DIR + " --params {params.json:q}"
         " --out-dir results/{wildcards.variant}/identify"
         " --fig-dir results/{wildcards.variant}/figures 2>&1 | tee {log}"
+
+
+FINAL_TARGETS += expand(rules.identify_driver_model.output, variant=VARIANTS)

@@ -13,9 +13,14 @@ min_version("9.14.8")
 configfile: "workflow/config.yaml"
 
 
+report: "workflow/report/workflow.rst"
+
+
 include: "workflow/rules/common.smk"
 include: "workflow/rules/ingest.smk"
 include: "workflow/rules/identify.smk"
+# Stage rule files go above this line; report.smk reads their targets and stays last.
+include: "workflow/rules/report.smk"
 
 
 rule all:

@@ -35,11 +35,11 @@ class TransferFunction:
         return np.array([self.K, self.Tz, self.Tw, self.gamma, self.Td], dtype=np.float64)
 
     @classmethod
-    def from_array(cls, values) -> "TransferFunction":
+    def from_array(cls, values) -> TransferFunction:
         return cls(*(float(v) for v in values))
 
     @classmethod
-    def from_mapping(cls, mapping) -> "TransferFunction":
+    def from_mapping(cls, mapping) -> TransferFunction:
         return cls(*(float(mapping[f.name]) for f in dataclasses.fields(cls)))
 
     def rational_part(self) -> control.TransferFunction:
@@ -61,14 +61,14 @@ class ArxModel:
         return {"dt": self.dt_s, "c": list(self.c), "b": list(self.b)}
 
     @classmethod
-    def from_json(cls, obj: dict) -> "ArxModel":
+    def from_json(cls, obj: dict) -> ArxModel:
         c, b = tuple(float(x) for x in obj["c"]), tuple(float(x) for x in obj["b"])
         if len(c) != ARX_ORDER or len(b) != ARX_ORDER:
             raise ValueError(f"ARX model: expected {ARX_ORDER} c and b coefficients, got {obj}")
         return cls(float(obj["dt"]), c, b)
 
     @classmethod
-    def read(cls, path: str | Path) -> "ArxModel":
+    def read(cls, path: str | Path) -> ArxModel:
         return cls.from_json(json.loads(Path(path).read_text()))
 
 

@@ -22,7 +22,12 @@ import numpy as np
 import scipy.io
 
 from mixedplatoon.logs import (
-    COLUMNS, DatasetDescription, DriverLog, LogValidationError, validate_frame, write_description,
+    COLUMNS,
+    DatasetDescription,
+    DriverLog,
+    LogValidationError,
+    validate_frame,
+    write_description,
     write_log,
 )
 from mixedplatoon.provenance import atomic_outputs, sha256_of, write_manifest

@@ -7,12 +7,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
-from mixedplatoon.provenance import atomic_outputs  # noqa: E402
+from mixedplatoon.provenance import atomic_outputs
 
 
-def save_figure(fig: "plt.Figure", stem: str | Path) -> list[Path]:
+def save_figure(fig: plt.Figure, stem: str | Path) -> list[Path]:
     """Save ``fig`` as ``<stem>.png`` (150 dpi) and ``<stem>.pdf``; close it; return the paths."""
     stem = Path(stem)
     paths = [stem.with_suffix(".png"), stem.with_suffix(".pdf")]

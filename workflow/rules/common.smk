@@ -1,9 +1,10 @@
 # Helpers shared by the rules: config validation, per-variant parameters, target lists.
 
-import copy
 import json
 
 from snakemake.utils import validate
+
+from mixedplatoon.config import stage_params
 
 validate(config, schema="../schemas/config.schema.yaml")
 
@@ -25,33 +26,17 @@ wildcard_constraints:
     variant="|".join(VARIANTS),
 
 
-def _merge(base, override):
-    """Deep merge of two config mappings; values of ``override`` win."""
-    merged = copy.deepcopy(base)
-    for key, value in (override or {}).items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = copy.deepcopy(value)
-    return merged
-
-
-def stage_params(variant, stage):
-    """The parameters of one stage for one variant: defaults, then the variant's overrides."""
-    return _merge(config["defaults"][stage], config["variants"][variant].get(stage, {}))
-
-
 def stage_params_json(stage):
     """A params function for a rule: the stage's parameters as canonical JSON.
 
     Snakemake reruns a job whose params changed, so each rule sees only its own stage's keys.
     """
-    return lambda wildcards: json.dumps(stage_params(wildcards.variant, stage), sort_keys=True)
+    return lambda wildcards: json.dumps(stage_params(config, wildcards.variant, stage), sort_keys=True)
 
 
 def module_files(*names):
     """Source files of the package a rule runs: listed as inputs so code changes rerun it."""
-    return [f"{PACKAGE}/{name}.py" for name in ("provenance", *names)]
+    return [f"{PACKAGE}/{name}.py" for name in ("provenance", "config", *names)]
 
 
 def dataset_files():

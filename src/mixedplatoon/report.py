@@ -1,0 +1,246 @@
+"""Stage ``report``: ``results/summary.md``, every table beside the paper's numbers.
+
+Command line (Snakemake rule ``write_summary``)::
+
+    python -m mixedplatoon.report --results results --config-json '<json>' \
+        --expected workflow/expected.yaml --checks results/checks.json --out results/summary.md
+
+Everything in the summary is read from the artifacts on disk and the paper's numbers in
+``workflow/expected.yaml``; nothing is typed in. The relative difference is
+``(pipeline - paper) / paper``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import pandas as pd
+import yaml
+
+from mixedplatoon.provenance import write_manifest, write_text_atomic
+
+TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
+CONTROLLERS = ("nominal", "gpmpc")
+CLOSED_LOOP_COMPARED = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "mean_step_s",
+                        "max_step_s", "std_step_s", "control_cost")
+
+
+def fmt(value: Any) -> str:
+    """A number for a table: 4 decimals, 1 for large values, scientific for small; empty if missing."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (int,)) or float(value).is_integer() and abs(value) >= 1000:
+        return f"{int(value)}"
+    if abs(value) >= 1000:
+        return f"{value:.1f}"
+    if abs(value) >= 0.01 or value == 0:
+        return f"{value:.4f}"
+    return f"{value:.3e}"
+
+
+def rel_diff(value: float | None, paper: float | None) -> str:
+    """``(value - paper) / paper`` in percent, or empty when either is missing."""
+    if value is None or paper is None or paper == 0 or math.isnan(value):
+        return ""
+    return f"{100.0 * (value - paper) / abs(paper):+.1f} %"
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(c) if not isinstance(c, str) else c for c in row) + " |"
+              for row in rows]
+    return "\n".join(lines)
+
+
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _read_csv(path: Path) -> pd.DataFrame | None:
+    return pd.read_csv(path) if path.is_file() else None
+
+
+def _missing(path: Path) -> str:
+    return f"_{path} is missing: the stage has not run._"
+
+
+def identify_section(vdir: Path, paper: Mapping[str, Any], test_logs: list[str]) -> str:
+    tf, arx = _read_json(vdir / "identify/tf.json"), _read_json(vdir / "identify/arx.json")
+    rmse = _read_csv(vdir / "identify/arx_rmse.csv")
+    if tf is None or arx is None or rmse is None:
+        return _missing(vdir / "identify")
+    parts = [
+        f"Transfer function (eq. 1), source `{tf['source']}`: fit RMSE on the driver-mean "
+        f"profiles {fmt(tf['fit_rmse'])} m/s; the authors' values on the same profiles "
+        f"{fmt(tf['reference_fit_rmse'])} m/s ({rel_diff(tf['fit_rmse'], tf['reference_fit_rmse'])}).",
+        "",
+        markdown_table(["parameter", "pipeline", "paper", "rel. diff"],
+                       [(k, tf[k], paper["tf"][k], rel_diff(tf[k], paper["tf"][k]))
+                        for k in TF_KEYS]),
+        "",
+    ]
+    published = paper.get(f"arx_dt_{round(1000 * arx['dt'])}ms")
+    rows = []
+    for key in ("c", "b"):
+        for i, value in enumerate(arx[key]):
+            ref = published[key][i] if published else None
+            rows.append((f"{key}{i + 1}", f"{value:.4f}", "" if ref is None else f"{ref:.4f}",
+                         rel_diff(value, ref)))
+    note = ("the published coefficients at this dt" if published
+            else "no published coefficients at this dt")
+    parts += [f"ARX (eq. 2) at dt = {arx['dt']:g} s, beside {note}:", "",
+              markdown_table(["coefficient", "pipeline", "published", "rel. diff"], rows), ""]
+    parts += ["Free-running ARX RMSE on the test logs (m/s):", "",
+              markdown_table(["dataset", "pipeline", "paper", "rel. diff"],
+                             [(r.dataset, r.rmse, paper["rmse"]["arx"].get(r.dataset),
+                               rel_diff(r.rmse, paper["rmse"]["arx"].get(r.dataset)))
+                              for r in rmse.itertuples()])]
+    return "\n".join(parts)
+
+
+def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    rmse, timing = _read_csv(vdir / "tables/rmse.csv"), _read_csv(vdir / "tables/gp_timing.csv")
+    if rmse is None or timing is None:
+        return _missing(vdir / "tables/rmse.csv")
+    rows = []
+    for r in rmse.itertuples():
+        ref = paper["rmse"].get(r.model, {}).get(r.dataset)
+        rows.append((r.model, r.dataset, r.rmse, ref, rel_diff(r.rmse, ref)))
+    parts = ["RMSE of the HV velocity (eq. 8, m/s) on the test logs:", "",
+             markdown_table(["model", "dataset", "pipeline", "paper", "rel. diff"], rows), ""]
+    mean = rmse[rmse["dataset"] == "mean"].set_index("model")["rmse"]
+    if {"arx", "gp_arx", "sparse_gp_arx"} <= set(mean.index):
+        parts += [f"Improvement over the ARX (mean RMSE): exact GP "
+                  f"{100 * (1 - mean['gp_arx'] / mean['arx']):.1f} % (paper 35.64 %), sparse GP "
+                  f"{100 * (1 - mean['sparse_gp_arx'] / mean['arx']):.1f} % (paper 23.94 %).", ""]
+    rows = [(r.model, int(r.points), r.seconds_per_call,
+             paper["gp_seconds_per_call"].get(r.model) if int(r.points) == 1 else None)
+            for r in timing.itertuples()]
+    parts += ["Exported predictor, seconds per call (mean and variance; median after warm-up; "
+              "the paper's are MATLAB's `predict` on a laptop):", "",
+              markdown_table(["model", "points", "pipeline (s)", "paper (s)"], rows)]
+    one = timing[timing["points"] == 1].set_index("model")["seconds_per_call"]
+    if {"exact", "sparse"} <= set(one.index):
+        parts += ["", f"Exact/sparse time ratio at one point: {one['exact'] / one['sparse']:.1f}x "
+                      f"(paper {paper['gp_seconds_per_call']['exact'] / paper['gp_seconds_per_call']['sparse']:.1f}x)."]
+    return "\n".join(parts)
+
+
+def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    table = _read_csv(vdir / "tables/closed_loop.csv")
+    if table is None:
+        return _missing(vdir / "tables/closed_loop.csv")
+    parts = []
+    for scenario, group in table.groupby("scenario", sort=False):
+        published = paper["closed_loop"].get(scenario, {})
+        parts += [f"#### Scenario `{scenario}` ({int(group['n_av'].iloc[0])} AVs)", ""]
+        n_av = int(group["n_av"].iloc[0])
+        metrics = [f"final_p_av{i}" for i in range(1, n_av + 1)]
+        metrics += ["final_p_hv", "min_gap_av", "min_gap_hv", "mean_step_s", "median_step_s",
+                    "max_step_s", "std_step_s", "control_cost", "failed_steps"]
+        metrics += [c for c in group.columns if c not in metrics and c not in
+                    ("scenario", "controller", "n_av") and not c.startswith("final_p_av")]
+        header = ["metric"]
+        for controller in CONTROLLERS:
+            header += [controller] + ([f"paper {controller}", "rel. diff"] if published else [])
+        rows = []
+        for metric in metrics:
+            row = [metric]
+            for controller in CONTROLLERS:
+                match = group[group["controller"] == controller]
+                value = float(match[metric].iloc[0]) if len(match) and metric in match else None
+                row.append(value)
+                if published:
+                    ref = published.get(controller, {}).get(metric)
+                    row += [ref, rel_diff(value, ref)]
+            rows.append(row)
+        parts += [markdown_table(header, rows), ""]
+    return "\n".join(parts)
+
+
+def timing_section(results: Path) -> str:
+    rows = []
+    for path in sorted(results.rglob("benchmarks/*.tsv")):
+        frame = pd.read_csv(path, sep="\t")
+        scope = path.parent.parent.relative_to(results).as_posix() or "(shared)"
+        rows.append((path.stem, scope if scope != "." else "(shared)", float(frame["s"].iloc[0]),
+                     float(frame["max_rss"].iloc[0]) if "max_rss" in frame else None))
+    if not rows:
+        return "_No benchmark files found._"
+    return markdown_table(["stage", "variant", "wall time (s)", "peak memory (MB)"], rows)
+
+
+def checks_section(checks: Mapping[str, Any] | None) -> str:
+    if checks is None:
+        return "_Artifact checks have not run._"
+    bands = checks["bands"]
+    missed = [b for b in bands if not b["ok"] and b["severity"] == "fail"]
+    warned = [b for b in bands if not b["ok"] and b["severity"] != "fail"]
+    lines = [f"{len(bands)} bands checked: {len(bands) - len(missed) - len(warned)} met, "
+             f"{len(missed)} missed, {len(warned)} warnings; "
+             f"{len(checks['contract_problems'])} contract problems "
+             "(bands and tolerances: `workflow/expected.yaml`)."]
+    for b in missed + warned:
+        value = "n/a" if b["value"] is None else fmt(b["value"])
+        lines.append(f"- {'MISSED' if b in missed else 'warning'} [{b['variant']}] {b['name']}: "
+                     f"`{b['metric']}` = {value}, band {b['band']}")
+    lines += [f"- contract: {p}" for p in checks["contract_problems"]]
+    return "\n".join(lines)
+
+
+def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping[str, Any],
+                     checks: Mapping[str, Any] | None) -> str:
+    paper = expected["paper"]
+    test_logs = list(config["dataset"]["test"])
+    parts = [
+        "# Summary: the pipeline's results beside the paper's",
+        "",
+        "Generated by `python -m mixedplatoon.report` (rule `write_summary`) from the artifacts "
+        "under `results/`; do not edit. Relative difference = (pipeline - paper) / paper. "
+        "The paper's timings are MATLAB on a laptop; ours are this machine's.",
+        "",
+        "## Artifact checks",
+        "",
+        checks_section(checks),
+    ]
+    for variant in config["run_variants"]:
+        vdir = results / variant
+        parts += ["", f"## Variant `{variant}`", "",
+                  "### Human-driver model: transfer function and ARX", "",
+                  identify_section(vdir, paper, test_logs), "",
+                  "### GP correction: RMSE and prediction time", "", gp_section(vdir, paper), "",
+                  "### Closed loop", "", closed_loop_section(vdir, paper)]
+    parts += ["", "## Pipeline timing", "",
+              "Wall time and peak resident memory of each job (Snakemake `benchmark:`).", "",
+              timing_section(results), ""]
+    return "\n".join(parts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.report",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--results", type=Path, default=Path("results"))
+    parser.add_argument("--config-json", required=True, help="the effective configuration")
+    parser.add_argument("--expected", type=Path, default=Path("workflow/expected.yaml"))
+    parser.add_argument("--checks", type=Path, default=None)
+    parser.add_argument("--out", type=Path, default=Path("results/summary.md"))
+    args = parser.parse_args(argv)
+    config = json.loads(args.config_json)
+    expected = yaml.safe_load(args.expected.read_text())
+    checks = json.loads(args.checks.read_text()) if args.checks and args.checks.is_file() else None
+    write_text_atomic(args.out, summary_markdown(args.results, config, expected, checks))
+    inputs = [args.expected] + ([args.checks] if args.checks else [])
+    write_manifest(args.out.parent / "report", "report", inputs, [args.out],
+                   {"run_variants": config["run_variants"]})
+    print(f"report: wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,128 @@
+# The paper's published numbers (REFERENCE.md section 1) and the bands the pipeline's artifacts
+# must fall in. Read by `python -m mixedplatoon.checks` (rule check_artifacts) and by the
+# summary (rule write_summary). Edit the bands here, nowhere else.
+#
+# A metric names one value (or one per row) of an artifact of a variant:
+#   "<path under results/<variant>/>[col=value,...]:<column>"   CSV: rows where each col == value
+#   "<path under results/<variant>/>:<key>.<key>.<index>"       JSON: a dotted key path
+# "{name}" placeholders are filled from `for_each` (a list, or @test_logs / @scenarios from the
+# config). Band kinds: max / min (a number), target + rel_tol or abs_tol (a number or @paper.x.y),
+# max_metric / min_metric (another metric, times `factor`), eq (a number).
+# severity: fail (default) stops CI; warn is reported only (for wall-clock numbers on a shared,
+# noisy machine).
+
+paper:
+  rmse:                              # m/s, Table "RMSE results"
+    arx: {1_RZ: 1.9025, 2_YN: 1.5327, 3_YN: 2.2054, mean: 1.88}
+    gp_arx: {1_RZ: 1.2007, 2_YN: 0.9815, 3_YN: 1.4713, mean: 1.21}
+    sparse_gp_arx: {1_RZ: 1.4917, 2_YN: 1.2206, 3_YN: 1.5950, mean: 1.43}
+  gp_seconds_per_call: {exact: 0.0037, sparse: 0.00021}   # MATLAB on a laptop
+  tf: {K: 1.0, Tz: 6.96, Tw: 4.76, gamma: 0.65, Td: 0.512}
+  arx_dt_100ms: {c: [-3.0227, 3.3543, -1.6329, 0.3014], b: [0.0063, -0.0303, 0.0495, -0.0254]}
+  arx_dt_250ms: {c: [-2.2379, 1.5795, -0.3895, 0.0499], b: [-0.0093, 0.0400, 0.0048, -0.0335]}
+  closed_loop:
+    emergency_braking:
+      nominal: {final_p_av1: 862.90, final_p_av2: 842.89, final_p_hv: 806.42, min_gap_hv: 20.05,
+                mean_step_s: 0.2062, max_step_s: 0.2347, std_step_s: 0.065, control_cost: 51329}
+      gpmpc: {final_p_av1: 864.92, final_p_av2: 843.72, final_p_hv: 814.60, min_gap_hv: 22.27,
+              mean_step_s: 0.2186, max_step_s: 0.2391, std_step_s: 0.006, control_cost: 51805}
+
+bands:
+  # --- identify (issue 2) --------------------------------------------------------------------
+  - name: reference ARX coefficient c{i} equals the published 0.1-s value to 4 decimals
+    variants: [reference]
+    for_each: {i: [0, 1, 2, 3]}
+    metric: "identify/arx.json:c.{i}"
+    target: "@paper.arx_dt_100ms.c.{i}"
+    abs_tol: 0.00005
+  - name: reference ARX coefficient b{i} equals the published 0.1-s value to 4 decimals
+    variants: [reference]
+    for_each: {i: [0, 1, 2, 3]}
+    metric: "identify/arx.json:b.{i}"
+    target: "@paper.arx_dt_100ms.b.{i}"
+    abs_tol: 0.00005
+  - name: reference free-running ARX RMSE on {log} within 3 % of the paper
+    variants: [reference]
+    for_each: {log: "@test_logs"}
+    metric: "identify/arx_rmse.csv[dataset={log}]:rmse"
+    target: "@paper.rmse.arx.{log}"
+    rel_tol: 0.03
+  - name: consistent ARX at the loop's 0.25 s
+    variants: [consistent]
+    metric: "identify/arx.json:dt"
+    eq: 0.25
+  - name: fitted TF fits the mean profiles no worse than the authors' values
+    variants: [consistent]
+    metric: "identify/tf.json:fit_rmse"
+    max_metric: "identify/tf.json:reference_fit_rmse"
+
+  # --- GP models (issue 3) -------------------------------------------------------------------
+  - name: reference exact GP+ARX mean RMSE at most 1.25 m/s
+    variants: [reference]
+    metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
+    max: 1.25
+  - name: reference sparse GP+ARX mean RMSE at most the paper's 1.43 m/s
+    variants: [reference]
+    metric: "tables/rmse.csv[model=sparse_gp_arx,dataset=mean]:rmse"
+    max: 1.43
+  - name: reference sparse GP+ARX mean RMSE within 10 % of the exact GP's
+    variants: [reference]
+    metric: "tables/rmse.csv[model=sparse_gp_arx,dataset=mean]:rmse"
+    max_metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
+    factor: 1.10
+  - name: reference {model} beats the ARX on {log}
+    variants: [reference]
+    for_each: {log: "@test_logs", model: [gp_arx, sparse_gp_arx]}
+    metric: "tables/rmse.csv[model={model},dataset={log}]:rmse"
+    max_metric: "tables/rmse.csv[model=arx,dataset={log}]:rmse"
+  - name: GP+ARX mean RMSE below the ARX's
+    metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
+    max_metric: "tables/rmse.csv[model=arx,dataset=mean]:rmse"
+  - name: sparse predictor one-point call at most 20 microseconds (median)
+    metric: "tables/gp_timing.csv[model=sparse,points=1]:seconds_per_call"
+    max: 0.000020
+    severity: warn
+  - name: exact/sparse one-point time ratio at least the paper's 18x
+    metric: "tables/gp_timing.csv[model=exact,points=1]:seconds_per_call"
+    min_metric: "tables/gp_timing.csv[model=sparse,points=1]:seconds_per_call"
+    factor: 18
+
+  # --- closed loop (issue 4) -----------------------------------------------------------------
+  - name: reference GP-MPC smallest HV gap above the nominal MPC's
+    variants: [reference]
+    metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=gpmpc]:min_gap_hv"
+    min_metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=nominal]:min_gap_hv"
+  - name: reference {controller} final {pos} within 5 % of the paper
+    variants: [reference]
+    for_each: {controller: [nominal, gpmpc], pos: [final_p_av1, final_p_av2, final_p_hv]}
+    metric: "tables/closed_loop.csv[scenario=emergency_braking,controller={controller}]:{pos}"
+    target: "@paper.closed_loop.emergency_braking.{controller}.{pos}"
+    rel_tol: 0.05
+  - name: GP-MPC keeps the HV gap at least Delta - 0.05 m in {scenario}
+    for_each: {scenario: "@scenarios"}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv"
+    min: 19.95
+  - name: GP-MPC keeps every AV-AV gap at least Delta - 0.05 m in {scenario}
+    for_each: {scenario: "@scenarios"}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_av"
+    min: 19.95
+  - name: no failed solver steps for {controller} in {scenario}
+    for_each: {scenario: "@scenarios", controller: [nominal, gpmpc]}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller={controller}]:failed_steps"
+    eq: 0
+  - name: GP-MPC median step at most 1 ms in {scenario}
+    for_each: {scenario: "@scenarios"}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:median_step_s"
+    max: 0.001
+    severity: warn
+  - name: GP-MPC max step at most 5 ms in {scenario}
+    for_each: {scenario: "@scenarios"}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:max_step_s"
+    max: 0.005
+    severity: warn
+  - name: GP-MPC mean step at most 1.10x the nominal MPC's in {scenario}
+    for_each: {scenario: "@scenarios"}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:mean_step_s"
+    max_metric: "tables/closed_loop.csv[scenario={scenario},controller=nominal]:mean_step_s"
+    factor: 1.10
+    severity: warn

@@ -43,6 +43,23 @@ def dataset_files():
     return [f"{DATASET_DIR}/dataset.json"] + [f"{DATASET_DIR}/{i}.csv" for i in LOG_IDS]
 
 
+def figure_outputs(names, category, caption="report/figure.rst"):
+    """PNG (shown in the HTML report, per variant) and PDF outputs of figures ``names``."""
+    outputs = []
+    for name in names:
+        stem = f"results/{{variant}}/figures/{name}"
+        outputs.append(report(f"{stem}.png", caption=caption, category=category,
+                              subcategory="{variant}", labels={"figure": name}))
+        outputs.append(f"{stem}.pdf")
+    return outputs
+
+
+def table_output(path, category, caption="report/table.rst"):
+    """A CSV/JSON table output, also shown in the HTML report."""
+    return report(path, caption=caption, category=category, subcategory="{variant}",
+                  labels={"table": path.rsplit("/", 1)[-1]})
+
+
 def rule_log(stage):
     return f"results/{{variant}}/logs/{stage}.log"
 

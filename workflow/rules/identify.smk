@@ -4,12 +4,12 @@
 
 rule identify_driver_model:
     output:
-        tf="results/{variant}/identify/tf.json",
-        arx="results/{variant}/identify/arx.json",
-        rmse="results/{variant}/identify/arx_rmse.csv",
+        tf=table_output("results/{variant}/identify/tf.json", "1. Identification"),
+        arx=table_output("results/{variant}/identify/arx.json", "1. Identification"),
+        rmse=table_output("results/{variant}/identify/arx_rmse.csv", "1. Identification"),
         manifest="results/{variant}/identify/manifest.json",
-        figures=expand("results/{{variant}}/figures/{name}.{ext}",
-                       name=["identify_profiles", "identify_arx_test_logs"], ext=["png", "pdf"]),
+        figures=figure_outputs(["identify_profiles", "identify_arx_test_logs"],
+                               "1. Identification"),
     input:
         data=dataset_files(),
         code=module_files("identify", "arx", "logs", "plotting"),

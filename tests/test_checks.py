@@ -99,6 +99,8 @@ def write_results(root: Path) -> Path:
     for stem in ("a", "b"):
         (vdir / f"figures/{stem}.png").write_bytes(b"png")
         (vdir / f"figures/{stem}.pdf").write_bytes(b"pdf")
+    for stage in checks.MANIFEST_STAGES:
+        write_manifest(vdir / stage, stage, [], [], {})
     return vdir
 
 
@@ -155,11 +157,13 @@ def test_contract_problem_is_named(results, tmp_path):
     path = results / "v/closed_loop/brake/nominal.csv"
     pd.read_csv(path).drop(columns=["tightening"]).to_csv(path, index=False)
     (results / "v/gp/sparse.npz").unlink()
+    (results / "v/evaluate/manifest.json").unlink()
     code, outcome = run_checks(results, tmp_path)
     problems = "\n".join(outcome["contract_problems"])
     assert code == 1
     assert "brake/nominal.csv: missing column(s) ['tightening']" in problems
     assert "gp/sparse.npz: missing" in problems
+    assert "evaluate/manifest.json: missing" in problems
 
 
 def test_unreadable_metric_is_a_miss(results, tmp_path):
@@ -193,7 +197,7 @@ def test_summary_shows_pipeline_beside_paper(results, tmp_path):
 def test_verify_names_an_altered_result(results, tmp_path):
     output = results / "v/tables/rmse.csv"
     write_manifest(results / "v/evaluate", "evaluate", [], [output], {})
-    assert verify_manifests(results) == []
+    assert verify_manifests(results) == []  # the other stages' manifests list no outputs
     output.write_text(output.read_text().replace("1.2", "1.1", 1))
     (problem,) = verify_manifests(results)
     assert "rmse.csv" in problem and "altered" in problem

@@ -215,6 +215,19 @@ def check_figures(vdir: Path, problems: list[str]) -> None:
             problems.append(f"{png}: empty file")
 
 
+MANIFEST_STAGES = ("identify", "gp", "evaluate", "closed_loop")
+
+
+def check_manifests(vdir: Path, problems: list[str]) -> None:
+    for stage in MANIFEST_STAGES:
+        path = vdir / stage / "manifest.json"
+        manifest = _read_json(path, problems)
+        if manifest is not None:
+            for key in ("inputs", "outputs", "params", "versions", "git_commit"):
+                if key not in manifest:
+                    problems.append(f"{path}: missing key {key!r}")
+
+
 def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
     """Every contract problem of every variant's artifacts, one line each."""
     problems: list[str] = []
@@ -230,6 +243,7 @@ def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
         if scenarios:
             check_closed_loop(vdir, scenarios, problems)
         check_figures(vdir, problems)
+        check_manifests(vdir, problems)
     return problems
 
 

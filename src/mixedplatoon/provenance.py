@@ -148,13 +148,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mixedplatoon.provenance", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     verify = sub.add_parser("verify", help="check results on disk against their manifests")
-    verify.add_argument("root", nargs="?", default="results")
+    verify.add_argument("roots", nargs="*", default=["results", "data/raw"],
+                        help="folders searched for manifests (default: results data/raw)")
     args = parser.parse_args(argv)
-    problems = verify_manifests(args.root)
+    problems = [line for root in args.roots for line in verify_manifests(root)]
     for line in problems:
         print(line, file=sys.stderr)
-    n = len(list(Path(args.root).rglob(MANIFEST_NAME)))
-    print(f"verified {n} manifests under {args.root}: {len(problems)} problem(s)")
+    n = sum(len(list(Path(root).rglob(MANIFEST_NAME))) for root in args.roots)
+    print(f"verified {n} manifests under {', '.join(args.roots)}: {len(problems)} problem(s)")
     return 1 if problems else 0
 
 

@@ -294,6 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     checks = json.loads(args.checks.read_text()) if args.checks and args.checks.is_file() else None
     write_text_atomic(args.out, summary_markdown(args.results, config, expected, checks))
     inputs = [args.expected] + ([args.checks] if args.checks else [])
+    inputs += sorted(p for v in config["run_variants"] for sub in ("identify", "tables")
+                     for p in (args.results / v / sub).glob("*.[cj]s[vo]*")
+                     if p.name != "manifest.json")
     write_manifest(args.out.parent / "report", "report", inputs, [args.out],
                    {"run_variants": config["run_variants"]})
     print(f"report: wrote {args.out}")

@@ -84,9 +84,13 @@ def discretise(tf: TransferFunction, dt_s: float) -> ArxModel:
     num = np.atleast_1d(np.squeeze(discrete.num[0][0])).astype(np.float64)
     den = np.atleast_1d(np.squeeze(discrete.den[0][0])).astype(np.float64)
     num, den = num / den[0], den / den[0]
-    if len(den) != ARX_ORDER + 1 or len(num) > ARX_ORDER:
+    order = len(den) - 1
+    if order > ARX_ORDER or len(num) > order:
         raise ValueError(f"discretised model is not of ARX order {ARX_ORDER}: num {num}, den {den}")
-    num = np.concatenate([np.zeros(ARX_ORDER - len(num)), num])
+    # Align b with c (b_i multiplies u[k-i]); a lower-order product (Td = 0 makes the Pade
+    # factor 1) is the same model with trailing zero coefficients.
+    num = np.concatenate([np.zeros(order - len(num)), num, np.zeros(ARX_ORDER - order)])
+    den = np.concatenate([den, np.zeros(ARX_ORDER - order)])
     return ArxModel(float(dt_s), tuple(den[1:].tolist()), tuple(num.tolist()))
 
 

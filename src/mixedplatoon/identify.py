@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.interpolate import CubicSpline
 from scipy.optimize import least_squares
 from scipy.signal import cont2discrete, lfilter
 
@@ -75,20 +76,24 @@ def mean_profiles(logs: list[DriverLog], dt_s: float) -> list[MeanProfile]:
 def tf_response(tf: TransferFunction, t_s: np.ndarray, u_mps: np.ndarray) -> np.ndarray:
     """Response of eq. (1) with its exact delay to ``u_mps`` sampled on the uniform grid ``t_s``.
 
-    The input is taken as piecewise linear between samples and held at ``u[0]`` before the start,
-    the system at rest at ``K u[0]``; the rational part is discretised with a first-order hold,
-    which is exact for such an input, and the delay shifts the input by interpolation, so ``Td``
-    need not be a multiple of the sample time.
+    The input is taken as piecewise linear between samples, the system at rest at ``K u[0]``
+    before the start. The rational part is discretised with a first-order hold, exact for such
+    an input; the delay then shifts that response by ``Td`` through a cubic spline. Shifting
+    the smooth response rather than the kinked input keeps the fit's objective smooth in
+    ``Td``, so the delay need not land on a multiple of the sample time.
     """
     dt_s = float(t_s[1] - t_s[0])
     u0 = float(u_mps[0])
-    delayed = np.interp(t_s - tf.Td, t_s, u_mps - u0, left=0.0)
     rational = tf.rational_part()
     num_d, den_d, _ = cont2discrete(
         (np.asarray(rational.num[0][0], float), np.asarray(rational.den[0][0], float)),
         dt_s, method="foh",
     )
-    return tf.K * u0 + lfilter(np.ravel(num_d), np.ravel(den_d), delayed)
+    undelayed = lfilter(np.ravel(num_d), np.ravel(den_d), u_mps - u0)
+    shifted = t_s - t_s[0] - tf.Td
+    delayed = np.where(shifted > 0.0,
+                       CubicSpline(t_s - t_s[0], undelayed)(np.maximum(shifted, 0.0)), 0.0)
+    return tf.K * u0 + delayed
 
 
 def profile_residuals(tf: TransferFunction, profiles: list[MeanProfile]) -> np.ndarray:
@@ -216,14 +221,15 @@ def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path) -> list[P
                "fit_rmse": profile_rmse(tf, profiles), "reference_fit_rmse": reference_rmse}
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir.mkdir(parents=True, exist_ok=True)
+    # Figures first: if plotting fails, no table of this run is left behind.
+    outputs = plot_profiles(profiles, tf, reference, fig_dir / "identify_profiles")
+    outputs += plot_arx_test_logs(model, [logs[i] for i in description.test],
+                                  fig_dir / "identify_arx_test_logs")
     write_json_atomic(out_dir / "tf.json", tf_json)
     write_json_atomic(out_dir / "arx.json", model.to_json())
     with atomic_outputs(out_dir / "arx_rmse.csv") as (tmp,):
         rmse_table.to_csv(tmp, index=False, float_format="%.6f")
-    outputs = [out_dir / "tf.json", out_dir / "arx.json", out_dir / "arx_rmse.csv"]
-    outputs += plot_profiles(profiles, tf, reference, fig_dir / "identify_profiles")
-    outputs += plot_arx_test_logs(model, [logs[i] for i in description.test],
-                                  fig_dir / "identify_arx_test_logs")
+    outputs += [out_dir / "tf.json", out_dir / "arx.json", out_dir / "arx_rmse.csv"]
     inputs = [Path(dataset_dir) / "dataset.json"]
     inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.logs]
     write_manifest(out_dir, "identify", inputs, outputs, params)

@@ -134,7 +134,10 @@ def read_log(path: str | Path) -> DriverLog:
         frame = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
         raise LogValidationError(f"{path}: not a readable CSV ({err})") from err
-    scenario_of(path.stem)
+    try:
+        scenario_of(path.stem)
+    except LogValidationError as err:
+        raise LogValidationError(f"{path}: file name: {err}") from None
     return DriverLog(path.stem, validate_frame(frame, str(path)))
 
 
@@ -156,6 +159,8 @@ def read_description(folder: str | Path) -> DatasetDescription:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise LogValidationError(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(raw, dict):
+        raise LogValidationError(f"{path}: expected a JSON object, got {type(raw).__name__}")
     for key in ("name", "train", "test"):
         if key not in raw:
             raise LogValidationError(f"{path}: missing key {key!r}")
@@ -163,7 +168,12 @@ def read_description(folder: str | Path) -> DatasetDescription:
         if not isinstance(raw[key], list) or not raw[key]:
             raise LogValidationError(f"{path}: key {key!r} must be a non-empty list of log ids")
         for log_id in raw[key]:
-            scenario_of(log_id)
+            if not isinstance(log_id, str):
+                raise LogValidationError(f"{path}: key {key!r}: log id {log_id!r} is not a string")
+            try:
+                scenario_of(log_id)
+            except LogValidationError as err:
+                raise LogValidationError(f"{path}: key {key!r}: {err}") from None
             if not (folder / f"{log_id}.csv").exists():
                 raise LogValidationError(f"{path}: {key} log {log_id!r} has no file {log_id}.csv")
     return DatasetDescription(str(raw["name"]), tuple(raw["train"]), tuple(raw["test"]))

@@ -28,6 +28,12 @@ TRACKED_LIBRARIES = ("numpy", "scipy", "torch", "gpytorch", "casadi", "control",
 MANIFEST_NAME = "manifest.json"
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def sha256_of(path: str | os.PathLike) -> str:
     """Hex sha256 of a file, read in 1 MiB blocks."""
     digest = hashlib.sha256()
@@ -45,11 +51,13 @@ def atomic_outputs(*paths: str | os.PathLike) -> Iterator[list[Path]]:
     so a failed stage never leaves a partial artifact behind.
     """
     finals = [Path(p) for p in paths]
+    mask = _umask()
     temps = []
     for final in finals:
         final.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=final.suffix, dir=final.parent)
         os.close(fd)
+        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600; artifacts follow the umask
         temps.append(Path(tmp))
     try:
         yield temps

@@ -9,7 +9,13 @@ import pytest
 from scipy import signal
 
 from mixedplatoon.arx import (
-    ARX_ORDER, ArxModel, TransferFunction, discretise, free_run, rmse, step,
+    ARX_ORDER,
+    ArxModel,
+    TransferFunction,
+    discretise,
+    free_run,
+    rmse,
+    step,
 )
 
 #: The authors' identified transfer function (REFERENCE.md sec. 2).

@@ -44,8 +44,8 @@ def small_expected() -> dict:
              "metric": "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv",
              "min": 19.95},
             {"name": "dt", "metric": "identify/arx.json:dt", "eq": 0.25},
-            {"name": "fast", "metric": "tables/gp_timing.csv[model=sparse,points=1]:seconds_per_call",
-             "max": 1e-9, "severity": "warn"},
+            {"name": "fast", "max": 1e-9, "severity": "warn",
+             "metric": "tables/gp_timing.csv[model=sparse,points=1]:seconds_per_call"},
         ],
     }
 

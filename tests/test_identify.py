@@ -14,9 +14,13 @@ from scipy import signal
 from conftest import ROOT, synthetic_log
 from mixedplatoon.arx import TransferFunction, discretise, free_run
 from mixedplatoon.identify import (
-    MeanProfile, fit_transfer_function, mean_profiles, profile_rmse, test_log_rmse as log_rmse,
+    MeanProfile,
+    fit_transfer_function,
+    mean_profiles,
+    profile_rmse,
     tf_response,
 )
+from mixedplatoon.identify import test_log_rmse as log_rmse
 from mixedplatoon.ingest import logs_from_mat
 
 AUTHORS_TF = TransferFunction(K=1.0, Tz=6.96, Tw=4.76, gamma=0.65, Td=0.512)
@@ -61,7 +65,7 @@ def exact_response(tf, t, u, substeps=50):
 def chirp_profile(dt, seed, duration=150.0):
     """A lead-velocity profile like the simulator's: constant, a chirp, constant (m/s)."""
     rng = np.random.default_rng(seed)
-    t = dt * np.arange(int(round(duration / dt)) + 1)
+    t = dt * np.arange(round(duration / dt) + 1)
     level = rng.uniform(15.0, 25.0)
     amplitude = rng.uniform(4.0, 7.0)
     start, stop = 20.0, 120.0
@@ -170,7 +174,7 @@ def test_fit_refuses_a_start_outside_the_bounds(consistent_params):
 
 def test_test_log_rmse_table():
     model = discretise(AUTHORS_TF, 0.1)
-    t, u = chirp_profile(0.1, seed=3, duration=60.0)
+    _, u = chirp_profile(0.1, seed=3, duration=60.0)
     exact = synthetic_log("1_A", u, free_run(model, u))
     offset = synthetic_log("2_B", u, free_run(model, u) + 0.5)
     table = log_rmse(model, [exact, offset])

@@ -11,8 +11,17 @@ import pytest
 
 from conftest import synthetic_log
 from mixedplatoon.logs import (
-    COLUMNS, DESCRIPTION_NAME, DatasetDescription, LogValidationError, read_dataset,
-    read_description, read_log, resample, scenario_of, validate_frame, write_description,
+    COLUMNS,
+    DESCRIPTION_NAME,
+    DatasetDescription,
+    LogValidationError,
+    read_dataset,
+    read_description,
+    read_log,
+    resample,
+    scenario_of,
+    validate_frame,
+    write_description,
     write_log,
 )
 

@@ -60,7 +60,7 @@ def _av2_velocity(scenario: int, driver: int, t: np.ndarray) -> np.ndarray:
 
 def write_synthetic_dataset(folder):
     folder.mkdir(parents=True, exist_ok=True)
-    t = DT_LOG_S * np.arange(int(round(DURATION_S / DT_LOG_S)) + 1)
+    t = DT_LOG_S * np.arange(round(DURATION_S / DT_LOG_S) + 1)
     noise = np.random.default_rng(7)
     for scenario in (1, 2, 3):
         for driver, name in enumerate("AB"):

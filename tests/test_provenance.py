@@ -11,7 +11,12 @@ import pytest
 
 from mixedplatoon import __version__, provenance
 from mixedplatoon.provenance import (
-    MANIFEST_NAME, atomic_outputs, sha256_of, verify_manifests, write_json_atomic, write_manifest,
+    MANIFEST_NAME,
+    atomic_outputs,
+    sha256_of,
+    verify_manifests,
+    write_json_atomic,
+    write_manifest,
 )
 
 
@@ -42,11 +47,10 @@ def test_atomic_outputs_leaves_the_final_path_untouched_when_the_block_raises(tm
     existing = tmp_path / "old.csv"
     existing.write_text("previous result\n")
     fresh = tmp_path / "new.csv"
-    with pytest.raises(RuntimeError, match="stage failed"):
-        with atomic_outputs(existing, fresh) as temps:
-            for tmp in temps:
-                tmp.write_text("half-written")
-            raise RuntimeError("stage failed")
+    with pytest.raises(RuntimeError, match="stage failed"), atomic_outputs(existing, fresh) as temps:
+        for tmp in temps:
+            tmp.write_text("half-written")
+        raise RuntimeError("stage failed")
     assert existing.read_text() == "previous result\n"
     assert not fresh.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old.csv"]  # no temp file left
@@ -54,10 +58,9 @@ def test_atomic_outputs_leaves_the_final_path_untouched_when_the_block_raises(tm
 
 def test_atomic_outputs_cleans_up_on_keyboard_interrupt(tmp_path):
     final = tmp_path / "x.json"
-    with pytest.raises(KeyboardInterrupt):
-        with atomic_outputs(final) as (tmp,):
-            tmp.write_text("{")
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), atomic_outputs(final) as (tmp,):
+        tmp.write_text("{")
+        raise KeyboardInterrupt
     assert list(tmp_path.iterdir()) == []
 
 
@@ -112,7 +115,7 @@ def test_verify_manifests_passes_untouched_results(tmp_path):
 
 
 def test_verify_manifests_reports_an_altered_output(tmp_path):
-    stage, _, outs, manifest = _stage(tmp_path)
+    _, _, outs, manifest = _stage(tmp_path)
     outs[1].write_text('{"n": 42}\n')
     problems = verify_manifests(tmp_path / "results")
     assert len(problems) == 1

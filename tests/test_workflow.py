@@ -28,7 +28,8 @@ REPORT = {"check_artifacts", "write_summary", "all"}
 def snakemake(workdir: Path, *args: str) -> str:
     result = subprocess.run(["snakemake", *args], cwd=workdir, capture_output=True, text=True)
     if result.returncode != 0:
-        raise AssertionError(f"snakemake {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
+        raise AssertionError(
+            f"snakemake {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
     return result.stdout + result.stderr
 
 
@@ -38,7 +39,7 @@ def planned_jobs(workdir: Path) -> dict[str, int]:
     if "Nothing to be done" in out:
         return {}
     stats = out.split("Job stats:")[1].split("total")[0]
-    return {m[1]: int(m[2]) for m in re.finditer(r"^(\w+)\s+(\d+)\s*$", stats, re.M)
+    return {m[1]: int(m[2]) for m in re.finditer(r"^(\w+)\s+(\d+)\s*$", stats, re.MULTILINE)
             if m[1] != "job"}
 
 
@@ -95,7 +96,7 @@ def test_touching_a_module_is_not_a_change(project):
 def test_identify_module_change_replans_identify_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/identify.py")
     planned = set(planned_jobs(project))
-    assert IDENTIFY <= planned
+    assert planned >= IDENTIFY
     assert not planned & INGEST
 
 
@@ -110,7 +111,7 @@ def test_identify_parameter_of_one_variant_replans_only_that_variant(project):
 def test_gp_parameter_replans_gp_evaluation_control_report_not_identify(project):
     edit_config(project, lambda c: c["defaults"]["gp"].update(seed=c["defaults"]["gp"]["seed"] + 1))
     planned = set(planned_jobs(project))
-    assert GP <= planned
+    assert planned >= GP
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
     assert {"check_artifacts", "write_summary"} <= planned
     assert not planned & (INGEST | IDENTIFY)

@@ -34,7 +34,8 @@ def stage_params(config: Mapping[str, Any], variant: str, stage: str) -> dict[st
         raise KeyError(f"config variants: no variant {variant!r} "
                        f"(defined: {sorted(config['variants'])})")
     if stage not in config["defaults"]:
-        raise KeyError(f"config defaults: no stage {stage!r} (defined: {sorted(config['defaults'])})")
+        raise KeyError(f"config defaults: no stage {stage!r} "
+                       f"(defined: {sorted(config['defaults'])})")
     return deep_merge(config["defaults"][stage], config["variants"][variant].get(stage, {}))
 
 

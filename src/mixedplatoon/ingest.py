@@ -52,7 +52,8 @@ def fetch(out: Path, expected_sha256: str, source: Path | None, url: str | None)
     with atomic_outputs(out) as (tmp,):
         if source is not None:
             if not source.is_file():
-                raise IngestError(f"raw_mat {source}: file not found; " + how_to_supply(expected_sha256))
+                raise IngestError(f"raw_mat {source}: file not found; "
+                                  + how_to_supply(expected_sha256))
             shutil.copyfile(source, tmp)
             origin = str(source)
         elif url:
@@ -66,7 +67,8 @@ def fetch(out: Path, expected_sha256: str, source: Path | None, url: str | None)
                 ) from err
             origin = url
         else:
-            raise IngestError("neither raw_mat nor raw_url is set; " + how_to_supply(expected_sha256))
+            raise IngestError("neither raw_mat nor raw_url is set; "
+                              + how_to_supply(expected_sha256))
         actual = sha256_of(tmp)
         if actual != expected_sha256:
             raise IngestError(
@@ -77,7 +79,10 @@ def fetch(out: Path, expected_sha256: str, source: Path | None, url: str | None)
 
 
 def logs_from_mat(mat_path: Path) -> list[DriverLog]:
-    """Every ``logdata<S>_<driver>`` array of the MATLAB file as a validated log (others ignored)."""
+    """Every ``logdata<S>_<driver>`` array of the MATLAB file as a validated log.
+
+    Other arrays (the file's stray ``ans``) are ignored.
+    """
     try:
         contents = scipy.io.loadmat(mat_path)
     except (ValueError, OSError, NotImplementedError) as err:
@@ -102,7 +107,9 @@ def logs_from_mat(mat_path: Path) -> list[DriverLog]:
     return logs
 
 
-def convert(mat_path: Path, out_dir: Path, name: str, train: list[str], test: list[str]) -> list[Path]:
+def convert(
+    mat_path: Path, out_dir: Path, name: str, train: list[str], test: list[str]
+) -> list[Path]:
     """Write one CSV per log plus ``dataset.json``; every train/test id must be in the file."""
     logs = logs_from_mat(mat_path)
     available = {log.log_id for log in logs}

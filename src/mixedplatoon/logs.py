@@ -111,7 +111,8 @@ def validate_frame(frame: pd.DataFrame, source: str) -> dict[str, np.ndarray]:
         row = int(np.flatnonzero(steps <= 0)[0]) + 2
         raise LogValidationError(
             f"{source}: row {row}, column 't_s': time {columns['t_s'][row - 1]} s does not "
-            f"increase (previous row {columns['t_s'][row - 2]} s); expected strictly increasing time"
+            f"increase (previous row {columns['t_s'][row - 2]} s); "
+            "expected strictly increasing time"
         )
     low, high = VELOCITY_RANGE_MPS
     for name in VELOCITY_COLUMNS:

@@ -15,8 +15,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import pandas as pd
 import yaml
@@ -30,12 +31,12 @@ CLOSED_LOOP_COMPARED = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv"
 
 
 def fmt(value: Any) -> str:
-    """A number for a table: 4 decimals, 1 for large values, scientific for small; empty if missing."""
+    """A table number: 4 decimals, 1 when large, scientific when small; empty when missing."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return ""
     if isinstance(value, str):
         return value
-    if isinstance(value, (int,)) or float(value).is_integer() and abs(value) >= 1000:
+    if isinstance(value, (int,)) or (float(value).is_integer() and abs(value) >= 1000):
         return f"{int(value)}"
     if abs(value) >= 1000:
         return f"{value:.1f}"
@@ -78,7 +79,8 @@ def identify_section(vdir: Path, paper: Mapping[str, Any], test_logs: list[str])
     parts = [
         f"Transfer function (eq. 1), source `{tf['source']}`: fit RMSE on the driver-mean "
         f"profiles {fmt(tf['fit_rmse'])} m/s; the authors' values on the same profiles "
-        f"{fmt(tf['reference_fit_rmse'])} m/s ({rel_diff(tf['fit_rmse'], tf['reference_fit_rmse'])}).",
+        f"{fmt(tf['reference_fit_rmse'])} m/s "
+        f"({rel_diff(tf['fit_rmse'], tf['reference_fit_rmse'])}).",
         "",
         markdown_table(["parameter", "pipeline", "paper", "rel. diff"],
                        [(k, tf[k], paper["tf"][k], rel_diff(tf[k], paper["tf"][k]))
@@ -127,8 +129,9 @@ def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
               markdown_table(["model", "points", "pipeline (s)", "paper (s)"], rows)]
     one = timing[timing["points"] == 1].set_index("model")["seconds_per_call"]
     if {"exact", "sparse"} <= set(one.index):
+        published = paper["gp_seconds_per_call"]
         parts += ["", f"Exact/sparse time ratio at one point: {one['exact'] / one['sparse']:.1f}x "
-                      f"(paper {paper['gp_seconds_per_call']['exact'] / paper['gp_seconds_per_call']['sparse']:.1f}x)."]
+                      f"(paper {published['exact'] / published['sparse']:.1f}x)."]
     return "\n".join(parts)
 
 

@@ -1,6 +1,7 @@
 # Helpers shared by the rules: config validation, per-variant parameters, target lists.
 
 import json
+from pathlib import Path
 
 from snakemake.utils import validate
 
@@ -43,18 +44,30 @@ def dataset_files():
     return [f"{DATASET_DIR}/dataset.json"] + [f"{DATASET_DIR}/{i}.csv" for i in LOG_IDS]
 
 
-def figure_outputs(names, category, caption="report/figure.rst"):
+FIGURE_CAPTIONS = Path(workflow.basedir) / "workflow/report/figures"
+
+
+def figure_caption(name):
+    """The caption of a figure: ``<kind>.rst`` in FIGURE_CAPTIONS for the longest kind that
+    starts its name (overlays, named ``..._gap_overlay``, have their own)."""
+    kind = "closed_loop_gap_overlay" if name.endswith("_gap_overlay") else name
+    stems = sorted((p.stem for p in Path(FIGURE_CAPTIONS).glob("*.rst")), key=len, reverse=True)
+    match = next((stem for stem in stems if kind.startswith(stem)), None)
+    return f"../report/figures/{match}.rst" if match else "../report/figure.rst"
+
+
+def figure_outputs(names, category):
     """PNG (shown in the HTML report, per variant) and PDF outputs of figures ``names``."""
     outputs = []
     for name in names:
         stem = f"results/{{variant}}/figures/{name}"
-        outputs.append(report(f"{stem}.png", caption=caption, category=category,
+        outputs.append(report(f"{stem}.png", caption=figure_caption(name), category=category,
                               subcategory="{variant}", labels={"figure": name}))
         outputs.append(f"{stem}.pdf")
     return outputs
 
 
-def table_output(path, category, caption="report/table.rst"):
+def table_output(path, category, caption="../report/table.rst"):
     """A CSV/JSON table output, also shown in the HTML report."""
     return report(path, caption=caption, category=category, subcategory="{variant}",
                   labels={"table": path.rsplit("/", 1)[-1]})

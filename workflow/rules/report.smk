@@ -27,7 +27,7 @@ rule write_summary:
     output:
         report(
             "results/summary.md",
-            caption="report/summary.rst",
+            caption="../report/summary.rst",
             category="Summary",
         ),
     input:

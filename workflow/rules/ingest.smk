@@ -3,22 +3,26 @@
 
 if DATASET["source"] == "g1_mat":
 
+    # Where the file came from does not change it (its sha256 is pinned), so the source is read
+    # at run time in a run: block, not as a param: passing raw_mat or not reruns nothing.
     rule fetch_raw_data:
         output:
             "data/raw/G1.mat",
         input:
             module_files("ingest", "logs"),
         params:
-            source=f"--source {config['raw_mat']}" if config.get("raw_mat") else "",
             url=config["raw_url"],
             sha256=config["raw_sha256"],
         log:
             "results/logs/fetch_raw_data.log",
         benchmark:
             "results/benchmarks/fetch_raw_data.tsv"
-        shell:
-            "python -m mixedplatoon.ingest fetch --out {output} --sha256 {params.sha256}"
-            " {params.source} --url {params.url} 2>&1 | tee {log}"
+        run:
+            source = f"--source {config['raw_mat']!r}" if config.get("raw_mat") else ""
+            shell(
+                "python -m mixedplatoon.ingest fetch --out {output} --sha256 {params.sha256}"
+                " {source} --url {params.url} 2>&1 | tee {log}"
+            )
 
     rule convert_raw_data:
         output:

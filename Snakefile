@@ -19,6 +19,9 @@ report: "workflow/report/workflow.rst"
 include: "workflow/rules/common.smk"
 include: "workflow/rules/ingest.smk"
 include: "workflow/rules/identify.smk"
+include: "workflow/rules/gp.smk"
+include: "workflow/rules/evaluate.smk"
+include: "workflow/rules/control.smk"
 # Stage rule files go above this line; report.smk reads their targets and stays last.
 include: "workflow/rules/report.smk"
 

@@ -47,7 +47,8 @@ def test_atomic_outputs_leaves_the_final_path_untouched_when_the_block_raises(tm
     existing = tmp_path / "old.csv"
     existing.write_text("previous result\n")
     fresh = tmp_path / "new.csv"
-    with pytest.raises(RuntimeError, match="stage failed"), atomic_outputs(existing, fresh) as temps:
+    failing = pytest.raises(RuntimeError, match="stage failed")
+    with failing, atomic_outputs(existing, fresh) as temps:
         for tmp in temps:
             tmp.write_text("half-written")
         raise RuntimeError("stage failed")

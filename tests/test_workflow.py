@@ -21,12 +21,14 @@ pytestmark = pytest.mark.pipeline
 INGEST = {"fetch_raw_data", "convert_raw_data"}
 IDENTIFY = {"identify_driver_model"}
 GP = {"train_gp_models", "evaluate_models"}
-CONTROL = {"simulate_platoon", "tabulate_closed_loop", "benchmark_mpc_solvers"}
+CONTROL = {"simulate_platoon", "tabulate_closed_loop", "benchmark_mpc_solvers",
+           "analyse_closed_loop_sensitivity"}
 REPORT = {"check_artifacts", "write_summary", "all"}
 
 
 def snakemake(workdir: Path, *args: str) -> str:
-    result = subprocess.run(["snakemake", *args], cwd=workdir, capture_output=True, text=True)
+    result = subprocess.run(["snakemake", "--cores", "1", *args], cwd=workdir,
+                            capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise AssertionError(
             f"snakemake {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
@@ -61,7 +63,7 @@ def completed_copy(tmp_path_factory) -> Path:
         if line.strip() and not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             path.touch()
-    snakemake(work, "--touch", "--cores", "1")
+    snakemake(work, "--touch")
     return work
 
 
@@ -119,7 +121,7 @@ def test_gp_parameter_replans_gp_evaluation_control_report_not_identify(project)
 
 def test_mpc_parameter_replans_closed_loop_and_report_only(project):
     edit_config(project, lambda c: c["defaults"]["control"].update(
-        q1=float(c["defaults"]["control"]["q1"]) + 1.0))
+        q_ref=float(c["defaults"]["control"]["q_ref"]) + 1.0))
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
     assert planned <= CONTROL | REPORT

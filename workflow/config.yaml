@@ -37,13 +37,145 @@ defaults:
         - {K: 1.0, Tz: 1.0, Tw: 2.0, gamma: 0.7, Td: 0.5}
         - {K: 1.0, Tz: 5.0, Tw: 5.0, gamma: 0.5, Td: 1.0}
         - {K: 1.0, Tz: 10.0, Tw: 8.0, gamma: 1.0, Td: 0.2}
+  gp:                               # GP correction g(v_H[k-1], v_AV2[k-1]), eq. (3b)-(7)
+    stride: 5                       # every 5th residual of the concatenated train logs (authors)
+    min_points: 50                  # fewer training points are refused
+    seed: 0                         # torch.manual_seed and the inducing-point restarts
+    threads: 1                      # torch threads per training job
+    check_points: 200               # random points of the export-vs-GPyTorch check
+    exact:                          # GPyTorch ExactGP, maximum marginal likelihood
+      # starts and bounds: lengthscale in input standard deviations, outputscale and
+      # noise_variance in target variances
+      starts:                       # deterministic L-BFGS-B starts; the best is kept
+        - {lengthscale: 1.0, outputscale: 1.0, noise_variance: 0.1}
+        - {lengthscale: 0.2, outputscale: 1.0, noise_variance: 0.1}
+        - {lengthscale: 5.0, outputscale: 1.0, noise_variance: 0.5}
+      bounds:
+        lengthscale: [1.0e-3, 1.0e+3]
+        outputscale: [1.0e-4, 1.0e+3]
+        noise_variance: [1.0e-6, 10.0]
+      screen_stride: 4              # starts run on every 4th point, the best is refined on all
+      max_iterations: 100           # per L-BFGS-B run
+    sparse:                         # GPyTorch SGPR (InducingPointKernel)
+      method: vfe                   # vfe: Titsias bound, GPyTorch's SGPR objective | fitc
+      n_inducing: 20
+      refit_hyperparameters: true   # false: keep the exact GP's (the authors' FITC recipe)
+      restarts: 4                   # k-means++ initial inducing points; the best objective is kept
+      max_iterations: 300           # per L-BFGS-B run
+  evaluate:                         # RMSE table, predictor timing, figures
+    timing:
+      points: [1, 7]                # 1 and N + 1 (control horizon N = 6)
+      calls: 2000                   # timed calls per model and size, after the warm-up ...
+      warmup_calls: 200
+      max_seconds: 2.0              # ... or fewer (at least 100) once this budget is spent
+      rounds: 4                     # calls spread over rounds of all models and sizes
+      seed: 0                       # the random query points
+    band_sigma: 2.0                 # the figures' band: mean +- band_sigma * predictive std
+    comparison_log: 3_YN            # test log of the sparse vs exact vs ARX figure
+  control:                          # nominal MPC and GP-MPC, eq. (17); the closed loop
+    dt_s: 0.25                      # loop sample time T (s)
+    horizon: 6                      # prediction horizon N (steps)
+    q_ref: 5.0                      # Q1: lead AV velocity vs the reference
+    q_follow: 5.0                   # Q2: each AV's velocity vs the AV ahead
+    r_acc: 20.0                     # R: accelerations
+    q_dv: 0.0                       # smoothing: weight of (v[i+1] - v[i])^2, every AV (eq. 17a: 0)
+    r_da: 0.0                       # smoothing: weight of (a[i+1] - a[i])^2, every AV (eq. 17a: 0)
+    a_min_mps2: -5.0
+    a_max_mps2: 5.0
+    v_min_mps: -35.0
+    v_max_mps: 35.0
+    gap_m: 20.0                     # Delta, eq. (17f, 17g)
+    p_def: 0.95                     # chance-constraint probability, eq. (17g)
+    slack_l1_weight: 1.0e+5         # exact penalty per metre of gap slack
+    slack_l2_weight: 1.0            # per m^2: keeps the QP strictly convex in the slacks
+    gp_spread: variance             # what the variance recursion adds: variance (eq. 12b) | std
+    gp_include_noise: false         # spread of a new observation (true) or of the latent GP
+    gp_plan_shift_steps: 1          # previous plan moved to the current time (1) or not (0)
+    hv_velocity_delay_steps: 0      # the MPC sees the HV velocity this many steps late
+    reference_preview: false        # false: the current reference over the whole horizon
+    plant_v_hv_min_mps: 0.0         # the simulated HV never reverses (null: no floor)
+    arx_round_decimals: null        # round the loop's ARX coefficients (null: as identified)
+    feasibility_tol: 1.0e-6         # bound tolerance of an accepted plan; slack reported above it
+    warm_start: true                # start each solve from the previous plan, shifted
+    jit_plan_function: true         # compile the plan's rollout + GP to C (falls back if it cannot)
+    solver: qpoases                 # a CasADi qpsol plugin, or ipopt (nlpsol)
+    solver_options:                 # CasADi options per solver (error_on_fail is set by the code)
+      qpoases: {printLevel: none}
+      daqp: {}
+      osqp: {warm_start_primal: true, warm_start_dual: true,
+             osqp: {verbose: false, eps_abs: 1.0e-7, eps_rel: 1.0e-7, polish: true,
+                    max_iter: 20000}}
+      proxqp: {warm_start_primal: true, warm_start_dual: true,
+               proxqp: {eps_abs: 1.0e-9, max_iter: 10000}}
+      highs: {highs: {output_flag: false, log_to_console: false}}
+      qrqp: {print_iter: false, print_header: false, print_info: false}
+      hpipm: {}
+      ipopt: {print_time: false, ipopt: {print_level: 0, sb: "yes", tol: 1.0e-9}}
+    benchmark:                      # rule benchmark_mpc_solvers: per-step time of each solver
+      scenario: emergency_braking
+      controller: gpmpc
+      rebuilt_steps: 40             # steps run when the solver is rebuilt every step (slow)
+      published_ipopt_options:      # the published code's IPOPT settings, for the rebuilt case
+        print_time: false
+        ipopt: {print_level: 0, sb: "yes", tol: 1.0e-4, acceptable_tol: 1.0e-2, max_iter: 30,
+                linear_solver: mumps, hessian_approximation: limited-memory}
+      cases:                        # solver, and whether it is rebuilt at every step
+        - {solver: qpoases, rebuild: false}
+        - {solver: daqp, rebuild: false}
+        - {solver: osqp, rebuild: false}
+        - {solver: proxqp, rebuild: false}
+        - {solver: highs, rebuild: false}
+        - {solver: qrqp, rebuild: false}
+        - {solver: hpipm, rebuild: false}
+        - {solver: ipopt, rebuild: false}
+        - {solver: ipopt, rebuild: true}
+    sensitivity:                    # rule analyse_closed_loop_sensitivity: what moves the numbers
+      scenario: emergency_braking
+      cases:                        # plant: exact | sparse | none; control: overrides of this block
+        - {label: as configured}
+        - {label: ARX as identified (not rounded), control: {arx_round_decimals: null}}
+        - {label: ARX rounded to 4 decimals, control: {arx_round_decimals: 4}}
+        - {label: HV velocity not delayed, control: {hv_velocity_delay_steps: 0}}
+        - {label: plant GP length scales x2, plant_lengthscale_factor: 2.0}
+        - {label: plant GP length scales x4, plant_lengthscale_factor: 4.0}
+        - {label: plant GP length scales x8, plant_lengthscale_factor: 8.0}
+        - {label: sparse GP as the plant, plant: sparse}
+        - {label: ARX alone as the plant, plant: none}
 
 variants:
   reference:                        # the published implementation's choices (REFERENCE.md sec. 2)
     identify:
       model_dt_s: 0.1
       tf_source: reference
+    control:
+      q_dv: 5.0                     # the published cost's extra smoothing terms
+      r_da: 20.0
+      gp_spread: std                # MATLAB predict's standard deviation, added as if a variance
+      gp_include_noise: true        # ... of a new observation (noise included)
+      gp_plan_shift_steps: 0        # previous plan's point i used at horizon index i
+      hv_velocity_delay_steps: 1    # the published loop hands the MPC the previous HV velocity
+      arx_round_decimals: 4         # the published code hard-codes the 4-decimal coefficients
   consistent:                       # the paper's equations with one clock (T = 0.25 s)
     identify:
       model_dt_s: 0.25
       tf_source: fitted
+
+# --- closed-loop scenarios -------------------------------------------------------------------
+# name -> n_av AVs followed by one HV. reference_mps: [t_s, v] steps of the lead AV's reference
+# (each value from its time on). Initial state: initial_positions_m (AV 1..n_av, then the HV) or
+# initial_gaps_m (one value or n_av: AV-AV gaps, then the HV gap; AV 1 at 0 m), and
+# initial_velocities_mps (one value or n_av + 1). Every scenario runs for every variant and
+# both controllers.
+scenarios:
+  emergency_braking:                # the paper's case study (Sec. "Simulations")
+    n_av: 2
+    duration_s: 60.0
+    reference_mps: [[0.0, 20.0], [30.0, 10.0]]
+    initial_positions_m: [0.0, -24.0, -48.0]
+    initial_velocities_mps: 0.0
+  five_av_hard_braking:             # beyond the paper: 5 AVs, a harder drop (25 -> 5 m/s)
+    n_av: 5
+    duration_s: 60.0
+    reference_mps: [[0.0, 25.0], [30.0, 5.0]]
+    initial_gaps_m: 24.0
+    initial_velocities_mps: 0.0

@@ -15,11 +15,16 @@ squared-exponential kernel of eq. (5),
 
 Exact GP (eq. 7): ``alpha = (K + sigma^2 I)^-1 g`` and ``var_minus = L^-1`` with
 ``L L^T = K + sigma^2 I``; ``var_plus`` is empty. Inducing-point models: ``var_minus = Luu^-1``
-(``Luu Luu^T = Kuu``) and ``var_plus`` the inverse Cholesky factor of the posterior precision
-of the inducing values, so ``var = kss - k Kuu^-1 k + k Sigma_u k``.
+(``Luu Luu^T = Kuu``) and ``var_plus^T var_plus = B^-1`` with ``B = Kuu + Kuf Lambda^-1 Kfu``,
+so ``var = kss - k Kuu^-1 k + k B^-1 k`` and ``alpha = B^-1 Kuf Lambda^-1 g``; the sparse stage
+(:mod:`mixedplatoon.gp`) exports GPyTorch's SGPR posterior, ``Lambda = sigma^2 I + diag(K - Q)``.
 
-``var`` is the latent function's variance; ``include_noise=True`` adds sigma^2 (the variance of
-a new observation, what MATLAB's ``predict`` reports as its standard deviation's square).
+``var`` is the latent function's variance, floored at :data:`MIN_VARIANCE` as GPyTorch does;
+``include_noise=True`` adds sigma^2 (the variance of a new observation, what MATLAB's
+``predict`` reports as its standard deviation's square).
+
+The GP's input at step k is ``a_{k-1} = (v_H[k-1], v_AV2[k-1])`` (eq. 4), built by
+:func:`lagged_inputs`; its output corrects the ARX velocity at k.
 """
 
 from __future__ import annotations
@@ -32,6 +37,28 @@ import numpy as np
 KINDS = ("exact", "sparse")
 ARRAY_KEYS = ("points", "lengthscales", "alpha", "var_minus", "var_plus")
 SCALAR_KEYS = ("outputscale", "noise_variance")
+#: Floor of the latent variance (GPyTorch's ``min_variance`` for float64): rounding can make
+#: ``outputscale - |var_minus k|^2 + ...`` slightly negative where the posterior is certain.
+MIN_VARIANCE = 1e-10
+#: The GP's input columns, in order: measured HV and AV 2 velocity one step back (m/s).
+INPUT_NAMES = ("v_hv_prev_mps", "v_av2_prev_mps")
+
+
+def lagged_inputs(v_hv_mps: np.ndarray, v_av2_mps: np.ndarray) -> np.ndarray:
+    """GP inputs ``a_{k-1} = (v_H[k-1], v_AV2[k-1])`` for k = 0 .. n-1, shape (n, 2).
+
+    Row k holds the velocities of sample k-1; row 0 uses the zero history before the first
+    sample, the same convention as the free-running ARX (:func:`mixedplatoon.arx.free_run`).
+    """
+    v_hv = np.asarray(v_hv_mps, dtype=np.float64)
+    v_av2 = np.asarray(v_av2_mps, dtype=np.float64)
+    if v_hv.shape != v_av2.shape or v_hv.ndim != 1:
+        raise ValueError(f"lagged_inputs: v_hv shape {v_hv.shape} and v_av2 shape {v_av2.shape}; "
+                         "expected two 1-d arrays of one length")
+    inputs = np.zeros((len(v_hv), 2))
+    inputs[1:, 0] = v_hv[:-1]
+    inputs[1:, 1] = v_av2[:-1]
+    return inputs
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -63,6 +90,19 @@ class GPPredictor:
         # Inputs scaled by the length scales once, so a call only subtracts and squares.
         object.__setattr__(self, "_scaled_points", self.points / self.lengthscales)
         object.__setattr__(self, "_inv_lengthscales", 1.0 / self.lengthscales)
+        # One product gives the mean and both variance terms: with e = exp(-0.5 |scaled diff|^2)
+        # (so k = outputscale * e), e @ _weights = [mean, var_minus @ k, var_plus @ k], and
+        # var = outputscale + (those last columns)^2 @ _signs.
+        r, q = self.var_minus.shape[0], self.var_plus.shape[0]
+        weights = np.empty((m, 1 + r + q))
+        weights[:, 0] = self.alpha
+        weights[:, 1:1 + r] = self.var_minus.T
+        weights[:, 1 + r:] = self.var_plus.T
+        object.__setattr__(self, "_weights", self.outputscale * weights)
+        object.__setattr__(self, "_signs", np.concatenate([-np.ones(r), np.ones(q)]))
+        object.__setattr__(self, "_neg_half", np.full(d, -0.5))
+        object.__setattr__(self, "_point_shape", (d,))
+        object.__setattr__(self, "_row_shape", (1, d))
 
     @property
     def n_points(self) -> int:
@@ -83,18 +123,40 @@ class GPPredictor:
         Returns arrays of shape (n,). The variance is the latent function's, plus the noise
         variance when ``include_noise``.
         """
-        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
-        k = self.cross_kernel(x)
-        mean = k @ self.alpha
-        reduce = k @ self.var_minus.T
-        var = self.outputscale - np.einsum("nr,nr->n", reduce, reduce)
-        if self.var_plus.shape[0]:
-            grow = k @ self.var_plus.T
-            var = var + np.einsum("nq,nq->n", grow, grow)
-        var = np.maximum(var, 0.0)
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape == self._point_shape or x.shape == self._row_shape:
+            return self._predict_one(x.reshape(-1), include_noise)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[1] != self.input_dim:
+            raise ValueError(f"GP predictor: input of shape {x.shape}, expected (n, "
+                             f"{self.input_dim}) or ({self.input_dim},)")
+        # A few whole-array operations only: a small call is dominated by their overhead.
+        diff = (x * self._inv_lengthscales)[:, None, :] - self._scaled_points
+        diff *= diff
+        weights = np.exp(diff @ self._neg_half)  # (n, m): k / outputscale
+        projected = weights @ self._weights
+        mean = projected[:, 0]
+        terms = projected[:, 1:]
+        terms *= terms
+        var = terms @ self._signs
+        var += self.outputscale
+        np.maximum(var, MIN_VARIANCE, out=var)
         if include_noise:
-            var = var + self.noise_variance
+            var += self.noise_variance
         return mean, var
+
+    def _predict_one(self, x: np.ndarray, include_noise: bool) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` for one point ``x`` (d,): the same formulas, fewer array operations
+        (the MPC and the simulated HV call it once per step)."""
+        diff = self._scaled_points - x * self._inv_lengthscales
+        diff *= diff
+        projected = np.exp(diff @ self._neg_half) @ self._weights
+        terms = projected[1:]
+        var = max(float(np.dot(terms * terms, self._signs)) + self.outputscale, MIN_VARIANCE)
+        if include_noise:
+            var += self.noise_variance
+        return projected[:1], np.array([var])
 
     def to_npz(self, path: str | Path) -> None:
         """Save the arrays (``np.savez``; no pickles)."""
@@ -105,7 +167,7 @@ class GPPredictor:
         )
 
     @classmethod
-    def from_npz(cls, path: str | Path) -> "GPPredictor":
+    def from_npz(cls, path: str | Path) -> GPPredictor:
         """Load and check an exported predictor."""
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in ("kind", *ARRAY_KEYS, *SCALAR_KEYS) if k not in data.files]
@@ -133,7 +195,7 @@ class GPPredictor:
         if self.var_plus.shape[0]:
             grow = ca.mtimes(ca.DM(self.var_plus), k)
             var = var + ca.sumsqr(grow)
-        var = ca.fmax(var, 0.0)
+        var = ca.fmax(var, MIN_VARIANCE)
         if include_noise:
             var = var + self.noise_variance
         return ca.Function(name or f"gp_{self.kind}", [x], [mean, var], ["x"], ["mean", "var"])

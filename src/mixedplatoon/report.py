@@ -26,9 +26,7 @@ from mixedplatoon.provenance import write_manifest, write_text_atomic
 
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
 CONTROLLERS = ("nominal", "gpmpc")
-CLOSED_LOOP_COMPARED = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "mean_step_s",
-                        "max_step_s", "std_step_s", "control_cost")
-
+COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps")
 
 def fmt(value: Any) -> str:
     """A table number: 4 decimals, 1 when large, scientific when small; empty when missing."""
@@ -158,6 +156,8 @@ def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
             for controller in CONTROLLERS:
                 match = group[group["controller"] == controller]
                 value = float(match[metric].iloc[0]) if len(match) and metric in match else None
+                if value is not None and metric in COUNT_COLUMNS:
+                    value = str(int(value))
                 row.append(value)
                 if published:
                     ref = published.get(controller, {}).get(metric)
@@ -165,6 +165,44 @@ def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
             rows.append(row)
         parts += [markdown_table(header, rows), ""]
     return "\n".join(parts)
+
+
+def solver_benchmark_section(vdir: Path) -> str:
+    table = _read_csv(vdir / "tables/mpc_solver_benchmark.csv")
+    if table is None:
+        return _missing(vdir / "tables/mpc_solver_benchmark.csv")
+    rows = []
+    for r in table.itertuples():
+        built = "every step" if r.rebuilt_every_step else "once"
+        if isinstance(r.error, str) and r.error:
+            rows.append((r.solver, built, 0, "", "", "", "", f"not run: {r.error[:60]}..."))
+        else:
+            rows.append((r.solver, built, int(r.steps), r.mean_step_s, r.median_step_s,
+                         r.max_step_s, int(r.failed_steps), r.max_abs_accel_diff_mps2))
+    return "\n".join([
+        "Per-step time of each solver on the same recorded GP-MPC problems (`bench_mpc`); the "
+        "last column is the largest first-acceleration difference from the configured solver:",
+        "", markdown_table(["solver", "built", "steps", "mean (s)", "median (s)", "max (s)",
+                            "failed", "max accel diff (m/s^2)"], rows)])
+
+
+def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    table = _read_csv(vdir / "tables/closed_loop_sensitivity.csv")
+    if table is None:
+        return _missing(vdir / "tables/closed_loop_sensitivity.csv")
+    scenario = str(table["scenario"].iloc[0])
+    published = paper["closed_loop"].get(scenario, {})
+    metrics = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "control_cost")
+    rows = []
+    for r in table.itertuples():
+        ref = published.get(r.controller, {})
+        rows.append((r.case, r.controller,
+                     *(f"{fmt(getattr(r, m))} ({rel_diff(getattr(r, m), ref.get(m))})"
+                       if ref else fmt(getattr(r, m)) for m in metrics), int(r.failed_steps)))
+    return "\n".join([
+        f"What moves the closed-loop numbers (`{scenario}`; value and relative difference from "
+        "the paper; each case changes one thing of the configured run):", "",
+        markdown_table(["case", "controller", *metrics, "failed"], rows)])
 
 
 def flatten(mapping: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -275,7 +313,9 @@ def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping
                   "### Human-driver model: transfer function and ARX", "",
                   identify_section(vdir, paper, test_logs), "",
                   "### GP correction: RMSE and prediction time", "", gp_section(vdir, paper), "",
-                  "### Closed loop", "", closed_loop_section(vdir, paper)]
+                  "### Closed loop", "", closed_loop_section(vdir, paper), "",
+                  "#### Sensitivity", "", sensitivity_section(vdir, paper), "",
+                  "#### MPC solvers", "", solver_benchmark_section(vdir)]
     parts += ["", "## Where the variants differ", "", differences_section(results, config)]
     parts += ["", "## Pipeline timing", "",
               "Wall time and peak resident memory of each job (Snakemake `benchmark:`).", "",
@@ -297,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     checks = json.loads(args.checks.read_text()) if args.checks and args.checks.is_file() else None
     write_text_atomic(args.out, summary_markdown(args.results, config, expected, checks))
     inputs = [args.expected] + ([args.checks] if args.checks else [])
-    inputs += sorted(p for v in config["run_variants"] for sub in ("identify", "tables")
+    inputs += sorted(p for v in config["run_variants"] for sub in ("identify", "gp", "tables")
                      for p in (args.results / v / sub).glob("*.[cj]s[vo]*")
                      if p.name != "manifest.json")
     write_manifest(args.out.parent / "report", "report", inputs, [args.out],

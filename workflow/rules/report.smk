@@ -5,6 +5,12 @@
 STAGE_TARGETS = list(FINAL_TARGETS)
 
 
+def checked_config_json(wildcards):
+    """The configuration the checks and the summary read; where G1.mat came from is left out
+    (its checksum is pinned), so passing raw_mat or not reruns nothing."""
+    return json.dumps({k: v for k, v in config.items() if k != "raw_mat"}, sort_keys=True)
+
+
 rule check_artifacts:
     output:
         "results/checks.json",
@@ -13,7 +19,7 @@ rule check_artifacts:
         expected="workflow/expected.yaml",
         code=module_files("checks", "gp_predict"),
     params:
-        config=lambda wildcards: json.dumps(config, sort_keys=True),
+        config=checked_config_json,
     log:
         "results/logs/check_artifacts.log",
     benchmark:
@@ -36,7 +42,7 @@ rule write_summary:
         expected="workflow/expected.yaml",
         code=module_files("report"),
     params:
-        config=lambda wildcards: json.dumps(config, sort_keys=True),
+        config=checked_config_json,
     log:
         "results/logs/write_summary.log",
     benchmark:

@@ -1,0 +1,330 @@
+"""Stage ``evaluate``: RMSE of ARX, ARX + exact GP and ARX + sparse GP on the test logs (eq. 8),
+seconds per call of the exported GP predictors, and the evaluation figures.
+
+The prediction at step k is ``ARX[k] + mu(a_{k-1})`` with ``a_{k-1} = (v_H[k-1], v_AV2[k-1])``
+measured (REFERENCE.md section 2); the ARX runs free from a zero history on the measured AV 2
+velocity, on the log resampled to the ARX's sample time, as in the identification stage, so the
+ARX rows equal ``identify/arx_rmse.csv`` (checked). Only the exported predictors are used: no
+torch.
+
+Command line (Snakemake rule ``evaluate_models``)::
+
+    python -m mixedplatoon.evaluate --dataset data/raw/g1 --arx results/<v>/identify/arx.json \\
+        --arx-rmse results/<v>/identify/arx_rmse.csv --gp-exact results/<v>/gp/exact.npz \\
+        --gp-sparse results/<v>/gp/sparse.npz --params '<json>' \\
+        --tables-dir results/<v>/tables --fig-dir results/<v>/figures \\
+        --manifest-dir results/<v>/evaluate
+
+``--params`` keys: ``timing`` with ``points`` (query sizes, 1 and N + 1), ``calls`` and
+``warmup_calls`` (per model and size), ``max_seconds`` (time budget per model and size),
+``rounds`` (the calls are spread over rounds of all models and sizes) and ``seed`` (query
+points); ``band_sigma`` (figure band,
+in predictive standard deviations); ``comparison_log`` (test log of the sparse vs exact figure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mixedplatoon import arx as arx_model
+from mixedplatoon.arx import ArxModel
+from mixedplatoon.gp_predict import GPPredictor, lagged_inputs
+from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset, resample
+from mixedplatoon.provenance import atomic_outputs, write_manifest
+
+#: rmse.csv model names and the GP predictor each adds to the ARX (None: the ARX alone).
+MODELS = {"arx": None, "gp_arx": "exact", "sparse_gp_arx": "sparse"}
+KINDS = ("exact", "sparse")
+#: How far the ARX rows may differ from identify/arx_rmse.csv (written with 6 decimals).
+ARX_RMSE_TOL = 1e-6
+#: Fewest timed calls of one predictor and query size (over all rounds), whatever the budget.
+MIN_TIMED_CALLS = 100
+
+
+class EvaluationError(ValueError):
+    """Inputs of the evaluation that do not fit together."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LogPrediction:
+    """One test log at the ARX's sample time: measured HV velocity, ARX and GP corrections.
+
+    ``inputs`` are the GP inputs ``a_{k-1}`` (n, 2); ``gp_mean_mps[kind]`` is the GP mean added
+    to the ARX; ``gp_var_m2ps2[kind]`` the predictive variance of a new observation (noise
+    included).
+    """
+
+    log_id: str
+    t_s: np.ndarray
+    inputs: np.ndarray
+    v_hv_mps: np.ndarray
+    arx_mps: np.ndarray
+    gp_mean_mps: dict[str, np.ndarray]
+    gp_var_m2ps2: dict[str, np.ndarray]
+
+    def prediction(self, model: str) -> np.ndarray:
+        """The HV velocity model ``model`` (a key of :data:`MODELS`) predicts (m/s)."""
+        kind = MODELS[model]
+        return self.arx_mps if kind is None else self.arx_mps + self.gp_mean_mps[kind]
+
+
+def predict_log(model: ArxModel, predictors: dict[str, GPPredictor],
+                log: DriverLog) -> LogPrediction:
+    """ARX and ARX + GP predictions of one log, resampled to the ARX's sample time."""
+    sampled = resample(log, model.dt_s)
+    prediction = arx_model.free_run(model, sampled["v_av2"])
+    inputs = lagged_inputs(sampled["v_hv"], sampled["v_av2"])
+    means, variances = {}, {}
+    for kind, predictor in predictors.items():
+        means[kind], variances[kind] = predictor.predict(inputs, include_noise=True)
+    return LogPrediction(log.log_id, sampled["t_s"], inputs, sampled["v_hv"], prediction, means,
+                         variances)
+
+
+def rmse_table(predictions: list[LogPrediction]) -> pd.DataFrame:
+    """Columns ``model, dataset, rmse``: each model on each log, then the mean over the logs."""
+    rows = []
+    for model in MODELS:
+        values = [arx_model.rmse(p.prediction(model), p.v_hv_mps) for p in predictions]
+        rows += [{"model": model, "dataset": p.log_id, "rmse": v}
+                 for p, v in zip(predictions, values)]
+        rows.append({"model": model, "dataset": "mean", "rmse": float(np.mean(values))})
+    return pd.DataFrame(rows, columns=["model", "dataset", "rmse"])
+
+
+def check_arx_rows(table: pd.DataFrame, identify_rmse: pd.DataFrame, source: str) -> None:
+    """Refuse an RMSE table whose ARX rows differ from the identification stage's."""
+    if not {"dataset", "rmse"} <= set(identify_rmse.columns):
+        raise EvaluationError(f"{source}: columns {list(identify_rmse.columns)}, expected "
+                              "'dataset,rmse'")
+    ours = table[table["model"] == "arx"].set_index("dataset")["rmse"]
+    theirs = identify_rmse.set_index("dataset")["rmse"]
+    if set(ours.index) != set(theirs.index):
+        raise EvaluationError(f"{source}: datasets {sorted(theirs.index)}, expected "
+                              f"{sorted(ours.index)} (the test logs and 'mean')")
+    worst = float(np.max(np.abs(ours - theirs.reindex(ours.index))))
+    if worst > ARX_RMSE_TOL:
+        raise EvaluationError(f"{source}: ARX RMSE differs from this evaluation's by {worst:.3g} "
+                              "m/s; expected the same values (stale identify outputs?)")
+
+
+def query_pool(inputs: np.ndarray, points: int, n_arrays: int, seed: int) -> list[np.ndarray]:
+    """``n_arrays`` query arrays of ``points`` rows drawn from ``inputs`` (seeded)."""
+    rng = np.random.default_rng(seed)
+    return [np.ascontiguousarray(inputs[rng.choice(len(inputs), size=points)])
+            for _ in range(n_arrays)]
+
+
+def call_times(predictor: GPPredictor, pool: list[np.ndarray], calls: int, warmup_calls: int,
+               max_seconds: float, min_calls: int = 100) -> np.ndarray:
+    """Wall times (s) of single ``predictor.predict`` calls (mean and variance).
+
+    Each call is timed alone with ``time.perf_counter``, after ``warmup_calls`` untimed ones;
+    timing stops after ``calls`` calls, or earlier once ``max_seconds`` have passed and at least
+    ``min_calls`` calls were timed (a slow predictor needs fewer for a stable median).
+    """
+    for i in range(warmup_calls):
+        predictor.predict(pool[i % len(pool)])
+    times = []
+    clock = time.perf_counter
+    deadline = clock() + max_seconds
+    for i in range(calls):
+        x = pool[i % len(pool)]
+        started = clock()
+        predictor.predict(x)
+        stopped = clock()
+        times.append(stopped - started)
+        if stopped > deadline and len(times) >= min_calls:
+            break
+    return np.array(times)
+
+
+def timing_table(predictors: dict[str, GPPredictor], inputs: np.ndarray,
+                 timing: dict) -> pd.DataFrame:
+    """Columns ``model, points, seconds_per_call``: the median time of one call of every
+    predictor and query size, all measured here, in this process.
+
+    The calls are spread over ``timing['rounds']`` rounds, each timing every predictor and size
+    in turn (after its own warm-up), so a change of the machine's load between blocks affects
+    all of them alike and their ratios stay meaningful.
+    """
+    rounds = int(timing["rounds"])
+    cases = [(kind, int(points)) for kind in predictors for points in timing["points"]]
+    pools = {case: query_pool(inputs, case[1], 64, int(timing["seed"])) for case in cases}
+    times: dict[tuple[str, int], list[np.ndarray]] = {case: [] for case in cases}
+    for _ in range(rounds):
+        for kind, points in cases:
+            times[kind, points].append(call_times(
+                predictors[kind], pools[kind, points], -(-int(timing["calls"]) // rounds),
+                int(timing["warmup_calls"]), float(timing["max_seconds"]) / rounds,
+                -(-MIN_TIMED_CALLS // rounds)))
+    rows = []
+    for kind, points in cases:
+        pooled = np.concatenate(times[kind, points])
+        seconds = float(np.median(pooled))
+        print(f"evaluate: {kind} predictor, {points} point(s): median {seconds:.3e} s "
+              f"over {len(pooled)} calls in {rounds} round(s)")
+        rows.append({"model": kind, "points": points, "seconds_per_call": seconds})
+    return pd.DataFrame(rows, columns=["model", "points", "seconds_per_call"])
+
+
+# --- figures ---------------------------------------------------------------------------------
+
+def plot_log(p: LogPrediction, table: pd.DataFrame, band_sigma: float, stem):
+    """Measured HV velocity, ARX, ARX + exact GP with its band; below, the residual and the GP."""
+    from mixedplatoon.plotting import save_figure, subplots
+
+    fig, axes = subplots(2, sharex=True)
+    top, bottom = axes[:, 0]
+    rmse = table.set_index(["model", "dataset"])["rmse"]
+    mean, std = p.prediction("gp_arx"), np.sqrt(p.gp_var_m2ps2["exact"])
+    top.fill_between(p.t_s, mean - band_sigma * std, mean + band_sigma * std, color="C1",
+                     alpha=0.25, lw=0, label=f"ARX + GP, {band_sigma:g} sigma")
+    top.plot(p.t_s, p.v_hv_mps, "k", lw=1.2, label="HV measured")
+    top.plot(p.t_s, p.arx_mps, "C0", lw=1, label=f"ARX (RMSE {rmse['arx', p.log_id]:.3f} m/s)")
+    top.plot(p.t_s, mean, "C1", lw=1, label=f"ARX + GP (RMSE {rmse['gp_arx', p.log_id]:.3f} m/s)")
+    top.set_ylabel("v (m/s)")
+    top.set_title(f"test log {p.log_id}: HV velocity", fontsize=9)
+    top.legend(fontsize=7, ncol=2)
+    residual = p.v_hv_mps - p.arx_mps
+    gp_mean = p.gp_mean_mps["exact"]
+    bottom.fill_between(p.t_s, gp_mean - band_sigma * std, gp_mean + band_sigma * std,
+                        color="C1", alpha=0.25, lw=0)
+    bottom.plot(p.t_s, residual, "k", lw=1, label="measured - ARX (eq. 4 target)")
+    bottom.plot(p.t_s, gp_mean, "C1", lw=1, label="GP mean")
+    bottom.set_ylabel("residual (m/s)")
+    bottom.set_xlabel("t (s)")
+    bottom.legend(fontsize=7)
+    return save_figure(fig, stem)
+
+
+def plot_sparse_vs_exact(p: LogPrediction, table: pd.DataFrame, predictors, band_sigma: float,
+                         stem):
+    """One test log: ARX, ARX + exact GP, ARX + sparse GP; the inducing points in input space."""
+    from mixedplatoon.plotting import save_figure, subplots
+
+    fig, axes = subplots(2)
+    top, bottom = axes[:, 0]
+    rmse = table.set_index(["model", "dataset"])["rmse"]
+    top.plot(p.t_s, p.v_hv_mps, "k", lw=1.2, label="HV measured")
+    top.plot(p.t_s, p.arx_mps, "C0", lw=1, label=f"ARX ({rmse['arx', p.log_id]:.3f} m/s)")
+    for model, kind, color in (("gp_arx", "exact", "C1"), ("sparse_gp_arx", "sparse", "C2")):
+        mean, std = p.prediction(model), np.sqrt(p.gp_var_m2ps2[kind])
+        top.fill_between(p.t_s, mean - band_sigma * std, mean + band_sigma * std, color=color,
+                         alpha=0.2, lw=0)
+        n = predictors[kind].n_points
+        top.plot(p.t_s, mean, color, lw=1,
+                 label=f"ARX + {kind} GP, {n} points ({rmse[model, p.log_id]:.3f} m/s)")
+    top.set_xlabel("t (s)")
+    top.set_ylabel("v (m/s)")
+    top.set_title(f"test log {p.log_id}: sparse vs exact GP vs ARX "
+                  f"(bands {band_sigma:g} sigma)", fontsize=9)
+    top.legend(fontsize=7, ncol=2)
+    exact, sparse = predictors["exact"], predictors["sparse"]
+    bottom.plot(exact.points[:, 1], exact.points[:, 0], ".", color="0.6", ms=2,
+                label="training inputs (exact GP)")
+    bottom.plot(sparse.points[:, 1], sparse.points[:, 0], "x", color="C2", ms=6, mew=1.5,
+                label="inducing points (sparse GP)")
+    bottom.set_xlabel("v_AV2[k-1] (m/s)")
+    bottom.set_ylabel("v_H[k-1] (m/s)")
+    bottom.set_title("GP inputs a_{k-1}", fontsize=9)
+    bottom.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, stem)
+
+
+# --- CLI -------------------------------------------------------------------------------------
+
+def _load_predictor(path: Path, kind: str) -> GPPredictor:
+    if not Path(path).exists():
+        raise EvaluationError(f"{path}: exported {kind} GP predictor not found "
+                              "(run the gp stage first)")
+    predictor = GPPredictor.from_npz(path)
+    if predictor.kind != kind:
+        raise EvaluationError(f"{path}: predictor kind {predictor.kind!r}, expected {kind!r}")
+    return predictor
+
+
+def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[str, Path],
+        params: dict, tables_dir: Path, fig_dir: Path, manifest_dir: Path) -> list[Path]:
+    """Score, time and plot the GP models of one variant; return the paths written."""
+    for key in ("timing", "band_sigma", "comparison_log"):
+        if key not in params:
+            raise EvaluationError(f"params: missing key {key!r}")
+    for path in (arx_path, arx_rmse_path):
+        if not Path(path).exists():
+            raise EvaluationError(f"{path}: not found (run the identify stage first)")
+    model = ArxModel.read(arx_path)
+    predictors = {kind: _load_predictor(gp_paths[kind], kind) for kind in KINDS}
+    description, logs = read_dataset(dataset_dir)
+    if params["comparison_log"] not in description.test:
+        raise EvaluationError(f"params key 'comparison_log': {params['comparison_log']!r} is not "
+                              f"a test log of {dataset_dir} (test logs {list(description.test)})")
+    predictions = [predict_log(model, predictors, logs[i]) for i in description.test]
+    table = rmse_table(predictions)
+    check_arx_rows(table, pd.read_csv(arx_rmse_path), str(arx_rmse_path))
+    print("evaluate: RMSE on the test logs (m/s):")
+    print(table.to_string(index=False, float_format="%.4f"))
+
+    timing = timing_table(predictors, np.vstack([p.inputs for p in predictions]),
+                          params["timing"])
+    print("evaluate: exported predictors, median seconds per call (mean and variance):")
+    print(timing.to_string(index=False, float_format="%.3e"))
+    one = timing[timing["points"] == 1].set_index("model")["seconds_per_call"]
+    if {"exact", "sparse"} <= set(one.index):
+        print(f"evaluate: exact/sparse ratio at one point {one['exact'] / one['sparse']:.1f}x")
+
+    tables_dir.mkdir(parents=True, exist_ok=True)
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    paths = [tables_dir / "rmse.csv", tables_dir / "gp_timing.csv"]
+    with atomic_outputs(*paths) as (tmp_rmse, tmp_timing):
+        table.to_csv(tmp_rmse, index=False, float_format="%.6f")
+        timing.to_csv(tmp_timing, index=False, float_format="%.6e")
+    outputs = list(paths)
+    band = float(params["band_sigma"])
+    for p in predictions:
+        outputs += plot_log(p, table, band, fig_dir / f"gp_arx_{p.log_id}")
+    compared = next(p for p in predictions if p.log_id == params["comparison_log"])
+    outputs += plot_sparse_vs_exact(compared, table, predictors, band,
+                                    fig_dir / "gp_sparse_vs_exact")
+    inputs = [Path(arx_path), Path(arx_rmse_path), *(Path(gp_paths[k]) for k in KINDS),
+              Path(dataset_dir) / "dataset.json"]
+    inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.test]
+    write_manifest(manifest_dir, "evaluate", inputs, outputs, params)
+    return outputs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.evaluate",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, required=True, help="dataset folder")
+    parser.add_argument("--arx", type=Path, required=True, help="arx.json of the identify stage")
+    parser.add_argument("--arx-rmse", type=Path, required=True,
+                        help="arx_rmse.csv of the identify stage (cross-check)")
+    parser.add_argument("--gp-exact", type=Path, required=True, help="exported exact GP (npz)")
+    parser.add_argument("--gp-sparse", type=Path, required=True, help="exported sparse GP (npz)")
+    parser.add_argument("--params", required=True, help="stage parameters as JSON")
+    parser.add_argument("--tables-dir", type=Path, required=True)
+    parser.add_argument("--fig-dir", type=Path, required=True)
+    parser.add_argument("--manifest-dir", type=Path, required=True)
+    args = parser.parse_args(argv)
+    try:
+        run(args.dataset, args.arx, args.arx_rmse,
+            {"exact": args.gp_exact, "sparse": args.gp_sparse}, json.loads(args.params),
+            args.tables_dir, args.fig_dir, args.manifest_dir)
+    except (LogValidationError, EvaluationError) as err:
+        print(f"evaluate: invalid input: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,317 @@
+"""Closed loop (mixedplatoon.closed_loop, bench_mpc): plant, scenarios, traces, table, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mixedplatoon import bench_mpc, closed_loop
+from mixedplatoon.arx import ArxModel
+from mixedplatoon.closed_loop import (
+    HumanPlant,
+    LoopSettings,
+    Scenario,
+    closed_loop_steps,
+    control_cost,
+    measurement,
+    run_simulation,
+    simulate,
+    simulate_lockstep,
+    summarise,
+    trace_columns,
+)
+from mixedplatoon.mpc import FALLBACK_STATUSES, STATUS_SLACK, MpcController, MpcSettings
+from test_mpc import ARX, CONTROL, synthetic_gp
+
+SCENARIO = {"n_av": 2, "duration_s": 15.0, "reference_mps": [[0.0, 20.0], [8.0, 10.0]],
+            "initial_positions_m": [0.0, -24.0, -48.0], "initial_velocities_mps": 0.0}
+
+
+@pytest.fixture(scope="module")
+def gps():
+    return synthetic_gp("exact", n=150, seed=1), synthetic_gp("sparse", n=150, seed=1)
+
+
+def test_scenario_from_positions_or_gaps():
+    a = Scenario.from_config("a", SCENARIO)
+    assert a.p0_av_m == (0.0, -24.0) and a.p0_hv_m == -48.0 and a.v0_av_mps == (0.0, 0.0)
+    b = Scenario.from_config("b", {**{k: v for k, v in SCENARIO.items()
+                                      if k != "initial_positions_m"},
+                                   "n_av": 3, "initial_gaps_m": [25.0, 30.0, 22.0],
+                                   "initial_velocities_mps": [10, 11, 12, 13]})
+    assert b.p0_av_m == (0.0, -25.0, -55.0) and b.p0_hv_m == -77.0
+    assert b.v0_av_mps == (10.0, 11.0, 12.0) and b.v0_hv_mps == 13.0
+    np.testing.assert_array_equal(a.reference(np.array([0.0, 7.75, 8.0, 14.0])),
+                                  [20.0, 20.0, 10.0, 10.0])
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"initial_positions_m": [0.0, -24.0]}, "initial_positions_m has 2 values, expected"),
+    ({"initial_gaps_m": 24.0}, "exactly one of"),
+    ({"reference_mps": [[1.0, 20.0]]}, "start at 0"),
+    ({"n_av": 0}, "n_av = 0"),
+    ({"initial_velocities_mps": [0.0, 0.0]}, "initial_velocities_mps has 2 values"),
+])
+def test_scenario_errors_name_the_scenario_and_key(entry, message):
+    with pytest.raises(ValueError, match=message) as err:
+        Scenario.from_config("bad_one", {**SCENARIO, **entry})
+    assert "bad_one" in str(err.value)
+
+
+def test_plant_is_arx_plus_gp_mean_on_its_own_arx_history(gps):
+    exact, _ = gps
+    plant = HumanPlant(ARX, exact, 0.0)
+    rng = np.random.default_rng(0)
+    v_last = np.concatenate([np.zeros(4), rng.uniform(0, 20, 30)])
+    v_arx, v_hv = np.zeros(34), np.zeros(34)
+    for k in range(4, 33):
+        v_arx[k + 1], v_hv[k + 1] = plant.next_velocity(v_arx[k - 3:k + 1][::-1],
+                                                        v_last[k - 3:k + 1][::-1], v_hv[k],
+                                                        v_last[k])
+        arx = -np.dot(ARX.c, v_arx[k - 3:k + 1][::-1]) + np.dot(ARX.b, v_last[k - 3:k + 1][::-1])
+        mean, _ = exact.predict(np.array([[v_hv[k], v_last[k]]]))
+        assert v_arx[k + 1] == pytest.approx(arx)
+        assert v_hv[k + 1] == pytest.approx(max(0.0, arx + mean[0]))
+
+
+def test_measurement_delays_the_hv_velocity_only():
+    s = MpcSettings.from_params(CONTROL)
+    sc = Scenario.from_config("m", SCENARIO)
+    n = 10
+    t = 0.25 * np.arange(n)
+    v_av = np.column_stack([np.arange(n) + 100.0, np.arange(n) + 200.0])
+    v_hv = np.arange(n) + 300.0
+    zeros = np.zeros((n, 2))
+    for delay in (0, 1):
+        loop = LoopSettings(delay, False, 0.0)
+        m = measurement(6, sc, s, loop, t, zeros, v_av, np.zeros(n), v_hv)
+        assert m.v_hv_mps == 306.0 - delay
+        np.testing.assert_array_equal(m.v_hv_hist_mps, 305.0 - delay - np.arange(4))
+        np.testing.assert_array_equal(m.v_last_hist_mps, [205.0, 204.0, 203.0, 202.0])
+        np.testing.assert_array_equal(m.v_av_mps, [106.0, 206.0])
+    early = measurement(1, sc, s, LoopSettings(1, True, 0.0), t, zeros, v_av, np.zeros(n), v_hv)
+    assert early.v_hv_mps == 300.0 and list(early.v_hv_hist_mps) == [0.0] * 4   # before t = 0
+    assert list(early.v_ref_mps) == list(sc.reference(0.25 + 0.25 * np.arange(7)))
+
+
+@pytest.mark.parametrize("n_av", [1, 3, 5])
+def test_platoons_of_any_size_build_and_run(n_av, gps):
+    exact, sparse = gps
+    entry = {"n_av": n_av, "duration_s": 12.0, "reference_mps": [[0.0, 22.0], [6.0, 8.0]],
+             "initial_gaps_m": 24.0, "initial_velocities_mps": 0.0}
+    sc = Scenario.from_config(f"n{n_av}", entry)
+    runs = run_simulation(ARX, exact, sparse, CONTROL, sc)
+    for name, (frame, meta) in runs.items():
+        assert list(frame.columns) == trace_columns(n_av)
+        assert len(frame) == 48
+        numeric = frame.drop(columns=["status", "solver_status"])
+        assert np.all(np.isfinite(numeric.to_numpy(dtype=float))), name
+        np.testing.assert_allclose(frame["gap_hv"], frame[f"p_av{n_av}"] - frame["p_hv"])
+        s = meta["summary"]
+        assert s["failed_steps"] == 0 and s["steps"] == 48
+        assert s["min_gap_hv"] >= 20.0 - 1e-3
+        if n_av > 1:
+            assert s["min_gap_av"] >= 20.0 - 1e-3
+        else:
+            assert np.isnan(s["min_gap_av"])
+        assert meta["final_state"]["t"] == 12.0
+        assert meta["arx_dt_s"] == ARX.dt_s and meta["loop_dt_s"] == 0.25
+    assert runs["nominal"][0]["tightening"].max() == 0.0
+    assert runs["gpmpc"][0]["tightening"].max() > 0.0
+
+
+def test_states_follow_the_double_integrator_and_the_plant(gps):
+    exact, sparse = gps
+    sc = Scenario.from_config("s", SCENARIO)
+    frame, meta = run_simulation(ARX, exact, sparse, CONTROL, sc)["gpmpc"]
+    T = 0.25
+    for i in (1, 2):
+        p, v, a = (frame[f"{q}_av{i}"].to_numpy() for q in "pva")
+        np.testing.assert_allclose(np.diff(v), T * a[:-1], atol=1e-12)
+        np.testing.assert_allclose(np.diff(p), T * v[:-1], atol=1e-9)
+    np.testing.assert_allclose(np.diff(frame["p_hv"]), T * frame["v_hv"][:-1], atol=1e-9)
+    final = meta["final_state"]
+    assert final["p_av"][0] == pytest.approx(frame["p_av1"].iloc[-1] + T * frame["v_av1"].iloc[-1])
+    assert final["p_hv"] == pytest.approx(frame["p_hv"].iloc[-1] + T * frame["v_hv"].iloc[-1])
+
+
+def test_lockstep_gives_the_same_runs_as_separate_ones(gps):
+    exact, sparse = gps
+    sc = Scenario.from_config("l", SCENARIO)
+    loop = LoopSettings.from_params(CONTROL)
+    plant = HumanPlant(ARX, exact, 0.0)
+    s = MpcSettings.from_params(CONTROL)
+    build = lambda: MpcController.build(s, ARX, 2, True, sparse)  # noqa: E731
+    alone = simulate(sc, build(), plant, loop)
+    both = simulate_lockstep({"x": closed_loop_steps(sc, build(), plant, loop),
+                              "y": closed_loop_steps(sc, build(), plant, loop)})
+    for trace in both.values():
+        np.testing.assert_array_equal(trace.a_av_mps2, alone.a_av_mps2)
+        np.testing.assert_array_equal(trace.p_hv_m, alone.p_hv_m)
+
+
+def test_infeasible_start_runs_with_slack_and_reports_it(gps):
+    exact, sparse = gps
+    entry = {"n_av": 2, "duration_s": 10.0, "reference_mps": [[0.0, 15.0]],
+             "initial_positions_m": [0.0, -24.0, -36.0], "initial_velocities_mps": 15.0}
+    sc = Scenario.from_config("too_close", entry)
+    for name, (frame, meta) in run_simulation(ARX, exact, sparse, CONTROL, sc).items():
+        s = meta["summary"]
+        assert s["failed_steps"] == 0, name
+        assert s["slack_steps"] > 0 and s["max_slack_m"] >= 8.0 - 1e-6
+        assert frame["status"].iloc[0] == STATUS_SLACK
+        assert s["min_gap_hv"] == pytest.approx(12.0)
+        assert frame["gap_hv"].iloc[-1] > 20.0 - 1e-3       # recovered
+
+
+def test_forced_solver_failures_are_recorded_and_the_loop_goes_on(gps):
+    exact, sparse = gps
+    sc = Scenario.from_config("fail", {**SCENARIO, "duration_s": 5.0})
+    # IPOPT stopped after one iteration: every solve fails.
+    always = {**CONTROL, "solver": "ipopt", "solver_options": {"ipopt": {
+        "print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 1}}}}
+    for name, (frame, meta) in run_simulation(ARX, exact, sparse, always, sc).items():
+        assert meta["summary"]["failed_steps"] == len(frame) == 20, name
+        assert set(frame["status"]) <= set(FALLBACK_STATUSES)
+        assert frame["status"].iloc[0] == "fallback_brake"      # no plan yet: full braking
+        assert frame["solver_status"].str.contains("Maximum_Iterations_Exceeded").all()
+        assert np.all(frame[["v_av1", "v_av2"]].to_numpy() >= -1e-9)   # braking never reverses
+    # qpOASES allowed one working-set change: some solves fail, each one is counted.
+    sometimes = {**CONTROL, "solver_options": {"qpoases": {"printLevel": "none", "nWSR": 1}}}
+    for name, (frame, meta) in run_simulation(ARX, exact, sparse, sometimes, sc).items():
+        failed = frame["status"].isin(FALLBACK_STATUSES)
+        assert 0 < failed.sum() == meta["summary"]["failed_steps"], name
+        assert (frame.loc[failed, "solver_status"] != "").all()
+        assert (frame.loc[~failed, "solver_status"] == "").all()
+
+
+def test_control_cost_is_eq_18_summed_over_steps_and_avs():
+    s = MpcSettings.from_params(CONTROL)
+    frame = pd.DataFrame({"v_ref": [20.0, 20.0], "v_av1": [0.0, 2.0], "v_av2": [0.0, 1.0],
+                          "v_av3": [1.0, 1.0], "a_av1": [1.0, 0.5], "a_av2": [0.0, 1.0],
+                          "a_av3": [2.0, 0.0]})
+    expected = 5 * (20**2 + 18**2) + 5 * (0 + 1 + 1 + 0) + 20 * (1 + 0.25 + 0 + 1 + 4 + 0)
+    assert control_cost(frame, 3, s) == pytest.approx(expected)
+
+
+def _write_gps(tmp_path: Path, gps) -> tuple[Path, Path]:
+    exact, sparse = gps
+    paths = tmp_path / "exact.npz", tmp_path / "sparse.npz"
+    exact.to_npz(paths[0])
+    sparse.to_npz(paths[1])
+    return paths
+
+
+def test_command_line_simulate_and_tabulate(tmp_path, gps):
+    exact_npz, sparse_npz = _write_gps(tmp_path, gps)
+    arx = tmp_path / "arx.json"
+    arx.write_text(json.dumps(ARX.to_json()))
+    scenarios = {"short": SCENARIO,
+                 "solo": {**SCENARIO, "n_av": 1, "initial_positions_m": [0.0, -30.0]}}
+    run_dir, fig_dir, table = tmp_path / "closed_loop", tmp_path / "figures", tmp_path / "t.csv"
+    for name, entry in scenarios.items():
+        code = closed_loop.main([
+            "simulate", "--arx", str(arx), "--gp-exact", str(exact_npz), "--gp-sparse",
+            str(sparse_npz), "--params", json.dumps(CONTROL),
+            "--scenario", json.dumps({"name": name, **entry}), "--out-dir",
+            str(run_dir / name), "--fig-dir", str(fig_dir)])
+        assert code == 0
+    args = ["tabulate", "--params", json.dumps(CONTROL), "--scenarios", json.dumps(scenarios),
+            "--run-dir", str(run_dir), "--out", str(table), "--fig-dir", str(fig_dir),
+            "--inputs", str(arx), str(exact_npz), str(sparse_npz)]
+    assert closed_loop.main(args) == 0
+    out = pd.read_csv(table)
+    assert list(out.columns[:7]) == ["scenario", "controller", "n_av", "final_p_av1",
+                                     "final_p_av2", "final_p_hv", "min_gap_av"]
+    assert set(zip(out["scenario"], out["controller"])) == {
+        (s, c) for s in scenarios for c in ("nominal", "gpmpc")}
+    solo = out[out["scenario"] == "solo"]
+    assert solo["final_p_av2"].isna().all() and solo["min_gap_av"].isna().all()
+    for stem in ["closed_loop_short_nominal", "closed_loop_short_gpmpc",
+                 "closed_loop_short_gap_overlay", "closed_loop_solo_gap_overlay"]:
+        assert (fig_dir / f"{stem}.png").stat().st_size > 0 and (fig_dir / f"{stem}.pdf").exists()
+    trace = pd.read_csv(run_dir / "short" / "gpmpc.csv")
+    assert np.max(np.abs(trace["p_av2"] - trace["p_hv"] - trace["gap_hv"])) < 1e-9
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert str(table) in manifest["outputs"] and str(arx) in manifest["inputs"]
+    assert manifest["params"]["scenarios"] == scenarios
+
+
+def test_tabulate_refuses_a_missing_trace_and_writes_nothing(tmp_path):
+    table = tmp_path / "t.csv"
+    code = closed_loop.main(["tabulate", "--params", json.dumps(CONTROL), "--scenarios",
+                             json.dumps({"short": SCENARIO}), "--run-dir", str(tmp_path),
+                             "--out", str(table), "--fig-dir", str(tmp_path / "f")])
+    assert code == 2
+    assert not table.exists() and not (tmp_path / "manifest.json").exists()
+
+
+def test_summary_counts_the_final_state(gps):
+    s = MpcSettings.from_params(CONTROL)
+    frame = pd.DataFrame({"t": [0.0], "v_ref": [0.0], "p_av1": [10.0], "v_av1": [0.0],
+                          "a_av1": [0.0], "p_hv": [-15.0], "v_hv": [0.0], "gap_hv": [25.0],
+                          "tightening": [0.0], "step_s": [1e-4], "status": ["ok"],
+                          "slack_m": [0.0]})
+    row = summarise(frame, {"p_av": [30.0], "p_hv": 12.0}, "x", "nominal", 1, s)
+    assert row["final_p_av1"] == 30.0 and row["min_gap_hv"] == 18.0
+
+
+def test_solver_benchmark_reports_each_case(gps):
+    exact, sparse = gps
+    params = {**CONTROL, "benchmark": {
+        "scenario": "short", "controller": "gpmpc", "rebuilt_steps": 3,
+        "published_ipopt_options": {"print_time": False,
+                                    "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 30}},
+        "cases": [{"solver": "daqp", "rebuild": False}, {"solver": "ipopt", "rebuild": True},
+                  {"solver": "hpipm", "rebuild": False}]}}
+    sc = Scenario.from_config("short", {**SCENARIO, "duration_s": 2.0})
+    table = bench_mpc.benchmark_table(params, ARX, exact, sparse, sc)
+    assert list(table.columns) == list(bench_mpc.COLUMNS)
+    assert list(table["steps"]) == [8, 3, 0]
+    assert table["max_abs_accel_diff_mps2"].iloc[0] < 1e-6
+    assert table["error"].iloc[2] != ""           # HPIPM needs an OCP-structured problem
+
+
+def test_loop_arx_rounding_reaches_mpc_and_plant(gps):
+    exact, sparse = gps
+    full = ArxModel(0.1, (-3.02270009, 3.35425017, -1.63287651, 0.30143951),
+                    (0.00625383, -0.03026335, 0.0495259, -0.02540332))
+    loop = LoopSettings(0, False, 0.0, arx_round_decimals=4)
+    assert loop.loop_arx(full) == ARX
+    assert LoopSettings(0, False, 0.0).loop_arx(full) is full
+    sc = Scenario.from_config("r", {**SCENARIO, "duration_s": 3.0})
+    runs = run_simulation(full, exact, sparse, {**CONTROL, "arx_round_decimals": 4}, sc)
+    assert runs["gpmpc"][1]["arx"] == ARX.to_json()
+
+
+def test_sensitivity_cases_change_the_plant_and_settings(gps):
+    exact, sparse = gps
+    sc = Scenario.from_config("s", {**SCENARIO, "duration_s": 5.0})
+    cases = [{"label": "as configured"}, {"label": "x4", "plant_lengthscale_factor": 4.0},
+             {"label": "no GP", "plant": "none"},
+             {"label": "delayed", "control": {"hv_velocity_delay_steps": 1}}]
+    table = closed_loop.sensitivity_table(ARX, exact, sparse, (exact.points, _targets(exact)),
+                                          CONTROL, sc, cases)
+    assert list(table["case"]) == [c["label"] for c in cases for _ in range(2)]
+    assert list(table["controller"]) == ["nominal", "gpmpc"] * 4
+    hv = table.set_index(["case", "controller"])["final_p_hv"]
+    assert hv["x4", "gpmpc"] != hv["as configured", "gpmpc"] != hv["no GP", "gpmpc"]
+    refit = closed_loop.refit_gp_mean(exact, exact.points, _targets(exact), 1.0)
+    x = np.random.default_rng(2).uniform(0, 30, (5, 2))
+    np.testing.assert_allclose(refit.cross_kernel(x) @ refit.alpha, exact.predict(x)[0],
+                               atol=1e-8)
+    with pytest.raises(ValueError, match="plant 'gp'"):
+        closed_loop.sensitivity_table(ARX, exact, sparse, None, CONTROL, sc,
+                                      [{"label": "bad", "plant": "gp"}])
+
+
+def _targets(exact):
+    """The training targets of an exact predictor: (K + sigma^2 I) alpha."""
+    x = exact.points
+    d = (x[:, None, :] - x[None]) / exact.lengthscales
+    k = exact.outputscale * np.exp(-0.5 * np.sum(d * d, axis=-1))
+    return (k + exact.noise_variance * np.eye(len(x))) @ exact.alpha

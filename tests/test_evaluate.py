@@ -1,0 +1,193 @@
+"""Stage evaluate: the RMSE table (eq. 8), the predictor timing table, the stage's command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import ROOT, synthetic_log
+from mixedplatoon import evaluate
+from mixedplatoon.arx import TransferFunction, discretise, free_run, rmse
+from mixedplatoon.config import load_config, stage_params
+from mixedplatoon.gp_predict import GPPredictor
+from mixedplatoon.identify import test_log_rmse as identify_rmse_table
+from mixedplatoon.logs import DatasetDescription, write_description, write_log
+
+MODEL = discretise(TransferFunction(1.0, 2.0, 3.0, 0.7, 0.3), 0.25)
+TEST_LOGS = ("1_BB", "2_BB")
+
+
+def constant_predictor(kind: str, value: float, noise_variance: float = 0.25) -> GPPredictor:
+    """A GP whose mean is ``value`` everywhere its single point's kernel is ~1 (huge length
+    scale), and whose latent variance is zero: ``var_minus`` cancels the outputscale."""
+    return GPPredictor(
+        kind=kind, points=np.zeros((1, 2)), lengthscales=np.array([1e6, 1e6]), outputscale=1.0,
+        noise_variance=noise_variance, alpha=np.array([value]), var_minus=np.ones((1, 1)),
+        var_plus=np.zeros((0, 1)),
+    )
+
+
+def hv_log(log_id: str, seed: int, offset: float = 0.4) -> object:
+    """A log whose HV velocity is the free-running ARX plus ``offset`` plus noise."""
+    rng = np.random.default_rng(seed)
+    t = MODEL.dt_s * np.arange(200)
+    v_av2 = 10.0 + 4.0 * np.sin(t / 6.0)
+    v_hv = free_run(MODEL, v_av2) + offset + 0.05 * rng.standard_normal(len(t))
+    return synthetic_log(log_id, v_av2, v_hv, dt_s=MODEL.dt_s)
+
+
+@pytest.fixture(scope="module")
+def predictors():
+    return {"exact": constant_predictor("exact", 0.4), "sparse": constant_predictor("sparse", 0.3)}
+
+
+@pytest.fixture(scope="module")
+def evaluate_params():
+    return stage_params(load_config(ROOT / "workflow" / "config.yaml"), "reference", "evaluate")
+
+
+# --- RMSE ------------------------------------------------------------------------------------
+
+def test_predictions_add_the_gp_mean_at_the_previous_measured_sample(predictors):
+    log = hv_log("1_BB", 0)
+    prediction = evaluate.predict_log(MODEL, predictors, log)
+    np.testing.assert_allclose(prediction.arx_mps, free_run(MODEL, log["v_av2"]))
+    np.testing.assert_allclose(prediction.prediction("gp_arx"), prediction.arx_mps + 0.4)
+    np.testing.assert_allclose(prediction.prediction("sparse_gp_arx"), prediction.arx_mps + 0.3)
+    np.testing.assert_array_equal(prediction.inputs[1:, 0], log["v_hv"][:-1])
+    np.testing.assert_array_equal(prediction.inputs[1:, 1], log["v_av2"][:-1])
+    np.testing.assert_array_equal(prediction.inputs[0], [0.0, 0.0])
+    # the band's variance is that of a new observation: latent (0 here) plus noise
+    np.testing.assert_allclose(prediction.gp_var_m2ps2["exact"], 0.25, atol=1e-9)
+
+
+def test_rmse_table_rows_and_mean(predictors):
+    predictions = [evaluate.predict_log(MODEL, predictors, hv_log(i, s))
+                   for s, i in enumerate(TEST_LOGS)]
+    table = evaluate.rmse_table(predictions)
+    assert list(table.columns) == ["model", "dataset", "rmse"]
+    assert list(zip(table["model"], table["dataset"])) == [
+        (m, d) for m in ("arx", "gp_arx", "sparse_gp_arx") for d in (*TEST_LOGS, "mean")]
+    values = table.set_index(["model", "dataset"])["rmse"]
+    for p in predictions:
+        assert values["gp_arx", p.log_id] == pytest.approx(
+            rmse(p.arx_mps + 0.4, p.v_hv_mps), rel=1e-6)
+    for model in ("arx", "gp_arx", "sparse_gp_arx"):
+        per_log = [values[model, i] for i in TEST_LOGS]
+        assert values[model, "mean"] == pytest.approx(np.mean(per_log))
+    # the HV is ARX + 0.4 + noise: the exact correction is right, the sparse one nearly so
+    assert values["gp_arx", "mean"] < values["sparse_gp_arx", "mean"] < values["arx", "mean"]
+
+
+def test_arx_rows_equal_the_identification_stage(predictors):
+    logs = [hv_log(i, s) for s, i in enumerate(TEST_LOGS)]
+    table = evaluate.rmse_table([evaluate.predict_log(MODEL, predictors, log) for log in logs])
+    identified = identify_rmse_table(MODEL, logs)
+    evaluate.check_arx_rows(table, identified, "arx_rmse.csv")
+    stale = identified.assign(rmse=identified["rmse"] + 1e-3)
+    with pytest.raises(evaluate.EvaluationError, match=r"arx_rmse\.csv: ARX RMSE differs"):
+        evaluate.check_arx_rows(table, stale, "arx_rmse.csv")
+    with pytest.raises(evaluate.EvaluationError, match="datasets"):
+        evaluate.check_arx_rows(table, identified.iloc[1:], "arx_rmse.csv")
+
+
+# --- timing ----------------------------------------------------------------------------------
+
+def test_timing_table_has_every_model_and_size(predictors):
+    inputs = np.random.default_rng(0).uniform(0, 20, size=(50, 2))
+    timing = {"points": [1, 7], "calls": 150, "warmup_calls": 5, "max_seconds": 10.0,
+              "rounds": 3, "seed": 0}
+    table = evaluate.timing_table(predictors, inputs, timing)
+    assert list(table.columns) == ["model", "points", "seconds_per_call"]
+    assert list(zip(table["model"], table["points"])) == [
+        ("exact", 1), ("exact", 7), ("sparse", 1), ("sparse", 7)]
+    assert (table["seconds_per_call"] > 0).all()
+
+
+def test_timing_counts_calls_within_the_budget(predictors):
+    pool = evaluate.query_pool(np.zeros((10, 2)), 7, 4, 0)
+    assert [x.shape for x in pool] == [(7, 2)] * 4
+    times = evaluate.call_times(predictors["exact"], pool, 300, 0, 100.0)
+    assert len(times) == 300 and (times > 0).all()
+    assert len(evaluate.call_times(predictors["exact"], pool, 300, 0, 0.0, min_calls=40)) == 40
+
+
+# --- command line ----------------------------------------------------------------------------
+
+@pytest.fixture
+def stage_inputs(tmp_path, predictors):
+    """A dataset folder, arx.json, identify's arx_rmse.csv and two exported predictors."""
+    data = tmp_path / "data"
+    data.mkdir()
+    logs = {log_id: hv_log(log_id, s) for s, log_id in enumerate(("1_AA", *TEST_LOGS))}
+    for log in logs.values():
+        write_log(log, data / f"{log.log_id}.csv")
+    write_description(DatasetDescription("synthetic", ("1_AA",), TEST_LOGS), data)
+    (tmp_path / "arx.json").write_text(json.dumps(MODEL.to_json()))
+    identify_rmse_table(MODEL, [logs[i] for i in TEST_LOGS]).to_csv(
+        tmp_path / "arx_rmse.csv", index=False, float_format="%.6f")
+    for kind, predictor in predictors.items():
+        predictor.to_npz(tmp_path / f"{kind}.npz")
+    return tmp_path
+
+
+def run_cli(work: Path, params: dict) -> int:
+    return evaluate.main([
+        "--dataset", str(work / "data"), "--arx", str(work / "arx.json"),
+        "--arx-rmse", str(work / "arx_rmse.csv"), "--gp-exact", str(work / "exact.npz"),
+        "--gp-sparse", str(work / "sparse.npz"), "--params", json.dumps(params),
+        "--tables-dir", str(work / "tables"), "--fig-dir", str(work / "figures"),
+        "--manifest-dir", str(work / "evaluate"),
+    ])
+
+
+def quick(params: dict, **changes) -> dict:
+    params = json.loads(json.dumps(params))
+    params["timing"].update(calls=120, warmup_calls=5, max_seconds=0.5, rounds=2)
+    params.update(changes)
+    return params
+
+
+def test_cli_writes_tables_figures_and_manifest(stage_inputs, evaluate_params):
+    assert run_cli(stage_inputs, quick(evaluate_params, comparison_log="2_BB")) == 0
+    table = pd.read_csv(stage_inputs / "tables/rmse.csv")
+    identified = pd.read_csv(stage_inputs / "arx_rmse.csv")
+    arx_rows = table[table["model"] == "arx"]
+    assert list(arx_rows["dataset"]) == list(identified["dataset"])
+    assert list(arx_rows["rmse"]) == list(identified["rmse"])          # same 6-decimal values
+    timing = pd.read_csv(stage_inputs / "tables/gp_timing.csv")
+    assert list(timing.columns) == ["model", "points", "seconds_per_call"]
+    assert set(zip(timing["model"], timing["points"])) == {
+        (m, p) for m in ("exact", "sparse") for p in evaluate_params["timing"]["points"]}
+    names = [f"gp_arx_{i}" for i in TEST_LOGS] + ["gp_sparse_vs_exact"]
+    for name in names:
+        for ext in ("png", "pdf"):
+            assert (stage_inputs / "figures" / f"{name}.{ext}").stat().st_size > 0
+    manifest = json.loads((stage_inputs / "evaluate/manifest.json").read_text())
+    assert manifest["stage"] == "evaluate"
+    assert str(stage_inputs / "tables/gp_timing.csv") in manifest["outputs"]
+
+
+def test_cli_refuses_a_comparison_log_that_is_not_a_test_log(stage_inputs, evaluate_params,
+                                                            capsys):
+    assert run_cli(stage_inputs, quick(evaluate_params, comparison_log="1_AA")) == 2
+    assert "'comparison_log': '1_AA' is not a test log" in capsys.readouterr().err
+    assert not (stage_inputs / "tables").exists()
+
+
+def test_cli_refuses_a_predictor_of_the_wrong_kind(stage_inputs, evaluate_params, capsys):
+    constant_predictor("exact", 0.3).to_npz(stage_inputs / "sparse.npz")
+    assert run_cli(stage_inputs, quick(evaluate_params, comparison_log="2_BB")) == 2
+    assert "kind 'exact', expected 'sparse'" in capsys.readouterr().err
+
+
+def test_cli_refuses_stale_identify_rmse(stage_inputs, evaluate_params, capsys):
+    table = pd.read_csv(stage_inputs / "arx_rmse.csv")
+    table.assign(rmse=table["rmse"] * 1.01).to_csv(stage_inputs / "arx_rmse.csv", index=False)
+    assert run_cli(stage_inputs, quick(evaluate_params, comparison_log="2_BB")) == 2
+    assert "ARX RMSE differs" in capsys.readouterr().err
+    assert not (stage_inputs / "tables").exists()

@@ -1,0 +1,371 @@
+"""Controllers (mixedplatoon.mpc): formulation, GP terms, slack, fallbacks; synthetic GPs only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mixedplatoon.arx import ArxModel
+from mixedplatoon.gp_predict import GPPredictor
+from mixedplatoon.mpc import (
+    FALLBACK_STATUSES,
+    STATUS_FALLBACK_BRAKE,
+    STATUS_FALLBACK_SHIFT,
+    STATUS_OK,
+    STATUS_SLACK,
+    GpTerms,
+    Measurement,
+    MpcController,
+    MpcSettings,
+    braking_accelerations,
+    check_gp_batch,
+    gp_batch_function,
+    gp_terms,
+)
+
+#: The published 0.1-s ARX (REFERENCE.md section 2), rounded as the published code has it.
+ARX = ArxModel(0.1, (-3.0227, 3.3543, -1.6329, 0.3014), (0.0063, -0.0303, 0.0495, -0.0254))
+
+CONTROL = {
+    "dt_s": 0.25, "horizon": 6, "q_ref": 5.0, "q_follow": 5.0, "r_acc": 20.0, "q_dv": 0.0,
+    "r_da": 0.0, "a_min_mps2": -5.0, "a_max_mps2": 5.0, "v_min_mps": -35.0, "v_max_mps": 35.0,
+    "gap_m": 20.0, "p_def": 0.95, "slack_l1_weight": 1.0e5, "slack_l2_weight": 1.0,
+    "gp_spread": "variance", "gp_include_noise": False, "gp_plan_shift_steps": 1,
+    "hv_velocity_delay_steps": 0, "reference_preview": False, "plant_v_hv_min_mps": 0.0,
+    "arx_round_decimals": None,
+    "feasibility_tol": 1.0e-6, "warm_start": True, "jit_plan_function": False,
+    "solver": "qpoases",
+    "solver_options": {"qpoases": {"printLevel": "none"}, "daqp": {},
+                       "ipopt": {"print_time": False,
+                                 "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10}}},
+}
+
+
+def _kernel(a, b, lengthscales, outputscale):
+    d = (a[:, None, :] - b[None, :, :]) / lengthscales
+    return outputscale * np.exp(-0.5 * np.sum(d * d, axis=-1))
+
+
+def synthetic_gp(kind: str = "sparse", n: int = 120, seed: int = 0, noise: float = 0.01,
+                 n_inducing: int = 12) -> GPPredictor:
+    """A GP fitted in closed form to a smooth synthetic residual g(v_hv, v_last).
+
+    ``exact``: eq. (7). ``sparse``: a DTC model on evenly chosen inducing points, exported in
+    the predictor's convention (var_minus = Luu^-1, var_plus^T var_plus = posterior covariance
+    term).
+    """
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.0, 30.0, size=(n, 2))
+    y = 0.4 * np.sin(x[:, 0] / 5.0) + 0.03 * (x[:, 1] - x[:, 0]) + 0.05 * rng.standard_normal(n)
+    ls, sf2 = np.array([6.0, 8.0]), 0.2
+    if kind == "exact":
+        K = _kernel(x, x, ls, sf2) + noise * np.eye(n)
+        L = np.linalg.cholesky(K)
+        return GPPredictor("exact", x, ls, sf2, noise, np.linalg.solve(K, y), np.linalg.inv(L),
+                           np.zeros((0, n)))
+    z = x[np.linspace(0, n - 1, n_inducing).astype(int)]
+    kuu = _kernel(z, z, ls, sf2) + 1e-8 * np.eye(n_inducing)
+    kuf = _kernel(z, x, ls, sf2)
+    a = kuu + kuf @ kuf.T / noise
+    alpha = np.linalg.solve(a, kuf @ y) / noise
+    var_plus = np.linalg.cholesky(np.linalg.inv(a)).T
+    return GPPredictor("sparse", z, ls, sf2, noise, alpha,
+                       np.linalg.inv(np.linalg.cholesky(kuu)), var_plus)
+
+
+def settings(**overrides) -> MpcSettings:
+    return MpcSettings.from_params({**CONTROL, **overrides})
+
+
+def measurement(n_av: int, *, v=15.0, gap=25.0, hv_gap=None, v_ref=20.0, seed=None,
+                horizon=6) -> Measurement:
+    rng = np.random.default_rng(seed)
+    jitter = (lambda k: rng.uniform(-2, 2, k)) if seed is not None else (lambda k: np.zeros(k))
+    p_av = -gap * np.arange(n_av) + jitter(n_av) * 0.5
+    v_av = v + jitter(n_av)
+    hv_gap = gap if hv_gap is None else hv_gap
+    return Measurement(p_av, v_av, float(p_av[-1] - hv_gap), float(v + jitter(1)[0]),
+                       v + jitter(4), v + jitter(4), np.full(horizon + 1, v_ref))
+
+
+@pytest.fixture(scope="module")
+def sparse_gp():
+    return synthetic_gp("sparse")
+
+
+@pytest.fixture(scope="module")
+def exact_gp():
+    return synthetic_gp("exact")
+
+
+# --- the independent reference of the formulation --------------------------------------------
+
+def rollout_reference(a, meas: Measurement, gp: GpTerms, s: MpcSettings, arx: ArxModel):
+    """The module docstring's recursions, written out with explicit loops."""
+    M, N, T = a.shape[0], a.shape[1], s.dt_s
+    v = np.zeros((M, N + 1))
+    p = np.zeros((M, N + 1))
+    v[:, 0], p[:, 0] = meas.v_av_mps, meas.p_av_m
+    for j in range(N):
+        v[:, j + 1] = v[:, j] + T * a[:, j]
+        p[:, j + 1] = p[:, j] + T * v[:, j]
+    vh = np.zeros(N + 1)
+    vh[0] = meas.v_hv_mps
+    hist_h, hist_u = list(meas.v_hv_hist_mps), list(meas.v_last_hist_mps)
+    for j in range(1, N + 1):
+        past_h = [vh[j - i] if j - i >= 0 else hist_h[i - j - 1] for i in range(1, 5)]
+        past_u = [v[-1, j - i] if j - i >= 0 else hist_u[i - j - 1] for i in range(1, 5)]
+        vh[j] = -np.dot(arx.c, past_h) + np.dot(arx.b, past_u)
+    shift = s.gp_plan_shift_steps
+    mu = np.array([0.0] + [gp.mean_mps[j - 1 + shift] for j in range(1, N + 1)])
+    sd = np.array([0.0] + [gp.spread[j - 1 + shift] for j in range(1, N + 1)])
+    vh_gp = vh + mu
+    ph, var = np.zeros(N + 1), np.zeros(N + 1)
+    ph[0] = meas.p_hv_m
+    for j in range(1, N + 1):
+        ph[j] = ph[j - 1] + T * vh_gp[j - 1]
+        var[j] = var[j - 1] + T**2 * sd[j - 1]
+    return v, p, vh, vh_gp, ph, var, s.z_score * np.sqrt(var)
+
+
+def assert_plan_consistent(plan, meas, gp, s, arx, tol=1e-6):
+    """Dynamics and constraints to ``tol``, or the reported slack covers the gap shortfall."""
+    v, p, vh, vh_gp, ph, var, tight = rollout_reference(plan.a_av_mps2, meas, gp, s, arx)
+    for name, got, want in [("v_av", plan.v_av_mps, v), ("p_av", plan.p_av_m, p),
+                            ("v_hv_arx", plan.v_hv_arx_mps, vh), ("v_hv_gp", plan.v_hv_gp_mps,
+                                                                   vh_gp),
+                            ("p_hv", plan.p_hv_m, ph), ("var_p_hv", plan.var_p_hv_m2, var),
+                            ("tightening", plan.tightening_m, tight)]:
+        np.testing.assert_allclose(got, want, atol=tol, rtol=0, err_msg=name)
+    assert np.all(plan.a_av_mps2 >= s.a_min_mps2 - tol)
+    assert np.all(plan.a_av_mps2 <= s.a_max_mps2 + tol)
+    assert np.all(plan.v_av_mps[:, 1:] >= s.v_min_mps - tol)
+    assert np.all(plan.v_av_mps[:, 1:] <= s.v_max_mps + tol)
+    hv_gap = p[-1, 1:] - ph[1:]
+    assert np.all(hv_gap + plan.slack_m >= s.gap_m + tight[1:] - tol)
+    if p.shape[0] > 1:
+        assert np.all(p[:-1, 1:] - p[1:, 1:] + plan.slack_m >= s.gap_m - tol)
+    shortfall = max(0.0, np.max(s.gap_m + tight[1:] - hv_gap),
+                    np.max(s.gap_m - (p[:-1, 1:] - p[1:, 1:])) if p.shape[0] > 1 else 0.0)
+    assert plan.slack_m == pytest.approx(shortfall, abs=tol)
+    assert (plan.status == STATUS_SLACK) == (shortfall > s.feasibility_tol) or plan.failed
+
+
+# --- tests -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("n_av", [1, 2, 3, 5])
+def test_zero_gp_terms_give_the_nominal_plan(n_av, sparse_gp):
+    s = settings()
+    nominal = MpcController.build(s, ARX, n_av, use_gp=False)
+    gpmpc = MpcController.build(s, ARX, n_av, use_gp=True, gp_predictor=sparse_gp)
+    for seed in range(3):
+        meas = measurement(n_av, seed=seed)
+        a = nominal.solve(meas)
+        b = gpmpc.solve(meas, GpTerms.zeros(s.horizon_steps))
+        assert a.status == b.status and not a.failed
+        np.testing.assert_allclose(b.a_av_mps2, a.a_av_mps2, atol=1e-9)
+        assert b.slack_m == pytest.approx(a.slack_m, abs=1e-9)
+        np.testing.assert_array_equal(b.tightening_m, 0.0)
+
+
+@pytest.mark.parametrize("shift, spread, noise", [(0, "std", True), (1, "variance", False)])
+@pytest.mark.parametrize("n_av", [1, 3])
+def test_planned_trajectory_satisfies_dynamics_and_constraints(shift, spread, noise, n_av,
+                                                               sparse_gp):
+    s = settings(gp_plan_shift_steps=shift, gp_spread=spread, gp_include_noise=noise,
+                 q_dv=5.0, r_da=20.0)
+    controller = MpcController.build(s, ARX, n_av, use_gp=True, gp_predictor=sparse_gp)
+    rng = np.random.default_rng(1)
+    previous = None
+    for seed in range(6):
+        meas = measurement(n_av, seed=seed, gap=float(rng.uniform(21, 30)),
+                           v_ref=float(rng.uniform(5, 30)))
+        gp = GpTerms(rng.normal(0.0, 0.3, s.horizon_steps + 1),
+                     rng.uniform(0.0, 0.6, s.horizon_steps + 1))
+        plan = controller.solve(meas, gp, previous)
+        assert not plan.failed, plan.solver_status
+        assert_plan_consistent(plan, meas, gp, s, ARX)
+        previous = plan
+
+
+def test_published_indices_of_the_hv_position_and_variance(sparse_gp):
+    """shift 0: ph[i] = ph[i-1] + T vh[i-1] + T mu[i-2], Sigma[i] = Sigma[i-1] + T^2 s[i-2]
+    (1-based, i >= 3), ph[2] = ph[1] + T vh[1]; shift 1 uses mu[i-1], s[i-1]."""
+    n1, T = 7, 0.25
+    mean, spread = np.arange(1.0, n1 + 1) / 10, np.arange(1.0, n1 + 1) / 100
+    for shift in (0, 1):
+        s = settings(gp_plan_shift_steps=shift)
+        c = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+        plan = c.evaluate(np.zeros((2, 6)), measurement(2), GpTerms(mean, spread))
+        vh, ph, var = plan.v_hv_arx_mps, plan.p_hv_m, plan.var_p_hv_m2
+        assert ph[1] == pytest.approx(ph[0] + T * vh[0])
+        assert var[0] == var[1] == 0.0
+        for i in range(2, n1):            # 0-based horizon index
+            assert ph[i] == pytest.approx(ph[i - 1] + T * vh[i - 1] + T * mean[i - 2 + shift])
+            assert var[i] == pytest.approx(var[i - 1] + T**2 * spread[i - 2 + shift])
+        np.testing.assert_allclose(plan.tightening_m, s.z_score * np.sqrt(var))
+
+
+@pytest.mark.parametrize("kind", ["exact", "sparse"])
+@pytest.mark.parametrize("spread, noise", [("variance", False), ("std", True)])
+def test_batched_gp_matches_the_predictor(kind, spread, noise):
+    gp = synthetic_gp(kind)
+    s = settings(gp_spread=spread, gp_include_noise=noise)
+    f = gp_batch_function(gp, s)
+    assert check_gp_batch(f, gp, s) < 1e-8
+    x = np.random.default_rng(3).uniform(0, 30, (7, 2))
+    out = np.asarray(f(x[:, 0], x[:, 1])).ravel()
+    mean, var = gp.predict(x, include_noise=noise)
+    np.testing.assert_allclose(out[:7], mean, atol=1e-10)
+    np.testing.assert_allclose(out[7:], var if spread == "variance" else np.sqrt(var),
+                               atol=1e-10)
+
+
+def test_step_takes_its_gp_terms_from_the_previous_plan(sparse_gp):
+    s = settings(gp_spread="std", gp_include_noise=True)
+    c = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+    meas = measurement(2, seed=4)
+    first = c.step(meas, None)                      # no previous plan: zero GP terms
+    np.testing.assert_array_equal(first.tightening_m, 0.0)
+    expected = gp_terms(sparse_gp, first, s)        # numpy predict at the plan's N+1 points
+    np.testing.assert_allclose(first.gp_next.mean_mps, expected.mean_mps, atol=1e-10)
+    np.testing.assert_allclose(first.gp_next.spread, expected.spread, atol=1e-10)
+    second = c.step(meas, first)
+    again = c.solve(meas, expected, first)
+    np.testing.assert_allclose(second.a_av_mps2, again.a_av_mps2, atol=1e-8)
+    assert second.tightening_m[-1] > 0.0
+
+
+def test_solvers_agree_on_the_plan(sparse_gp):
+    meas = measurement(3, seed=7)
+    gp = GpTerms(np.full(7, 0.2), np.full(7, 0.3))
+    plans = {name: MpcController.build(settings(solver=name), ARX, 3, True, sparse_gp)
+             .solve(meas, gp) for name in ("qpoases", "daqp", "ipopt")}
+    for name, plan in plans.items():
+        assert plan.status == STATUS_OK, (name, plan.solver_status)
+        np.testing.assert_allclose(plan.a_av_mps2, plans["qpoases"].a_av_mps2, atol=1e-5,
+                                   err_msg=name)
+
+
+def test_smoothing_terms_change_the_plan():
+    meas = measurement(2, v=5.0, v_ref=25.0)
+    plain = MpcController.build(settings(), ARX, 2, False).solve(meas)
+    smooth = MpcController.build(settings(r_da=200.0), ARX, 2, False).solve(meas)
+    roughness = [float(np.sum(np.diff(p.a_av_mps2, axis=1) ** 2)) for p in (plain, smooth)]
+    assert roughness[1] < roughness[0]
+
+
+def test_infeasible_start_is_solved_with_reported_slack(sparse_gp):
+    s = settings()
+    c = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+    meas = measurement(2, v=10.0, hv_gap=12.0)      # HV 8 m inside Delta
+    gp = GpTerms(np.full(7, 0.1), np.full(7, 0.2))
+    plan = c.solve(meas, gp)
+    assert plan.status == STATUS_SLACK and not plan.failed
+    assert plan.slack_m > 1.0
+    assert_plan_consistent(plan, meas, gp, s, ARX)
+    assert plan.first_acceleration[-1] > 0.0        # the last AV pulls away from the HV
+
+
+def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
+    s = settings()
+    good = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+    failing = MpcController.build(
+        settings(solver_options={"qpoases": {"printLevel": "none", "nWSR": 1}}), ARX, 2,
+        use_gp=True, gp_predictor=sparse_gp)
+    meas = measurement(2, seed=2, v_ref=30.0)
+    previous = good.step(meas, None)
+    assert previous.status == STATUS_OK
+    statuses = []
+    plan = previous
+    for _ in range(s.horizon_steps + 1):
+        new = failing.step(meas, plan)
+        assert new.solver_status, "a failure must say why"
+        statuses.append(new.status)
+        if new.status == STATUS_FALLBACK_SHIFT:
+            np.testing.assert_allclose(new.a_av_mps2[:, :-1], plan.a_av_mps2[:, 1:])
+        plan = new
+    assert statuses == [STATUS_FALLBACK_SHIFT] * (s.horizon_steps - 1) + \
+        [STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_SHIFT]
+    no_plan = failing.step(meas, None)
+    assert no_plan.status == STATUS_FALLBACK_BRAKE
+    np.testing.assert_allclose(no_plan.a_av_mps2, braking_accelerations(meas.v_av_mps, s))
+
+
+def test_ipopt_hitting_its_iteration_limit_is_a_failure(sparse_gp):
+    opts = {"ipopt": {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes",
+                                                      "max_iter": 1}}}
+    c = MpcController.build(settings(solver="ipopt", solver_options=opts), ARX, 2, True,
+                            sparse_gp)
+    plan = c.step(measurement(2, seed=1), None)
+    assert plan.status in FALLBACK_STATUSES
+    assert "Maximum_Iterations_Exceeded" in plan.solver_status
+
+
+def test_braking_stops_without_reversing():
+    s = settings()
+    a = braking_accelerations(np.array([3.0, 0.0, 12.0]), s)
+    v = np.array([3.0, 0.0, 12.0])[:, None] + s.dt_s * np.cumsum(a, axis=1)
+    assert np.all(a >= s.a_min_mps2) and np.all(a <= 0.0)
+    assert np.all(v >= -1e-12)
+    assert a[2, 0] == s.a_min_mps2 and a[1, 0] == 0.0
+
+
+def test_settings_refuse_bad_parameters():
+    with pytest.raises(ValueError, match=r"missing keys.*'horizon'"):
+        MpcSettings.from_params({k: v for k, v in CONTROL.items() if k != "horizon"})
+    with pytest.raises(ValueError, match="'gp_spread'"):
+        settings(gp_spread="sd")
+    with pytest.raises(ValueError, match="'solver'"):
+        settings(solver="cplex")
+    with pytest.raises(ValueError, match="'p_def'"):
+        settings(p_def=1.2)
+    with pytest.raises(ValueError, match="needs a GP predictor"):
+        MpcController.build(settings(), ARX, 2, use_gp=True)
+
+
+def test_measurement_size_is_checked():
+    c = MpcController.build(settings(), ARX, 2, use_gp=False)
+    with pytest.raises(ValueError):
+        c.solve(measurement(3))
+
+
+def test_solver_recovers_after_a_failure_breaks_its_state(sparse_gp):
+    """A failed qpOASES solve leaves its hot start unusable; the controller rebuilds the solver
+    and retries, so the next good problem is solved instead of failing forever."""
+    c = MpcController.build(settings(), ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+    good = measurement(2, seed=3)
+    first = c.step(good, None)
+    assert first.status == STATUS_OK
+    bad = Measurement(good.p_av_m, good.v_av_mps, good.p_hv_m, np.nan, good.v_hv_hist_mps,
+                      good.v_last_hist_mps, good.v_ref_mps)
+    failed = c.step(bad, first)
+    assert failed.status == STATUS_FALLBACK_SHIFT and "after reset" in failed.solver_status
+    recovered = c.step(good, failed)
+    assert not recovered.failed
+    np.testing.assert_allclose(recovered.a_av_mps2, c.solve(good, first.gp_next, first).a_av_mps2,
+                               atol=1e-6)
+
+
+def test_jit_plan_function_gives_the_same_plan_or_falls_back(sparse_gp, monkeypatch):
+    meas, gp = measurement(2, seed=5), GpTerms(np.full(7, 0.2), np.full(7, 0.3))
+    plain = MpcController.build(settings(), ARX, 2, True, sparse_gp)
+    jit = MpcController.build(settings(jit_plan_function=True), ARX, 2, True, sparse_gp)
+    assert plain.plan_function_kind == "interpreted"
+    a, b = plain.solve(meas, gp), jit.solve(meas, gp)
+    if jit.plan_function_kind == "jit":                 # a C compiler is present
+        np.testing.assert_allclose(b.p_hv_m, a.p_hv_m, atol=1e-9)
+        np.testing.assert_allclose(b.gp_next_vector, a.gp_next_vector, atol=1e-9)
+    import casadi
+
+    real = casadi.Function
+
+    def no_compiler(*args, **kwargs):
+        if len(args) > 5 and isinstance(args[5], dict) and args[5].get("jit"):
+            raise RuntimeError("compiler not found")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(casadi, "Function", no_compiler)
+    fallback = MpcController.build(settings(jit_plan_function=True), ARX, 2, True, sparse_gp)
+    assert fallback.plan_function_kind.startswith("interpreted (JIT unavailable")
+    np.testing.assert_allclose(fallback.solve(meas, gp).a_av_mps2, a.a_av_mps2, atol=1e-9)

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from scipy import signal
 
 from conftest import ROOT, synthetic_log
 from mixedplatoon.arx import TransferFunction, discretise, free_run
+from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.identify import (
     MeanProfile,
     fit_transfer_function,
@@ -30,20 +29,10 @@ PUBLISHED_ARX_RMSE = {"1_RZ": 1.9025, "2_YN": 1.5327, "3_YN": 2.2054}
 REFERENCE_FIT = TransferFunction(K=1.03, Tz=4.8, Tw=4.0, gamma=0.65, Td=0.46)
 
 
-def _merge(base, override):
-    merged = copy.deepcopy(base)
-    for key, value in (override or {}).items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = copy.deepcopy(value)
-    return merged
-
 
 @pytest.fixture(scope="module")
 def consistent_params():
-    config = yaml.safe_load((ROOT / "workflow" / "config.yaml").read_text())
-    return _merge(config["defaults"]["identify"], config["variants"]["consistent"]["identify"])
+    return stage_params(load_config(ROOT / "workflow" / "config.yaml"), "consistent", "identify")
 
 
 def exact_response(tf, t, u, substeps=50):

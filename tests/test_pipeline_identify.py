@@ -8,17 +8,16 @@ read from workflow/config.yaml.
 
 from __future__ import annotations
 
-import copy
 import json
 import shutil
 
 import numpy as np
 import pandas as pd
 import pytest
-import yaml
 
 from conftest import ROOT, synthetic_log
 from mixedplatoon.arx import TransferFunction, discretise
+from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.identify import main, tf_response
 from mixedplatoon.logs import COLUMNS, DatasetDescription, write_description, write_log
 from mixedplatoon.provenance import verify_manifests
@@ -31,19 +30,9 @@ TEST = ["1_B", "2_A", "3_B"]
 TF_KEYS = {"K", "Tz", "Tw", "gamma", "Td", "source", "fit_rmse", "reference_fit_rmse"}
 
 
-def _merge(base, override):
-    merged = copy.deepcopy(base)
-    for key, value in (override or {}).items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = copy.deepcopy(value)
-    return merged
-
 
 def consistent_params() -> dict:
-    config = yaml.safe_load((ROOT / "workflow" / "config.yaml").read_text())
-    return _merge(config["defaults"]["identify"], config["variants"]["consistent"]["identify"])
+    return stage_params(load_config(ROOT / "workflow" / "config.yaml"), "consistent", "identify")
 
 
 def _av2_velocity(scenario: int, driver: int, t: np.ndarray) -> np.ndarray:

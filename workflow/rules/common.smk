@@ -10,6 +10,9 @@ from mixedplatoon.config import stage_params
 validate(config, schema="../schemas/config.schema.yaml")
 
 PACKAGE = "src/mixedplatoon"
+# Timed jobs ask for this many threads so nothing runs beside them: Snakemake caps a job's
+# threads at --cores (workflow.cores would break commands run without --cores, like --report).
+ALL_CORES = 1024
 VARIANTS = list(config["run_variants"])
 DATASET = config["dataset"]
 DATASET_DIR = f"data/raw/{DATASET['name']}"

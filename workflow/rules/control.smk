@@ -65,7 +65,7 @@ rule simulate_platoon:
     params:
         json=control_params_json,
         scenario=lambda wildcards: scenario_json(wildcards.scenario),
-    threads: workflow.cores
+    threads: ALL_CORES
     log:
         rule_log("simulate_{scenario}"),
     benchmark:
@@ -87,7 +87,7 @@ rule benchmark_mpc_solvers:
     params:
         json=stage_params_json("control"),
         scenario=named_scenario_json("benchmark"),
-    threads: workflow.cores
+    threads: ALL_CORES
     log:
         rule_log("benchmark_mpc_solvers"),
     benchmark:

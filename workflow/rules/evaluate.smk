@@ -19,7 +19,7 @@ rule evaluate_models:
         code=module_files("evaluate", "gp_predict", "identify", "arx", "logs", "plotting"),
     params:
         json=stage_params_json("evaluate"),
-    threads: workflow.cores
+    threads: ALL_CORES
     log:
         rule_log("evaluate"),
     benchmark:

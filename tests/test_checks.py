@@ -201,3 +201,16 @@ def test_verify_names_an_altered_result(results, tmp_path):
     output.write_text(output.read_text().replace("1.2", "1.1", 1))
     (problem,) = verify_manifests(results)
     assert "rmse.csv" in problem and "altered" in problem
+
+
+def test_sensitivity_section_measures_each_case_against_the_configured_run():
+    table = pd.DataFrame({
+        "case": ["as configured", "as configured", "slower plant", "slower plant"],
+        "controller": ["nominal", "gpmpc", "nominal", "gpmpc"],
+        "final_p_av1": [100.0, 200.0, 110.0, 201.0], "final_p_av2": [90.0, 190.0, 90.0, 190.0],
+        "final_p_hv": [80.0, 180.0, 80.0, 171.0]})
+    np.testing.assert_allclose(report.position_change(table), [0.0, 0.0, 0.10, 0.05])
+    paper = {"nominal": {"final_p_av1": 95.0, "final_p_av2": 90.0, "final_p_hv": 80.0}}
+    (line,) = report.paper_distance(table, paper)
+    assert line == ("- nominal: the configured run's final positions are at most 5.3 % from "
+                    "the paper's.")

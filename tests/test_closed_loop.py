@@ -154,6 +154,48 @@ def test_lockstep_gives_the_same_runs_as_separate_ones(gps):
         np.testing.assert_array_equal(trace.p_hv_m, alone.p_hv_m)
 
 
+def test_timed_runs_take_per_step_medians_and_report_the_raw_worst(gps, monkeypatch):
+    exact, sparse = gps
+    sc = Scenario.from_config("t", SCENARIO)
+    loop = LoopSettings.from_params({**CONTROL, "timing_repeats": 3})
+    plant = HumanPlant(ARX, exact, 0.0)
+    s = MpcSettings.from_params(CONTROL)
+    controllers = {"gpmpc": MpcController.build(s, ARX, 2, True, sparse)}
+    runs = []
+    real = closed_loop.simulate_lockstep
+
+    def recording(loops):
+        runs.append(real(loops))
+        return runs[-1]
+
+    monkeypatch.setattr(closed_loop, "simulate_lockstep", recording)
+    traces, timing = closed_loop.simulate_timed(sc, controllers, plant, loop)
+    assert len(runs) == 3
+    raw = np.stack([run["gpmpc"].step_s for run in runs])
+    np.testing.assert_array_equal(traces["gpmpc"].step_s, np.median(raw, axis=0))
+    np.testing.assert_array_equal(traces["gpmpc"].a_av_mps2, runs[0]["gpmpc"].a_av_mps2)
+    t = timing["gpmpc"]
+    assert t["timing_repeats"] == 3 and t["max_step_any_repeat_s"] == np.nanmax(raw)
+    np.testing.assert_allclose(t["mean_step_per_repeat_s"], np.nanmean(raw, axis=1))
+
+
+def test_timed_runs_refuse_a_loop_that_is_not_deterministic(gps):
+    exact, _ = gps
+    sc = Scenario.from_config("t", SCENARIO)
+    loop = LoopSettings.from_params({**CONTROL, "timing_repeats": 2})
+    s = MpcSettings.from_params(CONTROL)
+    calls = iter(range(10**6))
+
+    class DriftingPlant(HumanPlant):      # its HV drifts a little more on every call
+        def gp_mean(self, v_hv_mps, v_last_mps):
+            return 1e-9 * next(calls)
+
+    plant = DriftingPlant(ARX, exact, 0.0)
+    with pytest.raises(RuntimeError, match=r"controller 'nominal': timing run 2 .*timing_repeats"):
+        closed_loop.simulate_timed(sc, {"nominal": MpcController.build(s, ARX, 2, False)}, plant,
+                                   loop)
+
+
 def test_infeasible_start_runs_with_slack_and_reports_it(gps):
     exact, sparse = gps
     entry = {"n_av": 2, "duration_s": 10.0, "reference_mps": [[0.0, 15.0]],
@@ -181,7 +223,8 @@ def test_forced_solver_failures_are_recorded_and_the_loop_goes_on(gps):
         assert frame["solver_status"].str.contains("Maximum_Iterations_Exceeded").all()
         assert np.all(frame[["v_av1", "v_av2"]].to_numpy() >= -1e-9)   # braking never reverses
     # qpOASES allowed one working-set change: some solves fail, each one is counted.
-    sometimes = {**CONTROL, "solver_options": {"qpoases": {"printLevel": "none", "nWSR": 1}}}
+    sometimes = {**CONTROL, "solver": "qpoases",
+                 "solver_options": {"qpoases": {"printLevel": "none", "nWSR": 1}}}
     for name, (frame, meta) in run_simulation(ARX, exact, sparse, sometimes, sc).items():
         failed = frame["status"].isin(FALLBACK_STATUSES)
         assert 0 < failed.sum() == meta["summary"]["failed_steps"], name
@@ -231,6 +274,8 @@ def test_command_line_simulate_and_tabulate(tmp_path, gps):
         (s, c) for s in scenarios for c in ("nominal", "gpmpc")}
     solo = out[out["scenario"] == "solo"]
     assert solo["final_p_av2"].isna().all() and solo["min_gap_av"].isna().all()
+    assert (out["timing_repeats"] == CONTROL["timing_repeats"]).all()
+    assert (out["max_step_any_repeat_s"] >= out["max_step_s"]).all()
     for stem in ["closed_loop_short_nominal", "closed_loop_short_gpmpc",
                  "closed_loop_short_gap_overlay", "closed_loop_solo_gap_overlay"]:
         assert (fig_dir / f"{stem}.png").stat().st_size > 0 and (fig_dir / f"{stem}.pdf").exists()

@@ -32,9 +32,9 @@ CONTROL = {
     "gap_m": 20.0, "p_def": 0.95, "slack_l1_weight": 1.0e5, "slack_l2_weight": 1.0,
     "gp_spread": "variance", "gp_include_noise": False, "gp_plan_shift_steps": 1,
     "hv_velocity_delay_steps": 0, "reference_preview": False, "plant_v_hv_min_mps": 0.0,
-    "arx_round_decimals": None,
+    "arx_round_decimals": None, "timing_repeats": 2,
     "feasibility_tol": 1.0e-6, "warm_start": True, "jit_plan_function": False,
-    "solver": "qpoases",
+    "solver": "daqp",
     "solver_options": {"qpoases": {"printLevel": "none"}, "daqp": {},
                        "ipopt": {"print_time": False,
                                  "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10}}},
@@ -270,8 +270,8 @@ def test_infeasible_start_is_solved_with_reported_slack(sparse_gp):
 def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
     s = settings()
     good = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
-    failing = MpcController.build(
-        settings(solver_options={"qpoases": {"printLevel": "none", "nWSR": 1}}), ARX, 2,
+    failing = MpcController.build(                  # DAQP allowed one iteration: no solve ends
+        settings(solver_options={"daqp": {"daqp": {"iter_limit": 1}}}), ARX, 2,
         use_gp=True, gp_predictor=sparse_gp)
     meas = measurement(2, seed=2, v_ref=30.0)
     previous = good.step(meas, None)
@@ -280,7 +280,7 @@ def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
     plan = previous
     for _ in range(s.horizon_steps + 1):
         new = failing.step(meas, plan)
-        assert new.solver_status, "a failure must say why"
+        assert "DAQP exit flag -4 (iteration limit)" in new.solver_status, "a failure says why"
         statuses.append(new.status)
         if new.status == STATUS_FALLBACK_SHIFT:
             np.testing.assert_allclose(new.a_av_mps2[:, :-1], plan.a_av_mps2[:, 1:])

@@ -124,6 +124,11 @@ bands:
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:max_step_s"
     max: 0.005
     severity: warn
+  - name: GP-MPC slowest single step of any timing run at most 5 ms in {scenario}
+    for_each: {scenario: "@scenarios"}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:max_step_any_repeat_s"
+    max: 0.005
+    severity: warn
   - name: GP-MPC mean step at most 1.10x the nominal MPC's in {scenario}
     for_each: {scenario: "@scenarios"}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:mean_step_s"

@@ -39,7 +39,10 @@ steps late (the published loop hands its MPC the HV velocity of the previous ste
 
 Step time (``step_s``) is the controller's work per step measured with ``time.perf_counter``:
 the solve, then the plan's rollout, checks and (GP-MPC) the sparse GP at the plan's points,
-whose mean and spread are the next step's GP parameters. The trace has one row per step (the
+whose mean and spread are the next step's GP parameters. The loop is run
+``timing_repeats`` times (it is deterministic, so every run takes the same decisions) and each
+step's time is its median over the runs (:func:`simulate_timed`); the slowest single step of
+any run is reported beside it. The trace has one row per step (the
 state at the step and the acceleration applied in it); the state after the last step (the
 final positions at t = duration) is in the run's JSON.
 """
@@ -70,7 +73,7 @@ from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_man
 
 CONTROLLERS = ("nominal", "gpmpc")
 LOOP_KEYS = ("hv_velocity_delay_steps", "reference_preview", "plant_v_hv_min_mps",
-             "arx_round_decimals")
+             "arx_round_decimals", "timing_repeats")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +149,7 @@ class LoopSettings:
     reference_preview: bool
     plant_v_hv_min_mps: float | None
     arx_round_decimals: int | None = None
+    timing_repeats: int = 1      # runs of the (deterministic) loop whose step times are pooled
 
     @classmethod
     def from_params(cls, params: Mapping[str, object]) -> LoopSettings:
@@ -156,10 +160,13 @@ class LoopSettings:
         if delay < 0:
             raise ValueError(f"control parameter 'hv_velocity_delay_steps' = {delay}: "
                              "expected >= 0")
+        repeats = int(params["timing_repeats"])
+        if repeats < 1:
+            raise ValueError(f"control parameter 'timing_repeats' = {repeats}: expected >= 1")
         v_min, decimals = params["plant_v_hv_min_mps"], params["arx_round_decimals"]
         return cls(delay, bool(params["reference_preview"]),
                    None if v_min is None else float(v_min),
-                   None if decimals is None else int(decimals))
+                   None if decimals is None else int(decimals), repeats)
 
     def loop_arx(self, arx: ArxModel) -> ArxModel:
         """The ARX the loop runs (MPC and plant alike): ``arx``, rounded to
@@ -347,6 +354,41 @@ def simulate(scenario: Scenario, controller: MpcController, plant: HumanPlant,
     return simulate_lockstep({"run": closed_loop_steps(scenario, controller, plant, loop)})["run"]
 
 
+def simulate_timed(scenario: Scenario, controllers: Mapping[str, MpcController],
+                   plant: HumanPlant, loop: LoopSettings) -> tuple[dict[str, Trace], dict]:
+    """The controllers in lockstep, run ``loop.timing_repeats`` times; per-step median times.
+
+    The loop is deterministic (each run starts from freshly reset solvers), so every run takes
+    the same decisions and only its timings differ; a run that does not is an error. Each
+    step's time is the median over the runs, which keeps a step that the machine's scheduler
+    happened to interrupt once from moving the table's means. Returns the traces (those of the
+    first run, with the median step times) and, per controller, the raw timings:
+    ``max_step_any_repeat_s`` (the slowest single step of any run) and the mean of each run.
+    """
+    runs = []
+    for repeat in range(loop.timing_repeats):
+        for controller in controllers.values():
+            controller.reset_solver()
+        runs.append(simulate_lockstep({name: closed_loop_steps(scenario, c, plant, loop)
+                                       for name, c in controllers.items()}))
+        for name, trace in runs[-1].items():
+            first = runs[0][name]
+            if not (np.array_equal(trace.a_av_mps2, first.a_av_mps2, equal_nan=True)
+                    and np.array_equal(trace.p_hv_m, first.p_hv_m)):
+                raise RuntimeError(
+                    f"scenario {scenario.name!r}, controller {name!r}: timing run {repeat + 1} "
+                    "took other decisions than run 1; the loop is not deterministic (set "
+                    "control.timing_repeats to 1 to time a single run)")
+    traces, timing = {}, {}
+    for name in controllers:
+        step_s = np.stack([run[name].step_s for run in runs])      # (repeats, K + 1)
+        traces[name] = dataclasses.replace(runs[0][name], step_s=np.median(step_s, axis=0))
+        timing[name] = {"timing_repeats": loop.timing_repeats,
+                        "max_step_any_repeat_s": float(np.nanmax(step_s)),
+                        "mean_step_per_repeat_s": np.nanmean(step_s, axis=1).tolist()}
+    return traces, timing
+
+
 def control_cost(frame: pd.DataFrame, n_av: int, settings: MpcSettings) -> float:
     """Eq. (18) summed over all AVs and the steps, as the published loop accumulates it.
 
@@ -362,11 +404,14 @@ def control_cost(frame: pd.DataFrame, n_av: int, settings: MpcSettings) -> float
 
 
 def summarise(frame: pd.DataFrame, final: Mapping[str, object], scenario: str,
-              controller: str, n_av: int, settings: MpcSettings) -> dict:
+              controller: str, n_av: int, settings: MpcSettings,
+              timing: Mapping[str, object] | None = None) -> dict:
     """One row of the closed-loop table from a trace and the final state (DESIGN.md sec. 3).
 
     Final positions are those after the last step (t = duration); the smallest gaps run over
-    every sample, the final one included; step-time statistics over the K steps.
+    every sample, the final one included; step-time statistics over the K steps of the trace
+    (per-step medians over the timing runs), with ``timing`` (:func:`simulate_timed`) adding
+    the number of runs and the slowest single step of any run (without it: one run).
     """
     p_final = np.asarray(final["p_av"], dtype=np.float64)
     p_av = np.vstack([frame[[f"p_av{i + 1}" for i in range(n_av)]].to_numpy(), p_final])
@@ -386,6 +431,9 @@ def summarise(frame: pd.DataFrame, final: Mapping[str, object], scenario: str,
         max_slack_m=float(frame["slack_m"].max()),
         max_tightening_m=float(frame["tightening"].max()),
         steps=len(frame),
+        timing_repeats=int(timing["timing_repeats"]) if timing else 1,
+        max_step_any_repeat_s=float(timing["max_step_any_repeat_s"]) if timing else
+        float(np.max(t)),
     )
     return row
 
@@ -393,7 +441,8 @@ def summarise(frame: pd.DataFrame, final: Mapping[str, object], scenario: str,
 TABLE_HEAD = ("scenario", "controller", "n_av")
 TABLE_TAIL = ("final_p_hv", "min_gap_av", "min_gap_hv", "mean_step_s", "median_step_s",
               "max_step_s", "std_step_s", "control_cost", "failed_steps", "slack_steps",
-              "max_slack_m", "max_tightening_m", "steps")
+              "max_slack_m", "max_tightening_m", "steps", "timing_repeats",
+              "max_step_any_repeat_s")
 
 
 def closed_loop_table(rows: list[dict]) -> pd.DataFrame:
@@ -483,13 +532,12 @@ def run_simulation(arx: ArxModel, exact_gp, sparse_gp, params: Mapping[str, obje
     plant = HumanPlant(arx, exact_gp, loop.plant_v_hv_min_mps)
     built = {name: build_controller(params, name, scenario.n_av, arx, sparse_gp)
              for name in controllers}
-    traces = simulate_lockstep({name: closed_loop_steps(scenario, c, plant, loop)
-                                for name, c in built.items()})
+    traces, timing = simulate_timed(scenario, built, plant, loop)
     out = {}
     for name, controller in built.items():
         frame, final = traces[name].to_frame(), traces[name].final_state()
         summary = summarise(frame, final, scenario.name, name, scenario.n_av,
-                            controller.settings)
+                            controller.settings, timing[name])
         out[name] = frame, {
             "scenario": scenario.name, "controller": name, "n_av": scenario.n_av,
             "solver": controller.settings.solver, "build_s": controller.build_s,
@@ -500,6 +548,7 @@ def run_simulation(arx: ArxModel, exact_gp, sparse_gp, params: Mapping[str, obje
             "timed_in_lockstep_with": [n for n in built if n != name],
             "status_counts": {s: int(n) for s, n in frame["status"].value_counts().items()},
             "final_state": final,
+            "timing": timing[name],
             "summary": summary,
         }
     return out
@@ -636,7 +685,7 @@ def cmd_tabulate(args) -> int:
             run = json.loads((run_dir / name / f"{controller}.json").read_text())
             frames[controller] = frame
             rows.append(summarise(frame, run["final_state"], name, controller, scenario.n_av,
-                                  settings))
+                                  settings, run.get("timing")))
             outputs += [csv, run_dir / name / f"{controller}.json"]
             outputs += [fig_dir / f"closed_loop_{name}_{controller}.{e}" for e in ("png", "pdf")]
         outputs += plot_gap_overlay(frames, settings.gap_m, f"{name}: HV gap, both controllers",

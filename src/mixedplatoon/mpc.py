@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import time
 from collections.abc import Mapping
 from statistics import NormalDist
@@ -77,6 +78,14 @@ from mixedplatoon.arx import ARX_ORDER, ArxModel
 QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "proxqp", "highs", "qrqp")
 NLP_SOLVERS = ("ipopt",)
 GP_SPREADS = ("variance", "std")
+
+#: Solvers whose CasADi interface takes no initial guess (DAQP sets up and solves every QP
+#: from scratch): the controller does not prepare a warm start for them.
+COLD_START_SOLVERS = ("daqp",)
+#: DAQP's exit flags (``stats()["return_status"]``), named in a failed step's solver status.
+DAQP_EXIT_FLAGS = {2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
+                   -4: "iteration limit", -5: "nonconvex",
+                   -6: "overdetermined initial working set"}
 
 #: Step status values: a verified solution (with or without slack) or a fallback.
 STATUS_OK = "ok"
@@ -329,7 +338,26 @@ def _predict_symbolic(settings: MpcSettings, arx: ArxModel, layout: ParameterLay
     }
 
 
-ROLLOUT_OUTPUTS = ("v_av", "p_av", "v_hv_arx", "v_hv_gp", "p_hv", "var_p_hv", "tightening")
+def _plan_checks(settings: MpcSettings, a: ca.SX, pred: Mapping[str, ca.SX]) -> dict[str, ca.SX]:
+    """How far a plan is from its constraints, as expressions of ``a`` and the parameters.
+
+    ``violation``: the largest bound violation (accelerations, velocities at ``j >= 1``), 0 within
+    bounds; ``shortfall``: the largest gap shortfall, AV-AV and HV (with the tightening), 0 when
+    every gap constraint holds without slack. Computed in the compiled plan function, so a
+    step's check costs no numpy calls.
+    """
+    v, pos = pred["v_av"][1:, :], pred["p_av"][1:, :]
+    bound_excess = ca.vertcat(settings.a_min_mps2 - a, a - settings.a_max_mps2,
+                              ca.vec(settings.v_min_mps - v), ca.vec(v - settings.v_max_mps))
+    gap_excess = settings.gap_m + pred["tightening"][1:] - (pos[:, -1] - pred["p_hv"][1:])
+    if pos.shape[1] > 1:
+        gap_excess = ca.vertcat(gap_excess, ca.vec(settings.gap_m - (pos[:, :-1] - pos[:, 1:])))
+    return {"violation": ca.fmax(0, ca.mmax(bound_excess)),
+            "shortfall": ca.fmax(0, ca.mmax(gap_excess))}
+
+
+ROLLOUT_OUTPUTS = ("v_av", "p_av", "v_hv_arx", "v_hv_gp", "p_hv", "var_p_hv", "tightening",
+                   "violation", "shortfall")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -404,6 +432,7 @@ def build_problem(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: bool)
         ubg.append(np.inf)
         k += 1
 
+    pred.update(_plan_checks(settings, a, pred))
     rollout = ca.Function("rollout", [a, theta], [pred[name] for name in ROLLOUT_OUTPUTS],
                           ["a", "theta"], list(ROLLOUT_OUTPUTS))
     lbx = np.concatenate([np.full(M * N, settings.a_min_mps2), np.zeros(M * N)])
@@ -484,10 +513,14 @@ def gp_batch_function(predictor, settings: MpcSettings) -> ca.Function:
     ``gp`` = ``[mean; spread]`` (2 (N+1)), the spread being the variance or the standard
     deviation, with or without the noise variance, as configured. Formulas of
     :mod:`mixedplatoon.gp_predict` on its exported arrays, ``mean = k @ alpha`` and
-    ``var = outputscale - |var_minus k|^2 + |var_plus k|^2``, with the two variance terms
-    folded into one quadratic form ``k^T (var_plus^T var_plus - var_minus^T var_minus) k`` so
-    that a single dense product serves the mean and the variance at all points;
-    :func:`check_gp_batch` compares it with ``predictor.predict`` when a controller is built.
+    ``var = outputscale - |var_minus k|^2 + |var_plus k|^2``, the two variance terms folded
+    into one quadratic form ``k^T (var_plus^T var_plus - var_minus^T var_minus) k``.
+
+    One point is a scalar (SX) expression with the GP's arrays as constants, mapped serially
+    over the N+1 points: compiled, that is one short loop body (about 650 operations) that
+    stays in the instruction cache, measured faster in the closed loop than both the matrix
+    (MX) form and the fully unrolled N+1 points. :func:`check_gp_batch` compares it with
+    ``predictor.predict`` when a controller is built.
     """
     n1 = settings.horizon_steps + 1
     points = np.asarray(predictor.points, dtype=np.float64)
@@ -495,24 +528,35 @@ def gp_batch_function(predictor, settings: MpcSettings) -> ca.Function:
         raise ValueError(f"GP predictor points have shape {points.shape}, expected (m, 2) "
                          "(HV velocity, last-AV velocity)")
     inv_ls = 1.0 / np.asarray(predictor.lengthscales, dtype=np.float64)
-    scaled = points * inv_ls
+    scaled_points = points * inv_ls
     sf2 = float(predictor.outputscale)
     quad = predictor.var_plus.T @ predictor.var_plus - predictor.var_minus.T @ predictor.var_minus
-    # -0.5 |(x - z) / l|^2 = [x1^2, x2^2, x1, x2, 1] @ exponent_weights, for all inducing z
-    exponent_weights = np.vstack([np.full(len(points), -0.5 * inv_ls[0] ** 2),
-                                  np.full(len(points), -0.5 * inv_ls[1] ** 2),
-                                  scaled[:, 0] * inv_ls[0], scaled[:, 1] * inv_ls[1],
-                                  -0.5 * np.sum(scaled**2, axis=1)])
-    v_hv, v_last = ca.MX.sym("v_hv", n1), ca.MX.sym("v_last", n1)
-    features = ca.horzcat(v_hv * v_hv, v_last * v_last, v_hv, v_last, ca.DM.ones(n1))
-    k = ca.exp(ca.mtimes(features, ca.DM(exponent_weights)))          # (n1, m), kernel / sf2
-    mean = ca.mtimes(k, ca.DM(sf2 * predictor.alpha))
-    var = ca.fmax(sf2 + ca.sum2(ca.mtimes(k, ca.DM(sf2**2 * quad)) * k), 0.0)
+
+    x_hv, x_last = ca.SX.sym("v_hv"), ca.SX.sym("v_last")
+    k = ca.exp(-0.5 * ((x_hv * inv_ls[0] - ca.DM(scaled_points[:, 0])) ** 2
+                       + (x_last * inv_ls[1] - ca.DM(scaled_points[:, 1])) ** 2))  # kernel / sf2
+    mean = ca.dot(k, ca.DM(sf2 * predictor.alpha))
+    var = ca.fmax(sf2 + _symmetric_quadratic_form(sf2**2 * quad, k), 0.0)
     if settings.gp_include_noise:
         var = var + float(predictor.noise_variance)
     spread = var if settings.gp_spread == "variance" else ca.sqrt(var)
-    return ca.Function("gp_batch", [v_hv, v_last], [ca.vertcat(mean, spread)],
+    one_point = ca.Function("gp_point", [x_hv, x_last], [ca.vertcat(mean, spread)])
+
+    v_hv, v_last = ca.MX.sym("v_hv", n1), ca.MX.sym("v_last", n1)
+    at_points = one_point.map(n1, "serial")(v_hv.T, v_last.T)         # (2, n1)
+    return ca.Function("gp_batch", [v_hv, v_last],
+                       [ca.vertcat(at_points[0, :].T, at_points[1, :].T)],
                        ["v_hv", "v_last"], ["gp"])
+
+
+def _symmetric_quadratic_form(matrix: np.ndarray, k: ca.SX) -> ca.SX:
+    """``k^T matrix k`` for a symmetric ``matrix``, from its upper triangle only:
+    ``sum_i k_i (M_ii k_i + sum_{j>i} 2 M_ij k_j)``, about half the operations and constants
+    of the dense product."""
+    n = matrix.shape[0]
+    upper = [ca.dot(k[i:], ca.DM(np.concatenate([[matrix[i, i]], 2.0 * matrix[i, i + 1:]])))
+             for i in range(n)]
+    return ca.dot(k, ca.vertcat(*upper))
 
 
 def check_gp_batch(function: ca.Function, predictor, settings: MpcSettings,
@@ -555,26 +599,42 @@ def plan_function(problem: Problem, gp: ca.Function | None) -> ca.Function:
     names = list(ROLLOUT_OUTPUTS)
     if gp is not None:
         v_av, v_hv_gp = outs[ROLLOUT_OUTPUTS.index("v_av")], outs[ROLLOUT_OUTPUTS.index("v_hv_gp")]
-        outs = [*outs, gp(v_hv_gp, v_av[:, -1])]
-        names += ["gp"]
+        gp_next = gp(v_hv_gp, v_av[:, -1])
+        outs = [*outs, gp_next, ca.sum1(gp_next)]   # the sum is finite iff every term is
+        names += ["gp", "gp_sum"]
     return ca.Function("plan", [a, theta], outs, ["a", "theta"], names)
+
+
+#: Compiler flags tried in turn by :func:`jit_compiled`; the code runs on the machine that
+#: compiles it, so it may use that machine's instruction set.
+JIT_FLAG_SETS = (("-O3", "-march=native"), ("-O2",))
 
 
 def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
     """``function`` compiled to C by CasADi's JIT (the system C compiler), or, when that is not
-    possible, ``function`` itself; with ``"jit"`` or ``"interpreted (<why>)"``."""
+    possible, ``function`` itself; with ``"jit"`` or ``"interpreted (<why>)"``.
+
+    The matrix (MX) graph is compiled as it is, not expanded to scalar operations: expanded,
+    the GP's dense products become some 50 kB of straight-line code with its arrays as
+    literals, which is faster in a tight benchmark loop but, run once per control step from a
+    cold instruction cache, 2-3x slower than the compiled loops over the GP's arrays.
+    """
     inputs = [ca.MX.sym(function.name_in(i), function.sparsity_in(i))
               for i in range(function.n_in())]
-    try:
-        compiled = ca.Function(f"{function.name()}_jit", inputs, function(*inputs),
-                               function.name_in(), function.name_out(),
-                               {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
-                                "jit_options": {"flags": ["-O2"], "verbose": False}})
-        compiled(*[np.zeros(function.sparsity_in(i).shape) for i in range(function.n_in())])
-    except RuntimeError as err:
-        reason = (str(err).strip().splitlines() or ["compilation failed"])[-1][:120]
-        return function, f"interpreted (JIT unavailable: {reason})"
-    return compiled, "jit"
+    reason = "compilation failed"
+    for flags in JIT_FLAG_SETS:
+        try:
+            compiled = ca.Function(f"{function.name()}_jit", inputs, function(*inputs),
+                                   function.name_in(), function.name_out(),
+                                   {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
+                                    "jit_options": {"flags": list(flags), "verbose": False}})
+            compiled(*[np.zeros(function.sparsity_in(i).shape)
+                       for i in range(function.n_in())])
+        except RuntimeError as err:
+            reason = (str(err).strip().splitlines() or [reason])[-1][:120]
+            continue
+        return compiled, "jit"
+    return function, f"interpreted (JIT unavailable: {reason})"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -648,12 +708,13 @@ class MpcController:
     def _set_gp_vector(self, gp: np.ndarray | None) -> None:
         """``[mean; spread]`` into the GP part of the parameters in one assignment."""
         if self.use_gp:
-            self.solver.args["p"][self._gp_slice] = 0.0 if gp is None else gp
+            self._gp_parameters[:] = 0.0 if gp is None else gp
 
     @functools.cached_property
-    def _gp_slice(self) -> slice:
+    def _gp_parameters(self) -> np.ndarray:
+        """The view of the solver's parameter vector that holds ``[gp_mean; gp_spread]``."""
         sl = self.problem.layout.slices
-        return slice(sl["gp_mean"].start, sl["gp_spread"].stop)
+        return self.solver.args["p"][sl["gp_mean"].start: sl["gp_spread"].stop]
 
     def gp_terms_in_use(self) -> GpTerms:
         """The GP terms of the current parameters (zeros for the nominal MPC)."""
@@ -665,6 +726,8 @@ class MpcController:
     def _set_warm_start(self, previous: Plan | None) -> None:
         """Initial guess: the previous accelerations shifted by one step, its multipliers."""
         args, n_acc, N = self.solver.args, self.problem.n_acc, self.settings.horizon_steps
+        if self.settings.solver in COLD_START_SOLVERS:
+            return
         if (previous is None or not self.settings.warm_start
                 or previous.lam_g.size != self.problem.n_g):
             args["x0"][:] = 0.0
@@ -691,9 +754,9 @@ class MpcController:
         self._set_gp(gp)
         return self._solve(meas, previous)
 
-    def _rebuild_solver(self) -> None:
+    def reset_solver(self) -> None:
         """A new solver on the same arrays: its internal state (e.g. a qpOASES hot start that a
-        failed solve left broken) starts afresh."""
+        failed solve left broken, or the last solve of an earlier run) starts afresh."""
         fresh = make_solver(self.problem, self.settings.solver, self.settings.solver_options)
         object.__setattr__(self, "solver",
                            Bound.bind(fresh, args=self.solver.args, res=self.solver.res))
@@ -703,7 +766,8 @@ class MpcController:
             self.solver()
             stats = self.solver.stats()
             success = bool(stats.get("success", False))
-            status = "" if success else str(stats.get("return_status", "failed"))
+            status = "" if success else _status_text(self.settings.solver,
+                                                     stats.get("return_status", "failed"))
         except RuntimeError as err:   # a plugin that raises despite error_on_fail=False
             success, status = False, _solver_message(err)
         if success and not np.all(np.isfinite(self.solver.res["x"])):
@@ -717,7 +781,7 @@ class MpcController:
             # A failed solve can leave the solver's state broken (a qpOASES hot start then
             # fails on every later problem): reset it and retry this problem once, cold.
             first = solver_status
-            self._rebuild_solver()
+            self.reset_solver()
             self._set_warm_start(None)
             success, solver_status = self._run_solver()
             solver_status = f"{first}; after reset: {solver_status or 'solved'}"
@@ -734,27 +798,20 @@ class MpcController:
     def _plan(self, x: np.ndarray, status: str, solver_status: str, valid_steps: int,
               lam_x: np.ndarray, lam_g: np.ndarray) -> Plan:
         """Roll out the accelerations in ``x`` with the current parameters; check; copy out."""
-        s, M = self.settings, self.n_av
+        M = self.n_av
         self.plan_fn.args["a"][:] = x[: self.problem.n_acc]
         self.plan_fn()
         r = self.plan_fn.res
-        a = x[: self.problem.n_acc].reshape(M, -1)
-        v_av, p_av = r["v_av"].reshape(M, -1).copy(), r["p_av"].reshape(M, -1).copy()
-        p_hv, tight = r["p_hv"].copy(), r["tightening"].copy()
-        violation = max(0.0, s.a_min_mps2 - a.min(), a.max() - s.a_max_mps2,
-                        s.v_min_mps - v_av[:, 1:].min(), v_av[:, 1:].max() - s.v_max_mps)
-        shortfall = (s.gap_m + tight[1:] - (p_av[-1, 1:] - p_hv[1:])).max()
-        if M > 1:
-            shortfall = max(shortfall, (s.gap_m - (p_av[:-1, 1:] - p_av[1:, 1:])).max())
-        slack = max(0.0, float(shortfall))
-        if status == STATUS_OK and slack > s.feasibility_tol:
+        slack, violation = float(r["shortfall"][0]), float(r["violation"][0])
+        if status == STATUS_OK and slack > self.settings.feasibility_tol:
             status = STATUS_SLACK
-        gp_next = r["gp"].copy() if self.use_gp else None
-        if gp_next is not None and not np.all(np.isfinite(gp_next)):
-            gp_next = None                   # no usable GP terms: the next step goes without
-        return Plan(a, v_av, p_av, r["v_hv_arx"].copy(), r["v_hv_gp"].copy(), p_hv,
-                    r["var_p_hv"].copy(), tight, gp_next, slack, float(violation), status,
-                    solver_status, valid_steps, x, lam_x, lam_g)
+        gp_next = None                       # no usable GP terms: the next step goes without
+        if self.use_gp and math.isfinite(r["gp_sum"][0]):
+            gp_next = r["gp"].copy()
+        return Plan(x[: self.problem.n_acc].reshape(M, -1), r["v_av"].reshape(M, -1).copy(),
+                    r["p_av"].reshape(M, -1).copy(), r["v_hv_arx"].copy(), r["v_hv_gp"].copy(),
+                    r["p_hv"].copy(), r["var_p_hv"].copy(), r["tightening"].copy(), gp_next,
+                    slack, violation, status, solver_status, valid_steps, x, lam_x, lam_g)
 
     def evaluate(self, a: np.ndarray, meas: Measurement, gp: GpTerms | None = None,
                  status: str = STATUS_OK, solver_status: str = "",
@@ -771,6 +828,13 @@ class MpcController:
         return self._plan(np.concatenate([a, np.zeros(a.size)]), status, solver_status,
                           self.settings.horizon_steps if valid_steps is None else valid_steps,
                           np.zeros(0), np.zeros(0))
+
+
+def _status_text(solver: str, return_status: object) -> str:
+    """A solver's return status as text; DAQP's numeric exit flags with their names."""
+    if solver == "daqp" and return_status in DAQP_EXIT_FLAGS:
+        return f"DAQP exit flag {return_status} ({DAQP_EXIT_FLAGS[return_status]})"
+    return str(return_status)
 
 
 def _solver_message(err: Exception) -> str:

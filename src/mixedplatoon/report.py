@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import yaml
 
@@ -26,7 +27,7 @@ from mixedplatoon.provenance import write_manifest, write_text_atomic
 
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
 CONTROLLERS = ("nominal", "gpmpc")
-COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps")
+COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps", "timing_repeats")
 
 def fmt(value: Any) -> str:
     """A table number: 4 decimals, 1 when large, scientific when small; empty when missing."""
@@ -193,16 +194,46 @@ def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
     scenario = str(table["scenario"].iloc[0])
     published = paper["closed_loop"].get(scenario, {})
     metrics = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "control_cost")
+    moved = position_change(table)
     rows = []
-    for r in table.itertuples():
+    for r, change in zip(table.itertuples(), moved):
         ref = published.get(r.controller, {})
         rows.append((r.case, r.controller,
                      *(f"{fmt(getattr(r, m))} ({rel_diff(getattr(r, m), ref.get(m))})"
-                       if ref else fmt(getattr(r, m)) for m in metrics), int(r.failed_steps)))
+                       if ref else fmt(getattr(r, m)) for m in metrics),
+                     f"{100 * change:.1f} %", int(r.failed_steps)))
     return "\n".join([
         f"What moves the closed-loop numbers (`{scenario}`; value and relative difference from "
-        "the paper; each case changes one thing of the configured run):", "",
-        markdown_table(["case", "controller", *metrics, "failed"], rows)])
+        "the paper; each case changes one thing of the configured run, the first case; "
+        "\"moved\" is the largest relative change of a final position from the configured "
+        "run's):", "",
+        markdown_table(["case", "controller", *metrics, "moved", "failed"], rows), "",
+        *paper_distance(table, published)])
+
+
+FINAL_POSITIONS = ("final_p_av1", "final_p_av2", "final_p_hv")
+
+
+def position_change(table: pd.DataFrame) -> np.ndarray:
+    """Per row: the largest relative change of a final position from the configured run (the
+    table's first case) of the same controller."""
+    configured = table[table["case"] == table["case"].iloc[0]].set_index("controller")
+    base = configured.loc[table["controller"], list(FINAL_POSITIONS)].to_numpy()
+    return np.max(np.abs(table[list(FINAL_POSITIONS)].to_numpy() - base) / np.abs(base), axis=1)
+
+
+def paper_distance(table: pd.DataFrame, published: Mapping[str, Any]) -> list[str]:
+    """One line per controller with the paper's numbers: how far the configured run's final
+    positions are from them (largest relative difference)."""
+    configured = table[table["case"] == table["case"].iloc[0]]
+    lines = []
+    for r in configured.itertuples():
+        ref = published.get(r.controller, {})
+        if all(m in ref for m in FINAL_POSITIONS):
+            off = max(abs(getattr(r, m) - ref[m]) / abs(ref[m]) for m in FINAL_POSITIONS)
+            lines.append(f"- {r.controller}: the configured run's final positions are at most "
+                         f"{100 * off:.1f} % from the paper's.")
+    return lines
 
 
 def flatten(mapping: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -98,7 +98,7 @@ defaults:
     feasibility_tol: 1.0e-6         # bound tolerance of an accepted plan; slack reported above it
     warm_start: true                # start from the previous plan, shifted (not DAQP: no guess)
     jit_plan_function: true         # compile the plan's rollout + GP to C (falls back if it cannot)
-    timing_repeats: 5               # runs of each closed loop; a step's time is its median over them
+    timing_repeats: 15              # runs of each closed loop; a step's time is its median over them
     solver: daqp                    # a CasADi qpsol plugin or ipopt; see benchmark_mpc_solvers
     solver_options:                 # CasADi options per solver (error_on_fail is set by the code)
       qpoases: {printLevel: none}

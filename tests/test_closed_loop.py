@@ -276,6 +276,10 @@ def test_command_line_simulate_and_tabulate(tmp_path, gps):
     assert solo["final_p_av2"].isna().all() and solo["min_gap_av"].isna().all()
     assert (out["timing_repeats"] == CONTROL["timing_repeats"]).all()
     assert (out["max_step_any_repeat_s"] >= out["max_step_s"]).all()
+    run = json.loads((run_dir / "short" / "gpmpc.json").read_text())
+    row = out[(out["scenario"] == "short") & (out["controller"] == "gpmpc")].iloc[0]
+    assert row["max_step_any_repeat_s"] == pytest.approx(run["timing"]["max_step_any_repeat_s"],
+                                                         rel=1e-5)
     for stem in ["closed_loop_short_nominal", "closed_loop_short_gpmpc",
                  "closed_loop_short_gap_overlay", "closed_loop_solo_gap_overlay"]:
         assert (fig_dir / f"{stem}.png").stat().st_size > 0 and (fig_dir / f"{stem}.pdf").exists()

@@ -270,7 +270,7 @@ def test_infeasible_start_is_solved_with_reported_slack(sparse_gp):
 def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
     s = settings()
     good = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
-    failing = MpcController.build(                  # DAQP allowed one iteration: no solve ends
+    failing = MpcController.build(                  # DAQP allowed one iteration: every solve fails
         settings(solver_options={"daqp": {"daqp": {"iter_limit": 1}}}), ARX, 2,
         use_gp=True, gp_predictor=sparse_gp)
     meas = measurement(2, seed=2, v_ref=30.0)

@@ -684,8 +684,11 @@ def cmd_tabulate(args) -> int:
                 raise ValueError(f"tabulate: {csv} lacks columns {missing}")
             run = json.loads((run_dir / name / f"{controller}.json").read_text())
             frames[controller] = frame
+            if "timing" not in run:
+                raise ValueError(f"tabulate: {run_dir / name / f'{controller}.json'} has no "
+                                 "'timing' entry (written by an older simulate: rerun it)")
             rows.append(summarise(frame, run["final_state"], name, controller, scenario.n_av,
-                                  settings, run.get("timing")))
+                                  settings, run["timing"]))
             outputs += [csv, run_dir / name / f"{controller}.json"]
             outputs += [fig_dir / f"closed_loop_{name}_{controller}.{e}" for e in ("png", "pdf")]
         outputs += plot_gap_overlay(frames, settings.gap_m, f"{name}: HV gap, both controllers",

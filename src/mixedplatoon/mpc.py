@@ -614,10 +614,10 @@ def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
     """``function`` compiled to C by CasADi's JIT (the system C compiler), or, when that is not
     possible, ``function`` itself; with ``"jit"`` or ``"interpreted (<why>)"``.
 
-    The matrix (MX) graph is compiled as it is, not expanded to scalar operations: expanded,
-    the GP's dense products become some 50 kB of straight-line code with its arrays as
-    literals, which is faster in a tight benchmark loop but, run once per control step from a
-    cold instruction cache, 2-3x slower than the compiled loops over the GP's arrays.
+    The function is compiled as it is, not expanded to scalar operations: expanded, the GP's
+    serial map over the N+1 points (:func:`gp_batch_function`) is unrolled into straight-line
+    code N+1 times as long, which is faster in a hot benchmark loop but, run once per control
+    step with the caches cold, measured about 3x slower than the compiled loop.
     """
     inputs = [ca.MX.sym(function.name_in(i), function.sparsity_in(i))
               for i in range(function.n_in())]

@@ -214,10 +214,15 @@ def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
 FINAL_POSITIONS = ("final_p_av1", "final_p_av2", "final_p_hv")
 
 
+def configured_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """The sensitivity table's configured run: the rows of its first case."""
+    return table[table["case"] == table["case"].iloc[0]]
+
+
 def position_change(table: pd.DataFrame) -> np.ndarray:
     """Per row: the largest relative change of a final position from the configured run (the
     table's first case) of the same controller."""
-    configured = table[table["case"] == table["case"].iloc[0]].set_index("controller")
+    configured = configured_rows(table).set_index("controller")
     base = configured.loc[table["controller"], list(FINAL_POSITIONS)].to_numpy()
     return np.max(np.abs(table[list(FINAL_POSITIONS)].to_numpy() - base) / np.abs(base), axis=1)
 
@@ -225,9 +230,8 @@ def position_change(table: pd.DataFrame) -> np.ndarray:
 def paper_distance(table: pd.DataFrame, published: Mapping[str, Any]) -> list[str]:
     """One line per controller with the paper's numbers: how far the configured run's final
     positions are from them (largest relative difference)."""
-    configured = table[table["case"] == table["case"].iloc[0]]
     lines = []
-    for r in configured.itertuples():
+    for r in configured_rows(table).itertuples():
         ref = published.get(r.controller, {})
         if all(m in ref for m in FINAL_POSITIONS):
             off = max(abs(getattr(r, m) - ref[m]) / abs(ref[m]) for m in FINAL_POSITIONS)

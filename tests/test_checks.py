@@ -3,7 +3,9 @@ the metric, the value and the band; a broken contract is named."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -72,7 +74,7 @@ def write_results(root: Path) -> Path:
     pd.DataFrame(rows, columns=["model", "dataset", "rmse"]).to_csv(vdir / "tables/rmse.csv",
                                                                    index=False)
     pd.DataFrame({"model": ["exact", "exact", "sparse", "sparse"], "points": [1, 7, 1, 7],
-                  "seconds_per_call": [1e-3, 2e-3, 1e-5, 2e-5]}).to_csv(
+                  "seconds_per_call": [1e-3, 2e-3, 1e-5, 2e-5], "path": "numpy"}).to_csv(
         vdir / "tables/gp_timing.csv", index=False)
     table = []
     for name, scenario in SCENARIOS.items():
@@ -85,7 +87,8 @@ def write_results(root: Path) -> Path:
                           f"a_av{i}": np.zeros(steps)}
             trace |= {"p_hv": trace[f"p_av{n_av}"] - 22.0, "v_hv": np.ones(steps),
                       "gap_hv": np.full(steps, 22.0), "tightening": np.zeros(steps),
-                      "step_s": np.full(steps, 1e-4), "status": ["ok"] * steps}
+                      "step_s": np.full(steps, 1e-4), "status": ["ok"] * steps,
+                      "slack_m": np.zeros(steps), "solver_status": [""] * steps}
             path = vdir / f"closed_loop/{name}/{controller}.csv"
             path.parent.mkdir(parents=True, exist_ok=True)
             pd.DataFrame(trace).to_csv(path, index=False)
@@ -94,12 +97,14 @@ def write_results(root: Path) -> Path:
                           "final_p_hv": 50.0, "min_gap_av": 25.0 if n_av > 1 else None,
                           "min_gap_hv": 22.0, "mean_step_s": 1e-4, "median_step_s": 1e-4,
                           "max_step_s": 2e-4, "std_step_s": 1e-5, "control_cost": 5e4,
-                          "failed_steps": 0})
+                          "failed_steps": 0, "slack_steps": 0, "max_slack_m": 0.0,
+                          "max_tightening_m": 0.0, "steps": 4, "timing_repeats": 1,
+                          "max_step_any_repeat_s": 2e-4})
     pd.DataFrame(table).to_csv(vdir / "tables/closed_loop.csv", index=False)
     for stem in ("a", "b"):
         (vdir / f"figures/{stem}.png").write_bytes(b"png")
         (vdir / f"figures/{stem}.pdf").write_bytes(b"pdf")
-    for stage in checks.MANIFEST_STAGES:
+    for stage in [*checks.MANIFEST_STAGES, *(f"closed_loop/{name}" for name in SCENARIOS)]:
         write_manifest(vdir / stage, stage, [], [], {})
     return vdir
 
@@ -118,13 +123,26 @@ def run_checks(results: Path, tmp_path: Path, expected: dict | None = None) -> t
     return code, json.loads(out.read_text())
 
 
+def not_met(bands) -> dict[str, str]:
+    """{band name: status} of the bands (checks.json dicts or BandResults) that were not met."""
+    rows = [b if isinstance(b, dict) else {**dataclasses.asdict(b), "status": checks.band_status(b)}
+            for b in bands]
+    return {b["name"]: b["status"] for b in rows if b["status"] != "ok"}
+
+
 def test_complete_tree_passes(results, tmp_path, capsys):
     code, outcome = run_checks(results, tmp_path)
     assert outcome["contract_problems"] == []
     assert code == 0 and outcome["passed"]
     names = [b["name"] for b in outcome["bands"]]
-    assert "gp beats arx on 2_YN" in names and "HV gap in solo" in names
-    assert "warn" in capsys.readouterr().out  # the warn-severity band is reported, not fatal
+    assert names == ["gp beats arx on 1_RZ", "gp beats arx on 2_YN", "gp beats arx on 3_YN",
+                     "arx near the paper", "HV gap in brake", "HV gap in solo", "dt", "fast"]
+    assert not_met(outcome["bands"]) == {"fast": "warn"}  # missed, reported, not fatal
+    lines = capsys.readouterr().out.splitlines()
+    (fast,) = [line for line in lines if "] fast:" in line]
+    assert fast.startswith("warn  [v] fast: ") and fast.endswith("= 1e-05, band <= 1e-09")
+    assert sum(line.startswith("ok    [v] ") for line in lines) == 7
+    assert lines[-1] == "checks: 0 contract problem(s); 8 bands, 0 missed, 1 warning(s)"
 
 
 def test_doctored_value_misses_its_band(results, tmp_path, capsys):
@@ -173,14 +191,271 @@ def test_unreadable_metric_is_a_miss(results, tmp_path):
     assert code == 1 and "no row matches" in outcome["bands"][0]["band"]
 
 
+# --- band evaluation, one band kind at a time ----------------------------------------------
+
+def judge(band: dict, results: Path, paper: dict | None = None) -> checks.BandResult:
+    """``band`` (already expanded) evaluated in variant ``v`` of ``results``."""
+    return checks.evaluate_band(band, "v", results, paper or {})
+
+
+def set_cell(results: Path, table: str, where: dict, column: str, value) -> None:
+    """Overwrite ``column`` of the rows of ``results/v/<table>`` that match ``where``."""
+    path = results / "v" / table
+    frame = pd.read_csv(path)
+    rows = np.logical_and.reduce([frame[k] == v for k, v in where.items()])
+    frame[column] = frame[column].astype(object)
+    frame.loc[rows, column] = value
+    frame.to_csv(path, index=False)
+
+
+TIMING = "tables/gp_timing.csv[model={model},points=1]:seconds_per_call"
+
+
+def test_min_metric_factor_scales_the_reference(results):
+    """exact 1e-3 s vs sparse 1e-5 s: a ratio of 100 meets 18x and misses 200x."""
+    band = {"name": "ratio", "metric": TIMING.format(model="exact"),
+            "min_metric": TIMING.format(model="sparse")}
+    met = judge(band | {"factor": 18}, results)
+    missed = judge(band | {"factor": 200}, results)
+    assert (met.name, checks.band_status(met)) == ("ratio", "ok")
+    assert (missed.name, checks.band_status(missed), missed.severity) == ("ratio", "MISS", "fail")
+    assert missed.value == 1e-3
+    assert missed.band == f">= 200 x {TIMING.format(model='sparse')} = 0.002"
+
+
+def test_max_metric_factor_scales_the_reference(results):
+    """sparse 1.43 vs exact 1.23 m/s: within 1.2x of the exact GP's, not within 1.1x."""
+    band = {"name": "sparse near exact", "severity": "warn",
+            "metric": "tables/rmse.csv[model=sparse_gp_arx,dataset=mean]:rmse",
+            "max_metric": "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"}
+    assert checks.band_status(judge(band | {"factor": 1.2}, results)) == "ok"
+    missed = judge(band | {"factor": 1.1}, results)
+    assert (missed.name, checks.band_status(missed), missed.severity) == (
+        "sparse near exact", "warn", "warn")
+    assert missed.band.endswith("= 1.353")
+
+
+def test_factor_outside_a_metric_band_is_an_invalid_band(results):
+    """A factor on a plain max would be silently ignored: the band is rejected instead, as a
+    fail even though the band says warn."""
+    outcome = judge({"name": "scaled max", "metric": "identify/arx.json:dt", "max": 0.2,
+                     "factor": 2, "severity": "warn"}, results)
+    assert (outcome.name, checks.band_status(outcome), outcome.severity) == (
+        "scaled max", "MISS", "fail")
+    assert outcome.band == ("invalid band: band 'scaled max': factor applies only to "
+                            "max_metric / min_metric, not to max")
+
+
+def test_min_metric_compares_against_the_other_metric(results):
+    """GP-MPC's smallest HV gap against the nominal MPC's (both 22 m in the fixture)."""
+    band = {"name": "gpmpc gap above nominal",
+            "metric": "tables/closed_loop.csv[scenario=brake,controller=gpmpc]:min_gap_hv",
+            "min_metric": "tables/closed_loop.csv[scenario=brake,controller=nominal]:min_gap_hv"}
+    assert checks.band_status(judge(band, results)) == "ok"  # equal meets ">="
+    set_cell(results, "tables/closed_loop.csv", {"scenario": "brake", "controller": "gpmpc"},
+             "min_gap_hv", 21.5)
+    missed = judge(band, results)
+    assert (missed.name, checks.band_status(missed), missed.value) == (
+        "gpmpc gap above nominal", "MISS", 21.5)
+    assert missed.band.startswith(">= 1 x tables/closed_loop.csv[scenario=brake,")
+
+
+def test_min_metric_needs_one_reference_value(results):
+    outcome = judge({"name": "vs all arx", "metric": "identify/arx.json:dt",
+                     "min_metric": "tables/rmse.csv[model=arx]:rmse"}, results)
+    assert (outcome.name, checks.band_status(outcome)) == ("vs all arx", "MISS")
+    assert "max_metric" not in outcome.band and "names 4 values, expected one" in outcome.band
+
+
+def test_abs_tol_is_absolute(results):
+    """dt = 0.25 against 0.2: 0.06 is an absolute half-width (as a relative one it would be
+    0.012 and miss); 0.04 misses."""
+    band = {"name": "dt near 0.2", "metric": "identify/arx.json:dt", "target": 0.2}
+    met = judge(band | {"abs_tol": 0.06}, results)
+    missed = judge(band | {"abs_tol": 0.04}, results)
+    assert (met.name, checks.band_status(met), met.band) == ("dt near 0.2", "ok", "0.2 +- 0.06")
+    assert (missed.name, checks.band_status(missed), missed.value) == ("dt near 0.2", "MISS", 0.25)
+
+
+def test_abs_tol_against_a_paper_value(results):
+    paper = {"arx": {"c": [-2.2379, 1.5795]}}
+    band = {"name": "c1", "metric": "identify/arx.json:c.1", "target": "@paper.arx.c.1"}
+    assert checks.band_status(judge(band | {"abs_tol": 0.08}, results, paper)) == "ok"
+    missed = judge(band | {"abs_tol": 0.07}, results, paper)  # 1.5 is 0.0795 off
+    assert (missed.name, checks.band_status(missed), missed.band) == ("c1", "MISS",
+                                                                      "1.5795 +- 0.07")
+    typo = judge(band | {"target": "@paper.arx.b.1", "abs_tol": 1}, results, paper)
+    assert checks.band_status(typo) == "MISS"
+    assert typo.band == "unreadable: @paper.arx.b.1: no such value in expected.yaml's paper section"
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    ({"max": 1, "min": 0.3}, "needs exactly one of max, min, eq, target, max_metric, "
+                             "min_metric; has ['max', 'min']"),
+    ({}, "needs exactly one of max, min, eq, target, max_metric, min_metric; has none"),
+    ({"target": 0.25}, "target needs exactly one of rel_tol, abs_tol; has none"),
+    ({"target": 0.2, "rel_tol": 0.5, "abs_tol": 0.0},
+     "target needs exactly one of rel_tol, abs_tol; has ['rel_tol', 'abs_tol']"),
+    ({"max": 1, "abs_tol": 0.1}, "abs_tol applies only to a target band, not to max"),
+    ({"max": 1, "severity": "error"}, "severity 'error', expected one of fail, warn"),
+])
+def test_malformed_band_is_a_fail_miss_naming_the_band(results, extra, message):
+    """A band whose keys do not make one band never passes on the part that was read."""
+    outcome = judge({"name": "odd", "metric": "identify/arx.json:dt"} | extra, results)
+    assert (outcome.name, checks.band_status(outcome), outcome.severity) == ("odd", "MISS", "fail")
+    assert outcome.band == f"invalid band: band 'odd': {message}"
+
+
+# --- NaN and other non-finite metrics -------------------------------------------------------
+
+GP_MEAN = "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
+
+
+@pytest.mark.parametrize("band", [{"max": 5}, {"min": 0}, {"eq": 1.23},
+                                  {"target": 1.23, "abs_tol": 1},
+                                  {"max_metric": "tables/rmse.csv[model=arx,dataset=mean]:rmse"}])
+def test_nan_metric_is_a_miss_saying_nan(results, band):
+    set_cell(results, "tables/rmse.csv", {"model": "gp_arx", "dataset": "mean"}, "rmse", "")
+    outcome = judge({"name": "gp mean", "metric": GP_MEAN} | band, results)
+    assert (outcome.name, checks.band_status(outcome)) == ("gp mean", "MISS")
+    assert math.isnan(outcome.value)
+    assert outcome.band.endswith(f"; {GP_MEAN} is NaN")
+
+
+def test_nan_in_one_row_is_reported_not_hidden_behind_the_others(results):
+    """The reported value of a several-row metric is the NaN, not the largest finite value."""
+    set_cell(results, "tables/rmse.csv", {"model": "gp_arx", "dataset": "2_YN"}, "rmse", "nan")
+    metric = "tables/rmse.csv[model=gp_arx]:rmse"
+    outcome = judge({"name": "every gp row", "metric": metric, "max": 5}, results)
+    assert (outcome.name, checks.band_status(outcome)) == ("every gp row", "MISS")
+    assert math.isnan(outcome.value)
+    assert outcome.band == f"<= 5; {metric} is NaN in 1 of 4 rows"
+
+
+def test_nan_reference_metric_is_a_miss_naming_it(results):
+    set_cell(results, "tables/rmse.csv", {"model": "arx", "dataset": "mean"}, "rmse", "")
+    reference = "tables/rmse.csv[model=arx,dataset=mean]:rmse"
+    outcome = judge({"name": "gp beats arx", "metric": GP_MEAN, "max_metric": reference},
+                    results)
+    assert (outcome.name, checks.band_status(outcome), outcome.value) == ("gp beats arx", "MISS",
+                                                                          1.23)
+    assert outcome.band.endswith(f"= nan; the limit ({reference}) is NaN")
+
+
+def test_nan_in_json_is_a_miss_and_null_is_unreadable(results):
+    path = results / "v/identify/tf.json"
+    tf = json.loads(path.read_text())
+    path.write_text(json.dumps(tf | {"fit_rmse": math.nan, "reference_fit_rmse": None}))
+    nan = judge({"name": "fit", "metric": "identify/tf.json:fit_rmse", "max": 5}, results)
+    assert (nan.name, checks.band_status(nan)) == ("fit", "MISS")
+    assert nan.band == "<= 5; identify/tf.json:fit_rmse is NaN"
+    null = judge({"name": "ref fit", "metric": "identify/tf.json:reference_fit_rmse", "max": 5},
+                 results)
+    assert (null.name, checks.band_status(null), null.value) == ("ref fit", "MISS", None)
+    assert null.band.endswith("identify/tf.json: key 'reference_fit_rmse': None is not a number")
+
+
+def test_text_in_a_csv_metric_is_unreadable(results):
+    set_cell(results, "identify/arx_rmse.csv", {"dataset": "1_RZ"}, "rmse", "oops")
+    outcome = judge({"name": "arx 1_RZ", "metric": "identify/arx_rmse.csv[dataset=1_RZ]:rmse",
+                     "max": 5}, results)
+    assert (outcome.name, checks.band_status(outcome)) == ("arx 1_RZ", "MISS")
+    assert outcome.band.endswith("arx_rmse.csv: column 'rmse': 'oops' is not a number")
+
+
+def test_infinite_metric_does_not_meet_a_min_band(results):
+    set_cell(results, "tables/closed_loop.csv", {"scenario": "brake", "controller": "gpmpc"},
+             "min_gap_av", "inf")
+    metric = "tables/closed_loop.csv[scenario=brake,controller=gpmpc]:min_gap_av"
+    outcome = judge({"name": "AV gap", "metric": metric, "min": 19.95}, results)
+    assert (outcome.name, checks.band_status(outcome), outcome.value) == ("AV gap", "MISS",
+                                                                          math.inf)
+    assert outcome.band == f">= 19.95; {metric} is inf, not finite"
+
+
+def test_nan_metric_fails_the_gate_by_name(results, tmp_path, capsys):
+    set_cell(results, "tables/rmse.csv", {"model": "gp_arx", "dataset": "2_YN"}, "rmse", "")
+    code, outcome = run_checks(results, tmp_path)
+    assert code == 1 and not outcome["passed"]
+    assert not_met(outcome["bands"]) == {"gp beats arx on 2_YN": "MISS", "fast": "warn"}
+    out = capsys.readouterr().out
+    assert ("MISS  [v] gp beats arx on 2_YN: tables/rmse.csv[model=gp_arx,dataset=2_YN]:rmse "
+            "= nan, band <= 1 x tables/rmse.csv[model=arx,dataset=2_YN]:rmse = 2.01; "
+            "tables/rmse.csv[model=gp_arx,dataset=2_YN]:rmse is NaN") in out
+
+
+# --- severity: warn is reported as warn, never as ok or as a miss --------------------------
+
+def test_missed_warn_band_prints_warn_and_does_not_fail(results, tmp_path, capsys):
+    expected = small_expected()
+    expected["bands"] = [
+        {"name": "slow warn", "metric": TIMING.format(model="exact"), "max": 1e-4,
+         "severity": "warn"},
+        {"name": "quick warn", "metric": TIMING.format(model="exact"), "max": 1e-2,
+         "severity": "warn"},
+    ]
+    code, outcome = run_checks(results, tmp_path, expected)
+    assert code == 0 and outcome["passed"]
+    assert [(b["name"], b["ok"], b["severity"], b["status"]) for b in outcome["bands"]] == [
+        ("slow warn", False, "warn", "warn"), ("quick warn", True, "warn", "ok")]
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("warn  [v] slow warn: ")
+    assert lines[1].startswith("ok    [v] quick warn: ")
+    assert lines[2] == "checks: 0 contract problem(s); 2 bands, 0 missed, 1 warning(s)"
+
+
+def test_misspelt_severity_stays_fatal(results, tmp_path, capsys):
+    """``severity: error`` is not a known severity: a fail miss, not a quiet warning."""
+    expected = small_expected()
+    expected["bands"] = [{"name": "typo", "metric": TIMING.format(model="exact"), "max": 1e-4,
+                          "severity": "error"}]
+    code, outcome = run_checks(results, tmp_path, expected)
+    assert code == 1 and not_met(outcome["bands"]) == {"typo": "MISS"}
+    assert capsys.readouterr().out.startswith("MISS  [v] typo: ")
+
+
+# --- the per-band variants filter -----------------------------------------------------------
+
+def test_variants_filter_picks_the_run_variants_a_band_names(results):
+    """Run ``v``; ``w`` and ``vw`` are defined, not run; ``typo`` is not defined."""
+    config = small_config() | {"variants": {"v": {}, "w": {}, "vw": {}}}
+    dt = {"metric": "identify/arx.json:dt", "eq": 0.25}
+    expected = {"paper": {}, "bands": [
+        {"name": "every variant"} | dt,
+        {"name": "only v", "variants": ["v"]} | dt,
+        {"name": "only w", "variants": ["w"]} | dt,
+        {"name": "w or v", "variants": ["w", "v"]} | dt,
+        {"name": "one name, not its letters", "variants": "vw"} | dt,
+        {"name": "v and a typo", "variants": ["v", "typo"]} | dt,
+    ]}
+    outcomes = checks.check_bands(results, config, expected)
+    assert [(o.name, o.variant, checks.band_status(o)) for o in outcomes] == [
+        ("every variant", "v", "ok"), ("only v", "v", "ok"), ("w or v", "v", "ok"),
+        ("v and a typo", "typo", "MISS"), ("v and a typo", "v", "ok")]
+    (typo,) = [o for o in outcomes if o.variant == "typo"]
+    assert typo.severity == "fail"
+    assert typo.band == ("invalid band: variants names 'typo', which the config does not define "
+                         "(defined: ['v', 'vw', 'w'])")
+
+
+def test_variants_filter_applies_to_every_expanded_band(results):
+    config = small_config() | {"run_variants": ["v"], "variants": {"v": {}, "w": {}}}
+    raw = {"name": "HV gap in {scenario}", "for_each": {"scenario": "@scenarios"},
+           "metric": "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv",
+           "min": 19.95}
+    assert [o.name for o in checks.check_bands(results, config, {
+        "paper": {}, "bands": [raw | {"variants": ["w"]}, raw | {"variants": ["v"]}]})] == [
+        "HV gap in brake", "HV gap in solo"]
+
+
 def test_repository_bands_are_well_formed():
     """Every band in workflow/expected.yaml has a kind and expands against the real config."""
     expected = yaml.safe_load((ROOT / "workflow/expected.yaml").read_text())
     config = yaml.safe_load((ROOT / "workflow/config.yaml").read_text())
-    kinds = {"max", "min", "eq", "target", "max_metric", "min_metric"}
     for raw in expected["bands"]:
         for band in checks.expand_band(raw, config):
-            assert kinds & set(band), band["name"]
+            assert checks.validate_band(band) in checks.BAND_KINDS, band["name"]
+            assert checks.band_variants(band, config)[1] == [], band["name"]
             assert "{" not in band["metric"], band["metric"]
             if str(band.get("target", "")).startswith("@paper."):
                 checks.paper_value(expected["paper"], band["target"])

@@ -1,7 +1,10 @@
-"""Closed loop (mixedplatoon.closed_loop, bench_mpc): plant, scenarios, traces, table, CLI."""
+"""The control stage: scenarios (platoon), the simulated human (human), the loop (simulation),
+the timing harness (timing), metrics, the CLIs (closed_loop, closed_loop_tables), the solver
+benchmark (bench_mpc) and the sensitivity stage."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -9,22 +12,22 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon import bench_mpc, closed_loop
+from mixedplatoon import bench_mpc, closed_loop, closed_loop_tables, sensitivity, timing
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.closed_loop import (
-    HumanPlant,
+from mixedplatoon.contract import SOLVER_BENCHMARK_COLUMNS, trace_columns
+from mixedplatoon.gp_predict import exact_mean_predictor
+from mixedplatoon.human import ArxGpHuman
+from mixedplatoon.metrics import control_cost, summarise
+from mixedplatoon.mpc import FALLBACK_STATUSES, STATUS_SLACK, MpcController, MpcSettings
+from mixedplatoon.platoon import Scenario
+from mixedplatoon.simulation import (
     LoopSettings,
-    Scenario,
     closed_loop_steps,
-    control_cost,
     measurement,
-    run_simulation,
     simulate,
     simulate_lockstep,
-    summarise,
-    trace_columns,
 )
-from mixedplatoon.mpc import FALLBACK_STATUSES, STATUS_SLACK, MpcController, MpcSettings
+from mixedplatoon.timing import run_controllers
 from test_mpc import ARX, CONTROL, synthetic_gp
 
 SCENARIO = {"n_av": 2, "duration_s": 15.0, "reference_mps": [[0.0, 20.0], [8.0, 10.0]],
@@ -63,19 +66,20 @@ def test_scenario_errors_name_the_scenario_and_key(entry, message):
 
 
 def test_plant_is_arx_plus_gp_mean_on_its_own_arx_history(gps):
+    """v_arx[k+1] from its own ARX history and the last AV's, v_hv[k+1] = max(0, v_arx[k+1] +
+    mu(v_hv[k], v_last[k])); before the start both held their initial velocities (here 3, 5)."""
     exact, _ = gps
-    plant = HumanPlant(ARX, exact, 0.0)
-    rng = np.random.default_rng(0)
-    v_last = np.concatenate([np.zeros(4), rng.uniform(0, 20, 30)])
-    v_arx, v_hv = np.zeros(34), np.zeros(34)
-    for k in range(4, 33):
-        v_arx[k + 1], v_hv[k + 1] = plant.next_velocity(v_arx[k - 3:k + 1][::-1],
-                                                        v_last[k - 3:k + 1][::-1], v_hv[k],
-                                                        v_last[k])
-        arx = -np.dot(ARX.c, v_arx[k - 3:k + 1][::-1]) + np.dot(ARX.b, v_last[k - 3:k + 1][::-1])
+    plant = ArxGpHuman(ARX, exact, 0.0).start(3.0, 5.0, np.random.default_rng(0))
+    v_last = np.concatenate([np.full(4, 5.0), np.random.default_rng(0).uniform(0, 20, 30)])
+    v_arx, v_hv = np.full(34, 3.0), np.full(34, 3.0)
+    for k in range(3, 33):
+        v_hv[k + 1] = plant.advance(v_last[k])
+        v_arx[k + 1] = (-np.dot(ARX.c, v_arx[k - 3:k + 1][::-1])
+                        + np.dot(ARX.b, v_last[k - 3:k + 1][::-1]))
         mean, _ = exact.predict(np.array([[v_hv[k], v_last[k]]]))
-        assert v_arx[k + 1] == pytest.approx(arx)
-        assert v_hv[k + 1] == pytest.approx(max(0.0, arx + mean[0]))
+        assert v_hv[k + 1] == pytest.approx(max(0.0, v_arx[k + 1] + mean[0]), abs=1e-12)
+        assert plant.v_mps == v_hv[k + 1]
+    assert np.any(v_hv[4:] > 0.0) and np.any(v_arx[4:] + 1.0 < v_hv[4:] + 1.0)
 
 
 def test_measurement_delays_the_hv_velocity_only():
@@ -104,7 +108,7 @@ def test_platoons_of_any_size_build_and_run(n_av, gps):
     entry = {"n_av": n_av, "duration_s": 12.0, "reference_mps": [[0.0, 22.0], [6.0, 8.0]],
              "initial_gaps_m": 24.0, "initial_velocities_mps": 0.0}
     sc = Scenario.from_config(f"n{n_av}", entry)
-    runs = run_simulation(ARX, exact, sparse, CONTROL, sc)
+    runs = run_controllers(ARX, exact, sparse, CONTROL, sc)
     for name, (frame, meta) in runs.items():
         assert list(frame.columns) == trace_columns(n_av)
         assert len(frame) == 48
@@ -127,7 +131,7 @@ def test_platoons_of_any_size_build_and_run(n_av, gps):
 def test_states_follow_the_double_integrator_and_the_plant(gps):
     exact, sparse = gps
     sc = Scenario.from_config("s", SCENARIO)
-    frame, meta = run_simulation(ARX, exact, sparse, CONTROL, sc)["gpmpc"]
+    frame, meta = run_controllers(ARX, exact, sparse, CONTROL, sc)["gpmpc"]
     T = 0.25
     for i in (1, 2):
         p, v, a = (frame[f"{q}_av{i}"].to_numpy() for q in "pva")
@@ -143,12 +147,13 @@ def test_lockstep_gives_the_same_runs_as_separate_ones(gps):
     exact, sparse = gps
     sc = Scenario.from_config("l", SCENARIO)
     loop = LoopSettings.from_params(CONTROL)
-    plant = HumanPlant(ARX, exact, 0.0)
+    human = ArxGpHuman(ARX, exact, 0.0)
     s = MpcSettings.from_params(CONTROL)
-    build = lambda: MpcController.build(s, ARX, 2, True, sparse)  # noqa: E731
-    alone = simulate(sc, build(), plant, loop)
-    both = simulate_lockstep({"x": closed_loop_steps(sc, build(), plant, loop),
-                              "y": closed_loop_steps(sc, build(), plant, loop)})
+    build = lambda: MpcController.for_predictor(s, ARX, 2, sparse)  # noqa: E731
+    alone = simulate(sc, build(), human, loop)
+    rng = np.random.default_rng
+    both = simulate_lockstep({"x": closed_loop_steps(sc, build(), human, loop, rng(0)),
+                              "y": closed_loop_steps(sc, build(), human, loop, rng(0))})
     for trace in both.values():
         np.testing.assert_array_equal(trace.a_av_mps2, alone.a_av_mps2)
         np.testing.assert_array_equal(trace.p_hv_m, alone.p_hv_m)
@@ -158,23 +163,23 @@ def test_timed_runs_take_per_step_medians_and_report_the_raw_worst(gps, monkeypa
     exact, sparse = gps
     sc = Scenario.from_config("t", SCENARIO)
     loop = LoopSettings.from_params({**CONTROL, "timing_repeats": 3})
-    plant = HumanPlant(ARX, exact, 0.0)
+    human = ArxGpHuman(ARX, exact, 0.0)
     s = MpcSettings.from_params(CONTROL)
-    controllers = {"gpmpc": MpcController.build(s, ARX, 2, True, sparse)}
+    controllers = {"gpmpc": MpcController.for_predictor(s, ARX, 2, sparse)}
     runs = []
-    real = closed_loop.simulate_lockstep
+    real = timing.simulate_lockstep
 
     def recording(loops):
         runs.append(real(loops))
         return runs[-1]
 
-    monkeypatch.setattr(closed_loop, "simulate_lockstep", recording)
-    traces, timing = closed_loop.simulate_timed(sc, controllers, plant, loop)
+    monkeypatch.setattr(timing, "simulate_lockstep", recording)
+    traces, timings = timing.simulate_timed(sc, controllers, human, loop)
     assert len(runs) == 3
     raw = np.stack([run["gpmpc"].step_s for run in runs])
     np.testing.assert_array_equal(traces["gpmpc"].step_s, np.median(raw, axis=0))
     np.testing.assert_array_equal(traces["gpmpc"].a_av_mps2, runs[0]["gpmpc"].a_av_mps2)
-    t = timing["gpmpc"]
+    t = timings["gpmpc"]
     assert t["timing_repeats"] == 3 and t["max_step_any_repeat_s"] == np.nanmax(raw)
     np.testing.assert_allclose(t["mean_step_per_repeat_s"], np.nanmean(raw, axis=1))
 
@@ -186,14 +191,54 @@ def test_timed_runs_refuse_a_loop_that_is_not_deterministic(gps):
     s = MpcSettings.from_params(CONTROL)
     calls = iter(range(10**6))
 
-    class DriftingPlant(HumanPlant):      # its HV drifts a little more on every call
+    class DriftingHuman(ArxGpHuman):      # its HV drifts a little more on every call
         def gp_mean(self, v_hv_mps, v_last_mps):
             return 1e-9 * next(calls)
 
-    plant = DriftingPlant(ARX, exact, 0.0)
+    human = DriftingHuman(ARX, exact, 0.0)
     with pytest.raises(RuntimeError, match=r"controller 'nominal': timing run 2 .*timing_repeats"):
-        closed_loop.simulate_timed(sc, {"nominal": MpcController.build(s, ARX, 2, False)}, plant,
-                                   loop)
+        timing.simulate_timed(sc, {"nominal": MpcController.for_predictor(s, ARX, 2)}, human,
+                              loop)
+
+
+@dataclasses.dataclass(frozen=True)
+class NoisyHuman:
+    """A random human for the tests: the ARX's velocity plus N(0, 0.3^2) m/s every step, drawn
+    from the generator the run gives it."""
+
+    arx: ArxModel
+
+    def start(self, v0_hv_mps, v0_last_mps, rng):
+        return NoisyPlant(ArxGpHuman(self.arx, None, 0.0).start(v0_hv_mps, v0_last_mps), rng)
+
+
+@dataclasses.dataclass
+class NoisyPlant:
+    arx_plant: object
+    rng: np.random.Generator
+    v_mps: float = 0.0
+
+    def advance(self, v_last_mps):
+        self.v_mps = self.arx_plant.advance(v_last_mps) + 0.3 * self.rng.standard_normal()
+        return self.v_mps
+
+
+def test_a_random_human_enters_the_timed_loop_through_its_seed(gps):
+    """The plant draws only from the generator it is given: the repeats of the timing harness
+    see the same draws (same decisions), another seed gives another run."""
+    sc = Scenario.from_config("t", SCENARIO)
+    loop = LoopSettings.from_params({**CONTROL, "timing_repeats": 2})
+    s = MpcSettings.from_params(CONTROL)
+
+    human = NoisyHuman(ARX)
+    nominal = {"nominal": MpcController.for_predictor(s, ARX, 2)}
+    first, _ = timing.simulate_timed(sc, nominal, human, loop, seed=7)
+    again, _ = timing.simulate_timed(sc, nominal, human, loop, seed=7)
+    other, _ = timing.simulate_timed(sc, nominal, human, loop, seed=8)
+    np.testing.assert_array_equal(first["nominal"].v_hv_mps, again["nominal"].v_hv_mps)
+    assert not np.array_equal(first["nominal"].v_hv_mps, other["nominal"].v_hv_mps)
+    deterministic, _ = timing.simulate_timed(sc, nominal, ArxGpHuman(ARX, None, 0.0), loop)
+    assert not np.array_equal(first["nominal"].v_hv_mps, deterministic["nominal"].v_hv_mps)
 
 
 def test_infeasible_start_runs_with_slack_and_reports_it(gps):
@@ -201,7 +246,7 @@ def test_infeasible_start_runs_with_slack_and_reports_it(gps):
     entry = {"n_av": 2, "duration_s": 10.0, "reference_mps": [[0.0, 15.0]],
              "initial_positions_m": [0.0, -24.0, -36.0], "initial_velocities_mps": 15.0}
     sc = Scenario.from_config("too_close", entry)
-    for name, (frame, meta) in run_simulation(ARX, exact, sparse, CONTROL, sc).items():
+    for name, (frame, meta) in run_controllers(ARX, exact, sparse, CONTROL, sc).items():
         s = meta["summary"]
         assert s["failed_steps"] == 0, name
         assert s["slack_steps"] > 0 and s["max_slack_m"] >= 8.0 - 1e-6
@@ -216,7 +261,7 @@ def test_forced_solver_failures_are_recorded_and_the_loop_goes_on(gps):
     # IPOPT stopped after one iteration: every solve fails.
     always = {**CONTROL, "solver": "ipopt", "solver_options": {"ipopt": {
         "print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 1}}}}
-    for name, (frame, meta) in run_simulation(ARX, exact, sparse, always, sc).items():
+    for name, (frame, meta) in run_controllers(ARX, exact, sparse, always, sc).items():
         assert meta["summary"]["failed_steps"] == len(frame) == 20, name
         assert set(frame["status"]) <= set(FALLBACK_STATUSES)
         assert frame["status"].iloc[0] == "fallback_brake"      # no plan yet: full braking
@@ -225,7 +270,7 @@ def test_forced_solver_failures_are_recorded_and_the_loop_goes_on(gps):
     # qpOASES allowed one working-set change: some solves fail, each one is counted.
     sometimes = {**CONTROL, "solver": "qpoases",
                  "solver_options": {"qpoases": {"printLevel": "none", "nWSR": 1}}}
-    for name, (frame, meta) in run_simulation(ARX, exact, sparse, sometimes, sc).items():
+    for name, (frame, meta) in run_controllers(ARX, exact, sparse, sometimes, sc).items():
         failed = frame["status"].isin(FALLBACK_STATUSES)
         assert 0 < failed.sum() == meta["summary"]["failed_steps"], name
         assert (frame.loc[failed, "solver_status"] != "").all()
@@ -258,15 +303,19 @@ def test_command_line_simulate_and_tabulate(tmp_path, gps):
     run_dir, fig_dir, table = tmp_path / "closed_loop", tmp_path / "figures", tmp_path / "t.csv"
     for name, entry in scenarios.items():
         code = closed_loop.main([
-            "simulate", "--arx", str(arx), "--gp-exact", str(exact_npz), "--gp-sparse",
+            "--arx", str(arx), "--gp-exact", str(exact_npz), "--gp-sparse",
             str(sparse_npz), "--params", json.dumps(CONTROL),
             "--scenario", json.dumps({"name": name, **entry}), "--out-dir",
-            str(run_dir / name), "--fig-dir", str(fig_dir)])
+            str(run_dir / name)])
         assert code == 0
-    args = ["tabulate", "--params", json.dumps(CONTROL), "--scenarios", json.dumps(scenarios),
+        job = json.loads((run_dir / name / "manifest.json").read_text())
+        assert str(run_dir / name / "gpmpc.csv") in job["outputs"]
+        assert job["params"]["scenario"] == {"name": name, **entry}
+    assert not fig_dir.exists(), "the timed job draws nothing"
+    args = ["--params", json.dumps(CONTROL), "--scenarios", json.dumps(scenarios),
             "--run-dir", str(run_dir), "--out", str(table), "--fig-dir", str(fig_dir),
             "--inputs", str(arx), str(exact_npz), str(sparse_npz)]
-    assert closed_loop.main(args) == 0
+    assert closed_loop_tables.main(args) == 0
     out = pd.read_csv(table)
     assert list(out.columns[:7]) == ["scenario", "controller", "n_av", "final_p_av1",
                                      "final_p_av2", "final_p_hv", "min_gap_av"]
@@ -292,7 +341,7 @@ def test_command_line_simulate_and_tabulate(tmp_path, gps):
 
 def test_tabulate_refuses_a_missing_trace_and_writes_nothing(tmp_path):
     table = tmp_path / "t.csv"
-    code = closed_loop.main(["tabulate", "--params", json.dumps(CONTROL), "--scenarios",
+    code = closed_loop_tables.main(["--params", json.dumps(CONTROL), "--scenarios",
                              json.dumps({"short": SCENARIO}), "--run-dir", str(tmp_path),
                              "--out", str(table), "--fig-dir", str(tmp_path / "f")])
     assert code == 2
@@ -319,7 +368,7 @@ def test_solver_benchmark_reports_each_case(gps):
                   {"solver": "hpipm", "rebuild": False}]}}
     sc = Scenario.from_config("short", {**SCENARIO, "duration_s": 2.0})
     table = bench_mpc.benchmark_table(params, ARX, exact, sparse, sc)
-    assert list(table.columns) == list(bench_mpc.COLUMNS)
+    assert list(table.columns) == list(SOLVER_BENCHMARK_COLUMNS)
     assert list(table["steps"]) == [8, 3, 0]
     assert table["max_abs_accel_diff_mps2"].iloc[0] < 1e-6
     assert table["error"].iloc[2] != ""           # HPIPM needs an OCP-structured problem
@@ -333,7 +382,7 @@ def test_loop_arx_rounding_reaches_mpc_and_plant(gps):
     assert loop.loop_arx(full) == ARX
     assert LoopSettings(0, False, 0.0).loop_arx(full) is full
     sc = Scenario.from_config("r", {**SCENARIO, "duration_s": 3.0})
-    runs = run_simulation(full, exact, sparse, {**CONTROL, "arx_round_decimals": 4}, sc)
+    runs = run_controllers(full, exact, sparse, {**CONTROL, "arx_round_decimals": 4}, sc)
     assert runs["gpmpc"][1]["arx"] == ARX.to_json()
 
 
@@ -343,18 +392,19 @@ def test_sensitivity_cases_change_the_plant_and_settings(gps):
     cases = [{"label": "as configured"}, {"label": "x4", "plant_lengthscale_factor": 4.0},
              {"label": "no GP", "plant": "none"},
              {"label": "delayed", "control": {"hv_velocity_delay_steps": 1}}]
-    table = closed_loop.sensitivity_table(ARX, exact, sparse, (exact.points, _targets(exact)),
+    table = sensitivity.sensitivity_table(ARX, exact, sparse, (exact.points, _targets(exact)),
                                           CONTROL, sc, cases)
     assert list(table["case"]) == [c["label"] for c in cases for _ in range(2)]
     assert list(table["controller"]) == ["nominal", "gpmpc"] * 4
     hv = table.set_index(["case", "controller"])["final_p_hv"]
     assert hv["x4", "gpmpc"] != hv["as configured", "gpmpc"] != hv["no GP", "gpmpc"]
-    refit = closed_loop.refit_gp_mean(exact, exact.points, _targets(exact), 1.0)
+    refit = exact_mean_predictor(exact.points, _targets(exact), exact.lengthscales,
+                                 exact.outputscale, exact.noise_variance)
     x = np.random.default_rng(2).uniform(0, 30, (5, 2))
     np.testing.assert_allclose(refit.cross_kernel(x) @ refit.alpha, exact.predict(x)[0],
                                atol=1e-8)
     with pytest.raises(ValueError, match="plant 'gp'"):
-        closed_loop.sensitivity_table(ARX, exact, sparse, None, CONTROL, sc,
+        sensitivity.sensitivity_table(ARX, exact, sparse, None, CONTROL, sc,
                                       [{"label": "bad", "plant": "gp"}])
 
 

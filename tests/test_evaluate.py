@@ -102,18 +102,31 @@ def test_timing_table_has_every_model_and_size(predictors):
     timing = {"points": [1, 7], "calls": 150, "warmup_calls": 5, "max_seconds": 10.0,
               "rounds": 3, "seed": 0}
     table = evaluate.timing_table(predictors, inputs, timing)
-    assert list(table.columns) == ["model", "points", "seconds_per_call"]
-    assert list(zip(table["model"], table["points"])) == [
-        ("exact", 1), ("exact", 7), ("sparse", 1), ("sparse", 7)]
+    assert list(table.columns) == ["model", "points", "seconds_per_call", "path"]
+    assert list(zip(table["model"], table["points"], table["path"])) == [
+        ("exact", 1, "numpy"), ("exact", 7, "numpy"), ("sparse", 1, "numpy"),
+        ("sparse", 1, "controller"), ("sparse", 7, "numpy"), ("sparse", 7, "controller")]
     assert (table["seconds_per_call"] > 0).all()
+
+
+def test_controller_path_computes_what_the_predictor_does(predictors):
+    """The timed controller path evaluates the same GP (it is not a stand-in)."""
+    sparse = predictors["sparse"]
+    x = np.random.default_rng(1).uniform(0, 20, size=(7, 2))
+    function = evaluate.gp_batch_function(sparse, 7)
+    out = np.asarray(function(x[:, 0], x[:, 1])).ravel()
+    mean, var = sparse.predict(x)
+    np.testing.assert_allclose(out, np.concatenate([mean, var]), atol=1e-10)
+    evaluate.controller_gp_call(sparse, 7)(x)          # runs on a (points, 2) query
 
 
 def test_timing_counts_calls_within_the_budget(predictors):
     pool = evaluate.query_pool(np.zeros((10, 2)), 7, 4, 0)
     assert [x.shape for x in pool] == [(7, 2)] * 4
-    times = evaluate.call_times(predictors["exact"], pool, 300, 0, 100.0)
+    times = evaluate.call_times(predictors["exact"].predict, pool, 300, 0, 100.0)
     assert len(times) == 300 and (times > 0).all()
-    assert len(evaluate.call_times(predictors["exact"], pool, 300, 0, 0.0, min_calls=40)) == 40
+    assert len(evaluate.call_times(predictors["exact"].predict, pool, 300, 0, 0.0,
+                                   min_calls=40)) == 40
 
 
 # --- command line ----------------------------------------------------------------------------
@@ -160,7 +173,7 @@ def test_cli_writes_tables_figures_and_manifest(stage_inputs, evaluate_params):
     assert list(arx_rows["dataset"]) == list(identified["dataset"])
     assert list(arx_rows["rmse"]) == list(identified["rmse"])          # same 6-decimal values
     timing = pd.read_csv(stage_inputs / "tables/gp_timing.csv")
-    assert list(timing.columns) == ["model", "points", "seconds_per_call"]
+    assert list(timing.columns) == ["model", "points", "seconds_per_call", "path"]
     assert set(zip(timing["model"], timing["points"])) == {
         (m, p) for m in ("exact", "sparse") for p in evaluate_params["timing"]["points"]}
     names = [f"gp_arx_{i}" for i in TEST_LOGS] + ["gp_sparse_vs_exact"]

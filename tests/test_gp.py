@@ -14,7 +14,7 @@ from conftest import ROOT, synthetic_log
 from mixedplatoon import gp
 from mixedplatoon.arx import ArxModel, TransferFunction, discretise, free_run
 from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.gp_predict import GPPredictor, lagged_inputs
+from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function, lagged_inputs
 from mixedplatoon.logs import DatasetDescription, write_description, write_log
 
 HYPER = gp.Hyperparameters(lengthscales=(2.5, 4.0), outputscale=1.7, noise_variance=0.04)
@@ -217,13 +217,13 @@ def test_numpy_and_casadi_predictors_agree(data, kind, include_noise):
     inputs, targets = data
     predictor = (gp.export_exact(inputs, targets, HYPER) if kind == "exact"
                  else gp.export_sparse(inputs, targets, HYPER, inputs[::20] + 0.1))
-    function = predictor.casadi_function(include_noise=include_noise)
     points = random_points(20)
+    function = gp_batch_function(predictor, len(points), "variance", include_noise)
     mean, var = predictor.predict(points, include_noise=include_noise)
-    for i, point in enumerate(points):
-        ca_mean, ca_var = function(point)
-        assert float(ca_mean) == pytest.approx(mean[i], rel=1e-10, abs=1e-13)
-        assert float(ca_var) == pytest.approx(var[i], rel=1e-10, abs=1e-13)
+    out = np.asarray(function(points[:, 0], points[:, 1])).ravel()
+    np.testing.assert_allclose(out[:20], mean, rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(out[20:], var, rtol=1e-10, atol=1e-13)
+    assert check_gp_batch(function, predictor, "variance", include_noise) < 1e-8
 
 
 # --- training --------------------------------------------------------------------------------

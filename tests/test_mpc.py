@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.gp_predict import GPPredictor
+from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function
 from mixedplatoon.mpc import (
     FALLBACK_STATUSES,
     STATUS_FALLBACK_BRAKE,
@@ -18,8 +18,6 @@ from mixedplatoon.mpc import (
     MpcController,
     MpcSettings,
     braking_accelerations,
-    check_gp_batch,
-    gp_batch_function,
     gp_terms,
 )
 
@@ -34,7 +32,7 @@ CONTROL = {
     "hv_velocity_delay_steps": 0, "reference_preview": False, "plant_v_hv_min_mps": 0.0,
     "arx_round_decimals": None, "timing_repeats": 2,
     "feasibility_tol": 1.0e-6, "warm_start": True, "jit_plan_function": False,
-    "solver": "daqp",
+    "formulation": "condensed", "solver": "daqp",
     "solver_options": {"qpoases": {"printLevel": "none"}, "daqp": {},
                        "ipopt": {"print_time": False,
                                  "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10}}},
@@ -75,6 +73,16 @@ def synthetic_gp(kind: str = "sparse", n: int = 120, seed: int = 0, noise: float
 
 def settings(**overrides) -> MpcSettings:
     return MpcSettings.from_params({**CONTROL, **overrides})
+
+
+def controller(s: MpcSettings, n_av: int, gp=None) -> MpcController:
+    """The GP-MPC with sparse GP ``gp``, or the nominal MPC without one."""
+    return MpcController.for_predictor(s, ARX, n_av, gp)
+
+
+def step(c: MpcController, meas: Measurement, previous):
+    """The closed-loop step: the GP terms from the previous plan."""
+    return c.solve(meas, None if previous is None else previous.gp_next, previous)
 
 
 def measurement(n_av: int, *, v=15.0, gap=25.0, hv_gap=None, v_ref=20.0, seed=None,
@@ -156,16 +164,56 @@ def assert_plan_consistent(plan, meas, gp, s, arx, tol=1e-6):
 @pytest.mark.parametrize("n_av", [1, 2, 3, 5])
 def test_zero_gp_terms_give_the_nominal_plan(n_av, sparse_gp):
     s = settings()
-    nominal = MpcController.build(s, ARX, n_av, use_gp=False)
-    gpmpc = MpcController.build(s, ARX, n_av, use_gp=True, gp_predictor=sparse_gp)
+    nominal = controller(s, n_av)
+    gpmpc = controller(s, n_av, sparse_gp)
     for seed in range(3):
         meas = measurement(n_av, seed=seed)
-        a = nominal.solve(meas)
-        b = gpmpc.solve(meas, GpTerms.zeros(s.horizon_steps))
+        a = nominal.solve(meas, None, None)
+        b = gpmpc.solve(meas, GpTerms.zeros(s.horizon_steps), None)
         assert a.status == b.status and not a.failed
         np.testing.assert_allclose(b.a_av_mps2, a.a_av_mps2, atol=1e-9)
         assert b.slack_m == pytest.approx(a.slack_m, abs=1e-9)
         np.testing.assert_array_equal(b.tightening_m, 0.0)
+
+
+#: Phi^-1(0.95) and Phi^-1(0.99) from a table of the standard normal, not from the code.
+Z_095, Z_099 = 1.6448536, 2.3263479
+
+
+def test_z_score_is_the_normal_quantile_of_p_def():
+    assert settings(p_def=0.95).z_score == pytest.approx(Z_095, abs=1e-6)
+    assert settings(p_def=0.99).z_score == pytest.approx(Z_099, abs=1e-6)
+    assert settings(p_def=0.5).z_score == pytest.approx(0.0, abs=1e-12)
+
+
+def test_chance_constraint_is_active_and_met_on_a_feasible_problem(sparse_gp):
+    """Eq. (17g) binding: the lead brakes (reference 5 m/s) with the HV 22 m behind the last
+    AV, both at 15 m/s, and a GP spread of 4 (m/s)^2. The nominal MPC closes the gap towards
+    plain Delta; the GP-MPC must keep Delta + Phi^-1(0.95) sqrt(Sigma), and can (no slack).
+    Every quantity checked is computed here: the states by the explicit recursions of
+    :func:`rollout_reference`, Sigma from the GP terms, the quantile from a table."""
+    s = settings()
+    meas = measurement(2, v=15.0, gap=25.0, hv_gap=22.0, v_ref=5.0)
+    spread = 4.0
+    gp = GpTerms.of(np.zeros(s.horizon_steps + 1), np.full(s.horizon_steps + 1, spread))
+    nominal = controller(s, 2).solve(meas, None, None)
+    gpmpc = controller(s, 2, sparse_gp).solve(meas, gp, None)
+    assert gpmpc.status == STATUS_OK and gpmpc.slack_m <= 1e-9, gpmpc.solver_status
+    # Sigma[j] = Sigma[j-1] + T^2 s[j-1], s[0] = 0 (shift 1: the GP's point j at index j).
+    T, N = s.dt_s, s.horizon_steps
+    sigma = np.concatenate([[0.0, 0.0], T**2 * spread * np.arange(1, N)])
+    bound = s.gap_m + Z_095 * np.sqrt(sigma[1:])
+
+    def hv_gaps(plan):
+        _, p, _, _, ph, _, _ = rollout_reference(plan.a_av_mps2, meas, gp, s, ARX)
+        return p[-1, 1:] - ph[1:]
+
+    margin = hv_gaps(gpmpc) - bound
+    assert np.all(margin >= -1e-6), f"gap below Delta + z sqrt(Sigma) by {-margin.min():.3g} m"
+    assert margin.min() <= 1e-4, "the tightened constraint should be active somewhere"
+    assert np.any(hv_gaps(nominal) < bound - 0.1), "the nominal plan should violate the bound"
+    assert np.max(np.abs(gpmpc.a_av_mps2 - nominal.a_av_mps2)) > 0.05
+    np.testing.assert_allclose(gpmpc.tightening_m, Z_095 * np.sqrt(sigma), atol=1e-9)
 
 
 @pytest.mark.parametrize("shift, spread, noise", [(0, "std", True), (1, "variance", False)])
@@ -174,15 +222,15 @@ def test_planned_trajectory_satisfies_dynamics_and_constraints(shift, spread, no
                                                                sparse_gp):
     s = settings(gp_plan_shift_steps=shift, gp_spread=spread, gp_include_noise=noise,
                  q_dv=5.0, r_da=20.0)
-    controller = MpcController.build(s, ARX, n_av, use_gp=True, gp_predictor=sparse_gp)
+    c = controller(s, n_av, sparse_gp)
     rng = np.random.default_rng(1)
     previous = None
     for seed in range(6):
         meas = measurement(n_av, seed=seed, gap=float(rng.uniform(21, 30)),
                            v_ref=float(rng.uniform(5, 30)))
-        gp = GpTerms(rng.normal(0.0, 0.3, s.horizon_steps + 1),
+        gp = GpTerms.of(rng.normal(0.0, 0.3, s.horizon_steps + 1),
                      rng.uniform(0.0, 0.6, s.horizon_steps + 1))
-        plan = controller.solve(meas, gp, previous)
+        plan = c.solve(meas, gp, previous)
         assert not plan.failed, plan.solver_status
         assert_plan_consistent(plan, meas, gp, s, ARX)
         previous = plan
@@ -195,8 +243,8 @@ def test_published_indices_of_the_hv_position_and_variance(sparse_gp):
     mean, spread = np.arange(1.0, n1 + 1) / 10, np.arange(1.0, n1 + 1) / 100
     for shift in (0, 1):
         s = settings(gp_plan_shift_steps=shift)
-        c = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
-        plan = c.evaluate(np.zeros((2, 6)), measurement(2), GpTerms(mean, spread))
+        c = controller(s, 2, sparse_gp)
+        plan = c.evaluate(np.zeros((2, 6)), measurement(2), GpTerms.of(mean, spread))
         vh, ph, var = plan.v_hv_arx_mps, plan.p_hv_m, plan.var_p_hv_m2
         assert ph[1] == pytest.approx(ph[0] + T * vh[0])
         assert var[0] == var[1] == 0.0
@@ -211,8 +259,8 @@ def test_published_indices_of_the_hv_position_and_variance(sparse_gp):
 def test_batched_gp_matches_the_predictor(kind, spread, noise):
     gp = synthetic_gp(kind)
     s = settings(gp_spread=spread, gp_include_noise=noise)
-    f = gp_batch_function(gp, s)
-    assert check_gp_batch(f, gp, s) < 1e-8
+    f = gp_batch_function(gp, s.horizon_steps + 1, spread, noise)
+    assert check_gp_batch(f, gp, spread, noise) < 1e-8
     x = np.random.default_rng(3).uniform(0, 30, (7, 2))
     out = np.asarray(f(x[:, 0], x[:, 1])).ravel()
     mean, var = gp.predict(x, include_noise=noise)
@@ -223,14 +271,14 @@ def test_batched_gp_matches_the_predictor(kind, spread, noise):
 
 def test_step_takes_its_gp_terms_from_the_previous_plan(sparse_gp):
     s = settings(gp_spread="std", gp_include_noise=True)
-    c = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+    c = controller(s, 2, sparse_gp)
     meas = measurement(2, seed=4)
-    first = c.step(meas, None)                      # no previous plan: zero GP terms
+    first = step(c, meas, None)                      # no previous plan: zero GP terms
     np.testing.assert_array_equal(first.tightening_m, 0.0)
     expected = gp_terms(sparse_gp, first, s)        # numpy predict at the plan's N+1 points
     np.testing.assert_allclose(first.gp_next.mean_mps, expected.mean_mps, atol=1e-10)
     np.testing.assert_allclose(first.gp_next.spread, expected.spread, atol=1e-10)
-    second = c.step(meas, first)
+    second = step(c, meas, first)
     again = c.solve(meas, expected, first)
     np.testing.assert_allclose(second.a_av_mps2, again.a_av_mps2, atol=1e-8)
     assert second.tightening_m[-1] > 0.0
@@ -238,9 +286,9 @@ def test_step_takes_its_gp_terms_from_the_previous_plan(sparse_gp):
 
 def test_solvers_agree_on_the_plan(sparse_gp):
     meas = measurement(3, seed=7)
-    gp = GpTerms(np.full(7, 0.2), np.full(7, 0.3))
-    plans = {name: MpcController.build(settings(solver=name), ARX, 3, True, sparse_gp)
-             .solve(meas, gp) for name in ("qpoases", "daqp", "ipopt")}
+    gp = GpTerms.of(np.full(7, 0.2), np.full(7, 0.3))
+    plans = {name: controller(settings(solver=name), 3, sparse_gp)
+             .solve(meas, gp, None) for name in ("qpoases", "daqp", "ipopt")}
     for name, plan in plans.items():
         assert plan.status == STATUS_OK, (name, plan.solver_status)
         np.testing.assert_allclose(plan.a_av_mps2, plans["qpoases"].a_av_mps2, atol=1e-5,
@@ -249,18 +297,18 @@ def test_solvers_agree_on_the_plan(sparse_gp):
 
 def test_smoothing_terms_change_the_plan():
     meas = measurement(2, v=5.0, v_ref=25.0)
-    plain = MpcController.build(settings(), ARX, 2, False).solve(meas)
-    smooth = MpcController.build(settings(r_da=200.0), ARX, 2, False).solve(meas)
+    plain = controller(settings(), 2).solve(meas, None, None)
+    smooth = controller(settings(r_da=200.0), 2).solve(meas, None, None)
     roughness = [float(np.sum(np.diff(p.a_av_mps2, axis=1) ** 2)) for p in (plain, smooth)]
     assert roughness[1] < roughness[0]
 
 
 def test_infeasible_start_is_solved_with_reported_slack(sparse_gp):
     s = settings()
-    c = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+    c = controller(s, 2, sparse_gp)
     meas = measurement(2, v=10.0, hv_gap=12.0)      # HV 8 m inside Delta
-    gp = GpTerms(np.full(7, 0.1), np.full(7, 0.2))
-    plan = c.solve(meas, gp)
+    gp = GpTerms.of(np.full(7, 0.1), np.full(7, 0.2))
+    plan = c.solve(meas, gp, None)
     assert plan.status == STATUS_SLACK and not plan.failed
     assert plan.slack_m > 1.0
     assert_plan_consistent(plan, meas, gp, s, ARX)
@@ -269,17 +317,16 @@ def test_infeasible_start_is_solved_with_reported_slack(sparse_gp):
 
 def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
     s = settings()
-    good = MpcController.build(s, ARX, 2, use_gp=True, gp_predictor=sparse_gp)
-    failing = MpcController.build(                  # DAQP allowed one iteration: every solve fails
-        settings(solver_options={"daqp": {"daqp": {"iter_limit": 1}}}), ARX, 2,
-        use_gp=True, gp_predictor=sparse_gp)
+    good = controller(s, 2, sparse_gp)
+    failing = controller(                           # DAQP allowed one iteration: every solve fails
+        settings(solver_options={"daqp": {"daqp": {"iter_limit": 1}}}), 2, sparse_gp)
     meas = measurement(2, seed=2, v_ref=30.0)
-    previous = good.step(meas, None)
+    previous = step(good, meas, None)
     assert previous.status == STATUS_OK
     statuses = []
     plan = previous
     for _ in range(s.horizon_steps + 1):
-        new = failing.step(meas, plan)
+        new = step(failing, meas, plan)
         assert "DAQP exit flag -4 (iteration limit)" in new.solver_status, "a failure says why"
         statuses.append(new.status)
         if new.status == STATUS_FALLBACK_SHIFT:
@@ -287,7 +334,7 @@ def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
         plan = new
     assert statuses == [STATUS_FALLBACK_SHIFT] * (s.horizon_steps - 1) + \
         [STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_SHIFT]
-    no_plan = failing.step(meas, None)
+    no_plan = step(failing, meas, None)
     assert no_plan.status == STATUS_FALLBACK_BRAKE
     np.testing.assert_allclose(no_plan.a_av_mps2, braking_accelerations(meas.v_av_mps, s))
 
@@ -295,9 +342,8 @@ def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
 def test_ipopt_hitting_its_iteration_limit_is_a_failure(sparse_gp):
     opts = {"ipopt": {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes",
                                                       "max_iter": 1}}}
-    c = MpcController.build(settings(solver="ipopt", solver_options=opts), ARX, 2, True,
-                            sparse_gp)
-    plan = c.step(measurement(2, seed=1), None)
+    c = controller(settings(solver="ipopt", solver_options=opts), 2, sparse_gp)
+    plan = step(c, measurement(2, seed=1), None)
     assert plan.status in FALLBACK_STATUSES
     assert "Maximum_Iterations_Exceeded" in plan.solver_status
 
@@ -320,42 +366,42 @@ def test_settings_refuse_bad_parameters():
         settings(solver="cplex")
     with pytest.raises(ValueError, match="'p_def'"):
         settings(p_def=1.2)
-    with pytest.raises(ValueError, match="needs a GP predictor"):
-        MpcController.build(settings(), ARX, 2, use_gp=True)
+    with pytest.raises(ValueError, match="'formulation'"):
+        settings(formulation="banded")
 
 
 def test_measurement_size_is_checked():
-    c = MpcController.build(settings(), ARX, 2, use_gp=False)
+    c = controller(settings(), 2)
     with pytest.raises(ValueError):
-        c.solve(measurement(3))
+        c.solve(measurement(3), None, None)
 
 
 def test_solver_recovers_after_a_failure_breaks_its_state(sparse_gp):
     """A failed qpOASES solve leaves its hot start unusable; the controller rebuilds the solver
     and retries, so the next good problem is solved instead of failing forever."""
-    c = MpcController.build(settings(), ARX, 2, use_gp=True, gp_predictor=sparse_gp)
+    c = controller(settings(), 2, sparse_gp)
     good = measurement(2, seed=3)
-    first = c.step(good, None)
+    first = step(c, good, None)
     assert first.status == STATUS_OK
     bad = Measurement(good.p_av_m, good.v_av_mps, good.p_hv_m, np.nan, good.v_hv_hist_mps,
                       good.v_last_hist_mps, good.v_ref_mps)
-    failed = c.step(bad, first)
+    failed = step(c, bad, first)
     assert failed.status == STATUS_FALLBACK_SHIFT and "after reset" in failed.solver_status
-    recovered = c.step(good, failed)
+    recovered = step(c, good, failed)
     assert not recovered.failed
     np.testing.assert_allclose(recovered.a_av_mps2, c.solve(good, first.gp_next, first).a_av_mps2,
                                atol=1e-6)
 
 
 def test_jit_plan_function_gives_the_same_plan_or_falls_back(sparse_gp, monkeypatch):
-    meas, gp = measurement(2, seed=5), GpTerms(np.full(7, 0.2), np.full(7, 0.3))
-    plain = MpcController.build(settings(), ARX, 2, True, sparse_gp)
-    jit = MpcController.build(settings(jit_plan_function=True), ARX, 2, True, sparse_gp)
+    meas, gp = measurement(2, seed=5), GpTerms.of(np.full(7, 0.2), np.full(7, 0.3))
+    plain = controller(settings(), 2, sparse_gp)
+    jit = controller(settings(jit_plan_function=True), 2, sparse_gp)
     assert plain.plan_function_kind == "interpreted"
-    a, b = plain.solve(meas, gp), jit.solve(meas, gp)
+    a, b = plain.solve(meas, gp, None), jit.solve(meas, gp, None)
     if jit.plan_function_kind == "jit":                 # a C compiler is present
         np.testing.assert_allclose(b.p_hv_m, a.p_hv_m, atol=1e-9)
-        np.testing.assert_allclose(b.gp_next_vector, a.gp_next_vector, atol=1e-9)
+        np.testing.assert_allclose(b.gp_next.values, a.gp_next.values, atol=1e-9)
     import casadi
 
     real = casadi.Function
@@ -366,6 +412,6 @@ def test_jit_plan_function_gives_the_same_plan_or_falls_back(sparse_gp, monkeypa
         return real(*args, **kwargs)
 
     monkeypatch.setattr(casadi, "Function", no_compiler)
-    fallback = MpcController.build(settings(jit_plan_function=True), ARX, 2, True, sparse_gp)
+    fallback = controller(settings(jit_plan_function=True), 2, sparse_gp)
     assert fallback.plan_function_kind.startswith("interpreted (JIT unavailable")
-    np.testing.assert_allclose(fallback.solve(meas, gp).a_av_mps2, a.a_av_mps2, atol=1e-9)
+    np.testing.assert_allclose(fallback.solve(meas, gp, None).a_av_mps2, a.a_av_mps2, atol=1e-9)

@@ -95,11 +95,50 @@ def test_touching_a_module_is_not_a_change(project):
     assert planned_jobs(project) == {}
 
 
+#: Job counts of everything downstream of the GP models, both variants, two scenarios.
+AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 4, "benchmark_mpc_solvers": 2,
+            "analyse_closed_loop_sensitivity": 2, "tabulate_closed_loop": 2}
+REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
+
+
 def test_identify_module_change_replans_identify_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/identify.py")
-    planned = set(planned_jobs(project))
-    assert planned >= IDENTIFY
-    assert not planned & INGEST
+    assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
+                                     **AFTER_GP, **REPORT_JOBS}
+
+
+def test_gp_module_change_replans_gp_and_downstream_only(project):
+    append_comment(project / "src/mixedplatoon/gp.py")
+    assert planned_jobs(project) == {"train_gp_models": 2, **AFTER_GP, **REPORT_JOBS}
+
+
+def test_data_csv_change_replans_every_stage_after_ingest(project):
+    path = project / "data/raw/g1/1_RZ.csv"
+    path.write_text(path.read_text() + "\n")
+    assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
+                                     **AFTER_GP, **REPORT_JOBS}
+
+
+def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(project):
+    edit_config(project, lambda c: c["scenarios"]["five_av_hard_braking"].update(
+        duration_s=50.0))
+    assert planned_jobs(project) == {"simulate_platoon": 2, "tabulate_closed_loop": 2,
+                                     **REPORT_JOBS}
+
+
+def test_plot_helper_change_replans_only_the_rules_that_draw(project):
+    append_comment(project / "src/mixedplatoon/closed_loop_plots.py")
+    assert planned_jobs(project) == {"tabulate_closed_loop": 2, **REPORT_JOBS}
+
+
+def test_sensitivity_cases_do_not_replan_the_solver_benchmark(project):
+    edit_config(project, lambda c: c["defaults"]["control"]["sensitivity"]["cases"].pop())
+    assert planned_jobs(project) == {"analyse_closed_loop_sensitivity": 2, **REPORT_JOBS}
+
+
+def test_solver_benchmark_cases_do_not_replan_the_closed_loop(project):
+    edit_config(project, lambda c: c["defaults"]["control"]["benchmark"]["cases"].pop())
+    assert planned_jobs(project) == {"benchmark_mpc_solvers": 2, **REPORT_JOBS}
 
 
 def test_identify_parameter_of_one_variant_replans_only_that_variant(project):

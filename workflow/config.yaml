@@ -99,6 +99,7 @@ defaults:
     warm_start: true                # start from the previous plan, shifted (not DAQP: no guess)
     jit_plan_function: true         # compile the plan's rollout + GP to C (falls back if it cannot)
     timing_repeats: 15              # runs of each closed loop; a step's time is its median over them
+    formulation: condensed          # QP layout: condensed (accelerations + slacks as the variables)
     solver: daqp                    # a CasADi qpsol plugin or ipopt; see benchmark_mpc_solvers
     solver_options:                 # CasADi options per solver (error_on_fail is set by the code)
       qpoases: {printLevel: none}

@@ -79,12 +79,12 @@ bands:
     metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
     max_metric: "tables/rmse.csv[model=arx,dataset=mean]:rmse"
   - name: sparse predictor one-point call at most 20 microseconds (median)
-    metric: "tables/gp_timing.csv[model=sparse,points=1]:seconds_per_call"
+    metric: "tables/gp_timing.csv[model=sparse,points=1,path=numpy]:seconds_per_call"
     max: 0.000020
     severity: warn
   - name: exact/sparse one-point time ratio at least the paper's 18x
-    metric: "tables/gp_timing.csv[model=exact,points=1]:seconds_per_call"
-    min_metric: "tables/gp_timing.csv[model=sparse,points=1]:seconds_per_call"
+    metric: "tables/gp_timing.csv[model=exact,points=1,path=numpy]:seconds_per_call"
+    min_metric: "tables/gp_timing.csv[model=sparse,points=1,path=numpy]:seconds_per_call"
     factor: 18
 
   # --- closed loop (issue 4) -----------------------------------------------------------------

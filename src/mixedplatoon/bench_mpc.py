@@ -5,7 +5,8 @@ Command line (Snakemake rule ``benchmark_mpc_solvers``)::
     python -m mixedplatoon.bench_mpc --arx results/<v>/identify/arx.json \\
         --gp-exact results/<v>/gp/exact.npz --gp-sparse results/<v>/gp/sparse.npz \\
         --params '<control json>' --scenario '<{"name": ..., <scenario entry>} json>' \\
-        --out results/<v>/tables/mpc_solver_benchmark.csv
+        --out results/<v>/tables/mpc_solver_benchmark.csv \\
+        --manifest-dir results/<v>/solver_benchmark
 
 The benchmark scenario is first run in closed loop with the benchmark controller (``nominal`` or
 ``gpmpc``) and the configured solver; every step's measurement and GP terms are recorded. Each
@@ -35,27 +36,20 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.closed_loop import (
-    HumanPlant,
-    LoopSettings,
-    Scenario,
-    _read_gp,
-    simulate,
-)
+from mixedplatoon.contract import SOLVER_BENCHMARK_COLUMNS
+from mixedplatoon.gp_predict import GPPredictor
+from mixedplatoon.human import ArxGpHuman
 from mixedplatoon.mpc import (
     GpTerms,
     Measurement,
     MpcController,
     MpcSettings,
     Plan,
-    check_gp_batch,
-    gp_batch_function,
+    checked_gp_function,
 )
-from mixedplatoon.provenance import atomic_outputs
-
-COLUMNS = ("solver", "rebuilt_every_step", "options", "steps", "mean_step_s", "median_step_s",
-           "max_step_s", "std_step_s", "build_s", "failed_steps", "max_abs_accel_diff_mps2",
-           "error")
+from mixedplatoon.platoon import Scenario
+from mixedplatoon.provenance import atomic_outputs, write_manifest
+from mixedplatoon.simulation import LoopSettings, simulate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,8 +76,8 @@ class RecordingController:
     def n_av(self) -> int:
         return self.inner.n_av
 
-    def step(self, meas: Measurement, previous: Plan | None) -> Plan:
-        plan = self.inner.step(meas, previous)
+    def solve(self, meas: Measurement, gp: GpTerms | None, previous: Plan | None) -> Plan:
+        plan = self.inner.solve(meas, gp, previous)
         self.steps.append(Recorded(meas, self.inner.gp_terms_in_use(), plan))
         return plan
 
@@ -94,8 +88,8 @@ def record_problems(params: Mapping[str, object], arx: ArxModel, exact_gp, gp_fu
     loop = LoopSettings.from_params(params)
     settings = MpcSettings.from_params(params)
     recorder = RecordingController(
-        MpcController.build(settings, arx, scenario.n_av, use_gp, gp_function=gp_function), [])
-    simulate(scenario, recorder, HumanPlant(arx, exact_gp, loop.plant_v_hv_min_mps), loop)
+        MpcController(settings, arx, scenario.n_av, gp_function if use_gp else None), [])
+    simulate(scenario, recorder, ArxGpHuman(arx, exact_gp, loop.plant_v_hv_min_mps), loop)
     return recorder.steps[1:]
 
 
@@ -116,7 +110,7 @@ def run_case(params: Mapping[str, object], benchmark: Mapping[str, object], solv
         settings = MpcSettings.from_params({**params, **overrides}, solver=solver)
 
         def build():
-            return MpcController.build(settings, arx, n_av, use_gp, gp_function=gp_function)
+            return MpcController(settings, arx, n_av, gp_function if use_gp else None)
 
         controller = None if rebuild else build()
         times, diffs, failed, previous = [], [], 0, None
@@ -145,11 +139,8 @@ def benchmark_table(params: Mapping[str, object], arx: ArxModel, exact_gp, spars
     benchmark = params["benchmark"]
     use_gp = benchmark["controller"] == "gpmpc"
     arx = LoopSettings.from_params(params).loop_arx(arx)
-    gp_function = None
-    if use_gp:
-        settings = MpcSettings.from_params(params)
-        gp_function = gp_batch_function(sparse_gp, settings)
-        check_gp_batch(gp_function, sparse_gp, settings)
+    gp_function = (checked_gp_function(sparse_gp, MpcSettings.from_params(params)) if use_gp
+                   else None)
     problems = record_problems(params, arx, exact_gp, gp_function, use_gp, scenario)
     rows = []
     gc_was_enabled = gc.isenabled()
@@ -166,7 +157,7 @@ def benchmark_table(params: Mapping[str, object], arx: ArxModel, exact_gp, spars
     finally:
         if gc_was_enabled:
             gc.enable()
-    return pd.DataFrame(rows).reindex(columns=list(COLUMNS))
+    return pd.DataFrame(rows).reindex(columns=list(SOLVER_BENCHMARK_COLUMNS))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,13 +169,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params", required=True, help="control parameters as JSON")
     parser.add_argument("--scenario", required=True, help='{"name": ..., <entry>} as JSON')
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--manifest-dir", type=Path, help="writes this job's manifest.json")
     args = parser.parse_args(argv)
     try:
         params = json.loads(args.params)
         entry = json.loads(args.scenario)
         scenario = Scenario.from_config(entry.pop("name"), entry)
-        table = benchmark_table(params, ArxModel.read(args.arx), _read_gp(args.gp_exact),
-                                _read_gp(args.gp_sparse), scenario)
+        table = benchmark_table(params, ArxModel.read(args.arx),
+                                GPPredictor.from_npz(args.gp_exact),
+                                GPPredictor.from_npz(args.gp_sparse), scenario)
     except (ValueError, KeyError) as err:
         print(f"bench_mpc: {err!r}", file=sys.stderr)
         return 2
@@ -192,6 +185,10 @@ def main(argv: list[str] | None = None) -> int:
         table.to_csv(tmp, index=False, float_format="%.6g")
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(table.to_string(index=False))
+    if args.manifest_dir is not None:
+        write_manifest(args.manifest_dir, "solver_benchmark",
+                       [args.arx, args.gp_exact, args.gp_sparse], [args.out],
+                       {"control": params, "scenario": scenario.name})
     return 0
 
 

@@ -27,10 +27,15 @@ import pandas as pd
 import yaml
 
 from mixedplatoon.config import load_config, stage_params
+from mixedplatoon.contract import (
+    CONTROLLERS,
+    RMSE_MODELS,
+    TRACE_TEXT_COLUMNS,
+    closed_loop_columns,
+    trace_columns,
+)
 from mixedplatoon.provenance import write_json_atomic
 
-CONTROLLERS = ("nominal", "gpmpc")
-RMSE_MODELS = ("arx", "gp_arx", "sparse_gp_arx")
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
 METRIC = re.compile(r"^(?P<path>[^\[:]+)(\[(?P<filters>[^\]]*)\])?:(?P<field>.+)$")
 
@@ -41,6 +46,8 @@ class CheckError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class BandResult:
+    """One band in one variant: ``value`` is the reported (worst) value, ``band`` the text."""
+
     name: str
     variant: str
     metric: str
@@ -164,12 +171,6 @@ def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: li
                                 f"expected {sorted(points)}")
 
 
-def trace_columns(n_av: int) -> list[str]:
-    """The closed-loop trace columns of DESIGN.md section 3 for ``n_av`` AVs."""
-    vehicles = [f"{q}_av{i}" for i in range(1, n_av + 1) for q in ("p", "v", "a")]
-    return ["t", "v_ref", *vehicles, "p_hv", "v_hv", "gap_hv", "tightening", "step_s", "status"]
-
-
 def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: list[str]) -> None:
     for name, scenario in scenarios.items():
         n_av = int(scenario["n_av"])
@@ -179,7 +180,8 @@ def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: li
             columns = trace_columns(n_av)
             if frame is None or not _require_columns(path, frame, columns, problems):
                 continue
-            _require_finite(path, frame, [c for c in columns if c != "status"], problems)
+            _require_finite(path, frame, [c for c in columns if c not in TRACE_TEXT_COLUMNS],
+                            problems)
             _require_finite(path, frame, ("step_s", "tightening"), problems, minimum=0.0)
             gap = frame[f"p_av{n_av}"] - frame["p_hv"] - frame["gap_hv"]
             if len(frame) and np.nanmax(np.abs(gap.to_numpy(dtype=float))) > 1e-6:
@@ -188,13 +190,9 @@ def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: li
                 problems.append(f"{path}: {len(frame)} row(s); expected one per step")
     path = vdir / "tables/closed_loop.csv"
     frame = _read_csv(path, problems)
-    base = ["scenario", "controller", "n_av", "final_p_hv", "min_gap_av", "min_gap_hv",
-            "mean_step_s", "median_step_s", "max_step_s", "std_step_s", "control_cost",
-            "failed_steps"]
-    if frame is None or not _require_columns(path, frame, base, problems):
-        return
     max_av = max(int(s["n_av"]) for s in scenarios.values())
-    _require_columns(path, frame, [f"final_p_av{i}" for i in range(1, max_av + 1)], problems)
+    if frame is None or not _require_columns(path, frame, closed_loop_columns(max_av), problems):
+        return
     expected = set(itertools.product(scenarios, CONTROLLERS))
     found = set(zip(frame["scenario"], frame["controller"]))
     if found != expected:
@@ -215,11 +213,13 @@ def check_figures(vdir: Path, problems: list[str]) -> None:
             problems.append(f"{png}: empty file")
 
 
-MANIFEST_STAGES = ("identify", "gp", "evaluate", "closed_loop")
+#: Folders (under a variant's results) that hold one rule's manifest each; every closed-loop
+#: scenario's job writes its own too, ``closed_loop/<scenario>/manifest.json``.
+MANIFEST_STAGES = ("identify", "gp", "evaluate", "closed_loop", "solver_benchmark", "sensitivity")
 
 
-def check_manifests(vdir: Path, problems: list[str]) -> None:
-    for stage in MANIFEST_STAGES:
+def check_manifests(vdir: Path, scenarios, problems: list[str]) -> None:
+    for stage in [*MANIFEST_STAGES, *(f"closed_loop/{name}" for name in scenarios)]:
         path = vdir / stage / "manifest.json"
         manifest = _read_json(path, problems)
         if manifest is not None:
@@ -243,14 +243,69 @@ def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
         if scenarios:
             check_closed_loop(vdir, scenarios, problems)
         check_figures(vdir, problems)
-        check_manifests(vdir, problems)
+        check_manifests(vdir, scenarios, problems)
     return problems
 
 
 # --- bands ---------------------------------------------------------------------------------
 
+BAND_KINDS = ("max", "min", "eq", "target", "max_metric", "min_metric")
+METRIC_KINDS = ("max_metric", "min_metric")
+TOLERANCES = ("rel_tol", "abs_tol")
+SEVERITIES = ("fail", "warn")
+
+
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """What a band asks of every value of its metric.
+
+    Attributes
+    ----------
+    op : str
+        ``"<="``, ``">="``, ``"=="`` or ``"+-"`` (within ``tol`` of ``limit``).
+    limit : float
+        The number each value is compared with (a reference metric already times ``factor``).
+    tol : float
+        The half-width for ``"+-"``; 0 otherwise.
+    text : str
+        The band as printed, e.g. ``">= 18 x <metric> = 0.00018"``.
+    source : str
+        What ``limit`` came from (the band's number, ``@paper...`` or the reference metric),
+        named when it is NaN.
+    """
+
+    op: str
+    limit: float
+    tol: float
+    text: str
+    source: str
+
+
+def _number(value: Any, where: str) -> float:
+    """``value`` as a float, or a CheckError naming ``where``."""
+    if isinstance(value, bool):
+        raise CheckError(f"{where}: {value!r} is not a number")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise CheckError(f"{where}: {value!r} is not a number") from None
+
+
 def resolve_metric(vdir: Path, metric: str) -> list[float]:
-    """The value(s) a metric names in one variant's results (one per matching CSV row)."""
+    """The value(s) a metric names in one variant's results (one per matching CSV row).
+
+    Parameters
+    ----------
+    vdir : Path
+        ``results/<variant>``.
+    metric : str
+        ``"<path>[col=value,...]:<column>"`` (CSV) or ``"<path>:<key>.<key>.<index>"`` (JSON).
+
+    Returns
+    -------
+    list of float
+        NaN for an empty CSV cell or a JSON ``NaN``; a non-numeric value raises CheckError.
+    """
     match = METRIC.match(metric)
     if not match:
         raise CheckError(f"metric {metric!r}: expected '<path>[col=value,...]:<field>'")
@@ -263,9 +318,9 @@ def resolve_metric(vdir: Path, metric: str) -> list[float]:
         for part in field.split("."):
             try:
                 node = node[int(part)] if isinstance(node, list) else node[part]
-            except (KeyError, IndexError, ValueError):
+            except (KeyError, IndexError, ValueError, TypeError):
                 raise CheckError(f"{path}: no key {field!r}") from None
-        return [float(node)]
+        return [_number(node, f"{path}: key {field!r}")]
     frame = pd.read_csv(path, dtype=str)
     for condition in filter(None, (match["filters"] or "").split(",")):
         column, _, value = condition.partition("=")
@@ -276,15 +331,20 @@ def resolve_metric(vdir: Path, metric: str) -> list[float]:
         raise CheckError(f"{path}: no column {field!r} (metric {metric!r})")
     if frame.empty:
         raise CheckError(f"{path}: no row matches {match['filters']!r}")
-    return [float(x) if x not in (None, "") else math.nan for x in frame[field]]
+    return [math.nan if pd.isna(x) or x == "" else _number(x, f"{path}: column {field!r}")
+            for x in frame[field]]
 
 
 def paper_value(paper: Mapping[str, Any], reference: str) -> float:
     """``@paper.a.b.0`` -> the number at that path of the ``paper`` section."""
     node: Any = paper
     for part in reference.removeprefix("@paper.").split("."):
-        node = node[int(part)] if isinstance(node, list) else node[part]
-    return float(node)
+        try:
+            node = node[int(part)] if isinstance(node, list) else node[part]
+        except (KeyError, IndexError, ValueError, TypeError):
+            raise CheckError(f"{reference}: no such value in expected.yaml's paper "
+                             "section") from None
+    return _number(node, reference)
 
 
 def expand_band(band: Mapping[str, Any], config: Mapping[str, Any]) -> list[dict[str, Any]]:
@@ -304,79 +364,204 @@ def expand_band(band: Mapping[str, Any], config: Mapping[str, Any]) -> list[dict
     return expanded
 
 
-def evaluate_band(band: Mapping[str, Any], vdir: Path, paper: Mapping[str, Any]):
-    """(values, description of the band, ok) for one expanded band in one variant."""
-    values = resolve_metric(vdir, band["metric"])
-    factor = float(band.get("factor", 1.0))
-    if "max" in band:
-        limit, text = float(band["max"]), f"<= {band['max']}"
-        ok = [v <= limit for v in values]
-    elif "min" in band:
-        limit, text = float(band["min"]), f">= {band['min']}"
-        ok = [v >= limit for v in values]
-    elif "eq" in band:
-        limit, text = float(band["eq"]), f"== {band['eq']}"
-        ok = [v == limit for v in values]
-    elif "target" in band:
-        target = band["target"]
-        target = paper_value(paper, target) if str(target).startswith("@paper.") else float(target)
+def validate_band(band: Mapping[str, Any]) -> str:
+    """The band's kind, or a CheckError naming the band when its keys do not make one band.
+
+    A band has exactly one kind of ``BAND_KINDS``; ``target`` exactly one of ``TOLERANCES``
+    (and no other kind any); ``factor`` only with ``max_metric`` / ``min_metric`` (elsewhere it
+    would be silently ignored); a severity of ``SEVERITIES`` (a typo must not turn a fail band
+    into a warning).
+    """
+    name = band.get("name", band.get("metric"))
+    kinds = [k for k in BAND_KINDS if k in band]
+    if len(kinds) != 1:
+        raise CheckError(f"band {name!r}: needs exactly one of {', '.join(BAND_KINDS)}; "
+                         f"has {kinds or 'none'}")
+    (kind,) = kinds
+    tolerances = [k for k in TOLERANCES if k in band]
+    if kind == "target" and len(tolerances) != 1:
+        raise CheckError(f"band {name!r}: target needs exactly one of rel_tol, abs_tol; "
+                         f"has {tolerances or 'none'}")
+    if kind != "target" and tolerances:
+        raise CheckError(f"band {name!r}: {tolerances[0]} applies only to a target band, "
+                         f"not to {kind}")
+    if "factor" in band and kind not in METRIC_KINDS:
+        raise CheckError(f"band {name!r}: factor applies only to max_metric / min_metric, "
+                         f"not to {kind}")
+    if band.get("severity", "fail") not in SEVERITIES:
+        raise CheckError(f"band {name!r}: severity {band['severity']!r}, expected one of "
+                         f"{', '.join(SEVERITIES)}")
+    return kind
+
+
+def band_variants(band: Mapping[str, Any], config: Mapping[str, Any]):
+    """(run variants the band applies to, names in its ``variants`` the config does not define).
+
+    Without ``variants`` a band applies to every run variant; with it, to the run variants it
+    names (a named variant that is defined but not run is skipped, one not defined is a typo).
+    A single name given as a string is one variant, not its letters.
+    """
+    run_variants = list(config["run_variants"])
+    if "variants" not in band:
+        return run_variants, []
+    named = band["variants"]
+    named = [named] if isinstance(named, str) else list(named)
+    defined = set(config.get("variants", {})) | set(run_variants)
+    return [v for v in run_variants if v in named], [v for v in named if v not in defined]
+
+
+def band_bound(band: Mapping[str, Any], vdir: Path, paper: Mapping[str, Any]) -> Bound:
+    """The Bound of one valid, expanded band in one variant (reference metrics read here)."""
+    kind = validate_band(band)
+    name = band["name"]
+    if kind in ("max", "min", "eq"):
+        op = {"max": "<=", "min": ">=", "eq": "=="}[kind]
+        limit = _number(band[kind], f"band {name!r}: {kind}")
+        return Bound(op, limit, 0.0, f"{op} {band[kind]}", f"{kind} of band {name!r}")
+    if kind == "target":
+        source = str(band["target"])
+        target = (paper_value(paper, source) if source.startswith("@paper.")
+                  else _number(band["target"], f"band {name!r}: target"))
         if "rel_tol" in band:
-            tol = float(band["rel_tol"]) * abs(target)
-            text = f"{target} +- {100 * float(band['rel_tol']):g} %"
-        else:
-            tol = float(band["abs_tol"])
-            text = f"{target} +- {tol:g}"
-        ok = [abs(v - target) <= tol for v in values]
-    elif "max_metric" in band or "min_metric" in band:
-        other_metric = band.get("max_metric") or band.get("min_metric")
-        (other,) = resolve_metric(vdir, other_metric)
-        bound = factor * other
-        sign = "<=" if "max_metric" in band else ">="
-        text = f"{sign} {factor:g} x {other_metric} = {bound:.6g}"
-        ok = [(v <= bound) if sign == "<=" else (v >= bound) for v in values]
-    else:
-        raise CheckError(f"band {band['name']!r}: no band kind (max, min, eq, target, "
-                         "max_metric, min_metric)")
-    ok = [bool(o) and not math.isnan(v) for o, v in zip(ok, values)]
-    return values, text, all(ok)
+            rel = _number(band["rel_tol"], f"band {name!r}: rel_tol")
+            return Bound("+-", target, rel * abs(target), f"{target} +- {100 * rel:g} %", source)
+        tol = _number(band["abs_tol"], f"band {name!r}: abs_tol")
+        return Bound("+-", target, tol, f"{target} +- {tol:g}", source)
+    other_metric = band[kind]
+    others = resolve_metric(vdir, other_metric)
+    if len(others) != 1:
+        raise CheckError(f"band {name!r}: {kind} {other_metric!r} names {len(others)} values, "
+                         "expected one")
+    factor = _number(band.get("factor", 1.0), f"band {name!r}: factor")
+    limit = factor * others[0]
+    op = "<=" if kind == "max_metric" else ">="
+    return Bound(op, limit, 0.0, f"{op} {factor:g} x {other_metric} = {limit:.6g}", other_metric)
 
 
-def check_bands(results: Path, config: Mapping[str, Any], expected: Mapping[str, Any]):
-    """Evaluate every band for every variant it names that runs; a list of BandResult."""
+def meets(value: float, bound: Bound) -> bool:
+    """Whether one value is in its band; a NaN or infinite value or limit never is."""
+    if not (math.isfinite(value) and math.isfinite(bound.limit)):
+        return False
+    if bound.op == "<=":
+        return value <= bound.limit
+    if bound.op == ">=":
+        return value >= bound.limit
+    if bound.op == "==":
+        return value == bound.limit
+    return abs(value - bound.limit) <= bound.tol
+
+
+def worst_value(values: list[float], bound: Bound) -> float:
+    """The value a band reports: the first non-finite one, else the farthest toward a miss."""
+    for value in values:
+        if not math.isfinite(value):
+            return value
+    if bound.op == "<=":
+        return max(values)
+    if bound.op == ">=":
+        return min(values)
+    return max(values, key=lambda v: abs(v - bound.limit))
+
+
+def _non_finite_note(metric: str, values: list[float], bound: Bound) -> str:
+    """``"; <what> is NaN"`` when a value or the limit is not finite, else ``""``."""
+    if math.isnan(bound.limit):
+        return f"; the limit ({bound.source}) is NaN"
+    bad = [v for v in values if not math.isfinite(v)]
+    if not bad:
+        return ""
+    what = "NaN" if math.isnan(bad[0]) else f"{bad[0]}, not finite"
+    rows = f" in {len(bad)} of {len(values)} rows" if len(values) > 1 else ""
+    return f"; {metric} is {what}{rows}"
+
+
+def evaluate_band(band: Mapping[str, Any], variant: str, results: Path,
+                  paper: Mapping[str, Any]) -> BandResult:
+    """One expanded band judged in one variant's results.
+
+    Parameters
+    ----------
+    band : Mapping
+        One band of :func:`expand_band` (placeholders filled).
+    variant : str
+        The variant whose ``results/<variant>`` is read.
+    results : Path
+        The results directory.
+    paper : Mapping
+        The ``paper`` section of expected.yaml (for ``@paper.`` targets).
+
+    Returns
+    -------
+    BandResult
+        ``ok`` only when every value meets the band. A NaN value (or limit) is a miss whose band
+        text names the metric and says it is NaN. An unreadable metric is a miss of the band's
+        severity; a malformed band (see :func:`validate_band`) a miss of severity ``fail``.
+    """
+    name, metric = band.get("name", band.get("metric")), band.get("metric", "")
+    try:
+        validate_band(band)
+    except CheckError as err:
+        return BandResult(name, variant, metric, None, f"invalid band: {err}", False, "fail")
+    severity = band.get("severity", "fail")
+    vdir = results / variant
+    try:
+        values = resolve_metric(vdir, metric)
+        bound = band_bound(band, vdir, paper)
+    except CheckError as err:
+        return BandResult(name, variant, metric, None, f"unreadable: {err}", False, severity)
+    ok = all(meets(v, bound) for v in values)
+    text = bound.text + _non_finite_note(metric, values, bound)
+    return BandResult(name, variant, metric, worst_value(values, bound), text, ok, severity)
+
+
+def check_bands(results: Path, config: Mapping[str, Any],
+                expected: Mapping[str, Any]) -> list[BandResult]:
+    """Every band for every variant it names that runs; a named variant the config does not
+    define is a miss of that band."""
     outcomes = []
     for raw in expected["bands"]:
         for band in expand_band(raw, config):
-            variants = band.get("variants", config["run_variants"])
-            for variant in (v for v in variants if v in config["run_variants"]):
-                severity = band.get("severity", "fail")
-                try:
-                    values, text, ok = evaluate_band(band, results / variant, expected["paper"])
-                    value = values[0] if len(values) == 1 else max(values, key=abs)
-                except CheckError as err:
-                    value, text, ok = None, f"unreadable: {err}", False
-                outcomes.append(BandResult(band["name"], variant, band["metric"], value, text,
-                                           ok, severity))
+            variants, undefined = band_variants(band, config)
+            for variant in undefined:
+                outcomes.append(BandResult(
+                    band["name"], variant, band.get("metric", ""), None,
+                    f"invalid band: variants names {variant!r}, which the config does not "
+                    f"define (defined: {sorted(config.get('variants', {}))})", False, "fail"))
+            outcomes += [evaluate_band(band, v, results, expected["paper"]) for v in variants]
     return outcomes
 
 
+def band_status(outcome: BandResult) -> str:
+    """``"ok"`` (met), ``"warn"`` (missed, severity warn) or ``"MISS"`` (missed, fail)."""
+    if outcome.ok:
+        return "ok"
+    return "MISS" if outcome.severity == "fail" else "warn"
+
+
+def format_outcome(outcome: BandResult) -> str:
+    """One printed line: status, variant, band name, metric = value, band."""
+    value = "n/a" if outcome.value is None else f"{outcome.value:.6g}"
+    return (f"{band_status(outcome):<4}  [{outcome.variant}] {outcome.name}: {outcome.metric} = "
+            f"{value}, band {outcome.band}")
+
+
 def run(results: Path, config: Mapping[str, Any], expected_path: Path, out: Path | None) -> int:
+    """Check the contract and every band, print one line each, write ``out``; the exit code."""
     expected = yaml.safe_load(expected_path.read_text())
     problems = check_contract(results, config)
     outcomes = check_bands(results, config, expected)
     for line in problems:
         print(f"CONTRACT  {line}")
     for o in outcomes:
-        status = "ok  " if o.ok else ("MISS" if o.severity == "fail" else "warn")
-        value = "n/a" if o.value is None else f"{o.value:.6g}"
-        print(f"{status}  [{o.variant}] {o.name}: {o.metric} = {value}, band {o.band}")
-    misses = [o for o in outcomes if not o.ok and o.severity == "fail"]
-    warnings = [o for o in outcomes if not o.ok and o.severity != "fail"]
+        print(format_outcome(o))
+    misses = [o for o in outcomes if band_status(o) == "MISS"]
+    warnings = [o for o in outcomes if band_status(o) == "warn"]
     print(f"checks: {len(problems)} contract problem(s); {len(outcomes)} bands, "
           f"{len(misses)} missed, {len(warnings)} warning(s)")
     if out is not None:
         write_json_atomic(out, {
             "contract_problems": problems,
-            "bands": [dataclasses.asdict(o) for o in outcomes],
+            "bands": [dataclasses.asdict(o) | {"status": band_status(o)} for o in outcomes],
             "passed": not problems and not misses,
         })
     return 1 if problems or misses else 0

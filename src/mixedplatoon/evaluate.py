@@ -18,8 +18,10 @@ Command line (Snakemake rule ``evaluate_models``)::
 ``--params`` keys: ``timing`` with ``points`` (query sizes, 1 and N + 1), ``calls`` and
 ``warmup_calls`` (per model and size), ``max_seconds`` (time budget per model and size),
 ``rounds`` (the calls are spread over rounds of all models and sizes) and ``seed`` (query
-points); ``band_sigma`` (figure band,
-in predictive standard deviations); ``comparison_log`` (test log of the sparse vs exact figure).
+points): each exported predictor's numpy ``predict`` (``path`` = ``numpy``) and the sparse GP as
+the GP-MPC runs it (``controller``: the JIT-compiled CasADi batch of its plan function);
+``band_sigma`` (figure band, in predictive standard deviations); ``comparison_log`` (test log
+of the sparse vs exact figure).
 """
 
 from __future__ import annotations
@@ -36,7 +38,9 @@ import pandas as pd
 
 from mixedplatoon import arx as arx_model
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.gp_predict import GPPredictor, lagged_inputs
+from mixedplatoon.casadi_util import Bound, jit_compiled
+from mixedplatoon.contract import GP_TIMING_COLUMNS
+from mixedplatoon.gp_predict import GPPredictor, gp_batch_function, lagged_inputs
 from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset, resample
 from mixedplatoon.provenance import atomic_outputs, write_manifest
 
@@ -123,23 +127,23 @@ def query_pool(inputs: np.ndarray, points: int, n_arrays: int, seed: int) -> lis
             for _ in range(n_arrays)]
 
 
-def call_times(predictor: GPPredictor, pool: list[np.ndarray], calls: int, warmup_calls: int,
+def call_times(call, pool: list[np.ndarray], calls: int, warmup_calls: int,
                max_seconds: float, min_calls: int = 100) -> np.ndarray:
-    """Wall times (s) of single ``predictor.predict`` calls (mean and variance).
+    """Wall times (s) of single calls ``call(x)`` for ``x`` drawn from ``pool`` in turn.
 
     Each call is timed alone with ``time.perf_counter``, after ``warmup_calls`` untimed ones;
     timing stops after ``calls`` calls, or earlier once ``max_seconds`` have passed and at least
     ``min_calls`` calls were timed (a slow predictor needs fewer for a stable median).
     """
     for i in range(warmup_calls):
-        predictor.predict(pool[i % len(pool)])
+        call(pool[i % len(pool)])
     times = []
     clock = time.perf_counter
     deadline = clock() + max_seconds
     for i in range(calls):
         x = pool[i % len(pool)]
         started = clock()
-        predictor.predict(x)
+        call(x)
         stopped = clock()
         times.append(stopped - started)
         if stopped > deadline and len(times) >= min_calls:
@@ -147,33 +151,62 @@ def call_times(predictor: GPPredictor, pool: list[np.ndarray], calls: int, warmu
     return np.array(times)
 
 
+def controller_gp_call(predictor: GPPredictor, points: int):
+    """The GP as the GP-MPC evaluates it at a plan's points: the batched CasADi function of
+    ``points`` points, JIT-compiled and bound to arrays (:func:`gp_batch_function`); a callable
+    of the ``(points, 2)`` query."""
+    function, _ = jit_compiled(gp_batch_function(predictor, points))
+    bound = Bound.bind(function)
+    v_hv, v_last = bound.args["v_hv"], bound.args["v_last"]
+
+    def call(x: np.ndarray) -> None:
+        v_hv[:] = x[:, 0]
+        v_last[:] = x[:, 1]
+        bound()
+
+    return call
+
+
+def timing_cases(predictors: dict[str, GPPredictor], points: list[int]) -> dict:
+    """(model, points, path) -> callable: every predictor's numpy path (``predict``, mean and
+    variance) and the sparse GP's ``controller`` path (what the GP-MPC runs each step)."""
+    cases = {}
+    for kind, predictor in predictors.items():
+        for n in points:
+            cases[kind, n, "numpy"] = predictor.predict
+            if kind == "sparse":
+                cases[kind, n, "controller"] = controller_gp_call(predictor, n)
+    return cases
+
+
 def timing_table(predictors: dict[str, GPPredictor], inputs: np.ndarray,
                  timing: dict) -> pd.DataFrame:
-    """Columns ``model, points, seconds_per_call``: the median time of one call of every
-    predictor and query size, all measured here, in this process.
+    """Columns ``model, points, seconds_per_call, path``: the median time of one call of every
+    case of :func:`timing_cases`, all measured here, in this process.
 
-    The calls are spread over ``timing['rounds']`` rounds, each timing every predictor and size
-    in turn (after its own warm-up), so a change of the machine's load between blocks affects
-    all of them alike and their ratios stay meaningful.
+    The calls are spread over ``timing['rounds']`` rounds, each timing every case in turn
+    (after its own warm-up), so a change of the machine's load between blocks affects all of
+    them alike and their ratios stay meaningful.
     """
     rounds = int(timing["rounds"])
-    cases = [(kind, int(points)) for kind in predictors for points in timing["points"]]
+    cases = timing_cases(predictors, [int(n) for n in timing["points"]])
     pools = {case: query_pool(inputs, case[1], 64, int(timing["seed"])) for case in cases}
-    times: dict[tuple[str, int], list[np.ndarray]] = {case: [] for case in cases}
+    times: dict[tuple, list[np.ndarray]] = {case: [] for case in cases}
     for _ in range(rounds):
-        for kind, points in cases:
-            times[kind, points].append(call_times(
-                predictors[kind], pools[kind, points], -(-int(timing["calls"]) // rounds),
+        for case, call in cases.items():
+            times[case].append(call_times(
+                call, pools[case], -(-int(timing["calls"]) // rounds),
                 int(timing["warmup_calls"]), float(timing["max_seconds"]) / rounds,
                 -(-MIN_TIMED_CALLS // rounds)))
     rows = []
-    for kind, points in cases:
-        pooled = np.concatenate(times[kind, points])
+    for (kind, points, path) in cases:
+        pooled = np.concatenate(times[kind, points, path])
         seconds = float(np.median(pooled))
-        print(f"evaluate: {kind} predictor, {points} point(s): median {seconds:.3e} s "
-              f"over {len(pooled)} calls in {rounds} round(s)")
-        rows.append({"model": kind, "points": points, "seconds_per_call": seconds})
-    return pd.DataFrame(rows, columns=["model", "points", "seconds_per_call"])
+        print(f"evaluate: {kind} predictor, {path} path, {points} point(s): median "
+              f"{seconds:.3e} s over {len(pooled)} calls in {rounds} round(s)")
+        rows.append({"model": kind, "points": points, "seconds_per_call": seconds,
+                     "path": path})
+    return pd.DataFrame(rows, columns=list(GP_TIMING_COLUMNS))
 
 
 # --- figures ---------------------------------------------------------------------------------
@@ -278,7 +311,8 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
                           params["timing"])
     print("evaluate: exported predictors, median seconds per call (mean and variance):")
     print(timing.to_string(index=False, float_format="%.3e"))
-    one = timing[timing["points"] == 1].set_index("model")["seconds_per_call"]
+    one = timing[(timing["points"] == 1) & (timing["path"] == "numpy")].set_index("model")[
+        "seconds_per_call"]
     if {"exact", "sparse"} <= set(one.index):
         print(f"evaluate: exact/sparse ratio at one point {one['exact'] / one['sparse']:.1f}x")
 

@@ -101,8 +101,6 @@ class GPPredictor:
         object.__setattr__(self, "_weights", self.outputscale * weights)
         object.__setattr__(self, "_signs", np.concatenate([-np.ones(r), np.ones(q)]))
         object.__setattr__(self, "_neg_half", np.full(d, -0.5))
-        object.__setattr__(self, "_point_shape", (d,))
-        object.__setattr__(self, "_row_shape", (1, d))
 
     @property
     def n_points(self) -> int:
@@ -117,6 +115,14 @@ class GPPredictor:
         diff = (x * self._inv_lengthscales)[:, None, :] - self._scaled_points[None, :, :]
         return self.outputscale * np.exp(-0.5 * np.einsum("nmd,nmd->nm", diff, diff))
 
+    def mean_one(self, x0: float, x1: float) -> float:
+        """Posterior mean at the single input ``(x0, x1)``: ``k(x, points) @ alpha``.
+
+        The simulated human needs only the mean, so it does not pay for the variance (for the
+        exact GP a triangular solve over every training point).
+        """
+        return float(self.cross_kernel(np.array([[x0, x1]]))[0] @ self.alpha)
+
     def predict(self, x, include_noise: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at ``x`` (shape (n, d), or (d,) for one point).
 
@@ -124,8 +130,6 @@ class GPPredictor:
         variance when ``include_noise``.
         """
         x = np.asarray(x, dtype=np.float64)
-        if x.shape == self._point_shape or x.shape == self._row_shape:
-            return self._predict_one(x.reshape(-1), include_noise)
         if x.ndim == 1:
             x = x[None, :]
         if x.ndim != 2 or x.shape[1] != self.input_dim:
@@ -146,18 +150,6 @@ class GPPredictor:
             var += self.noise_variance
         return mean, var
 
-    def _predict_one(self, x: np.ndarray, include_noise: bool) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`predict` for one point ``x`` (d,): the same formulas, fewer array operations
-        (the MPC and the simulated HV call it once per step)."""
-        diff = self._scaled_points - x * self._inv_lengthscales
-        diff *= diff
-        projected = np.exp(diff @ self._neg_half) @ self._weights
-        terms = projected[1:]
-        var = max(float(np.dot(terms * terms, self._signs)) + self.outputscale, MIN_VARIANCE)
-        if include_noise:
-            var += self.noise_variance
-        return projected[:1], np.array([var])
-
     def to_npz(self, path: str | Path) -> None:
         """Save the arrays (``np.savez``; no pickles)."""
         np.savez(
@@ -177,25 +169,122 @@ class GPPredictor:
             scalars = {key: float(data[key]) for key in SCALAR_KEYS}
             return cls(kind=str(data["kind"]), **arrays, **scalars)
 
-    def casadi_function(self, include_noise: bool = False, name: str | None = None):
-        """The same formulas as a CasADi ``Function``: ``x`` (d x 1) -> ``mean``, ``var``.
 
-        Built on MX with the arrays as constants, so its size does not grow with the number
-        of points; ``.map(n)`` evaluates n points at once.
-        """
-        import casadi as ca
+def exact_mean_predictor(inputs: np.ndarray, targets: np.ndarray, lengthscales: np.ndarray,
+                         outputscale: float, noise_variance: float) -> GPPredictor:
+    """An exact GP's posterior mean in closed form, eq. (7a): ``alpha = (K + sigma^2 I)^-1 g``.
 
-        x = ca.MX.sym("x", self.input_dim)
-        scaled = x * ca.DM(self._inv_lengthscales)
-        diff = ca.repmat(scaled.T, self.n_points, 1) - ca.DM(self._scaled_points)
-        k = self.outputscale * ca.exp(-0.5 * ca.sum2(diff * diff))  # (m x 1)
-        mean = ca.dot(ca.DM(self.alpha), k)
-        reduce = ca.mtimes(ca.DM(self.var_minus), k)
-        var = self.outputscale - ca.sumsqr(reduce)
-        if self.var_plus.shape[0]:
-            grow = ca.mtimes(ca.DM(self.var_plus), k)
-            var = var + ca.sumsqr(grow)
-        var = ca.fmax(var, MIN_VARIANCE)
-        if include_noise:
-            var = var + self.noise_variance
-        return ca.Function(name or f"gp_{self.kind}", [x], [mean, var], ["x"], ["mean", "var"])
+    A mean-only predictor (empty variance arrays): what a simulated human with other
+    hyperparameters needs (the sensitivity stage's scaled length scales). The GP stage exports
+    the full predictor, variance included, from GPyTorch's own Cholesky factor.
+    """
+    from scipy.linalg import cho_factor, cho_solve
+
+    x = np.asarray(inputs, dtype=np.float64)
+    lengthscales = np.asarray(lengthscales, dtype=np.float64)
+    d = (x[:, None, :] - x[None, :, :]) / lengthscales
+    k = outputscale * np.exp(-0.5 * np.sum(d * d, axis=-1))
+    k[np.diag_indices_from(k)] += noise_variance
+    alpha = cho_solve(cho_factor(k, lower=True), np.asarray(targets, dtype=np.float64))
+    empty = np.zeros((0, len(x)))
+    return GPPredictor("exact", x, lengthscales, float(outputscale), float(noise_variance),
+                       alpha, empty, empty)
+
+
+# --- CasADi: the GP as the controller evaluates it -------------------------------------------
+
+#: How the GP's spread enters the variance recursion: its variance (eq. 12b) or its standard
+#: deviation (the published code).
+GP_SPREADS = ("variance", "std")
+
+
+def spread_of(variance: np.ndarray, spread: str) -> np.ndarray:
+    """The GP spread the controller uses: ``variance`` itself, or its square root (``std``)."""
+    return variance if spread == "variance" else np.sqrt(variance)
+
+
+def gp_batch_function(predictor: GPPredictor, n_points: int, spread: str = "variance",
+                      include_noise: bool = False):
+    """The GP at ``n_points`` points in one CasADi evaluation: ``(v_hv, v_last) -> gp``.
+
+    Inputs ``v_hv`` and ``v_last`` (``n_points`` each: the GP's two inputs, HV and last-AV
+    velocity); output ``gp`` = ``[mean; spread]`` (``2 n_points``), the spread being the
+    variance or the standard deviation (``spread``), with or without the noise variance. Same
+    formulas as :meth:`GPPredictor.predict`, ``mean = k @ alpha`` and
+    ``var = outputscale - |var_minus k|^2 + |var_plus k|^2``, the two variance terms folded into
+    one quadratic form ``k^T (var_plus^T var_plus - var_minus^T var_minus) k``.
+
+    One point is a scalar (SX) expression with the GP's arrays as constants, mapped serially
+    over the points: compiled, that is one short loop body (about 650 operations for 20
+    inducing points) that stays in the instruction cache, measured faster in the closed loop
+    than both the matrix (MX) form and the fully unrolled points. Its size grows with the
+    square of the number of GP points: meant for the sparse GP. :func:`check_gp_batch` compares
+    it with :meth:`GPPredictor.predict`.
+    """
+    import casadi as ca
+
+    if spread not in GP_SPREADS:
+        raise ValueError(f"GP spread {spread!r}: expected one of {GP_SPREADS}")
+    points = np.asarray(predictor.points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"GP predictor points have shape {points.shape}, expected (m, 2) "
+                         "(HV velocity, last-AV velocity)")
+    inv_ls = 1.0 / np.asarray(predictor.lengthscales, dtype=np.float64)
+    scaled_points = points * inv_ls
+    sf2 = float(predictor.outputscale)
+    quad = predictor.var_plus.T @ predictor.var_plus - predictor.var_minus.T @ predictor.var_minus
+
+    x_hv, x_last = ca.SX.sym("v_hv"), ca.SX.sym("v_last")
+    k = ca.exp(-0.5 * ((x_hv * inv_ls[0] - ca.DM(scaled_points[:, 0])) ** 2
+                       + (x_last * inv_ls[1] - ca.DM(scaled_points[:, 1])) ** 2))  # kernel / sf2
+    mean = ca.dot(k, ca.DM(sf2 * predictor.alpha))
+    var = ca.fmax(sf2 + _symmetric_quadratic_form(sf2**2 * quad, k), 0.0)
+    if include_noise:
+        var = var + float(predictor.noise_variance)
+    out = var if spread == "variance" else ca.sqrt(var)
+    one_point = ca.Function("gp_point", [x_hv, x_last], [ca.vertcat(mean, out)])
+
+    v_hv, v_last = ca.MX.sym("v_hv", n_points), ca.MX.sym("v_last", n_points)
+    at_points = one_point.map(n_points, "serial")(v_hv.T, v_last.T)    # (2, n_points)
+    return ca.Function("gp_batch", [v_hv, v_last],
+                       [ca.vertcat(at_points[0, :].T, at_points[1, :].T)],
+                       ["v_hv", "v_last"], ["gp"])
+
+
+def _symmetric_quadratic_form(matrix: np.ndarray, k):
+    """``k^T matrix k`` for a symmetric ``matrix``, from its upper triangle only:
+    ``sum_i k_i (M_ii k_i + sum_{j>i} 2 M_ij k_j)``, about half the operations and constants
+    of the dense product."""
+    import casadi as ca
+
+    n = matrix.shape[0]
+    upper = [ca.dot(k[i:], ca.DM(np.concatenate([[matrix[i, i]], 2.0 * matrix[i, i + 1:]])))
+             for i in range(n)]
+    return ca.dot(k, ca.vertcat(*upper))
+
+
+def check_gp_batch(function, predictor: GPPredictor, spread: str = "variance",
+                   include_noise: bool = False, rtol: float = 1e-8) -> float:
+    """Largest deviation of a :func:`gp_batch_function` from :meth:`GPPredictor.predict`;
+    raises above ``rtol`` (relative to the output scale) on the GP's own points and a grid
+    around them."""
+    n_points = function.numel_in(0)
+    points = np.asarray(predictor.points, dtype=np.float64)
+    low, high = points.min(axis=0), points.max(axis=0)
+    span = np.maximum(high - low, 1.0)
+    grid = np.linspace(low - 0.2 * span, high + 0.2 * span, 40)
+    probe = np.vstack([points, grid, grid[:, ::-1]])
+    probe = np.vstack([probe, probe[: (-len(probe)) % n_points]])
+    scale = max(float(predictor.outputscale), 1e-12)
+    spread_scale = scale if spread == "variance" else np.sqrt(scale)
+    worst = 0.0
+    for block in probe.reshape(-1, n_points, 2):
+        out = np.asarray(function(block[:, 0], block[:, 1])).ravel()
+        mean, var = predictor.predict(block, include_noise=include_noise)
+        dev = max(np.max(np.abs(out[:n_points] - mean)) / np.sqrt(scale),
+                  np.max(np.abs(out[n_points:] - spread_of(var, spread))) / spread_scale)
+        worst = max(worst, float(dev))
+    if worst > rtol:
+        raise ValueError(f"batched GP deviates from GPPredictor.predict by {worst:.2e} "
+                         f"(relative to the output scale; tolerance {rtol:.0e})")
+    return worst

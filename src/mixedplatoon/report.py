@@ -23,10 +23,10 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from mixedplatoon.contract import CONTROLLERS
 from mixedplatoon.provenance import write_manifest, write_text_atomic
 
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
-CONTROLLERS = ("nominal", "gpmpc")
 COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps", "timing_repeats")
 
 def fmt(value: Any) -> str:
@@ -120,13 +120,16 @@ def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
         parts += [f"Improvement over the ARX (mean RMSE): exact GP "
                   f"{100 * (1 - mean['gp_arx'] / mean['arx']):.1f} % (paper 35.64 %), sparse GP "
                   f"{100 * (1 - mean['sparse_gp_arx'] / mean['arx']):.1f} % (paper 23.94 %).", ""]
-    rows = [(r.model, int(r.points), r.seconds_per_call,
-             paper["gp_seconds_per_call"].get(r.model) if int(r.points) == 1 else None)
+    numpy_rows = timing["path"] == "numpy"
+    rows = [(r.model, r.path, int(r.points), r.seconds_per_call,
+             paper["gp_seconds_per_call"].get(r.model) if int(r.points) == 1 and
+             r.path == "numpy" else None)
             for r in timing.itertuples()]
     parts += ["Exported predictor, seconds per call (mean and variance; median after warm-up; "
-              "the paper's are MATLAB's `predict` on a laptop):", "",
-              markdown_table(["model", "points", "pipeline (s)", "paper (s)"], rows)]
-    one = timing[timing["points"] == 1].set_index("model")["seconds_per_call"]
+              "`numpy`: `GPPredictor.predict`, `controller`: the GP-MPC's compiled CasADi "
+              "batch; the paper's are MATLAB's `predict` on a laptop):", "",
+              markdown_table(["model", "path", "points", "pipeline (s)", "paper (s)"], rows)]
+    one = timing[numpy_rows & (timing["points"] == 1)].set_index("model")["seconds_per_call"]
     if {"exact", "sparse"} <= set(one.index):
         published = paper["gp_seconds_per_call"]
         parts += ["", f"Exact/sparse time ratio at one point: {one['exact'] / one['sparse']:.1f}x "

@@ -1,5 +1,6 @@
 # Helpers shared by the rules: config validation, per-variant parameters, target lists.
 
+import ast
 import json
 from pathlib import Path
 
@@ -38,9 +39,35 @@ def stage_params_json(stage):
     return lambda wildcards: json.dumps(stage_params(config, wildcards.variant, stage), sort_keys=True)
 
 
+def package_imports(name):
+    """The package modules that module ``name`` imports, at any depth of its code (lazy imports
+    inside functions included), read from its source."""
+    tree = ast.parse(Path(f"{PACKAGE}/{name}.py").read_text())
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found.add(node.module)
+            found |= {f"{node.module}.{a.name}" for a in node.names}
+    return {m.split(".", 1)[1] if "." in m else "__init__" for m in found
+            if m.split(".")[0] == "mixedplatoon"} & PACKAGE_MODULES
+
+
+PACKAGE_MODULES = {p.stem for p in Path(PACKAGE).glob("*.py")}
+
+
 def module_files(*names):
-    """Source files of the package a rule runs: listed as inputs so code changes rerun it."""
-    return [f"{PACKAGE}/{name}.py" for name in ("provenance", "config", *names)]
+    """Source files of the package modules a rule runs and of everything they import,
+    transitively: listed as inputs, so a code change reruns exactly the rules whose code it
+    touches, and the list cannot drift from the imports."""
+    seen, todo = set(), ["provenance", "config", *names]
+    while todo:
+        name = todo.pop()
+        if name not in seen:
+            seen.add(name)
+            todo += sorted(package_imports(name) - seen)
+    return [f"{PACKAGE}/{name}.py" for name in sorted(seen)]
 
 
 def dataset_files():

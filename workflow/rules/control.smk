@@ -1,23 +1,30 @@
 # Closed loop (eq. 17): nominal MPC and GP-MPC on every scenario of the config, the simulated
-# HV being ARX + the exact GP; the closed-loop table, the HV-gap overlays and the stage manifest;
-# the MPC solver benchmark; a sensitivity table (what moves the closed-loop numbers). Both
+# HV being ARX + the exact GP; the closed-loop table, its figures and the stage manifest; the
+# MPC solver benchmark; a sensitivity table (what moves the closed-loop numbers). Both
 # controllers of a scenario run in one job, in lockstep, so their step times are measured side
-# by side; timed jobs take every core, so nothing runs beside them.
+# by side; timed jobs take every core, so nothing runs beside them. Each rule gets only the
+# config it reads and writes its own manifest.
+
+from mixedplatoon.contract import CONTROLLERS
 
 SCENARIOS = list(config["scenarios"])
-CONTROLLERS = ["nominal", "gpmpc"]
 
 
 wildcard_constraints:
     scenario="|".join(SCENARIOS),
 
 
-def control_params_json(wildcards):
-    """The control keys the closed loop uses (the benchmark and sensitivity blocks left out)."""
-    params = stage_params(config, wildcards.variant, "control")
-    params.pop("benchmark")
-    params.pop("sensitivity")
-    return json.dumps(params, sort_keys=True)
+def control_params_json(*blocks):
+    """A params function: the control keys, with only the named study blocks (``benchmark``,
+    ``sensitivity``) of the control config kept, so editing one study reruns no other."""
+
+    def params(wildcards):
+        control = stage_params(config, wildcards.variant, "control")
+        for block in {"benchmark", "sensitivity"} - set(blocks):
+            control.pop(block)
+        return json.dumps(control, sort_keys=True)
+
+    return params
 
 
 def sensitivity_json(wildcards):
@@ -48,7 +55,6 @@ CONTROL_INPUTS = {
     "gp_exact": "results/{variant}/gp/exact.npz",
     "gp_sparse": "results/{variant}/gp/sparse.npz",
 }
-CONTROL_CODE = module_files("closed_loop", "mpc", "arx", "gp_predict", "plotting")
 
 
 rule simulate_platoon:
@@ -57,13 +63,12 @@ rule simulate_platoon:
                       controller=CONTROLLERS),
         runs=expand("results/{{variant}}/closed_loop/{{scenario}}/{controller}.json",
                     controller=CONTROLLERS),
-        figures=figure_outputs([f"closed_loop_{{scenario}}_{c}" for c in CONTROLLERS],
-                               "4. Closed loop"),
+        manifest="results/{variant}/closed_loop/{scenario}/manifest.json",
     input:
         **CONTROL_INPUTS,
-        code=CONTROL_CODE,
+        code=module_files("closed_loop"),
     params:
-        json=control_params_json,
+        json=control_params_json(),
         scenario=lambda wildcards: scenario_json(wildcards.scenario),
     threads: ALL_CORES
     log:
@@ -71,21 +76,22 @@ rule simulate_platoon:
     benchmark:
         rule_benchmark("simulate_{scenario}")
     shell:
-        "python -m mixedplatoon.closed_loop simulate --arx {input.arx}"
+        "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
         " --params {params.json:q} --scenario {params.scenario:q}"
-        " --out-dir results/{wildcards.variant}/closed_loop/{wildcards.scenario}"
-        " --fig-dir results/{wildcards.variant}/figures 2>&1 | tee {log}"
+        " --out-dir results/{wildcards.variant}/closed_loop/{wildcards.scenario} 2>&1"
+        " | tee {log}"
 
 
 rule benchmark_mpc_solvers:
     output:
-        table_output("results/{variant}/tables/mpc_solver_benchmark.csv", "4. Closed loop"),
+        table=table_output("results/{variant}/tables/mpc_solver_benchmark.csv", "4. Closed loop"),
+        manifest="results/{variant}/solver_benchmark/manifest.json",
     input:
         **CONTROL_INPUTS,
-        code=module_files("bench_mpc", "closed_loop", "mpc", "arx", "gp_predict", "plotting"),
+        code=module_files("bench_mpc"),
     params:
-        json=stage_params_json("control"),
+        json=control_params_json("benchmark"),
         scenario=named_scenario_json("benchmark"),
     threads: ALL_CORES
     log:
@@ -95,18 +101,21 @@ rule benchmark_mpc_solvers:
     shell:
         "python -m mixedplatoon.bench_mpc --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --scenario {params.scenario:q}"
-        " --out {output} 2>&1 | tee {log}"
+        " --out {output.table} --manifest-dir results/{wildcards.variant}/solver_benchmark"
+        " 2>&1 | tee {log}"
 
 
 rule analyse_closed_loop_sensitivity:
     output:
-        table_output("results/{variant}/tables/closed_loop_sensitivity.csv", "4. Closed loop"),
+        table=table_output("results/{variant}/tables/closed_loop_sensitivity.csv",
+                           "4. Closed loop"),
+        manifest="results/{variant}/sensitivity/manifest.json",
     input:
         **CONTROL_INPUTS,
         residuals="results/{variant}/gp/residuals.npz",
-        code=CONTROL_CODE,
+        code=module_files("sensitivity"),
     params:
-        json=control_params_json,
+        json=control_params_json(),
         sensitivity=sensitivity_json,
         scenario=named_scenario_json("sensitivity"),
     log:
@@ -114,37 +123,36 @@ rule analyse_closed_loop_sensitivity:
     benchmark:
         rule_benchmark("analyse_closed_loop_sensitivity")
     shell:
-        "python -m mixedplatoon.closed_loop sensitivity --arx {input.arx}"
+        "python -m mixedplatoon.sensitivity --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --residuals {input.residuals}"
         " --params {params.json:q} --sensitivity {params.sensitivity:q}"
-        " --scenario {params.scenario:q} --out {output} 2>&1 | tee {log}"
+        " --scenario {params.scenario:q} --out {output.table}"
+        " --manifest-dir results/{wildcards.variant}/sensitivity 2>&1 | tee {log}"
 
 
 rule tabulate_closed_loop:
     output:
         table=table_output("results/{variant}/tables/closed_loop.csv", "4. Closed loop"),
         manifest="results/{variant}/closed_loop/manifest.json",
-        figures=figure_outputs([f"closed_loop_{s}_gap_overlay" for s in SCENARIOS],
+        figures=figure_outputs([f"closed_loop_{s}_{c}" for s in SCENARIOS for c in CONTROLLERS]
+                               + [f"closed_loop_{s}_gap_overlay" for s in SCENARIOS],
                                "4. Closed loop"),
     input:
         **CONTROL_INPUTS,
         runs=expand(rules.simulate_platoon.output, scenario=SCENARIOS, allow_missing=True),
-        solver_benchmark=rules.benchmark_mpc_solvers.output,
-        sensitivity=rules.analyse_closed_loop_sensitivity.output,
-        code=CONTROL_CODE,
+        code=module_files("closed_loop_tables"),
     params:
-        json=control_params_json,
+        json=control_params_json(),
         scenarios=lambda wildcards: json.dumps(config["scenarios"], sort_keys=True),
     log:
         rule_log("tabulate_closed_loop"),
     benchmark:
         rule_benchmark("tabulate_closed_loop")
     shell:
-        "python -m mixedplatoon.closed_loop tabulate --params {params.json:q}"
+        "python -m mixedplatoon.closed_loop_tables --params {params.json:q}"
         " --scenarios {params.scenarios:q} --run-dir results/{wildcards.variant}/closed_loop"
         " --out {output.table} --fig-dir results/{wildcards.variant}/figures"
-        " --inputs {input.arx} {input.gp_exact} {input.gp_sparse}"
-        " --extra-outputs {input.solver_benchmark} {input.sensitivity} 2>&1 | tee {log}"
+        " --inputs {input.arx} {input.gp_exact} {input.gp_sparse} 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.tabulate_closed_loop.output, variant=VARIANTS)

@@ -16,7 +16,7 @@ rule evaluate_models:
         arx_rmse="results/{variant}/identify/arx_rmse.csv",
         gp_exact="results/{variant}/gp/exact.npz",
         gp_sparse="results/{variant}/gp/sparse.npz",
-        code=module_files("evaluate", "gp_predict", "identify", "arx", "logs", "plotting"),
+        code=module_files("evaluate"),
     params:
         json=stage_params_json("evaluate"),
     threads: ALL_CORES

@@ -12,7 +12,7 @@ rule train_gp_models:
     input:
         data=dataset_files(),
         arx="results/{variant}/identify/arx.json",
-        code=module_files("gp", "gp_predict", "arx", "logs"),
+        code=module_files("gp"),
     params:
         json=stage_params_json("gp"),
     log:

@@ -12,7 +12,7 @@ rule identify_driver_model:
                                "1. Identification"),
     input:
         data=dataset_files(),
-        code=module_files("identify", "arx", "logs", "plotting"),
+        code=module_files("identify"),
     params:
         json=stage_params_json("identify"),
     log:

@@ -9,7 +9,7 @@ if DATASET["source"] == "g1_mat":
         output:
             "data/raw/G1.mat",
         input:
-            module_files("ingest", "logs"),
+            module_files("ingest"),
         params:
             url=config["raw_url"],
             sha256=config["raw_sha256"],
@@ -29,7 +29,7 @@ if DATASET["source"] == "g1_mat":
             dataset_files(),
         input:
             mat="data/raw/G1.mat",
-            code=module_files("ingest", "logs"),
+            code=module_files("ingest"),
         params:
             name=DATASET["name"],
             train=" ".join(DATASET["train"]),

@@ -17,7 +17,7 @@ rule check_artifacts:
     input:
         targets=STAGE_TARGETS,
         expected="workflow/expected.yaml",
-        code=module_files("checks", "gp_predict"),
+        code=module_files("checks"),
     params:
         config=checked_config_json,
     log:

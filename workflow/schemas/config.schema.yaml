@@ -155,7 +155,7 @@ $defs:
                v_min_mps, v_max_mps, gap_m, p_def, slack_l1_weight, slack_l2_weight, gp_spread,
                gp_include_noise, gp_plan_shift_steps, hv_velocity_delay_steps, reference_preview,
                plant_v_hv_min_mps, arx_round_decimals, feasibility_tol, warm_start,
-               jit_plan_function, timing_repeats, solver, solver_options, benchmark,
+               jit_plan_function, timing_repeats, formulation, solver, solver_options, benchmark,
                sensitivity]
     properties:
       dt_s: {type: number, exclusiveMinimum: 0}
@@ -184,6 +184,7 @@ $defs:
       warm_start: {type: boolean}
       jit_plan_function: {type: boolean}
       timing_repeats: {type: integer, minimum: 1}
+      formulation: {enum: [condensed]}
       solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, ipopt]}
       solver_options:
         type: object

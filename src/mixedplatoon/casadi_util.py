@@ -1,0 +1,91 @@
+"""CasADi helpers the controllers share: Functions bound to numpy arrays, and JIT compilation."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import casadi as ca
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Bound:
+    """A CasADi Function with its inputs and outputs bound to numpy arrays.
+
+    Calling it evaluates the Function in place through ``Function.buffer()``: no conversions,
+    a fraction of a microsecond of overhead. Arrays hold CasADi's column-major data; pass
+    ``args``/``res`` views to share memory between Functions (e.g. the GP writing straight into
+    the solver's parameter vector).
+    """
+
+    function: ca.Function
+    args: dict
+    res: dict
+    buffer: object
+    evaluate: object
+
+    @classmethod
+    def bind(cls, function: ca.Function, args: Mapping[str, np.ndarray] | None = None,
+             res: Mapping[str, np.ndarray] | None = None) -> Bound:
+        buffer, evaluate = function.buffer()
+        bound_args, bound_res = {}, {}
+        for kind, names, sizes, given, out, setter in (
+            ("input", function.name_in(), [function.numel_in(i) for i in range(function.n_in())],
+             args or {}, bound_args, buffer.set_arg),
+            ("output", function.name_out(),
+             [function.numel_out(i) for i in range(function.n_out())], res or {}, bound_res,
+             buffer.set_res),
+        ):
+            for i, (name, size) in enumerate(zip(names, sizes)):
+                array = given.get(name)
+                if array is None:
+                    array = np.zeros(size)
+                if array.size != size or array.dtype != np.float64 or \
+                        not array.flags.c_contiguous:
+                    raise ValueError(f"{function.name()} {kind} {name!r}: expected a contiguous "
+                                     f"float64 array of {size} values, got {array.shape} "
+                                     f"{array.dtype}")
+                setter(i, memoryview(array.reshape(-1)))
+                out[name] = array
+        return cls(function, bound_args, bound_res, buffer, evaluate)
+
+    def __call__(self) -> None:
+        self.evaluate()
+
+    def stats(self) -> dict:
+        return self.buffer.stats()
+
+
+#: Compiler flags tried in turn by :func:`jit_compiled`; the code runs on the machine that
+#: compiles it, so it may use that machine's instruction set.
+JIT_FLAG_SETS = (("-O3", "-march=native"), ("-O2",))
+
+
+def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
+    """``function`` compiled to C by CasADi's JIT (the system C compiler), or, when that is not
+    possible, ``function`` itself; with ``"jit"`` or ``"interpreted (<why>)"``.
+
+    The function is compiled as it is, not expanded to scalar operations: expanded, the GP's
+    serial map over the N+1 points (:func:`mixedplatoon.gp_predict.gp_batch_function`) is
+    unrolled into straight-line code N+1 times as long, which is faster in a hot benchmark loop
+    but, run once per control step with the caches cold, measured about 3x slower than the
+    compiled loop.
+    """
+    inputs = [ca.MX.sym(function.name_in(i), function.sparsity_in(i))
+              for i in range(function.n_in())]
+    reason = "compilation failed"
+    for flags in JIT_FLAG_SETS:
+        try:
+            compiled = ca.Function(f"{function.name()}_jit", inputs, function(*inputs),
+                                   function.name_in(), function.name_out(),
+                                   {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
+                                    "jit_options": {"flags": list(flags), "verbose": False}})
+            compiled(*[np.zeros(function.sparsity_in(i).shape)
+                       for i in range(function.n_in())])
+        except RuntimeError as err:
+            reason = (str(err).strip().splitlines() or [reason])[-1][:120]
+            continue
+        return compiled, "jit"
+    return function, f"interpreted (JIT unavailable: {reason})"
+

@@ -1,0 +1,221 @@
+"""The MPC problem's shared definitions: controller settings, the parameter vector, and the
+interface every QP formulation implements.
+
+A formulation (:mod:`mixedplatoon.qp_condensed`, the condensed QP in the accelerations) builds
+eq. (17a-h) as a parametric CasADi problem ``min f(x; theta) s.t. lbg <= g(x; theta) <= ubg,
+lbx <= x <= ubx`` and tells the controller, through :class:`QpProblem`, where the accelerations
+sit in its decision vector, how to warm-start it from the previous solution, and how to roll an
+acceleration plan out (``rollout``, with the plan checks of :func:`plan_checks`). The controller
+(:mod:`mixedplatoon.mpc`) assumes no variable layout beyond that interface.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Mapping
+from statistics import NormalDist
+from typing import Protocol
+
+import casadi as ca
+import numpy as np
+
+from mixedplatoon.arx import ARX_ORDER
+from mixedplatoon.gp_predict import GP_SPREADS
+
+#: Solver names: CasADi ``qpsol`` plugins, plus ``ipopt`` through ``nlpsol``.
+QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "proxqp", "highs", "qrqp")
+NLP_SOLVERS = ("ipopt",)
+#: QP formulations (config ``control.formulation``); each is a builder of a :class:`QpProblem`.
+FORMULATIONS = ("condensed",)
+
+
+@dataclasses.dataclass(frozen=True)
+class MpcSettings:
+    """Controller parameters (config section ``control``); units in the names."""
+
+    dt_s: float
+    horizon_steps: int
+    q_ref: float
+    q_follow: float
+    r_acc: float
+    q_dv: float
+    r_da: float
+    a_min_mps2: float
+    a_max_mps2: float
+    v_min_mps: float
+    v_max_mps: float
+    gap_m: float
+    p_def: float
+    slack_l1_weight: float
+    slack_l2_weight: float
+    gp_spread: str
+    gp_include_noise: bool
+    gp_plan_shift_steps: int
+    formulation: str
+    solver: str
+    solver_options: Mapping[str, object]
+    feasibility_tol: float
+    warm_start: bool
+    jit_plan_function: bool
+
+    #: Config keys, in field order (config ``horizon`` is the field ``horizon_steps``).
+    KEYS = (
+        "dt_s", "horizon", "q_ref", "q_follow", "r_acc", "q_dv", "r_da", "a_min_mps2",
+        "a_max_mps2", "v_min_mps", "v_max_mps", "gap_m", "p_def", "slack_l1_weight",
+        "slack_l2_weight", "gp_spread", "gp_include_noise", "gp_plan_shift_steps", "formulation",
+        "solver", "solver_options", "feasibility_tol", "warm_start", "jit_plan_function",
+    )
+
+    def __post_init__(self):
+        checks = [
+            ("dt_s", self.dt_s > 0, "a positive number"),
+            ("horizon_steps", self.horizon_steps >= 2, "an integer >= 2"),
+            ("a_min_mps2", self.a_min_mps2 < 0 < self.a_max_mps2, "a_min < 0 < a_max"),
+            ("v_min_mps", self.v_min_mps < self.v_max_mps, "v_min < v_max"),
+            ("p_def", 0.5 <= self.p_def < 1.0, "a probability in [0.5, 1)"),
+            ("gp_spread", self.gp_spread in GP_SPREADS, f"one of {GP_SPREADS}"),
+            ("gp_plan_shift_steps", self.gp_plan_shift_steps in (0, 1), "0 or 1"),
+            ("formulation", self.formulation in FORMULATIONS, f"one of {FORMULATIONS}"),
+            ("solver", self.solver in QP_SOLVERS + NLP_SOLVERS,
+             f"one of {QP_SOLVERS + NLP_SOLVERS}"),
+            ("slack_l1_weight", self.slack_l1_weight > 0, "a positive number"),
+            ("slack_l2_weight", self.slack_l2_weight >= 0, "a non-negative number"),
+        ]
+        for key, ok, expected in checks:
+            if not ok:
+                raise ValueError(f"control parameter {key!r} = {getattr(self, key)!r}: "
+                                 f"expected {expected}")
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, object], solver: str | None = None
+                    ) -> MpcSettings:
+        """Settings from the ``control`` config mapping.
+
+        ``params["solver_options"]`` maps solver name -> CasADi options; the chosen solver's
+        (``solver``, else ``params["solver"]``) are kept.
+        """
+        missing = [k for k in cls.KEYS if k not in params]
+        if missing:
+            raise ValueError(f"control parameters: missing keys {missing}")
+        values = {k: params[k] for k in cls.KEYS}
+        values["horizon_steps"] = values.pop("horizon")
+        if solver is not None:
+            values["solver"] = solver
+        all_options = values["solver_options"] or {}
+        if not isinstance(all_options, Mapping):
+            raise ValueError("control parameter 'solver_options': expected a mapping "
+                             f"solver name -> options, got {all_options!r}")
+        values["solver_options"] = dict(all_options.get(values["solver"]) or {})
+        for key in ("horizon_steps", "gp_plan_shift_steps"):
+            values[key] = int(values[key])
+        for key in ("gp_include_noise", "warm_start", "jit_plan_function"):
+            values[key] = bool(values[key])
+        for key in values:
+            if key not in ("horizon_steps", "gp_plan_shift_steps", "gp_include_noise",
+                           "warm_start", "jit_plan_function", "gp_spread", "formulation",
+                           "solver", "solver_options"):
+                values[key] = float(values[key])
+        return cls(**values)
+
+    @property
+    def z_score(self) -> float:
+        """``Phi^-1(p_def)``."""
+        return NormalDist().inv_cdf(self.p_def)
+
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterLayout:
+    """Where each measured quantity sits in the problem's parameter vector ``theta``."""
+
+    n_av: int
+    horizon_steps: int
+    use_gp: bool
+
+    @functools.cached_property
+    def slices(self) -> dict[str, slice]:
+        n1 = self.horizon_steps + 1
+        sizes = [("p_av", self.n_av), ("v_av", self.n_av), ("p_hv", 1), ("v_hv", 1),
+                 ("v_hv_hist", ARX_ORDER), ("v_last_hist", ARX_ORDER), ("v_ref", n1)]
+        if self.use_gp:
+            sizes += [("gp_mean", n1), ("gp_spread", n1)]
+        return _stack_slices(sizes)
+
+    @property
+    def size(self) -> int:
+        return max(s.stop for s in self.slices.values())
+
+
+def _stack_slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
+    out, start = {}, 0
+    for name, size in sizes:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+
+def plan_checks(settings: MpcSettings, a: ca.SX, pred: Mapping[str, ca.SX]) -> dict[str, ca.SX]:
+    """How far a plan is from its constraints, as expressions of ``a`` and the parameters.
+
+    ``violation``: the largest bound violation (accelerations, velocities at ``j >= 1``), 0 within
+    bounds; ``shortfall``: the largest gap shortfall, AV-AV and HV (with the tightening), 0 when
+    every gap constraint holds without slack. Computed in the compiled plan function, so a
+    step's check costs no numpy calls.
+    """
+    v, pos = pred["v_av"][1:, :], pred["p_av"][1:, :]
+    bound_excess = ca.vertcat(settings.a_min_mps2 - a, a - settings.a_max_mps2,
+                              ca.vec(settings.v_min_mps - v), ca.vec(v - settings.v_max_mps))
+    gap_excess = settings.gap_m + pred["tightening"][1:] - (pos[:, -1] - pred["p_hv"][1:])
+    if pos.shape[1] > 1:
+        gap_excess = ca.vertcat(gap_excess, ca.vec(settings.gap_m - (pos[:, :-1] - pos[:, 1:])))
+    return {"violation": ca.fmax(0, ca.mmax(bound_excess)),
+            "shortfall": ca.fmax(0, ca.mmax(gap_excess))}
+
+
+ROLLOUT_OUTPUTS = ("v_av", "p_av", "v_hv_arx", "v_hv_gp", "p_hv", "var_p_hv", "tightening",
+                   "violation", "shortfall")
+
+
+ROLLOUT_OUTPUTS = ("v_av", "p_av", "v_hv_arx", "v_hv_gp", "p_hv", "var_p_hv", "tightening",
+                   "violation", "shortfall")
+
+
+class QpProblem(Protocol):
+    """What the controller needs of a formulation: the CasADi problem and its variable layout.
+
+    ``x``, ``p`` (= theta, laid out by ``layout``), ``f``, ``g`` and the bounds define the
+    problem; ``rollout`` maps ``(a, theta)`` (``a``: the ``n_acc`` accelerations, AV-major) to
+    :data:`ROLLOUT_OUTPUTS`, the states rolled out by the dynamics and the plan checks.
+    """
+
+    layout: ParameterLayout
+    x: ca.SX
+    p: ca.SX
+    f: ca.SX
+    g: ca.SX
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    rollout: ca.Function
+
+    @property
+    def n_acc(self) -> int:
+        """Number of accelerations (``n_av * horizon_steps``)."""
+
+    @property
+    def n_g(self) -> int:
+        """Number of constraint rows (the size of the constraint multipliers)."""
+
+    def accelerations(self, x: np.ndarray) -> np.ndarray:
+        """The accelerations in decision vector ``x``, shape (n_av, N)."""
+
+    def decision_vector(self, a: np.ndarray) -> np.ndarray:
+        """A decision vector whose accelerations are ``a`` (n_av, N), the rest zero."""
+
+    def write_warm_start(self, previous_x: np.ndarray, previous_a: np.ndarray,
+                         x0: np.ndarray) -> None:
+        """Write into ``x0`` the initial guess from the previous step's solution: its
+        accelerations ``previous_a`` shifted by one step, the rest of ``previous_x`` kept."""

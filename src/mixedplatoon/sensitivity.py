@@ -1,0 +1,118 @@
+"""Stage ``control``, sensitivity: what moves the closed-loop numbers.
+
+Command line (Snakemake rule ``analyse_closed_loop_sensitivity``)::
+
+    python -m mixedplatoon.sensitivity --arx results/<v>/identify/arx.json \\
+        --gp-exact results/<v>/gp/exact.npz --gp-sparse results/<v>/gp/sparse.npz \\
+        --residuals results/<v>/gp/residuals.npz --params '<control json>' \\
+        --sensitivity '<control.sensitivity json>' --scenario '<json>' \\
+        --out results/<v>/tables/closed_loop_sensitivity.csv \\
+        --manifest-dir results/<v>/sensitivity
+
+One scenario is rerun under both controllers with the plant or the settings changed case by
+case (``control.sensitivity.cases``): the plant's GP replaced, its length scales scaled, or
+control keys overridden. The table has one row per case and controller with the closed-loop
+table's columns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mixedplatoon.arx import ArxModel
+from mixedplatoon.gp_predict import GPPredictor, exact_mean_predictor
+from mixedplatoon.metrics import closed_loop_table
+from mixedplatoon.platoon import Scenario
+from mixedplatoon.provenance import atomic_outputs, write_manifest
+from mixedplatoon.timing import run_controllers
+
+SENSITIVITY_PLANTS = ("exact", "sparse", "none")
+
+
+def sensitivity_table(arx: ArxModel, exact_gp, sparse_gp, residuals: tuple | None,
+                      params: Mapping[str, object], scenario: Scenario,
+                      cases: list[Mapping[str, object]]) -> pd.DataFrame:
+    """The scenario under both controllers for each case of ``control.sensitivity.cases``.
+
+    A case may replace the plant's GP (``plant``: ``exact``, ``sparse`` or ``none``), scale the
+    exact GP's length scales (``plant_lengthscale_factor``, refit on ``residuals`` =
+    (inputs, targets) of the GP stage) and override control keys (``control``). Rows: case,
+    controller and the closed-loop table's columns.
+    """
+    rows = []
+    for case in cases:
+        label = str(case["label"])
+        plant_name = case.get("plant", "exact")
+        if plant_name not in SENSITIVITY_PLANTS:
+            raise ValueError(f"sensitivity case {label!r}: plant {plant_name!r}, expected one "
+                             f"of {SENSITIVITY_PLANTS}")
+        plant = {"exact": exact_gp, "sparse": sparse_gp, "none": None}[plant_name]
+        factor = float(case.get("plant_lengthscale_factor", 1.0))
+        if factor != 1.0:
+            if plant_name != "exact" or residuals is None:
+                raise ValueError(f"sensitivity case {label!r}: plant_lengthscale_factor needs "
+                                 "the exact plant GP and the GP's residual data")
+            plant = exact_mean_predictor(residuals[0], residuals[1],
+                                         exact_gp.lengthscales * factor, exact_gp.outputscale,
+                                         exact_gp.noise_variance)
+        case_params = {**params, **(case.get("control") or {})}
+        runs = run_controllers(arx, plant, sparse_gp, case_params, scenario)
+        for _, meta in runs.values():
+            rows.append({"case": label, **meta["summary"]})
+    columns = list(closed_loop_table(rows).columns)
+    return pd.DataFrame(rows).reindex(columns=["case", *columns])
+
+
+def read_residuals(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs, targets) of the GP stage's ``residuals.npz``."""
+    with np.load(path, allow_pickle=False) as data:
+        if "inputs" not in data.files or "targets" not in data.files:
+            raise ValueError(f"{path}: expected arrays 'inputs' and 'targets'")
+        return data["inputs"], data["targets"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.sensitivity",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--arx", type=Path, required=True)
+    parser.add_argument("--gp-exact", type=Path, required=True)
+    parser.add_argument("--gp-sparse", type=Path, required=True)
+    parser.add_argument("--residuals", type=Path, help="the GP stage's residual data (npz)")
+    parser.add_argument("--params", required=True, help="control parameters as JSON")
+    parser.add_argument("--sensitivity", required=True, help="control.sensitivity as JSON")
+    parser.add_argument("--scenario", required=True, help='{"name": ..., <entry>} as JSON')
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--manifest-dir", type=Path, help="writes this job's manifest.json")
+    args = parser.parse_args(argv)
+    try:
+        params, spec = json.loads(args.params), json.loads(args.sensitivity)
+        entry = json.loads(args.scenario)
+        scenario = Scenario.from_config(entry.pop("name"), entry)
+        residuals = None if args.residuals is None else read_residuals(args.residuals)
+        table = sensitivity_table(ArxModel.read(args.arx), GPPredictor.from_npz(args.gp_exact),
+                                  GPPredictor.from_npz(args.gp_sparse), residuals, params,
+                                  scenario, spec["cases"])
+    except ValueError as err:
+        print(f"sensitivity: {err}", file=sys.stderr)
+        return 2
+    with atomic_outputs(args.out) as (tmp,):
+        table.to_csv(tmp, index=False, float_format="%.6g")
+    with pd.option_context("display.width", 250, "display.max_columns", 40):
+        print(table.drop(columns=["mean_step_s", "median_step_s", "max_step_s", "std_step_s"])
+              .to_string(index=False))
+    if args.manifest_dir is not None:
+        inputs = [p for p in (args.arx, args.gp_exact, args.gp_sparse, args.residuals) if p]
+        write_manifest(args.manifest_dir, "sensitivity", inputs, [args.out],
+                       {"control": params, "sensitivity": spec, "scenario": scenario.name})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,218 @@
+"""The closed loop: a platoon of AVs under one controller, the simulated human behind it.
+
+:func:`closed_loop_steps` runs one scenario step by step (a generator, so several loops can run
+side by side, :func:`simulate_lockstep`); :func:`simulate` runs one. Per step k the controller
+measures every position and AV velocity at k, and the HV velocity ``hv_velocity_delay_steps``
+steps late (the published loop hands its MPC the HV velocity of the previous step); the first
+planned acceleration is applied to the AVs (double integrators, eq. 9), and the human plant
+(:mod:`mixedplatoon.human`) advances on the last AV's velocity. Before ``t = 0`` every vehicle
+is taken to have held its initial velocity. Step time (``step_s``) is the controller's work per
+step measured with ``time.perf_counter``: the solve, then the plan's rollout, checks and
+(GP-MPC) the sparse GP at the plan's points, whose mean and spread are the next step's GP
+parameters.
+
+The trace has one row per step (the state at the step and the acceleration applied in it); the
+state after the last step (the final positions at t = duration) is :meth:`Trace.final_state`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import time
+from collections.abc import Iterator, Mapping
+
+import numpy as np
+import pandas as pd
+
+from mixedplatoon.arx import ARX_ORDER, ArxModel
+from mixedplatoon.human import HumanModel
+from mixedplatoon.mpc import Measurement, MpcController, MpcSettings
+from mixedplatoon.platoon import Scenario
+
+LOOP_KEYS = ("hv_velocity_delay_steps", "reference_preview", "plant_v_hv_min_mps",
+             "arx_round_decimals", "timing_repeats")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSettings:
+    """How the loop wires plant and controller (config ``control``)."""
+
+    hv_velocity_delay_steps: int
+    reference_preview: bool
+    plant_v_hv_min_mps: float | None
+    arx_round_decimals: int | None = None
+    timing_repeats: int = 1      # runs of the (deterministic) loop whose step times are pooled
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, object]) -> LoopSettings:
+        missing = [k for k in LOOP_KEYS if k not in params]
+        if missing:
+            raise ValueError(f"control parameters: missing keys {missing}")
+        delay = int(params["hv_velocity_delay_steps"])
+        if delay < 0:
+            raise ValueError(f"control parameter 'hv_velocity_delay_steps' = {delay}: "
+                             "expected >= 0")
+        repeats = int(params["timing_repeats"])
+        if repeats < 1:
+            raise ValueError(f"control parameter 'timing_repeats' = {repeats}: expected >= 1")
+        v_min, decimals = params["plant_v_hv_min_mps"], params["arx_round_decimals"]
+        return cls(delay, bool(params["reference_preview"]),
+                   None if v_min is None else float(v_min),
+                   None if decimals is None else int(decimals), repeats)
+
+    def loop_arx(self, arx: ArxModel) -> ArxModel:
+        """The ARX the loop runs (MPC and plant alike): ``arx``, rounded to
+        ``arx_round_decimals`` when set (the published code hard-codes 4-decimal values)."""
+        if self.arx_round_decimals is None:
+            return arx
+        d = self.arx_round_decimals
+        return ArxModel(arx.dt_s, tuple(round(x, d) for x in arx.c),
+                        tuple(round(x, d) for x in arx.b))
+
+
+
+@dataclasses.dataclass(frozen=True)
+class Trace:
+    """Per-step arrays of one closed-loop run (K steps, K + 1 samples)."""
+
+    t_s: np.ndarray          # (K+1,)
+    v_ref_mps: np.ndarray    # (K+1,)
+    p_av_m: np.ndarray       # (K+1, M)
+    v_av_mps: np.ndarray     # (K+1, M)
+    a_av_mps2: np.ndarray    # (K+1, M), NaN in the last sample (no step)
+    p_hv_m: np.ndarray
+    v_hv_mps: np.ndarray
+    tightening_m: np.ndarray  # largest tightening of the step's problem (horizon end), m
+    slack_m: np.ndarray       # the step's plan's largest gap shortfall, m
+    step_s: np.ndarray
+    status: tuple[str, ...]          # one per step (K)
+    solver_status: tuple[str, ...]
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row per step (the state at the step, the acceleration applied in it)."""
+        M, K = self.p_av_m.shape[1], len(self.status)
+        cols = {"t": self.t_s[:K], "v_ref": self.v_ref_mps[:K]}
+        for i in range(M):
+            cols.update({f"p_av{i + 1}": self.p_av_m[:K, i], f"v_av{i + 1}": self.v_av_mps[:K, i],
+                         f"a_av{i + 1}": self.a_av_mps2[:K, i]})
+        cols.update(p_hv=self.p_hv_m[:K], v_hv=self.v_hv_mps[:K],
+                    gap_hv=self.p_av_m[:K, -1] - self.p_hv_m[:K], tightening=self.tightening_m[:K],
+                    step_s=self.step_s[:K], status=list(self.status), slack_m=self.slack_m[:K],
+                    solver_status=list(self.solver_status))
+        return pd.DataFrame(cols)
+
+    def final_state(self) -> dict:
+        """The state after the last step (t = duration): positions and velocities."""
+        return {"t": float(self.t_s[-1]), "p_av": self.p_av_m[-1].tolist(),
+                "v_av": self.v_av_mps[-1].tolist(), "p_hv": float(self.p_hv_m[-1]),
+                "v_hv": float(self.v_hv_mps[-1])}
+
+
+
+def _history(values: np.ndarray, k: int, n: int, before_start: float) -> np.ndarray:
+    """``values[k], values[k-1], ..., values[k-n+1]``, ``before_start`` for negative indices."""
+    idx = np.arange(k, k - n, -1)
+    out = np.where(idx >= 0, values[np.clip(idx, 0, None)], before_start)
+    return out.astype(np.float64)
+
+
+def measurement(k: int, scenario: Scenario, settings: MpcSettings, loop: LoopSettings,
+                t_s: np.ndarray, p_av: np.ndarray, v_av: np.ndarray, p_hv: np.ndarray,
+                v_hv: np.ndarray) -> Measurement:
+    """What the controller knows at step k (the arrays hold samples 0..k)."""
+    d, N, T = loop.hv_velocity_delay_steps, settings.horizon_steps, settings.dt_s
+    hv = _history(v_hv, k - d, ARX_ORDER + 1, scenario.v0_hv_mps)
+    last = _history(v_av[:, -1], k - 1, ARX_ORDER, scenario.v0_av_mps[-1])
+    horizon_t = t_s[k] + T * np.arange(N + 1) if loop.reference_preview else np.full(N + 1,
+                                                                                    t_s[k])
+    return Measurement(p_av_m=p_av[k].copy(), v_av_mps=v_av[k].copy(), p_hv_m=float(p_hv[k]),
+                       v_hv_mps=float(hv[0]), v_hv_hist_mps=hv[1:], v_last_hist_mps=last,
+                       v_ref_mps=scenario.reference(horizon_t))
+
+
+
+def closed_loop_steps(scenario: Scenario, controller: MpcController, human: HumanModel,
+                      loop: LoopSettings, rng: np.random.Generator) -> Iterator[int]:
+    """One closed loop as a generator: each ``next()`` runs step k; its return value (the
+    ``StopIteration.value``) is the :class:`Trace`. A failed step applies the fallback the
+    controller returns; the human's random draws come from ``rng``. :func:`simulate` runs one
+    loop, :func:`simulate_lockstep` several.
+    """
+    settings = controller.settings
+    if controller.n_av != scenario.n_av:
+        raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the controller "
+                         f"was built for {controller.n_av}")
+    T, M = settings.dt_s, scenario.n_av
+    K = round(scenario.duration_s / T)
+    t_s = T * np.arange(K + 1)
+    p_av, v_av = np.zeros((K + 1, M)), np.zeros((K + 1, M))
+    a_av = np.full((K + 1, M), np.nan)
+    p_hv, v_hv = np.zeros(K + 1), np.zeros(K + 1)
+    p_av[0], v_av[0] = scenario.p0_av_m, scenario.v0_av_mps
+    p_hv[0], v_hv[0] = scenario.p0_hv_m, scenario.v0_hv_mps
+    plant = human.start(scenario.v0_hv_mps, scenario.v0_av_mps[-1], rng)
+    tightening, slack = np.full(K + 1, np.nan), np.full(K + 1, np.nan)
+    step_s = np.full(K + 1, np.nan)
+    status, solver_status = [], []
+    # Warm-up solve on the initial state (first-call allocations; part of building).
+    controller.solve(measurement(0, scenario, settings, loop, t_s, p_av, v_av, p_hv, v_hv),
+                     None, None)
+    previous = None
+    for k in range(K):
+        meas = measurement(k, scenario, settings, loop, t_s, p_av, v_av, p_hv, v_hv)
+        started = time.perf_counter()
+        plan = controller.solve(meas, None if previous is None else previous.gp_next, previous)
+        step_s[k] = time.perf_counter() - started
+        previous = plan
+        a = plan.first_acceleration
+        a_av[k] = a
+        tightening[k] = plan.tightening_m[-1]
+        slack[k] = plan.slack_m
+        status.append(plan.status)
+        solver_status.append(plan.solver_status)
+        v_av[k + 1] = v_av[k] + T * a
+        p_av[k + 1] = p_av[k] + T * v_av[k]
+        p_hv[k + 1] = p_hv[k] + T * v_hv[k]
+        v_hv[k + 1] = plant.advance(v_av[k, -1])
+        yield k
+    return Trace(t_s, scenario.reference(t_s), p_av, v_av, a_av, p_hv, v_hv, tightening, slack,
+                 step_s, tuple(status), tuple(solver_status))
+
+
+def simulate_lockstep(loops: Mapping[str, Iterator[int]]) -> dict[str, Trace]:
+    """Advance several closed loops one step at a time, alternating which goes first.
+
+    Their step times are then measured side by side under the same machine conditions, which
+    is what a comparison of controllers' timings needs. Python's cyclic garbage collector is
+    paused while the loops run.
+    """
+    names, traces = list(loops), {}
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        k = 0
+        while len(traces) < len(names):
+            order = names if k % 2 == 0 else names[::-1]
+            for name in order:
+                if name in traces:
+                    continue
+                try:
+                    next(loops[name])
+                except StopIteration as stop:
+                    traces[name] = stop.value
+            k += 1
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    return {name: traces[name] for name in names}
+
+
+def simulate(scenario: Scenario, controller: MpcController, human: HumanModel,
+             loop: LoopSettings, seed: int = 0) -> Trace:
+    """Run one scenario in closed loop with one controller; the human's draws from ``seed``."""
+    steps = closed_loop_steps(scenario, controller, human, loop, np.random.default_rng(seed))
+    return simulate_lockstep({"run": steps})["run"]
+
+

@@ -1,0 +1,111 @@
+"""The lockstep timing harness: the controllers of a scenario run side by side, repeatedly.
+
+Both controllers advance one step at a time, alternating which goes first
+(:func:`~mixedplatoon.simulation.simulate_lockstep`), so their step times are measured under
+the same machine conditions; the whole loop runs ``timing_repeats`` times and each step's time
+is its median over the runs (:func:`simulate_timed`). :func:`run_controllers` builds the
+controllers of a scenario from the config and returns each one's trace, summary and metadata:
+what the closed-loop stage and the sensitivity stage both run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import numpy as np
+import pandas as pd
+
+from mixedplatoon.arx import ArxModel
+from mixedplatoon.contract import CONTROLLERS
+from mixedplatoon.human import ArxGpHuman, HumanModel
+from mixedplatoon.metrics import summarise
+from mixedplatoon.mpc import MpcController, MpcSettings
+from mixedplatoon.platoon import Scenario
+from mixedplatoon.simulation import LoopSettings, Trace, closed_loop_steps, simulate_lockstep
+
+
+def simulate_timed(scenario: Scenario, controllers: Mapping[str, MpcController],
+                   human: HumanModel, loop: LoopSettings, seed: int = 0
+                   ) -> tuple[dict[str, Trace], dict]:
+    """The controllers in lockstep, run ``loop.timing_repeats`` times; per-step median times.
+
+    Every run starts from freshly reset solvers and gives each controller's human a generator
+    seeded with ``seed`` (the same draws for every controller and every run), so every run
+    takes the same decisions and only its timings differ; a run that does not is an error. Each
+    step's time is the median over the runs, which keeps a step that the machine's scheduler
+    happened to interrupt once from moving the table's means. Returns the traces (those of the
+    first run, with the median step times) and, per controller, the raw timings:
+    ``max_step_any_repeat_s`` (the slowest single step of any run) and the mean of each run.
+    """
+    runs = []
+    for repeat in range(loop.timing_repeats):
+        for controller in controllers.values():
+            controller.reset_solver()
+        runs.append(simulate_lockstep({
+            name: closed_loop_steps(scenario, c, human, loop, np.random.default_rng(seed))
+            for name, c in controllers.items()}))
+        for name, trace in runs[-1].items():
+            first = runs[0][name]
+            if not (np.array_equal(trace.a_av_mps2, first.a_av_mps2, equal_nan=True)
+                    and np.array_equal(trace.p_hv_m, first.p_hv_m)):
+                raise RuntimeError(
+                    f"scenario {scenario.name!r}, controller {name!r}: timing run {repeat + 1} "
+                    "took other decisions than run 1; the loop is not deterministic (set "
+                    "control.timing_repeats to 1 to time a single run)")
+    traces, timing = {}, {}
+    for name in controllers:
+        step_s = np.stack([run[name].step_s for run in runs])      # (repeats, K + 1)
+        traces[name] = dataclasses.replace(runs[0][name], step_s=np.median(step_s, axis=0))
+        timing[name] = {"timing_repeats": loop.timing_repeats,
+                        "max_step_any_repeat_s": float(np.nanmax(step_s)),
+                        "mean_step_per_repeat_s": np.nanmean(step_s, axis=1).tolist()}
+    return traces, timing
+
+
+def build_controller(params: Mapping[str, object], controller: str, n_av: int, arx: ArxModel,
+                     sparse_gp=None) -> MpcController:
+    """The named controller (:data:`~mixedplatoon.contract.CONTROLLERS`) from the control
+    config; the GP-MPC needs the sparse GP."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller {controller!r}: expected one of {CONTROLLERS}")
+    use_gp = controller == "gpmpc"
+    if use_gp and sparse_gp is None:
+        raise ValueError("controller 'gpmpc' needs the sparse GP (--gp-sparse)")
+    return MpcController.for_predictor(MpcSettings.from_params(params), arx, n_av,
+                                       sparse_gp if use_gp else None)
+
+
+def run_controllers(arx: ArxModel, plant_gp, sparse_gp, params: Mapping[str, object],
+                    scenario: Scenario, controllers: tuple[str, ...] = CONTROLLERS
+                    ) -> dict[str, tuple[pd.DataFrame, dict]]:
+    """Build the controllers and run the scenario with all of them in lockstep, timed.
+
+    The human is ARX + ``plant_gp``'s mean (``None``: ARX alone). Returns controller name ->
+    (trace frame, run metadata with its summary row).
+    """
+    loop = LoopSettings.from_params(params)
+    arx = loop.loop_arx(arx)
+    human = ArxGpHuman(arx, plant_gp, loop.plant_v_hv_min_mps)
+    built = {name: build_controller(params, name, scenario.n_av, arx, sparse_gp)
+             for name in controllers}
+    traces, timing = simulate_timed(scenario, built, human, loop)
+    out = {}
+    for name, controller in built.items():
+        frame, final = traces[name].to_frame(), traces[name].final_state()
+        summary = summarise(frame, final, scenario.name, name, scenario.n_av,
+                            controller.settings, timing[name])
+        out[name] = frame, {
+            "scenario": scenario.name, "controller": name, "n_av": scenario.n_av,
+            "solver": controller.settings.solver, "build_s": controller.build_s,
+            "plan_function": controller.plan_function_kind,
+            "loop_dt_s": controller.settings.dt_s, "arx_dt_s": arx.dt_s,
+            "arx_steps_per_loop_step": 1, "arx": arx.to_json(),
+            "hv_velocity_delay_steps": loop.hv_velocity_delay_steps,
+            "timed_in_lockstep_with": [n for n in built if n != name],
+            "status_counts": {s: int(n) for s, n in frame["status"].value_counts().items()},
+            "final_state": final,
+            "timing": timing[name],
+            "summary": summary,
+        }
+    return out

@@ -287,8 +287,11 @@ def _load_predictor(path: Path, kind: str) -> GPPredictor:
 
 
 def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[str, Path],
-        params: dict, tables_dir: Path, fig_dir: Path, manifest_dir: Path) -> list[Path]:
-    """Score, time and plot the GP models of one variant; return the paths written."""
+        params: dict, tables_dir: Path, fig_dir: Path, manifest_dir: Path,
+        description_path: Path | None = None) -> list[Path]:
+    """Score, time and plot the GP models of one variant (on the test logs of
+    ``description_path`` when given, else of the folder's ``dataset.json``); return the paths
+    written."""
     for key in ("timing", "band_sigma", "comparison_log"):
         if key not in params:
             raise EvaluationError(f"params: missing key {key!r}")
@@ -297,7 +300,7 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
             raise EvaluationError(f"{path}: not found (run the identify stage first)")
     model = ArxModel.read(arx_path)
     predictors = {kind: _load_predictor(gp_paths[kind], kind) for kind in KINDS}
-    description, logs = read_dataset(dataset_dir)
+    description, logs = read_dataset(dataset_dir, description_path)
     if params["comparison_log"] not in description.test:
         raise EvaluationError(f"params key 'comparison_log': {params['comparison_log']!r} is not "
                               f"a test log of {dataset_dir} (test logs {list(description.test)})")
@@ -330,7 +333,7 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     outputs += plot_sparse_vs_exact(compared, table, predictors, band,
                                     fig_dir / "gp_sparse_vs_exact")
     inputs = [Path(arx_path), Path(arx_rmse_path), *(Path(gp_paths[k]) for k in KINDS),
-              Path(dataset_dir) / "dataset.json"]
+              description_path or Path(dataset_dir) / "dataset.json"]
     inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.test]
     write_manifest(manifest_dir, "evaluate", inputs, outputs, params)
     return outputs
@@ -349,11 +352,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tables-dir", type=Path, required=True)
     parser.add_argument("--fig-dir", type=Path, required=True)
     parser.add_argument("--manifest-dir", type=Path, required=True)
+    parser.add_argument("--description", type=Path,
+                        help="a dataset.json naming train/test logs of --dataset (a data split)")
     args = parser.parse_args(argv)
     try:
         run(args.dataset, args.arx, args.arx_rmse,
             {"exact": args.gp_exact, "sparse": args.gp_sparse}, json.loads(args.params),
-            args.tables_dir, args.fig_dir, args.manifest_dir)
+            args.tables_dir, args.fig_dir, args.manifest_dir, args.description)
     except (LogValidationError, EvaluationError) as err:
         print(f"evaluate: invalid input: {err}", file=sys.stderr)
         return 2

@@ -660,8 +660,11 @@ def _require(params: dict, keys, where="params"):
         raise GPTrainingError(f"{where}: missing key(s) {missing}")
 
 
-def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path) -> list[Path]:
-    """Train, check and export the exact and the sparse GP of one variant; return the paths."""
+def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path,
+        description_path: Path | None = None) -> list[Path]:
+    """Train, check and export the exact and the sparse GP of one variant (on the train logs
+    of ``description_path`` when given, else of the folder's ``dataset.json``); return the
+    paths written."""
     _require(params, ("stride", "min_points", "seed", "threads", "check_points", "exact",
                       "sparse"))
     _require(params["exact"], ("starts", "bounds", "screen_stride", "max_iterations"),
@@ -672,7 +675,7 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path) -> list[
     if not arx_path.exists():
         raise GPTrainingError(f"{arx_path}: ARX model not found (run the identify stage first)")
     model = ArxModel.read(arx_path)
-    description, logs = read_dataset(dataset_dir)
+    description, logs = read_dataset(dataset_dir, description_path)
     data = residual_data(model, [logs[i] for i in description.train], params["stride"])
     source = (f"residual data of train logs {list(description.train)} at dt {model.dt_s} s, "
               f"stride {data.stride}")
@@ -758,7 +761,7 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path) -> list[
         np.savez(tmp_data, inputs=inputs, targets=targets, input_names=np.array(INPUT_NAMES))
     write_json_atomic(out_dir / "training.json", summary)
     outputs = [*paths, out_dir / "training.json"]
-    inputs_used = [arx_path, Path(dataset_dir) / "dataset.json"]
+    inputs_used = [arx_path, description_path or Path(dataset_dir) / "dataset.json"]
     inputs_used += [Path(dataset_dir) / f"{i}.csv" for i in description.train]
     write_manifest(out_dir, "gp", inputs_used, outputs, params)
     return outputs
@@ -771,9 +774,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arx", type=Path, required=True, help="arx.json of the identify stage")
     parser.add_argument("--params", required=True, help="stage parameters as JSON")
     parser.add_argument("--out-dir", type=Path, required=True)
+    parser.add_argument("--description", type=Path,
+                        help="a dataset.json naming train/test logs of --dataset (a data split)")
     args = parser.parse_args(argv)
     try:
-        run(args.dataset, args.arx, json.loads(args.params), args.out_dir)
+        run(args.dataset, args.arx, json.loads(args.params), args.out_dir, args.description)
     except (LogValidationError, GPTrainingError) as err:
         print(f"gp: invalid input: {err}", file=sys.stderr)
         return 2

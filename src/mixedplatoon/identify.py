@@ -191,9 +191,11 @@ def plot_arx_test_logs(model: ArxModel, logs: list[DriverLog], stem):
     return save_figure(fig, stem)
 
 
-def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path) -> list[Path]:
-    """Identify the driver model of one variant; return the paths written."""
-    description, logs = read_dataset(dataset_dir)
+def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path,
+        description_path: Path | None = None) -> list[Path]:
+    """Identify the driver model of one variant (on the logs of ``description_path`` when
+    given, else of the folder's ``dataset.json``); return the paths written."""
+    description, logs = read_dataset(dataset_dir, description_path)
     dt_s = float(params["model_dt_s"])
     profile_ids = description.logs if params["profiles_from"] == "all" else description.train
     profiles = mean_profiles([logs[i] for i in profile_ids], dt_s)
@@ -230,7 +232,7 @@ def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path) -> list[P
     with atomic_outputs(out_dir / "arx_rmse.csv") as (tmp,):
         rmse_table.to_csv(tmp, index=False, float_format="%.6f")
     outputs += [out_dir / "tf.json", out_dir / "arx.json", out_dir / "arx_rmse.csv"]
-    inputs = [Path(dataset_dir) / "dataset.json"]
+    inputs = [description_path or Path(dataset_dir) / "dataset.json"]
     inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.logs]
     write_manifest(out_dir, "identify", inputs, outputs, params)
     return outputs
@@ -243,9 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params", required=True, help="stage parameters as JSON")
     parser.add_argument("--out-dir", type=Path, required=True)
     parser.add_argument("--fig-dir", type=Path, required=True)
+    parser.add_argument("--description", type=Path,
+                        help="a dataset.json naming train/test logs of --dataset (a data split)")
     args = parser.parse_args(argv)
     try:
-        run(args.dataset, json.loads(args.params), args.out_dir, args.fig_dir)
+        run(args.dataset, json.loads(args.params), args.out_dir, args.fig_dir, args.description)
     except LogValidationError as err:
         print(f"identify: invalid input: {err}", file=sys.stderr)
         return 2

@@ -147,10 +147,11 @@ def write_log(log: DriverLog, path: str | Path) -> None:
     pd.DataFrame({c: log[c] for c in COLUMNS}).to_csv(path, index=False, float_format="%.17g")
 
 
-def read_description(folder: str | Path) -> DatasetDescription:
-    """Read and check ``dataset.json`` of a dataset folder; every named log must exist."""
+def read_description(folder: str | Path, path: str | Path | None = None) -> DatasetDescription:
+    """Read and check ``dataset.json`` of a dataset folder (or the description at ``path``,
+    e.g. a data split, naming logs of that folder); every named log must exist."""
     folder = Path(folder)
-    path = folder / DESCRIPTION_NAME
+    path = folder / DESCRIPTION_NAME if path is None else Path(path)
     if not path.exists():
         raise LogValidationError(
             f"{path}: dataset description not found; expected a JSON file with keys "
@@ -191,9 +192,11 @@ def write_description(description: DatasetDescription, folder: str | Path) -> Pa
     return path
 
 
-def read_dataset(folder: str | Path) -> tuple[DatasetDescription, dict[str, DriverLog]]:
-    """The description and every validated log it names."""
-    description = read_description(folder)
+def read_dataset(folder: str | Path, description_path: str | Path | None = None
+                 ) -> tuple[DatasetDescription, dict[str, DriverLog]]:
+    """The description (the folder's ``dataset.json``, or ``description_path``) and every
+    validated log it names."""
+    description = read_description(folder, description_path)
     logs = {log_id: read_log(Path(folder) / f"{log_id}.csv") for log_id in description.logs}
     return description, logs
 

@@ -22,6 +22,9 @@ include: "workflow/rules/identify.smk"
 include: "workflow/rules/gp.smk"
 include: "workflow/rules/evaluate.smk"
 include: "workflow/rules/control.smk"
+include: "workflow/rules/generalisation.smk"
+include: "workflow/rules/published.smk"
+include: "workflow/rules/scaling.smk"
 # Stage rule files go above this line; report.smk reads their targets and stays last.
 include: "workflow/rules/report.smk"
 

@@ -132,8 +132,9 @@ def test_timing_counts_calls_within_the_budget(predictors):
 # --- command line ----------------------------------------------------------------------------
 
 @pytest.fixture
-def stage_inputs(tmp_path, predictors):
-    """A dataset folder, arx.json, identify's arx_rmse.csv and two exported predictors."""
+def stage_inputs(tmp_path, predictors, evaluate_params):
+    """A dataset folder, arx.json, identify's arx_rmse.csv (scored as the evaluation scores)
+    and two exported predictors."""
     data = tmp_path / "data"
     data.mkdir()
     logs = {log_id: hv_log(log_id, s) for s, log_id in enumerate(("1_AA", *TEST_LOGS))}
@@ -141,7 +142,7 @@ def stage_inputs(tmp_path, predictors):
         write_log(log, data / f"{log.log_id}.csv")
     write_description(DatasetDescription("synthetic", ("1_AA",), TEST_LOGS), data)
     (tmp_path / "arx.json").write_text(json.dumps(MODEL.to_json()))
-    identify_rmse_table(MODEL, [logs[i] for i in TEST_LOGS]).to_csv(
+    identify_rmse_table(MODEL, [logs[i] for i in TEST_LOGS], evaluate_params["scoring"]).to_csv(
         tmp_path / "arx_rmse.csv", index=False, float_format="%.6f")
     for kind, predictor in predictors.items():
         predictor.to_npz(tmp_path / f"{kind}.npz")

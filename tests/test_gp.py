@@ -15,7 +15,8 @@ from mixedplatoon import gp
 from mixedplatoon.arx import ArxModel, TransferFunction, discretise, free_run
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function, lagged_inputs
-from mixedplatoon.logs import DatasetDescription, write_description, write_log
+from mixedplatoon.logs import DatasetDescription, read_dataset, write_description, write_log
+from mixedplatoon.scoring import scored_log
 
 HYPER = gp.Hyperparameters(lengthscales=(2.5, 4.0), outputscale=1.7, noise_variance=0.04)
 #: Relative agreement of the exported predictors with GPyTorch (the issue's 1e-8).
@@ -45,7 +46,9 @@ def one_torch_thread():
 
 @pytest.fixture(scope="module")
 def gp_params():
-    return stage_params(load_config(ROOT / "workflow" / "config.yaml"), "reference", "gp")
+    """The consistent variant's gp parameters: the ML-II GPs of eq. (5)-(7) (the reference
+    variant's calibrated plant GP is tested in :func:`test_cli_exports_the_calibrated_plant`)."""
+    return stage_params(load_config(ROOT / "workflow" / "config.yaml"), "consistent", "gp")
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +88,8 @@ def test_residuals_are_what_the_free_running_arx_misses():
     v_av2 = 10.0 + 5.0 * np.sin(t / 4.0)
     arx = free_run(model, v_av2)
     offset = 0.3 * np.cos(t)
-    inputs, targets = gp.log_residuals(model, synthetic_log("1_AA", v_av2, arx + offset))
+    inputs, targets = scored_log(model, synthetic_log("1_AA", v_av2, arx + offset),
+                                 "pipeline").residuals()
     np.testing.assert_allclose(targets, offset[1:], atol=1e-9)
     np.testing.assert_allclose(inputs[:, 0], (arx + offset)[:-1], atol=1e-9)
     np.testing.assert_allclose(inputs[:, 1], v_av2[:-1], atol=1e-9)
@@ -95,7 +99,7 @@ def test_residual_data_concatenates_the_logs_then_takes_every_stride_th_point():
     model = ArxModel(0.1, (0.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))   # v[k] = u[k-1]
     logs = [synthetic_log(f"{s}_AA", np.full(41, float(s)), np.arange(41.0)) for s in (1, 2)]
     data = gp.residual_data(model, logs, 5)
-    parts = [gp.log_residuals(model, log) for log in logs]
+    parts = [scored_log(model, log, "pipeline").residuals() for log in logs]
     every = np.concatenate([p[1] for p in parts])
     assert data.n_points == len(range(0, 80, 5))
     np.testing.assert_array_equal(data.targets_mps, every[::5])
@@ -330,6 +334,45 @@ def test_cli_trains_exports_and_records(tmp_path, arx_file, small_params):
     assert manifest["stage"] == "gp" and str(out / "exact.npz") in manifest["outputs"]
     residuals = np.load(out / "residuals.npz")
     assert residuals["inputs"].shape == (summary["n_points"], 2)
+
+
+def test_cli_exports_the_calibrated_plant(tmp_path, arx_file, small_params):
+    """exact.hyperparameters 'calibrated': the exact export is the constant-mean isotropic GP of
+    the calibration record, the sparse GP approximates it (same offset); without the record
+    the stage refuses to run."""
+    from mixedplatoon import calibration as cal
+
+    arx_path, model = arx_file
+    dataset = synthetic_dataset(tmp_path / "data", model)
+    params = json.loads(json.dumps(dict(small_params, stride=2, check_points=50,
+                                        scoring="published")))
+    params["exact"]["hyperparameters"] = "calibrated"
+    params["sparse"].update(method="fitc", refit_hyperparameters=False)
+    _, logs = read_dataset(dataset)
+    description = json.loads((dataset / "dataset.json").read_text())
+    data = gp.residual_data(model, [logs[i] for i in description["train"]], 2, "published")
+    ls, ratio = 3.0, 0.4
+    beta, _ = cal.constant_mean_gp_weights(data.inputs, data.targets_mps, ls, ratio)
+    record = {"lengthscale": ls, "noise_to_signal": ratio, "beta": beta,
+              "outputscale": cal.profiled_outputscale(data.inputs, data.targets_mps, ls, ratio),
+              "training_logs": description["train"]}
+    (tmp_path / "cal.json").write_text(json.dumps(record))
+    out = tmp_path / "gp"
+    args = ["--dataset", str(dataset), "--arx", str(arx_path), "--params", json.dumps(params),
+            "--out-dir", str(out)]
+    assert gp.main(args) == 2 and not out.exists()
+    assert gp.main([*args, "--calibration", str(tmp_path / "cal.json")]) == 0
+    exact = GPPredictor.from_npz(out / "exact.npz")
+    sparse = GPPredictor.from_npz(out / "sparse.npz")
+    assert exact.mean_offset == pytest.approx(beta) == sparse.mean_offset
+    np.testing.assert_allclose(exact.lengthscales, [ls, ls])
+    q = data.inputs[::40]
+    np.testing.assert_allclose(exact.predict(q)[0], cal.constant_mean_gp_mean(
+        data.inputs, data.targets_mps, ls, ratio, q), atol=1e-9)
+    np.testing.assert_allclose(sparse.lengthscales, [ls, ls])       # hyperparameters kept
+    summary = json.loads((out / "training.json").read_text())
+    assert "calibrated" in summary["exact"]["model"]
+    assert str(tmp_path / "cal.json") in json.loads((out / "manifest.json").read_text())["inputs"]
 
 
 def test_cli_refuses_too_few_points_and_writes_nothing(tmp_path, arx_file, small_params,

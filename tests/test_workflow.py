@@ -22,7 +22,7 @@ INGEST = {"fetch_raw_data", "convert_raw_data"}
 IDENTIFY = {"identify_driver_model"}
 GP = {"train_gp_models", "evaluate_models"}
 CONTROL = {"simulate_platoon", "tabulate_closed_loop", "benchmark_mpc_solvers",
-           "analyse_closed_loop_sensitivity"}
+           "analyse_closed_loop_sensitivity", "analyse_controller_scaling"}
 REPORT = {"check_artifacts", "write_summary", "all"}
 
 
@@ -95,31 +95,42 @@ def test_touching_a_module_is_not_a_change(project):
     assert planned_jobs(project) == {}
 
 
-#: Job counts of everything downstream of the GP models, both variants, two scenarios.
-AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 4, "benchmark_mpc_solvers": 2,
-            "analyse_closed_loop_sensitivity": 2, "tabulate_closed_loop": 2}
+#: Job counts of everything downstream of the GP models, both variants, three scenarios.
+AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 6, "benchmark_mpc_solvers": 2,
+            "analyse_closed_loop_sensitivity": 2, "analyse_controller_scaling": 2,
+            "tabulate_closed_loop": 2}
 REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
+#: The data splits' GP jobs (6 splits x 2 variants) and their collection.
+SPLIT_GP = {"train_split_gp_models": 12, "evaluate_split_models": 12,
+            "tabulate_generalisation": 2}
+#: The reference variant's plant calibration (it reads the gp stage's training set) and the
+#: comparison with the published runs (it reads the closed loop).
+PUBLISHED = {"calibrate_plant_gp": 1, "compare_published_runs": 1}
 
 
 def test_identify_module_change_replans_identify_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/identify.py")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     **AFTER_GP, **REPORT_JOBS}
+                                     "identify_split": 12, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
+                                     **REPORT_JOBS}
 
 
 def test_gp_module_change_replans_gp_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/gp.py")
-    assert planned_jobs(project) == {"train_gp_models": 2, **AFTER_GP, **REPORT_JOBS}
+    assert planned_jobs(project) == {"train_gp_models": 2, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
+                                     **REPORT_JOBS}
 
 
 def test_data_csv_change_replans_every_stage_after_ingest(project):
     path = project / "data/raw/g1/1_RZ.csv"
     path.write_text(path.read_text() + "\n")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     **AFTER_GP, **REPORT_JOBS}
+                                     "identify_split": 12, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
+                                     **REPORT_JOBS}
 
 
 def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(project):
+    """Not the published comparison either: it reads emergency_braking's runs only."""
     edit_config(project, lambda c: c["scenarios"]["five_av_hard_braking"].update(
         duration_s=50.0))
     assert planned_jobs(project) == {"simulate_platoon": 2, "tabulate_closed_loop": 2,
@@ -139,6 +150,11 @@ def test_sensitivity_cases_do_not_replan_the_solver_benchmark(project):
 def test_solver_benchmark_cases_do_not_replan_the_closed_loop(project):
     edit_config(project, lambda c: c["defaults"]["control"]["benchmark"]["cases"].pop())
     assert planned_jobs(project) == {"benchmark_mpc_solvers": 2, **REPORT_JOBS}
+
+
+def test_scaling_cells_replan_the_scaling_stage_only(project):
+    edit_config(project, lambda c: c["defaults"]["control"]["scaling"]["horizons"].pop())
+    assert planned_jobs(project) == {"analyse_controller_scaling": 2, **REPORT_JOBS}
 
 
 def test_identify_parameter_of_one_variant_replans_only_that_variant(project):
@@ -163,11 +179,106 @@ def test_mpc_parameter_replans_closed_loop_and_report_only(project):
         q_ref=float(c["defaults"]["control"]["q_ref"]) + 1.0))
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
-    assert planned <= CONTROL | REPORT
+    assert planned <= CONTROL | REPORT | {"compare_published_runs"}
 
 
 def test_control_module_change_replans_closed_loop_and_report_only(project):
     append_comment(project / "src/mixedplatoon/mpc.py")
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
-    assert planned <= CONTROL | REPORT
+    assert planned <= CONTROL | REPORT | {"compare_published_runs"}
+
+
+# --- data splits and datasets side by side ----------------------------------------------------
+
+#: Jobs of one data split, both variants (the description is shared by the variants).
+ONE_SPLIT = {"write_split_description": 1, "identify_split": 2, "train_split_gp_models": 2,
+             "evaluate_split_models": 2}
+
+
+def test_adding_a_split_replans_only_that_split_and_the_collection(project):
+    edit_config(project, lambda c: c["splits"]["g1"].update(
+        lodo_YN_ZH={"train": ["1_RZ", "2_RZ", "3_RZ"],
+                    "test": ["1_YN", "2_YN", "3_YN", "1_ZH", "2_ZH", "3_ZH"]}))
+    assert planned_jobs(project) == {**ONE_SPLIT, "tabulate_generalisation": 2, **REPORT_JOBS}
+
+
+def test_editing_one_split_replans_only_that_split_and_the_collection(project):
+    edit_config(project, lambda c: c["splits"]["g1"]["loso_2"]["train"].pop())
+    assert planned_jobs(project) == {**ONE_SPLIT, "tabulate_generalisation": 2, **REPORT_JOBS}
+
+
+def planned_outputs(workdir: Path) -> list[str]:
+    """Every output path of the jobs ``snakemake -n`` plans (rule ``all`` has none)."""
+    out = snakemake(workdir, "-n")
+    return [path.strip() for line in out.splitlines() if line.strip().startswith("output:")
+            for path in line.split("output:", 1)[1].split(",")]
+
+
+def mark_complete(workdir: Path) -> None:
+    """Place every output of the current config's DAG and record it as up to date."""
+    for line in snakemake(workdir, "--summary").splitlines()[1:]:
+        path = workdir / line.split("\t")[0]
+        if line.strip() and not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.touch()
+    snakemake(workdir, "--touch")
+
+
+def write_csv_dataset(workdir: Path, name: str, train: list[str], test: list[str]) -> None:
+    """A small valid dataset folder data/raw/<name>/ (README, "Your own data")."""
+    import numpy as np
+
+    from conftest import synthetic_log
+    from mixedplatoon.logs import DatasetDescription, write_description, write_log
+
+    folder = workdir / "data/raw" / name
+    folder.mkdir(parents=True)
+    t = np.arange(0.0, 30.0, 0.1)
+    for i, log_id in enumerate(train + test):
+        v = 15.0 + 2.0 * np.sin(0.2 * t + i)
+        write_log(synthetic_log(log_id, v, v - 0.5), folder / f"{log_id}.csv")
+    write_description(DatasetDescription(name, tuple(train), tuple(test)), folder)
+
+
+def test_second_dataset_lives_beside_the_default_and_switching_back_plans_nothing(project):
+    default_config = (project / "workflow/config.yaml").read_text()
+    write_csv_dataset(project, "mystudy", ["1_A", "2_A", "1_B"], ["2_B"])
+
+    def select_mystudy(c):
+        c["dataset"] = {"name": "mystudy", "source": "csv", "train": ["1_A", "2_A", "1_B"],
+                        "test": ["2_B"]}
+        c["defaults"]["evaluate"]["comparison_log"] = "2_B"
+
+    edit_config(project, select_mystudy)
+    outputs = planned_outputs(project)
+    assert outputs, "selecting another dataset plans its whole pipeline"
+    assert all(p.startswith("results/mystudy/") for p in outputs), [
+        p for p in outputs if not p.startswith("results/mystudy/")][:5]
+    jobs = planned_jobs(project)
+    assert jobs["identify_driver_model"] == 2 and jobs["tabulate_generalisation"] == 2
+    assert not set(jobs) & (INGEST | {"write_split_description", "identify_split"})
+    mark_complete(project)
+    assert (project / "results/mystudy/reference/tables/generalisation.csv").exists()
+
+    (project / "workflow/config.yaml").write_text(default_config)
+    assert planned_jobs(project) == {}
+    assert (project / "results/mystudy/consistent/identify/arx.json").exists()
+    edit_config(project, select_mystudy)
+    assert planned_jobs(project) == {}
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda s: s["lodo_YN"]["test"].append("4_YN"),
+     "split 'lodo_YN': test log '4_YN' is not a log of the dataset; expected one of 1_RZ"),
+    (lambda s: s["loso_1"]["train"].append("1_YN"),
+     "split 'loso_1': log '1_YN' is in both train and test; expected disjoint"),
+    (lambda s: s["lodo_RZ"].update(train=[]),
+     "split 'lodo_RZ': train is empty; expected at least one log id"),
+])
+def test_bad_split_is_refused_before_any_job_runs(project, edit, message):
+    edit_config(project, lambda c: edit(c["splits"]["g1"]))
+    result = subprocess.run(["snakemake", "--cores", "1", "-n"], cwd=project,
+                            capture_output=True, text=True, check=False)
+    assert result.returncode != 0
+    assert f"config splits.g1: {message}" in result.stdout + result.stderr

@@ -9,6 +9,20 @@ raw_mat: null
 raw_url: https://github.com/CL2-UWaterloo/GP-MPC-of-Platooning/raw/6811f897403f1fe16d847abdb491bdf5e7155dcf/GP_training/G1.mat
 raw_sha256: 630db2e3f957435eee62c32b7dab35e97feb4faa3eb5f36b26904814da8fae96
 
+# The authors' two published closed-loop runs (../shared/data/published/README.md): a folder
+# holding both files, or null to download them from their URLs. Either way they are placed at
+# data/raw/published/<run>.mat and each sha256 must equal the pinned one.
+published_dir: null
+published_runs:
+  nominal:
+    file: nominal_q5_r20_60s.mat
+    url: https://github.com/CL2-UWaterloo/GP-MPC-of-Platooning/raw/6811f897403f1fe16d847abdb491bdf5e7155dcf/SparseGP_ARX_simulation/ARX_simulation/q5_r20_60s.mat
+    sha256: 93232f75bb44724e2e68902af78556267c8cb70309900f42c8a87335ed012491
+  gpmpc:
+    file: gpmpc_q5_r20_60s.mat
+    url: https://github.com/CL2-UWaterloo/GP-MPC-of-Platooning/raw/6811f897403f1fe16d847abdb491bdf5e7155dcf/SparseGP_ARX_simulation/SparseGP_simulation/q5_r20_60s.mat
+    sha256: dbeebe9b316c1678f3f4664f8b30094a54c77a7d44b0ac76b36ad882b8ac4f64
+
 # The driver logs: data/raw/<name>/<S>_<driver>.csv plus dataset.json. source g1_mat converts
 # G1.mat into that folder; source csv reads a folder you made (see README, "Your own data").
 dataset:
@@ -16,6 +30,21 @@ dataset:
   source: g1_mat
   train: [1_YN, 1_ZH, 2_ZH, 2_RZ, 3_ZH, 3_RZ]
   test: [1_RZ, 2_YN, 3_YN]          # the paper's Dataset 1, 2, 3
+
+# Data splits (README, "Generalisation across drivers"), per dataset name: split -> the logs
+# that train (TF fit on their profiles, GP on their residuals) and the logs that test. Only the
+# selected dataset's splits run; `paper`, the dataset's own train/test above, always does
+# (its rows are the main run's). Checked at start: every log must be one of the dataset's, and
+# train and test disjoint and non-empty. What a split holds out is derived from the log ids.
+splits:
+  g1:
+    lodo_YN: {train: [1_RZ, 1_ZH, 2_RZ, 2_ZH, 3_RZ, 3_ZH], test: [1_YN, 2_YN, 3_YN]}
+    lodo_ZH: {train: [1_RZ, 1_YN, 2_RZ, 2_YN, 3_RZ, 3_YN], test: [1_ZH, 2_ZH, 3_ZH]}
+    lodo_RZ: {train: [1_YN, 1_ZH, 2_YN, 2_ZH, 3_YN, 3_ZH], test: [1_RZ, 2_RZ, 3_RZ]}
+    loso_1: {train: [2_RZ, 2_YN, 2_ZH, 3_RZ, 3_YN, 3_ZH], test: [1_RZ, 1_YN, 1_ZH]}
+    loso_2: {train: [1_RZ, 1_YN, 1_ZH, 3_RZ, 3_YN, 3_ZH], test: [2_RZ, 2_YN, 2_ZH]}
+    loso_3: {train: [1_RZ, 1_YN, 1_ZH, 2_RZ, 2_YN, 2_ZH], test: [3_RZ, 3_YN, 3_ZH]}
+run_splits: null                    # null: every split of the dataset; or a list of their names
 
 run_variants: [reference, consistent]
 
@@ -25,6 +54,7 @@ defaults:
     model_dt_s: 0.25                # sample time of the ARX and the GP data (s)
     tf_source: fitted               # fitted: least squares on the mean profiles; reference: authors'
     profiles_from: all              # which logs make the driver-mean profiles: all | train
+    scoring: pipeline               # ARX RMSE samples: pipeline (resampled) | published (see README)
     reference_tf: {K: 1.0, Tz: 6.96, Tw: 4.76, gamma: 0.65, Td: 0.512}
     fit:
       bounds:
@@ -39,11 +69,13 @@ defaults:
         - {K: 1.0, Tz: 10.0, Tw: 8.0, gamma: 1.0, Td: 0.2}
   gp:                               # GP correction g(v_H[k-1], v_AV2[k-1]), eq. (3b)-(7)
     stride: 5                       # every 5th residual of the concatenated train logs (authors)
+    scoring: pipeline               # residual samples: pipeline (resampled) | published (GP_training.m)
     min_points: 50                  # fewer training points are refused
     seed: 0                         # torch.manual_seed and the inducing-point restarts
     threads: 1                      # torch threads per training job
     check_points: 200               # random points of the export-vs-GPyTorch check
     exact:                          # GPyTorch ExactGP, maximum marginal likelihood
+      hyperparameters: ml2          # ml2: ARD zero-mean, ML-II (eq. 5-7) | calibrated: published plant
       # starts and bounds: lengthscale in input standard deviations, outputscale and
       # noise_variance in target variances
       starts:                       # deterministic L-BFGS-B starts; the best is kept
@@ -72,6 +104,7 @@ defaults:
       seed: 0                       # the random query points
     band_sigma: 2.0                 # the figures' band: mean +- band_sigma * predictive std
     comparison_log: 3_YN            # test log of the sparse vs exact vs ARX figure
+    scoring: pipeline               # RMSE samples: pipeline (resampled) | published (the authors')
   control:                          # nominal MPC and GP-MPC, eq. (17); the closed loop
     dt_s: 0.25                      # loop sample time T (s)
     horizon: 6                      # prediction horizon N (steps)
@@ -99,8 +132,18 @@ defaults:
     warm_start: true                # start from the previous plan, shifted (not DAQP: no guess)
     jit_plan_function: true         # compile the plan's rollout + GP to C (falls back if it cannot)
     timing_repeats: 15              # runs of each closed loop; a step's time is its median over them
-    formulation: condensed          # QP layout: condensed (accelerations + slacks as the variables)
-    solver: daqp                    # a CasADi qpsol plugin or ipopt; see benchmark_mpc_solvers
+    # QP layout: condensed (accelerations + slacks, dense), sparse (stage-wise: states, inputs
+    # and slacks per stage, the dynamics as equality constraints) or auto: sparse when
+    # n_av * horizon >= auto_sparse_min_accelerations, else condensed. The crossover is measured
+    # by the scaling stage (tables/scaling.csv, consistent variant, GP-MPC on recorded closed-loop
+    # problems, median step of condensed/DAQP against sparse/PIQP, 2 shared cores): the two
+    # are within 20 % of each other at 60 accelerations (2 AVs N = 30: 1.5 vs 1.8 ms; 10 AVs
+    # N = 6: 1.4 vs 1.3 ms), condensed is 3-6x faster below (2 AVs N = 6: 0.05 vs 0.29 ms),
+    # sparse 2-20x faster above (10 AVs N = 20: 62 vs 5.8 ms).
+    formulation: auto
+    auto_sparse_min_accelerations: 60
+    solver: daqp                    # the condensed QP's solver (a qpsol plugin or ipopt); see benchmark_mpc_solvers
+    sparse_solver: piqp             # the sparse QP's solver; see the scaling stage
     solver_options:                 # CasADi options per solver (error_on_fail is set by the code)
       qpoases: {printLevel: none}
       daqp: {}
@@ -111,7 +154,11 @@ defaults:
                proxqp: {eps_abs: 1.0e-9, max_iter: 10000}}
       highs: {highs: {output_flag: false, log_to_console: false}}
       qrqp: {print_iter: false, print_header: false, print_info: false}
-      hpipm: {}
+      hpipm: {inf: 1.0e+5, hpipm: {mode: robust}}  # |bounds| beyond 1e5 are none (1e8 stalls it)
+      # PIQP: sparse LDL^T of the KKT system; the cost scaled (the slacks' 1e5 weight otherwise
+      # leaves the plans 1e-4 off) and tolerances tight enough for plans within 1e-6 of DAQP's
+      piqp: {piqp: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
+                    eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 1000}}
       ipopt: {print_time: false, ipopt: {print_level: 0, sb: "yes", tol: 1.0e-9}}
     benchmark:                      # rule benchmark_mpc_solvers: per-step time of each solver
       scenario: emergency_braking
@@ -143,12 +190,49 @@ defaults:
         - {label: plant GP length scales x8, plant_lengthscale_factor: 8.0}
         - {label: sparse GP as the plant, plant: sparse}
         - {label: ARX alone as the plant, plant: none}
+    scaling:                        # rule analyse_controller_scaling: step time vs n_av and N
+      n_av: [1, 2, 5, 10, 20, 50]
+      horizons: [6, 10, 20, 30]
+      scenario:                     # a scenario entry without n_av: emergency braking at cruise
+        duration_s: 15.0
+        reference_mps: [[0.0, 20.0], [2.5, 10.0]]
+        initial_gaps_m: 24.0
+        initial_velocities_mps: 20.0
+      record_with: {formulation: sparse, solver: piqp}   # the closed loop whose problems are timed
+      cases:                        # formulation and solver; the first is the reference of max_accel_diff
+        - {formulation: condensed, solver: daqp}
+        - {formulation: sparse, solver: piqp}
+        - {formulation: sparse, solver: hpipm}
+      # The plan function (rollout, checks, GP) is the same for every case; interpreted here so
+      # the stage compiles nothing per cell (it adds the same few microseconds to each case).
+      jit_plan_function: false
+      max_case_s: 8.0               # a case whose projected time in a cell exceeds this is skipped
+      budget_s: 80.0                # ... and so is one that would not fit in what is left of this
+  published:                        # the authors' published runs: plant calibration, comparison
+    enabled: false                  # run the calibration and the comparison for this variant
+    scenario: emergency_braking     # the pipeline's run compared with the published runs
+    parting_mps: 0.1                # the runs part at the first step an AV velocity differs more
+    calibration:
+      starts: [[1.0, 0.1], [3.0, 1.0]]    # (length scale m/s, sigma_n^2/sigma_f^2) starts
+      ml2_starts: [[1.0, 0.1]]            # the ML-II fit of the same family, for comparison
 
 variants:
   reference:                        # the published implementation's choices (REFERENCE.md sec. 2)
     identify:
       model_dt_s: 0.1
       tf_source: reference
+      scoring: published            # the authors' samples and ARX start (REFERENCE.md sec. 3)
+    gp:
+      scoring: published            # the training set of GP_training.m (2152 points)
+      exact:
+        hyperparameters: calibrated # the plant recovered from the published runs (sec. 4)
+      sparse:                       # the authors' recipe: FIC with the exact GP's (calibrated)
+        method: fitc                # hyperparameters kept, only the 20 inducing points moved
+        refit_hyperparameters: false
+    evaluate:
+      scoring: published
+    published:
+      enabled: true
     control:
       q_dv: 5.0                     # the published cost's extra smoothing terms
       r_da: 20.0
@@ -181,3 +265,9 @@ scenarios:
     reference_mps: [[0.0, 25.0], [30.0, 5.0]]
     initial_gaps_m: 24.0
     initial_velocities_mps: 0.0
+  twenty_av_braking:                # issue 14: 20 AVs (120 accelerations at N = 6: the sparse QP)
+    n_av: 20
+    duration_s: 60.0
+    reference_mps: [[0.0, 20.0], [30.0, 10.0]]
+    initial_gaps_m: 24.0
+    initial_velocities_mps: 20.0

@@ -61,15 +61,28 @@ bands:
     variants: [reference]
     metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
     max: 1.25
+  - name: reference exact GP+ARX RMSE on {log} within 0.05 % of the paper (the recovered plant)
+    variants: [reference]
+    for_each: {log: "@test_logs"}
+    metric: "tables/rmse.csv[model=gp_arx,dataset={log}]:rmse"
+    target: "@paper.rmse.gp_arx.{log}"
+    rel_tol: 0.0005
   - name: reference sparse GP+ARX mean RMSE at most the paper's 1.43 m/s
     variants: [reference]
     metric: "tables/rmse.csv[model=sparse_gp_arx,dataset=mean]:rmse"
     max: 1.43
-  - name: reference sparse GP+ARX mean RMSE within 10 % of the exact GP's
-    variants: [reference]
+  - name: consistent sparse GP+ARX mean RMSE within 10 % of the exact GP's
+    variants: [consistent]
     metric: "tables/rmse.csv[model=sparse_gp_arx,dataset=mean]:rmse"
     max_metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
     factor: 1.10
+  # The reference variant's sparse GP is the authors' recipe (FIC, hyperparameters kept): it
+  # may trail its exact GP as far as the paper's does (1.43 / 1.21 = 1.18), no further.
+  - name: reference sparse GP+ARX mean RMSE within the paper's sparse/exact ratio of the exact GP's
+    variants: [reference]
+    metric: "tables/rmse.csv[model=sparse_gp_arx,dataset=mean]:rmse"
+    max_metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
+    factor: 1.18
   - name: reference {model} beats the ARX on {log}
     variants: [reference]
     for_each: {log: "@test_logs", model: [gp_arx, sparse_gp_arx]}
@@ -82,9 +95,12 @@ bands:
     metric: "tables/gp_timing.csv[model=sparse,points=1,path=numpy]:seconds_per_call"
     max: 0.000020
     severity: warn
-  - name: exact/sparse one-point time ratio at least the paper's 18x
-    metric: "tables/gp_timing.csv[model=exact,points=1,path=numpy]:seconds_per_call"
-    min_metric: "tables/gp_timing.csv[model=sparse,points=1,path=numpy]:seconds_per_call"
+  # At the N + 1 = 7 points the controller evaluates per step: one point of the 20-point sparse
+  # GP costs about as much numpy call overhead as arithmetic, so a one-point ratio measures
+  # the interpreter, not the model (reported in the summary, not banded).
+  - name: exact/sparse time ratio at the controller's N + 1 points at least the paper's 18x
+    metric: "tables/gp_timing.csv[model=exact,points=7,path=numpy]:seconds_per_call"
+    min_metric: "tables/gp_timing.csv[model=sparse,points=7,path=numpy]:seconds_per_call"
     factor: 18
 
   # --- closed loop (issue 4) -----------------------------------------------------------------
@@ -93,15 +109,18 @@ bands:
     metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=gpmpc]:min_gap_hv"
     min_metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=nominal]:min_gap_hv"
   # The final positions hinge on the simulated human (ARX + exact GP), not on the controller:
-  # the summary's sensitivity table (rule analyse_closed_loop_sensitivity) measures how far the
-  # plant GP's length scales alone move them. A miss is therefore reported, not fatal.
-  - name: reference {controller} {pos} within 5 % of the paper
+  # with the plant recovered from the published runs (issue 9) they land within 1 %.
+  - name: reference {controller} {pos} within 1 % of the paper
     variants: [reference]
     for_each: {controller: [nominal, gpmpc], pos: [final_p_av1, final_p_av2, final_p_hv]}
     metric: "tables/closed_loop.csv[scenario=emergency_braking,controller={controller}]:{pos}"
     target: "@paper.closed_loop.emergency_braking.{controller}.{pos}"
-    rel_tol: 0.05
-    severity: warn
+    rel_tol: 0.01
+  - name: reference nominal smallest HV gap within 0.5 m of the paper's
+    variants: [reference]
+    metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=nominal]:min_gap_hv"
+    target: "@paper.closed_loop.emergency_braking.nominal.min_gap_hv"
+    abs_tol: 0.5
   - name: GP-MPC keeps the HV gap at least Delta - 0.05 m in {scenario}
     for_each: {scenario: "@scenarios"}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv"
@@ -134,4 +153,64 @@ bands:
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:mean_step_s"
     max_metric: "tables/closed_loop.csv[scenario={scenario},controller=nominal]:mean_step_s"
     factor: 1.10
+    severity: warn
+
+  # --- generalisation across drivers (issue 11) ----------------------------------------------
+  # Every split's rows at once (no split named, so any dataset's splits are covered). A split
+  # where GP+ARX is no better than ARX is a finding the summary reports in words, not a miss:
+  # these bands only catch a broken identification or GP (every row is also a contract item).
+  - name: every split's free-running ARX RMSE at most 4.5 m/s on each test log
+    metric: "tables/generalisation.csv[model=arx]:rmse"
+    max: 4.5
+  - name: every split's {model} RMSE at most 5 m/s on each test log
+    for_each: {model: [gp_arx, sparse_gp_arx]}
+    metric: "tables/generalisation.csv[model={model}]:rmse"
+    max: 5.0
+
+  # --- the authors' published runs (issue 9) -------------------------------------------------
+  - name: plant GP recovered from the published runs (RMS error of the implied means)
+    variants: [reference]
+    metric: "published/plant_calibration.json:rms_mean_error_mps"
+    max: 1.0e-6
+  - name: plant calibration uses at least 450 implied means
+    variants: [reference]
+    metric: "published/plant_calibration.json:n_samples"
+    min: 450
+  - name: pipeline vs published HV velocity, RMS over the 240 steps, {controller}
+    variants: [reference]
+    for_each: {controller: [nominal, gpmpc]}
+    metric: "tables/published_comparison.csv[controller={controller}]:rms_v_hv_mps"
+    max: 1.2
+
+  # --- controller scaling (issue 14) ---------------------------------------------------------
+  # Rows that ran and have the condensed reference beside them: the sparse QP's first
+  # accelerations equal the condensed QP's on every recorded problem. Issue 14 is open: PIQP at
+  # its configured tolerances leaves up to about 1e-5 on some cells (and DAQP, the reference,
+  # is itself 1e-5 from a tight qpOASES solution there), so this reports, it does not fail, until
+  # the sparse solver's settings reach 1e-6 everywhere.
+  - name: sparse and condensed plans agree to 1e-6 on every recorded scaling problem
+    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver=piqp]:max_accel_diff"
+    max: 1.0e-6
+    severity: warn
+  - name: the sparse QP fails no step of the scaling stage
+    metric: "tables/scaling.csv[status=ran,formulation=sparse,solver=piqp]:failed_steps"
+    eq: 0
+    severity: warn
+  - name: sparse GP-MPC median step at most 20 ms with 20 AVs and N = 30
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp]:median_step_s"
+    max: 0.020
+    severity: warn
+  - name: sparse GP-MPC median step at most 5 ms with 10 AVs and N = 20
+    metric: "tables/scaling.csv[n_av=10,horizon=20,formulation=sparse,solver=piqp]:median_step_s"
+    max: 0.005
+    severity: warn
+  # N log N from N = 6 to 30 is a factor 5 ln 30 / ln 6 = 9.49.
+  - name: sparse GP-MPC step grows no faster than N log N from N = 6 to 30 at 20 AVs
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp]:median_step_s"
+    max_metric: "tables/scaling.csv[n_av=20,horizon=6,formulation=sparse,solver=piqp]:median_step_s"
+    factor: 9.49
+    severity: warn
+  - name: the paper's 2-AV GP-MPC step stays at most 45 microseconds (median) with auto
+    metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=gpmpc]:median_step_s"
+    max: 0.000045
     severity: warn

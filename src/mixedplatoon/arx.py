@@ -94,9 +94,23 @@ def discretise(tf: TransferFunction, dt_s: float) -> ArxModel:
     return ArxModel(float(dt_s), tuple(den[1:].tolist()), tuple(num.tolist()))
 
 
-def free_run(model: ArxModel, u_mps: np.ndarray) -> np.ndarray:
-    """ARX velocity driven by ``u_mps`` from a zero history (v and u zero before sample 0)."""
-    return lfilter(np.concatenate([[0.0], model.b]), np.concatenate([[1.0], model.c]), u_mps)
+def free_run(model: ArxModel, u_mps: np.ndarray, held_outputs: int = 0) -> np.ndarray:
+    """ARX velocity driven by ``u_mps``.
+
+    With ``held_outputs = 0``, from a zero history (v and u zero before sample 0). Otherwise
+    the first ``held_outputs`` outputs are zero and the recursion (:func:`step`) starts at that
+    sample from those zeros and the measured inputs before it (the authors' scripts, with
+    ``held_outputs = 4``); both agree when the inputs before that sample are zero.
+    """
+    if held_outputs == 0:
+        return lfilter(np.concatenate([[0.0], model.b]), np.concatenate([[1.0], model.c]), u_mps)
+    if held_outputs < ARX_ORDER:
+        raise ValueError(f"held_outputs = {held_outputs}: expected 0 or at least {ARX_ORDER}")
+    u = np.asarray(u_mps, dtype=np.float64)
+    v = np.zeros_like(u)
+    for k in range(held_outputs, len(u)):
+        v[k] = step(model, v[k - ARX_ORDER:k][::-1], u[k - ARX_ORDER:k][::-1])
+    return v
 
 
 def step(model: ArxModel, v_hist_mps: np.ndarray, u_hist_mps: np.ndarray) -> float:

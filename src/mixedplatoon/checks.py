@@ -29,7 +29,10 @@ import yaml
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.contract import (
     CONTROLLERS,
+    PLANT_CALIBRATION_KEYS,
+    PUBLISHED_COMPARISON_COLUMNS,
     RMSE_MODELS,
+    SCALING_COLUMNS,
     TRACE_TEXT_COLUMNS,
     closed_loop_columns,
     trace_columns,
@@ -202,6 +205,27 @@ def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: li
                                   "failed_steps"), problems)
 
 
+def check_scaling(vdir: Path, problems: list[str]) -> None:
+    """``tables/scaling.csv``: the columns, ``ran`` or ``skipped`` rows, a reason for each
+    skipped one and finite step times for each that ran."""
+    path = vdir / "tables/scaling.csv"
+    frame = _read_csv(path, problems)
+    if frame is None or not _require_columns(path, frame, SCALING_COLUMNS, problems):
+        return
+    bad = sorted(set(frame["status"]) - {"ran", "skipped"})
+    if bad:
+        problems.append(f"{path}: status {bad}; expected 'ran' or 'skipped'")
+    skipped = frame[frame["status"] == "skipped"]
+    if skipped["skipped_reason"].isna().any():
+        problems.append(f"{path}: a skipped row without a skipped_reason")
+    _require_finite(path, frame[frame["status"] == "ran"],
+                    ("median_step_s", "max_step_s", "build_s", "steps", "failed_steps"),
+                    problems, minimum=0.0)
+    manifest = _read_json(vdir / "scaling/manifest.json", problems)
+    if manifest is not None and "params" not in manifest:
+        problems.append(f"{vdir}/scaling/manifest.json: missing key 'params'")
+
+
 def check_figures(vdir: Path, problems: list[str]) -> None:
     pngs = sorted((vdir / "figures").glob("*.png"))
     if not pngs:
@@ -228,6 +252,81 @@ def check_manifests(vdir: Path, scenarios, problems: list[str]) -> None:
                     problems.append(f"{path}: missing key {key!r}")
 
 
+def check_generalisation(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> None:
+    """``tables/generalisation.csv`` (DESIGN.md section 5): one finite RMSE per split of the run,
+    model and test log (and ``mean``); the paper split's rows equal the main run's
+    ``tables/rmse.csv``; every split job's and the collection's manifest."""
+    from mixedplatoon.generalisation import GENERALISATION_COLUMNS
+    from mixedplatoon.splits import PAPER, SplitError, configured_splits
+
+    try:
+        splits = configured_splits(config)
+    except SplitError as err:
+        problems.append(str(err))
+        return
+    path = vdir / "tables/generalisation.csv"
+    frame = _read_csv(path, problems)
+    if frame is None or not _require_columns(path, frame, GENERALISATION_COLUMNS, problems):
+        return
+    frame = frame.astype({"split": str, "dataset": str})
+    _require_finite(path, frame, ("rmse",), problems, minimum=0.0)
+    expected = {(s.name, m, d) for s in splits for m in RMSE_MODELS for d in [*s.test, "mean"]}
+    found = list(zip(frame["split"], frame["model"], frame["dataset"]))
+    for what, rows in (("missing", sorted(expected - set(found))),
+                       ("unexpected", sorted(set(found) - expected))):
+        if rows:
+            problems.append(f"{path}: {what} (split, model, dataset) rows {rows[:6]}"
+                            f"{' ...' if len(rows) > 6 else ''} ({len(rows)} in all)")
+    if len(found) != len(set(found)):
+        problems.append(f"{path}: a (split, model, dataset) row appears more than once")
+    for split in splits:
+        held = set(frame.loc[frame["split"] == split.name, "held_out"].astype(str))
+        if held and held != {split.held_out}:
+            problems.append(f"{path}: split {split.name!r}: held_out {sorted(held)}, expected "
+                            f"{split.held_out!r}")
+    main = vdir / "tables/rmse.csv"
+    if main.is_file():
+        ours = frame[frame["split"] == PAPER].set_index(["model", "dataset"])["rmse"]
+        theirs = pd.read_csv(main, dtype={"dataset": str}).set_index(["model", "dataset"])["rmse"]
+        common = ours.index.intersection(theirs.index)
+        if len(common) and np.nanmax(np.abs(ours[common] - theirs[common])) > 1e-6:
+            problems.append(f"{path}: the {PAPER!r} split's rows differ from {main}")
+    stages = [f"generalisation/{s.name}/{stage}" for s in splits if s.name != PAPER
+              for stage in ("identify", "gp", "evaluate")]
+    for stage in ["generalisation", *stages]:
+        manifest = _read_json(vdir / stage / "manifest.json", problems)
+        if manifest is not None and "outputs" not in manifest:
+            problems.append(f"{vdir / stage}/manifest.json: missing key 'outputs'")
+
+
+def check_published(vdir: Path, problems: list[str]) -> None:
+    """The published stage's artifacts: the plant calibration, the comparison table and its
+    figures and manifests."""
+    path = vdir / "published/plant_calibration.json"
+    record = _read_json(path, problems)
+    if record is not None:
+        missing = [k for k in PLANT_CALIBRATION_KEYS if k not in record]
+        if missing:
+            problems.append(f"{path}: missing key(s) {missing}")
+    path = vdir / "tables/published_comparison.csv"
+    frame = _read_csv(path, problems)
+    columns = PUBLISHED_COMPARISON_COLUMNS
+    if frame is not None and _require_columns(path, frame, columns, problems):
+        if sorted(frame["controller"]) != sorted(CONTROLLERS):
+            problems.append(f"{path}: controllers {list(frame['controller'])}, expected "
+                            f"{list(CONTROLLERS)}")
+        _require_finite(path, frame, [c for c in columns if c not in ("controller",
+                                                                      "first_parting_t_s")],
+                        problems)
+    for controller in CONTROLLERS:
+        png = vdir / f"figures/published_vs_pipeline_{controller}.png"
+        if not png.is_file() or png.stat().st_size == 0:
+            problems.append(f"{png}: missing or empty")
+    for stage in ("published", "published_comparison"):
+        if not (vdir / stage / "manifest.json").is_file():
+            problems.append(f"{vdir / stage / 'manifest.json'}: missing")
+
+
 def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
     """Every contract problem of every variant's artifacts, one line each."""
     problems: list[str] = []
@@ -242,8 +341,16 @@ def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
         check_gp(vdir, test_logs, horizon, problems)
         if scenarios:
             check_closed_loop(vdir, scenarios, problems)
+        if "control" in config["defaults"] and \
+                "scaling" in stage_params(config, variant, "control"):
+            check_scaling(vdir, problems)
         check_figures(vdir, problems)
         check_manifests(vdir, scenarios, problems)
+        if "splits" in config:  # the generalisation stage's config block (schema: required)
+            check_generalisation(vdir, config, problems)
+        if "published" in config["defaults"] and stage_params(config, variant,
+                                                              "published")["enabled"]:
+            check_published(vdir, problems)
     return problems
 
 

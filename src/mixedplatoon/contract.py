@@ -19,10 +19,27 @@ CLOSED_LOOP_TAIL = ("final_p_hv", "min_gap_av", "min_gap_hv", "mean_step_s", "me
 #: Columns of ``tables/gp_timing.csv``: the contract's, then how the GP was evaluated
 #: (``numpy``: ``GPPredictor.predict``; ``controller``: the GP-MPC's compiled CasADi batch).
 GP_TIMING_COLUMNS = ("model", "points", "seconds_per_call", "path")
+#: ``tables/published_comparison.csv``: the metrics compared with the published runs (each
+#: beside ``published_<name>``), then the step-by-step distances (DESIGN.md section 5).
+PUBLISHED_COMPARED = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "control_cost")
+PUBLISHED_COMPARISON_COLUMNS = (
+    "controller", *(c for name in PUBLISHED_COMPARED for c in (name, f"published_{name}")),
+    "rms_v_hv_mps", "rms_p_av2_m", "max_abs_p_av2_m", "first_parting_step", "first_parting_t_s")
+#: Keys of ``published/plant_calibration.json``.
+PLANT_CALIBRATION_KEYS = ("kernel", "lengthscale", "noise_to_signal", "beta", "n_samples",
+                          "rms_mean_error_mps")
 #: Columns of ``tables/mpc_solver_benchmark.csv``.
 SOLVER_BENCHMARK_COLUMNS = ("solver", "rebuilt_every_step", "options", "steps", "mean_step_s",
                             "median_step_s", "max_step_s", "std_step_s", "build_s",
                             "failed_steps", "max_abs_accel_diff_mps2", "error")
+
+#: Columns of ``tables/scaling.csv``: the contract's (DESIGN.md section 5; ``max_accel_diff``
+#: over the first, applied, accelerations), then the same difference over the whole plan, the
+#: reference case they are taken against (``none`` where it did not run), whether the row ran
+#: (``ran`` or ``skipped``) and why not.
+SCALING_COLUMNS = ("n_av", "horizon", "solver", "formulation", "median_step_s", "max_step_s",
+                   "build_s", "steps", "failed_steps", "max_accel_diff", "max_plan_diff",
+                   "reference", "status", "skipped_reason")
 
 
 #: Trace columns that hold text, not numbers.

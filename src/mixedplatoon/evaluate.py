@@ -40,9 +40,10 @@ from mixedplatoon import arx as arx_model
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.casadi_util import Bound, jit_compiled
 from mixedplatoon.contract import GP_TIMING_COLUMNS
-from mixedplatoon.gp_predict import GPPredictor, gp_batch_function, lagged_inputs
-from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset, resample
+from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
+from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset
 from mixedplatoon.provenance import atomic_outputs, write_manifest
+from mixedplatoon.scoring import scored_log
 
 #: rmse.csv model names and the GP predictor each adds to the ARX (None: the ARX alone).
 MODELS = {"arx": None, "gp_arx": "exact", "sparse_gp_arx": "sparse"}
@@ -80,17 +81,15 @@ class LogPrediction:
         return self.arx_mps if kind is None else self.arx_mps + self.gp_mean_mps[kind]
 
 
-def predict_log(model: ArxModel, predictors: dict[str, GPPredictor],
-                log: DriverLog) -> LogPrediction:
-    """ARX and ARX + GP predictions of one log, resampled to the ARX's sample time."""
-    sampled = resample(log, model.dt_s)
-    prediction = arx_model.free_run(model, sampled["v_av2"])
-    inputs = lagged_inputs(sampled["v_hv"], sampled["v_av2"])
+def predict_log(model: ArxModel, predictors: dict[str, GPPredictor], log: DriverLog,
+                scoring: str = "pipeline") -> LogPrediction:
+    """ARX and ARX + GP predictions on the samples of one log that ``scoring`` scores
+    (:mod:`mixedplatoon.scoring`)."""
+    s = scored_log(model, log, scoring)
     means, variances = {}, {}
     for kind, predictor in predictors.items():
-        means[kind], variances[kind] = predictor.predict(inputs, include_noise=True)
-    return LogPrediction(log.log_id, sampled["t_s"], inputs, sampled["v_hv"], prediction, means,
-                         variances)
+        means[kind], variances[kind] = predictor.predict(s.inputs, include_noise=True)
+    return LogPrediction(log.log_id, s.t_s, s.inputs, s.v_hv_mps, s.arx_mps, means, variances)
 
 
 def rmse_table(predictions: list[LogPrediction]) -> pd.DataFrame:
@@ -292,7 +291,7 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     """Score, time and plot the GP models of one variant (on the test logs of
     ``description_path`` when given, else of the folder's ``dataset.json``); return the paths
     written."""
-    for key in ("timing", "band_sigma", "comparison_log"):
+    for key in ("timing", "band_sigma", "comparison_log", "scoring"):
         if key not in params:
             raise EvaluationError(f"params: missing key {key!r}")
     for path in (arx_path, arx_rmse_path):
@@ -304,7 +303,8 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     if params["comparison_log"] not in description.test:
         raise EvaluationError(f"params key 'comparison_log': {params['comparison_log']!r} is not "
                               f"a test log of {dataset_dir} (test logs {list(description.test)})")
-    predictions = [predict_log(model, predictors, logs[i]) for i in description.test]
+    predictions = [predict_log(model, predictors, logs[i], params["scoring"])
+                   for i in description.test]
     table = rmse_table(predictions)
     check_arx_rows(table, pd.read_csv(arx_rmse_path), str(arx_rmse_path))
     print("evaluate: RMSE on the test logs (m/s):")

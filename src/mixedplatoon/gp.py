@@ -43,11 +43,12 @@ import numpy as np
 import torch
 from scipy.optimize import minimize
 
-from mixedplatoon import arx as arx_model
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.gp_predict import INPUT_NAMES, GPPredictor, lagged_inputs
-from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset, resample
+from mixedplatoon.calibration import constant_mean_gp_mean, constant_mean_gp_weights
+from mixedplatoon.gp_predict import INPUT_NAMES, GPPredictor
+from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
+from mixedplatoon.scoring import scored_log
 
 SPARSE_METHODS = ("vfe", "fitc")
 HYPER_NAMES = ("lengthscale", "outputscale", "noise_variance")
@@ -121,25 +122,18 @@ class SparseFit:
 
 # --- residual data -------------------------------------------------------------------------
 
-def log_residuals(model: ArxModel, log: DriverLog) -> tuple[np.ndarray, np.ndarray]:
-    """Inputs ``a_{k-1}`` and targets ``v_H[k] - ARX[k]`` for k = 1 .. n-1 of one log.
-
-    The log is resampled to the ARX sample time and the ARX runs free from a zero history,
-    driven by the measured AV 2 velocity, as in the identification stage.
-    """
-    sampled = resample(log, model.dt_s)
-    prediction = arx_model.free_run(model, sampled["v_av2"])
-    inputs = lagged_inputs(sampled["v_hv"], sampled["v_av2"])
-    return inputs[1:], sampled["v_hv"][1:] - prediction[1:]
-
-
-def residual_data(model: ArxModel, logs: list[DriverLog], stride: int) -> ResidualData:
-    """Every ``stride``-th residual of the logs' concatenated residual data (eq. 4)."""
+def residual_data(model: ArxModel, logs: list[DriverLog], stride: int,
+                  scoring: str = "pipeline") -> ResidualData:
+    """Every ``stride``-th residual of the logs' concatenated residual data (eq. 4): inputs
+    ``a_{k-1}`` and targets ``v_H[k] - ARX[k]`` on the samples ``scoring`` uses
+    (:mod:`mixedplatoon.scoring`), the logs in the given order. With ``published`` and the
+    paper's train logs in the authors' order this is the training set of ``GP_training.m``
+    (REFERENCE.md section 3: 2152 points on G1)."""
     if int(stride) != stride or stride < 1:
         raise GPTrainingError(f"params key 'stride': {stride!r}, expected an integer >= 1")
     if not logs:
         raise GPTrainingError("residual data: no training logs given")
-    parts = [log_residuals(model, log) for log in logs]
+    parts = [scored_log(model, log, scoring).residuals() for log in logs]
     inputs = np.concatenate([p[0] for p in parts])[::stride]
     targets = np.concatenate([p[1] for p in parts])[::stride]
     return ResidualData(inputs, targets, tuple(log.log_id for log in logs), int(stride))
@@ -604,6 +598,48 @@ def export_exact(inputs, targets, hyper: Hyperparameters) -> GPPredictor:
     )
 
 
+#: ``gp.exact.hyperparameters``: the ARD zero-mean GP by maximum marginal likelihood (eq. 5-7),
+#: or the published plant's isotropic constant-mean GP with the hyperparameters recovered from
+#: the authors' closed-loop runs (:mod:`mixedplatoon.calibration`).
+EXACT_HYPERPARAMETERS = ("ml2", "calibrated")
+#: Largest |beta| difference (m/s) between a calibration and the GLS beta on this stage's data.
+CALIBRATION_BETA_TOL = 1e-9
+
+
+def export_calibrated(inputs, targets, record: dict, train_logs) -> GPPredictor:
+    """The published plant's GP (REFERENCE.md section 4) in closed form: isotropic SE kernel,
+    constant mean ``beta`` by generalised least squares, the calibrated length scale and
+    noise-to-signal ratio of ``record`` (``plant_calibration.json``), its ``outputscale``.
+
+    ``mean(x) = beta + k(x, X) @ alpha`` with ``alpha = (K + sigma^2 I)^-1 (y - beta)``: the
+    zero-mean export (:func:`export_exact`) of the targets less beta, with the mean offset.
+    On the calibration's own training logs beta must come out as the calibration's (else the
+    data differ: refused); on other logs (a data split) the hyperparameters are kept and beta
+    is that of the split's data.
+    """
+    ls, ratio, sf2 = (float(record[k]) for k in ("lengthscale", "noise_to_signal",
+                                                  "outputscale"))
+    beta, _ = constant_mean_gp_weights(inputs, targets, ls, ratio)
+    same_logs = list(train_logs) == list(record["training_logs"])
+    if same_logs and abs(beta - float(record["beta"])) > CALIBRATION_BETA_TOL:
+        raise GPTrainingError(f"plant calibration: beta {record['beta']!r} m/s, but the GP "
+                              f"training data give {beta!r} m/s; expected the calibration's "
+                              "training set (gp.scoring 'published', the paper's train logs)")
+    d = np.asarray(inputs).shape[1]
+    base = export_exact(inputs, np.asarray(targets) - beta,
+                        Hyperparameters((ls,) * d, sf2, ratio * sf2))
+    return dataclasses.replace(base, mean_offset=beta)
+
+
+def calibrated_export_error(predictor: GPPredictor, inputs, targets, record: dict, x) -> dict:
+    """Largest relative difference of the export's mean from a direct dense computation of the
+    constant-mean GP (:func:`mixedplatoon.calibration.constant_mean_gp_mean`) at ``x``."""
+    direct = constant_mean_gp_mean(inputs, targets, float(record["lengthscale"]),
+                                   float(record["noise_to_signal"]), x)
+    mean, _ = predictor.predict(x)
+    return {"mean": float(np.max(np.abs(mean - direct)) / max(np.max(np.abs(direct)), 1e-300))}
+
+
 def export_sparse(inputs, targets, hyper: Hyperparameters, inducing_points) -> GPPredictor:
     """Closed-form inducing-point posterior, the same as GPyTorch's SGPR posterior.
 
@@ -652,6 +688,98 @@ def check_points(inputs: np.ndarray, n: int, seed: int) -> np.ndarray:
                                              replace=False)]])
 
 
+# --- the stage's models ----------------------------------------------------------------------
+
+def _checked(kind: str, error: dict, against: str) -> dict:
+    if max(error.values()) > EXPORT_RTOL:
+        raise GPTrainingError(f"{kind} GP export differs from {against} by {error} (relative); "
+                              f"expected at most {EXPORT_RTOL}")
+    return error
+
+
+def ml2_exact(inputs, targets, params: dict, points) -> tuple[GPPredictor, dict, Hyperparameters]:
+    """The ARD zero-mean exact GP by maximum marginal likelihood (eq. 5-7), exported from the
+    hyperparameters as GPyTorch holds them and checked against its posterior at ``points``.
+    Returns the predictor, its ``training.json`` entry and the hyperparameters (the sparse
+    GP's start)."""
+    started = time.perf_counter()
+    exact = fit_exact(inputs, targets, params)
+    seconds = time.perf_counter() - started
+    print(f"gp: exact GP in {seconds:.1f} s ({exact.n_evaluations} evaluations): "
+          f"{exact.hyper.to_json()}, nlml {exact.nlml:.3f}")
+    model = exact_gpytorch_model(inputs, targets, exact.hyper)
+    hyper = model_hyperparameters(model)
+    predictor = export_exact(inputs, targets, hyper)
+    error = _checked("exact", export_error(predictor, model, points), "the GPyTorch posterior")
+    return predictor, {
+        "model": "ARD SE, zero mean (ML-II)",
+        "hyperparameters": hyper.to_json(),
+        "nlml": exact.nlml,
+        "nlml_gpytorch": gpytorch_nlml(model),
+        "n_points": exact.n_points,
+        "training_seconds": seconds,
+        "n_evaluations": exact.n_evaluations,
+        "starts": list(exact.starts),
+        "export_error": error,
+    }, exact.hyper
+
+
+def calibrated_exact(inputs, targets, record: dict, train_logs, points
+                     ) -> tuple[GPPredictor, dict]:
+    """The published plant's GP (:func:`export_calibrated`), checked against a direct dense
+    computation at ``points``; nothing is fitted (the hyperparameters are the calibration's)."""
+    predictor = export_calibrated(inputs, targets, record, train_logs)
+    error = _checked("calibrated exact", calibrated_export_error(predictor, inputs, targets,
+                                                                 record, points),
+                     "the direct computation")
+    return predictor, {
+        "model": "isotropic SE, constant mean (published plant, calibrated)",
+        "hyperparameters": {"lengthscales": predictor.lengthscales.tolist(),
+                            "outputscale": predictor.outputscale,
+                            "noise_variance": predictor.noise_variance,
+                            "mean_offset": predictor.mean_offset},
+        "n_points": len(targets),
+        "training_seconds": 0.0,
+        "export_error": error,
+    }
+
+
+def trained_sparse(inputs, targets, start: Hyperparameters, offset: float, params: dict,
+                   points) -> tuple[GPPredictor, dict]:
+    """The sparse GP on the targets less the exact GP's constant mean ``offset`` (0 for a
+    zero-mean GP), from hyperparameters ``start``; exported with that offset, checked against
+    GPyTorch's posterior at ``points``. Returns the predictor and its ``training.json``
+    entry."""
+    shifted = targets - offset
+    started = time.perf_counter()
+    sparse = fit_sparse(inputs, shifted, start, params["sparse"], int(params["seed"]),
+                        _log_box(inputs, targets, params["exact"]["bounds"]))
+    seconds = time.perf_counter() - started
+    print(f"gp: sparse GP ({sparse.method}, {len(sparse.inducing_points)} inducing points) in "
+          f"{seconds:.1f} s ({sparse.n_evaluations} evaluations): {sparse.hyper.to_json()}, "
+          f"objective {sparse.objective:.3f}")
+    model = sparse_gpytorch_model(inputs, shifted, sparse.hyper, sparse.inducing_points)
+    hyper = model_hyperparameters(model)
+    predictor = export_sparse(inputs, shifted, hyper, sparse.inducing_points)
+    error = _checked("sparse", export_error(predictor, model, points), "the GPyTorch posterior")
+    return dataclasses.replace(predictor, mean_offset=offset), {
+        "method": sparse.method,
+        "mean_offset": offset,
+        "objective": {"vfe": "negative VFE bound (GPyTorch SGPR)",
+                      "fitc": "negative FITC log marginal likelihood"}[sparse.method],
+        "refit_hyperparameters": bool(params["sparse"]["refit_hyperparameters"]),
+        "hyperparameters": hyper.to_json(),
+        "nlml": sparse.objective,
+        **({"nlml_gpytorch": gpytorch_nlml(model)} if sparse.method == "vfe" else {}),
+        "n_points": sparse.n_points,
+        "n_inducing": len(sparse.inducing_points),
+        "training_seconds": seconds,
+        "n_evaluations": sparse.n_evaluations,
+        "restarts": list(sparse.restarts),
+        "export_error": error,
+    }
+
+
 # --- CLI -------------------------------------------------------------------------------------
 
 def _require(params: dict, keys, where="params"):
@@ -661,14 +789,28 @@ def _require(params: dict, keys, where="params"):
 
 
 def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path,
-        description_path: Path | None = None) -> list[Path]:
+        description_path: Path | None = None, calibration_path: Path | None = None
+        ) -> list[Path]:
     """Train, check and export the exact and the sparse GP of one variant (on the train logs
     of ``description_path`` when given, else of the folder's ``dataset.json``); return the
-    paths written."""
-    _require(params, ("stride", "min_points", "seed", "threads", "check_points", "exact",
+    paths written.
+
+    With ``exact.hyperparameters: calibrated`` the exported exact GP is the published plant's
+    (:func:`export_calibrated`, hyperparameters from ``calibration_path``); the ARD ML-II fit
+    still runs (it starts the sparse GP) and is reported beside it in ``training.json``.
+    """
+    _require(params, ("stride", "scoring", "min_points", "seed", "threads", "check_points", "exact",
                       "sparse"))
-    _require(params["exact"], ("starts", "bounds", "screen_stride", "max_iterations"),
-             "params key 'exact'")
+    _require(params["exact"], ("hyperparameters", "starts", "bounds", "screen_stride",
+                                "max_iterations"), "params key 'exact'")
+    calibrated = params["exact"]["hyperparameters"] == "calibrated"
+    if params["exact"]["hyperparameters"] not in EXACT_HYPERPARAMETERS:
+        raise GPTrainingError(f"params key 'exact.hyperparameters': "
+                              f"{params['exact']['hyperparameters']!r}, expected one of "
+                              f"{EXACT_HYPERPARAMETERS}")
+    if calibrated and calibration_path is None:
+        raise GPTrainingError("exact.hyperparameters 'calibrated' needs the plant calibration "
+                              "(--calibration results/<v>/published/plant_calibration.json)")
     _require(params["sparse"], ("method", "n_inducing", "restarts", "max_iterations",
                                 "refit_hyperparameters"), "params key 'sparse'")
     arx_path = Path(arx_path)
@@ -676,48 +818,32 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path,
         raise GPTrainingError(f"{arx_path}: ARX model not found (run the identify stage first)")
     model = ArxModel.read(arx_path)
     description, logs = read_dataset(dataset_dir, description_path)
-    data = residual_data(model, [logs[i] for i in description.train], params["stride"])
-    source = (f"residual data of train logs {list(description.train)} at dt {model.dt_s} s, "
-              f"stride {data.stride}")
+    data = residual_data(model, [logs[i] for i in description.train], params["stride"],
+                         params["scoring"])
+    source = (f"residual data of train logs {list(description.train)} ({params['scoring']} "
+              f"samples, ARX dt {model.dt_s} s), stride {data.stride}")
     inputs, targets = check_training_data(data.inputs, data.targets_mps,
                                           int(params["min_points"]), source)
     torch.set_num_threads(int(params["threads"]))
     torch.manual_seed(int(params["seed"]))
     print(f"gp: {data.n_points} training points ({source})")
 
-    started = time.perf_counter()
-    exact = fit_exact(inputs, targets, params["exact"])
-    exact_s = time.perf_counter() - started
-    print(f"gp: exact GP in {exact_s:.1f} s ({exact.n_evaluations} evaluations): "
-          f"{exact.hyper.to_json()}, nlml {exact.nlml:.3f}")
-    started = time.perf_counter()
-    sparse = fit_sparse(inputs, targets, exact.hyper, params["sparse"], int(params["seed"]),
-                        _log_box(inputs, targets, params["exact"]["bounds"]))
-    sparse_s = time.perf_counter() - started
-    print(f"gp: sparse GP ({sparse.method}, {len(sparse.inducing_points)} inducing points) in "
-          f"{sparse_s:.1f} s ({sparse.n_evaluations} evaluations): {sparse.hyper.to_json()}, "
-          f"objective {sparse.objective:.3f}")
-
-    # Export from the hyperparameters as the GPyTorch models hold them, then check the export.
-    exact_model = exact_gpytorch_model(inputs, targets, exact.hyper)
-    sparse_model = sparse_gpytorch_model(inputs, targets, sparse.hyper, sparse.inducing_points)
-    started = time.perf_counter()
-    exact_predictor = export_exact(inputs, targets, model_hyperparameters(exact_model))
-    sparse_predictor = export_sparse(inputs, targets, model_hyperparameters(sparse_model),
-                                     sparse.inducing_points)
     points = check_points(inputs, int(params["check_points"]), int(params["seed"]))
-    errors = {"exact": export_error(exact_predictor, exact_model, points),
-              "sparse": export_error(sparse_predictor, sparse_model, points)}
-    for kind, error in errors.items():
-        if max(error.values()) > EXPORT_RTOL:
-            raise GPTrainingError(f"{kind} GP export differs from the GPyTorch posterior by "
-                                  f"{error} (relative); expected at most {EXPORT_RTOL}")
-    gpytorch_values = {"exact": gpytorch_nlml(exact_model)}
-    if sparse.method == "vfe":
-        gpytorch_values["sparse"] = gpytorch_nlml(sparse_model)
-    export_s = time.perf_counter() - started
-    print(f"gp: exported and checked against GPyTorch in {export_s:.1f} s: {errors}")
-
+    if calibrated:
+        record = json.loads(Path(calibration_path).read_text())
+        exact_predictor, exact_summary = calibrated_exact(inputs, targets, record,
+                                                          description.train, points)
+        exact_summary["calibration"] = str(calibration_path)
+        # The sparse GP approximates it: from its hyperparameters, on the targets less its
+        # constant mean (added back on export).
+        sf2 = float(record["outputscale"])
+        sparse_start = Hyperparameters((float(record["lengthscale"]),) * inputs.shape[1], sf2,
+                                       float(record["noise_to_signal"]) * sf2)
+    else:
+        exact_predictor, exact_summary, sparse_start = ml2_exact(inputs, targets,
+                                                                 params["exact"], points)
+    sparse_predictor, sparse_summary = trained_sparse(
+        inputs, targets, sparse_start, exact_predictor.mean_offset, params, points)
     summary = {
         "n_points": data.n_points,
         "stride": data.stride,
@@ -725,33 +851,12 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path,
         "train_logs": list(description.train),
         "inputs": list(INPUT_NAMES),
         "seed": int(params["seed"]),
-        "exact": {
-            "hyperparameters": model_hyperparameters(exact_model).to_json(),
-            "nlml": exact.nlml,
-            "nlml_gpytorch": gpytorch_values["exact"],
-            "n_points": exact.n_points,
-            "training_seconds": exact_s,
-            "n_evaluations": exact.n_evaluations,
-            "starts": list(exact.starts),
-        },
-        "sparse": {
-            "method": sparse.method,
-            "objective": {"vfe": "negative VFE bound (GPyTorch SGPR)",
-                          "fitc": "negative FITC log marginal likelihood"}[sparse.method],
-            "refit_hyperparameters": bool(params["sparse"]["refit_hyperparameters"]),
-            "hyperparameters": model_hyperparameters(sparse_model).to_json(),
-            "nlml": sparse.objective,
-            **({"nlml_gpytorch": gpytorch_values["sparse"]} if "sparse" in gpytorch_values
-               else {}),
-            "n_points": sparse.n_points,
-            "n_inducing": len(sparse.inducing_points),
-            "training_seconds": sparse_s,
-            "n_evaluations": sparse.n_evaluations,
-            "restarts": list(sparse.restarts),
-        },
-        "export_check": {"points": len(points), "max_relative_error": errors},
-        "export_seconds": export_s,
-        "training_seconds": exact_s + sparse_s,
+        "exact": exact_summary,
+        "sparse": sparse_summary,
+        "export_check": {"points": len(points), "max_relative_error": {
+            "exact": exact_summary.pop("export_error"),
+            "sparse": sparse_summary.pop("export_error")}},
+        "training_seconds": exact_summary["training_seconds"] + sparse_summary["training_seconds"],
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "exact.npz", out_dir / "sparse.npz", out_dir / "residuals.npz"]
@@ -762,6 +867,7 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path,
     write_json_atomic(out_dir / "training.json", summary)
     outputs = [*paths, out_dir / "training.json"]
     inputs_used = [arx_path, description_path or Path(dataset_dir) / "dataset.json"]
+    inputs_used += [Path(calibration_path)] if calibrated else []
     inputs_used += [Path(dataset_dir) / f"{i}.csv" for i in description.train]
     write_manifest(out_dir, "gp", inputs_used, outputs, params)
     return outputs
@@ -776,9 +882,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, required=True)
     parser.add_argument("--description", type=Path,
                         help="a dataset.json naming train/test logs of --dataset (a data split)")
+    parser.add_argument("--calibration", type=Path,
+                        help="plant_calibration.json (exact.hyperparameters: calibrated)")
     args = parser.parse_args(argv)
     try:
-        run(args.dataset, args.arx, json.loads(args.params), args.out_dir, args.description)
+        run(args.dataset, args.arx, json.loads(args.params), args.out_dir, args.description,
+            args.calibration)
     except (LogValidationError, GPTrainingError) as err:
         print(f"gp: invalid input: {err}", file=sys.stderr)
         return 2

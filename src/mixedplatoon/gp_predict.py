@@ -1,7 +1,8 @@
 """Closed-form GP predictors exported from trained models: numpy and CasADi, no torch.
 
-An exported predictor (``exact.npz`` or ``sparse.npz``) holds, for a zero-mean GP with the ARD
-squared-exponential kernel of eq. (5),
+An exported predictor (``exact.npz`` or ``sparse.npz``) holds, for a GP with a constant mean
+(zero for the paper's eq. 5-7; the authors' plant GP has one) and the ARD
+squared-exponential kernel of eq. (5) (an isotropic kernel repeats its length scale),
 ``k(a, a') = outputscale * exp(-0.5 * sum(((a - a') / lengthscales) ** 2))``:
 
 ``kind``            ``"exact"`` or ``"sparse"``
@@ -9,7 +10,8 @@ squared-exponential kernel of eq. (5),
 ``lengthscales``    (d,) one length scale per input (same units as the inputs, m/s here)
 ``outputscale``     signal variance sigma_f^2
 ``noise_variance``  Gaussian likelihood variance sigma^2
-``alpha``           (m,) mean weights: ``mean(a) = k(a, points) @ alpha``
+``alpha``           (m,) mean weights: ``mean(a) = mean_offset + k(a, points) @ alpha``
+``mean_offset``     the constant prior mean beta (m/s; 0 for a zero-mean GP)
 ``var_minus``       (r, m) and ``var_plus`` (q, m): with ``k = k(a, points)``,
                     ``var(a) = outputscale - |var_minus @ k|^2 + |var_plus @ k|^2``
 
@@ -36,7 +38,7 @@ import numpy as np
 
 KINDS = ("exact", "sparse")
 ARRAY_KEYS = ("points", "lengthscales", "alpha", "var_minus", "var_plus")
-SCALAR_KEYS = ("outputscale", "noise_variance")
+SCALAR_KEYS = ("outputscale", "noise_variance", "mean_offset")
 #: Floor of the latent variance (GPyTorch's ``min_variance`` for float64): rounding can make
 #: ``outputscale - |var_minus k|^2 + ...`` slightly negative where the posterior is certain.
 MIN_VARIANCE = 1e-10
@@ -73,6 +75,7 @@ class GPPredictor:
     alpha: np.ndarray
     var_minus: np.ndarray
     var_plus: np.ndarray
+    mean_offset: float = 0.0
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -116,12 +119,12 @@ class GPPredictor:
         return self.outputscale * np.exp(-0.5 * np.einsum("nmd,nmd->nm", diff, diff))
 
     def mean_one(self, x0: float, x1: float) -> float:
-        """Posterior mean at the single input ``(x0, x1)``: ``k(x, points) @ alpha``.
+        """Posterior mean at the single input ``(x0, x1)``: ``mean_offset + k(x, points) @ alpha``.
 
         The simulated human needs only the mean, so it does not pay for the variance (for the
         exact GP a triangular solve over every training point).
         """
-        return float(self.cross_kernel(np.array([[x0, x1]]))[0] @ self.alpha)
+        return self.mean_offset + float(self.cross_kernel(np.array([[x0, x1]]))[0] @ self.alpha)
 
     def predict(self, x, include_noise: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at ``x`` (shape (n, d), or (d,) for one point).
@@ -141,6 +144,7 @@ class GPPredictor:
         weights = np.exp(diff @ self._neg_half)  # (n, m): k / outputscale
         projected = weights @ self._weights
         mean = projected[:, 0]
+        mean += self.mean_offset
         terms = projected[:, 1:]
         terms *= terms
         var = terms @ self._signs
@@ -164,7 +168,8 @@ class GPPredictor:
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in ("kind", *ARRAY_KEYS, *SCALAR_KEYS) if k not in data.files]
             if missing:
-                raise ValueError(f"{path}: exported GP predictor lacks arrays {missing}")
+                raise ValueError(f"{path}: exported GP predictor lacks arrays {missing} "
+                                 "(written by an older gp stage? rerun it)")
             arrays = {key: np.asarray(data[key], dtype=np.float64) for key in ARRAY_KEYS}
             scalars = {key: float(data[key]) for key in SCALAR_KEYS}
             return cls(kind=str(data["kind"]), **arrays, **scalars)
@@ -237,7 +242,7 @@ def gp_batch_function(predictor: GPPredictor, n_points: int, spread: str = "vari
     x_hv, x_last = ca.SX.sym("v_hv"), ca.SX.sym("v_last")
     k = ca.exp(-0.5 * ((x_hv * inv_ls[0] - ca.DM(scaled_points[:, 0])) ** 2
                        + (x_last * inv_ls[1] - ca.DM(scaled_points[:, 1])) ** 2))  # kernel / sf2
-    mean = ca.dot(k, ca.DM(sf2 * predictor.alpha))
+    mean = float(predictor.mean_offset) + ca.dot(k, ca.DM(sf2 * predictor.alpha))
     var = ca.fmax(sf2 + _symmetric_quadratic_form(sf2**2 * quad, k), 0.0)
     if include_noise:
         var = var + float(predictor.noise_variance)

@@ -29,6 +29,7 @@ from mixedplatoon import arx as arx_model
 from mixedplatoon.arx import ArxModel, TransferFunction
 from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset, resample
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
+from mixedplatoon.scoring import scored_log
 
 PARAM_NAMES = tuple(f.name for f in dataclasses.fields(TransferFunction))
 
@@ -145,13 +146,15 @@ def fit_transfer_function(
     return best
 
 
-def test_log_rmse(model: ArxModel, logs: list[DriverLog]) -> pd.DataFrame:
-    """Free-running ARX RMSE (eq. 8) on each log resampled to the model's dt; plus ``mean``."""
+def test_log_rmse(model: ArxModel, logs: list[DriverLog], scoring: str = "pipeline"
+                  ) -> pd.DataFrame:
+    """Free-running ARX RMSE (eq. 8) on each log, scored by ``scoring``
+    (:mod:`mixedplatoon.scoring`); plus ``mean``."""
     rows = []
     for log in logs:
-        sampled = resample(log, model.dt_s)
-        prediction = arx_model.free_run(model, sampled["v_av2"])
-        rows.append({"dataset": log.log_id, "rmse": arx_model.rmse(prediction, sampled["v_hv"])})
+        scored = scored_log(model, log, scoring)
+        rows.append({"dataset": log.log_id,
+                     "rmse": arx_model.rmse(scored.arx_mps, scored.v_hv_mps)})
     table = pd.DataFrame(rows)
     mean_row = pd.DataFrame([{"dataset": "mean", "rmse": table["rmse"].mean()}])
     return pd.concat([table, mean_row], ignore_index=True)
@@ -174,16 +177,15 @@ def plot_profiles(profiles, fitted: TransferFunction, reference: TransferFunctio
     return save_figure(fig, stem)
 
 
-def plot_arx_test_logs(model: ArxModel, logs: list[DriverLog], stem):
+def plot_arx_test_logs(model: ArxModel, logs: list[DriverLog], scoring: str, stem):
     from mixedplatoon.plotting import save_figure, subplots
 
     fig, axes = subplots(len(logs), sharex=True)
     for ax, log in zip(axes[:, 0], logs):
-        sampled = resample(log, model.dt_s)
-        prediction = arx_model.free_run(model, sampled["v_av2"])
-        ax.plot(sampled["t_s"], sampled["v_hv"], "k", lw=1.2, label="HV measured")
-        ax.plot(sampled["t_s"], prediction, "C0", lw=1,
-                label=f"ARX (RMSE {arx_model.rmse(prediction, sampled['v_hv']):.3f} m/s)")
+        s = scored_log(model, log, scoring)
+        ax.plot(s.t_s, s.v_hv_mps, "k", lw=1.2, label="HV measured")
+        ax.plot(s.t_s, s.arx_mps, "C0", lw=1,
+                label=f"ARX (RMSE {arx_model.rmse(s.arx_mps, s.v_hv_mps):.3f} m/s)")
         ax.set_ylabel("v (m/s)")
         ax.set_title(f"test log {log.log_id}", fontsize=9)
         ax.legend(fontsize=7)
@@ -215,7 +217,8 @@ def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path,
         raise ValueError(f"params key 'tf_source': {params['tf_source']!r}, "
                          "expected 'fitted' or 'reference'")
     model = arx_model.discretise(tf, dt_s)
-    rmse_table = test_log_rmse(model, [logs[i] for i in description.test])
+    scoring = params["scoring"]
+    rmse_table = test_log_rmse(model, [logs[i] for i in description.test], scoring)
     print("identify: free-running ARX RMSE on the test logs (m/s):")
     print(rmse_table.to_string(index=False, float_format="%.4f"))
 
@@ -225,7 +228,7 @@ def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path,
     fig_dir.mkdir(parents=True, exist_ok=True)
     # Figures first: if plotting fails, no table of this run is left behind.
     outputs = plot_profiles(profiles, tf, reference, fig_dir / "identify_profiles")
-    outputs += plot_arx_test_logs(model, [logs[i] for i in description.test],
+    outputs += plot_arx_test_logs(model, [logs[i] for i in description.test], scoring,
                                   fig_dir / "identify_arx_test_logs")
     write_json_atomic(out_dir / "tf.json", tf_json)
     write_json_atomic(out_dir / "arx.json", model.to_json())

@@ -46,9 +46,11 @@ from mixedplatoon.mpc_problem import (
     QpProblem,
 )
 from mixedplatoon.qp_condensed import build_condensed_qp
+from mixedplatoon.qp_sparse import build_sparse_qp
 
-#: The problem builder of each formulation (``control.formulation``).
-PROBLEM_BUILDERS = {"condensed": build_condensed_qp}
+#: The problem builder of each formulation (``control.formulation``; ``auto`` is resolved to
+#: one of them by :meth:`MpcSettings.for_platoon` before a problem is built).
+PROBLEM_BUILDERS = {"condensed": build_condensed_qp, "sparse": build_sparse_qp}
 
 #: Solvers whose CasADi interface takes no initial guess (DAQP sets up and solves every QP
 #: from scratch): the controller does not prepare a warm start for them.
@@ -150,7 +152,7 @@ def make_solver(problem: QpProblem, solver: str, options: Mapping[str, object]) 
     turns a failure (or a hit limit) into a recorded fallback.
     """
     spec = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
-    opts = {**dict(options), "error_on_fail": False}
+    opts = {**problem.solver_structure(solver), **dict(options), "error_on_fail": False}
     if solver in NLP_SOLVERS:
         # No parameter multipliers: d sqrt(Sigma)/dp is infinite where Sigma = 0.
         return ca.nlpsol("mpc", solver, spec, {"calc_lam_p": False, **opts})
@@ -194,8 +196,11 @@ class MpcController:
     def __init__(self, settings: MpcSettings, arx: ArxModel, n_av: int,
                  gp_function: ca.Function | None = None):
         """Build once; ``gp_function`` (a :func:`~mixedplatoon.gp_predict.gp_batch_function`
-        of ``N + 1`` points, checked) makes it the GP-MPC, ``None`` the nominal MPC."""
+        of ``N + 1`` points, checked) makes it the GP-MPC, ``None`` the nominal MPC.
+        ``settings.formulation`` ``auto`` is resolved here, by the platoon's size
+        (:meth:`MpcSettings.for_platoon`); :attr:`settings` are the resolved ones."""
         started = time.perf_counter()
+        settings = settings.for_platoon(n_av)
         self.settings, self.arx, self.n_av = settings, arx, n_av
         self.use_gp = gp_function is not None
         self.problem: QpProblem = PROBLEM_BUILDERS[settings.formulation](

@@ -24,10 +24,12 @@ from mixedplatoon.arx import ARX_ORDER
 from mixedplatoon.gp_predict import GP_SPREADS
 
 #: Solver names: CasADi ``qpsol`` plugins, plus ``ipopt`` through ``nlpsol``.
-QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "proxqp", "highs", "qrqp")
+QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "proxqp", "highs", "qrqp", "piqp", "fatrop")
 NLP_SOLVERS = ("ipopt",)
-#: QP formulations (config ``control.formulation``); each is a builder of a :class:`QpProblem`.
-FORMULATIONS = ("condensed",)
+#: QP formulations (config ``control.formulation``); each is a builder of a :class:`QpProblem`,
+#: except ``auto``, which picks one of the two by the platoon's size
+#: (:meth:`MpcSettings.for_platoon`).
+FORMULATIONS = ("condensed", "sparse", "auto")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +60,12 @@ class MpcSettings:
     feasibility_tol: float
     warm_start: bool
     jit_plan_function: bool
+    #: The sparse formulation's solver and its options (``solver`` is the condensed one's), and
+    #: the ``auto`` crossover: sparse when ``n_av * horizon`` reaches it. Optional keys: a
+    #: parameter set without them gets these defaults.
+    sparse_solver: str = "hpipm"
+    sparse_solver_options: Mapping[str, object] = dataclasses.field(default_factory=dict)
+    auto_sparse_min_accelerations: int = 2**31
 
     #: Config keys, in field order (config ``horizon`` is the field ``horizon_steps``).
     KEYS = (
@@ -66,6 +74,8 @@ class MpcSettings:
         "slack_l2_weight", "gp_spread", "gp_include_noise", "gp_plan_shift_steps", "formulation",
         "solver", "solver_options", "feasibility_tol", "warm_start", "jit_plan_function",
     )
+    #: Optional config keys (defaults: the fields' defaults).
+    OPTIONAL_KEYS = ("sparse_solver", "auto_sparse_min_accelerations")
 
     def __post_init__(self):
         checks = [
@@ -79,6 +89,10 @@ class MpcSettings:
             ("formulation", self.formulation in FORMULATIONS, f"one of {FORMULATIONS}"),
             ("solver", self.solver in QP_SOLVERS + NLP_SOLVERS,
              f"one of {QP_SOLVERS + NLP_SOLVERS}"),
+            ("sparse_solver", self.sparse_solver in QP_SOLVERS + NLP_SOLVERS,
+             f"one of {QP_SOLVERS + NLP_SOLVERS}"),
+            ("auto_sparse_min_accelerations", self.auto_sparse_min_accelerations >= 1,
+             "an integer >= 1"),
             ("slack_l1_weight", self.slack_l1_weight > 0, "a positive number"),
             ("slack_l2_weight", self.slack_l2_weight >= 0, "a non-negative number"),
         ]
@@ -99,6 +113,7 @@ class MpcSettings:
         if missing:
             raise ValueError(f"control parameters: missing keys {missing}")
         values = {k: params[k] for k in cls.KEYS}
+        values.update({k: params[k] for k in cls.OPTIONAL_KEYS if k in params})
         values["horizon_steps"] = values.pop("horizon")
         if solver is not None:
             values["solver"] = solver
@@ -107,16 +122,34 @@ class MpcSettings:
             raise ValueError("control parameter 'solver_options': expected a mapping "
                              f"solver name -> options, got {all_options!r}")
         values["solver_options"] = dict(all_options.get(values["solver"]) or {})
-        for key in ("horizon_steps", "gp_plan_shift_steps"):
+        values["sparse_solver_options"] = dict(
+            all_options.get(values.get("sparse_solver", cls.sparse_solver)) or {})
+        for key in ("horizon_steps", "gp_plan_shift_steps", "auto_sparse_min_accelerations"):
+            if key not in values:
+                continue
             values[key] = int(values[key])
         for key in ("gp_include_noise", "warm_start", "jit_plan_function"):
             values[key] = bool(values[key])
         for key in values:
             if key not in ("horizon_steps", "gp_plan_shift_steps", "gp_include_noise",
                            "warm_start", "jit_plan_function", "gp_spread", "formulation",
-                           "solver", "solver_options"):
+                           "solver", "solver_options", "sparse_solver", "sparse_solver_options",
+                           "auto_sparse_min_accelerations"):
                 values[key] = float(values[key])
         return cls(**values)
+
+    def for_platoon(self, n_av: int) -> MpcSettings:
+        """The settings a controller of ``n_av`` AVs runs with: ``auto`` resolved (``sparse``
+        when ``n_av * horizon >= auto_sparse_min_accelerations``, else ``condensed``), and for
+        the sparse formulation its own solver and options in ``solver``/``solver_options``."""
+        formulation = self.formulation
+        if formulation == "auto":
+            formulation = ("sparse" if n_av * self.horizon_steps
+                           >= self.auto_sparse_min_accelerations else "condensed")
+        if formulation == "sparse":
+            return dataclasses.replace(self, formulation="sparse", solver=self.sparse_solver,
+                                       solver_options=dict(self.sparse_solver_options))
+        return dataclasses.replace(self, formulation=formulation)
 
     @property
     def z_score(self) -> float:
@@ -208,6 +241,10 @@ class QpProblem(Protocol):
     @property
     def n_g(self) -> int:
         """Number of constraint rows (the size of the constraint multipliers)."""
+
+    def solver_structure(self, solver: str) -> dict:
+        """CasADi options that tell ``solver`` the problem's structure (the OCP sizes HPIPM
+        and Fatrop need for a stage-wise QP); ``{}`` when it needs none."""
 
     def accelerations(self, x: np.ndarray) -> np.ndarray:
         """The accelerations in decision vector ``x``, shape (n_av, N)."""

@@ -134,6 +134,9 @@ class CondensedQp:
     def n_g(self) -> int:
         return self.g.numel()
 
+    def solver_structure(self, solver: str) -> dict:
+        return {}
+
     def accelerations(self, x: np.ndarray) -> np.ndarray:
         return x[: self.n_acc].reshape(self.layout.n_av, self.layout.horizon_steps)
 

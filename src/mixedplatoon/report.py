@@ -129,11 +129,14 @@ def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
               "`numpy`: `GPPredictor.predict`, `controller`: the GP-MPC's compiled CasADi "
               "batch; the paper's are MATLAB's `predict` on a laptop):", "",
               markdown_table(["model", "path", "points", "pipeline (s)", "paper (s)"], rows)]
-    one = timing[numpy_rows & (timing["points"] == 1)].set_index("model")["seconds_per_call"]
-    if {"exact", "sparse"} <= set(one.index):
-        published = paper["gp_seconds_per_call"]
-        parts += ["", f"Exact/sparse time ratio at one point: {one['exact'] / one['sparse']:.1f}x "
-                      f"(paper {published['exact'] / published['sparse']:.1f}x)."]
+    published = paper["gp_seconds_per_call"]
+    for points in sorted(set(timing["points"])):
+        at = timing[numpy_rows & (timing["points"] == points)].set_index("model")[
+            "seconds_per_call"]
+        if {"exact", "sparse"} <= set(at.index):
+            parts += ["", f"Exact/sparse time ratio (numpy) at {points} point(s): "
+                          f"{at['exact'] / at['sparse']:.1f}x (paper, one point: "
+                          f"{published['exact'] / published['sparse']:.1f}x)."]
     return "\n".join(parts)
 
 
@@ -190,6 +193,47 @@ def solver_benchmark_section(vdir: Path) -> str:
                             "failed", "max accel diff (m/s^2)"], rows)])
 
 
+def scaling_section(vdir: Path) -> str:
+    """The scaling stage: median step per cell and case (skipped cells with their reason), the
+    agreement of the formulations, and the fitted growth exponents."""
+    table = _read_csv(vdir / "tables/scaling.csv")
+    if table is None:
+        return _missing(vdir / "tables/scaling.csv")
+    from mixedplatoon.scaling import growth_exponents
+
+    cases = list(dict.fromkeys(f"{r.formulation}/{r.solver}" for r in table.itertuples()))
+    cells = {}
+    for r in table.itertuples():
+        key = f"{r.formulation}/{r.solver}"
+        cells.setdefault((int(r.n_av), int(r.horizon)), {})[key] = (
+            f"{1e3 * r.median_step_s:.3g}" + (f" ({int(r.failed_steps)} failed)"
+                                               if r.failed_steps else "")
+            if r.status == "ran" else "skipped")
+    rows = [(str(m), str(n), *(cells[(m, n)].get(c, "") for c in cases))
+            for m, n in sorted(cells)]
+    compared = table[(table["status"] == "ran") & (table["reference"] != "none")
+                     & (table["formulation"] == "sparse")]
+    parts = ["GP-MPC median step (ms) on the recorded closed-loop problems of a braking platoon "
+             "of n_av AVs (`analyse_controller_scaling`; warm-started from each case's own "
+             "previous plan; skipped: projected beyond the stage's budget, the reason in "
+             "`tables/scaling.csv`):", "",
+             markdown_table(["n_av", "N", *cases], rows), ""]
+    if len(compared):
+        worst = compared.loc[compared["max_accel_diff"].idxmax()]
+        parts += [f"Sparse vs condensed plans on the same problems, where both ran: largest "
+                  f"first-acceleration difference {fmt(float(worst['max_accel_diff']))} m/s^2 "
+                  f"({worst['solver']}, {int(worst['n_av'])} AVs, N = {int(worst['horizon'])}; "
+                  f"whole plans: {fmt(float(compared['max_plan_diff'].max()))}); "
+                  f"{int(table['status'].eq('skipped').sum())} of {len(table)} rows skipped.", ""]
+    fits = growth_exponents(table)
+    parts += ["Growth exponents (log-log least squares slope of the median step):", "",
+              markdown_table(["case", "in N", "at", "over N", "in n_av", "at", "over n_av"],
+                             [(f"{f.formulation}/{f.solver}", f.exponent_N, f.N_fit_at, f.N_range,
+                               f.exponent_n_av, f.n_av_fit_at, f.n_av_range)
+                              for f in fits.itertuples()])]
+    return "\n".join(parts)
+
+
 def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
     table = _read_csv(vdir / "tables/closed_loop_sensitivity.csv")
     if table is None:
@@ -212,6 +256,93 @@ def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
         "run's):", "",
         markdown_table(["case", "controller", *metrics, "moved", "failed"], rows), "",
         *paper_distance(table, published)])
+
+
+#: A split whose GP+ARX mean RMSE improves on the ARX's by less than this fraction is one where
+#: the GP correction does not transfer (the summary says so in words).
+NO_TRANSFER_BELOW = 0.05
+
+
+def generalisation_section(vdir: Path) -> str:
+    """Per data split: the mean RMSE over its test logs of each model, the GP models'
+    improvement over the ARX, and a sentence for each split where GP+ARX is not better."""
+    from mixedplatoon.generalisation import improvements
+
+    table = _read_csv(vdir / "tables/generalisation.csv")
+    if table is None:
+        return _missing(vdir / "tables/generalisation.csv")
+    summary = improvements(table)
+    rows = [(f"`{r.split}`" + (" (main run)" if r.split == "paper" else ""), r.held_out,
+             r.profiles_from, r.arx, r.gp_arx, r.sparse_gp_arx,
+             f"{100 * r.gp_arx_improvement:+.1f} %", f"{100 * r.sparse_gp_arx_improvement:+.1f} %")
+            for r in summary.itertuples()]
+    parts = ["Mean RMSE of the HV velocity (m/s) over each split's test logs, and the GP models' "
+             "improvement over the ARX (positive: lower RMSE). `paper` is the paper's split, read "
+             "from the main run, whose transfer function was fitted on the profiles named by "
+             "`profiles_from`; every other split's on its training logs' only. "
+             f"An improvement below {100 * NO_TRANSFER_BELOW:g} % counts as no better. "
+             "Per test log: `tables/generalisation.csv`.", "",
+             markdown_table(["split", "held out", "profiles", "ARX", "GP+ARX", "sparse GP+ARX",
+                             "GP+ARX vs ARX", "sparse vs ARX"], rows), ""]
+    failing = summary[summary["gp_arx_improvement"] < NO_TRANSFER_BELOW]
+    for r in failing.itertuples():
+        how = ("worse than" if r.gp_arx >= r.arx else
+               f"within {100 * NO_TRANSFER_BELOW:g} % of")
+        parts.append(f"- The GP correction does not transfer in split `{r.split}` (held out: "
+                     f"{r.held_out}): GP+ARX {fmt(r.gp_arx)} m/s is {how} the ARX's "
+                     f"{fmt(r.arx)} m/s ({100 * r.gp_arx_improvement:+.1f} %; sparse GP+ARX "
+                     f"{fmt(r.sparse_gp_arx)} m/s, {100 * r.sparse_gp_arx_improvement:+.1f} %).")
+    worse_logs = table[(table["model"] == "gp_arx") & (table["dataset"] != "mean")].merge(
+        table[table["model"] == "arx"], on=["split", "dataset"], suffixes=("", "_arx"))
+    worse_logs = worse_logs[worse_logs["rmse"] >= worse_logs["rmse_arx"]]
+    for r in worse_logs.itertuples():
+        if r.split not in set(failing["split"]):
+            parts.append(f"- In split `{r.split}`, GP+ARX is no better than the ARX on test log "
+                         f"{r.dataset} ({fmt(r.rmse)} vs {fmt(r.rmse_arx)} m/s).")
+    if failing.empty:
+        parts.append(f"GP+ARX beats the ARX in every split (smallest improvement: "
+                     f"{100 * summary['gp_arx_improvement'].min():.1f} %, split "
+                     f"`{summary.loc[summary['gp_arx_improvement'].idxmin(), 'split']}`).")
+    return "\n".join(parts)
+
+
+def published_section(vdir: Path) -> str:
+    """The plant GP recovered from the authors' runs, and the pipeline's run beside theirs."""
+    calibration = _read_json(vdir / "published/plant_calibration.json")
+    comparison = _read_csv(vdir / "tables/published_comparison.csv")
+    if calibration is None or comparison is None:
+        return "Not run for this variant (`published.enabled` is false)."
+    ml2 = calibration["ml2"]
+    parts = [
+        f"Plant GP recovered from the {calibration['n_samples']} GP means the two published runs "
+        f"show (`published/plant_calibration.json`): {calibration['kernel']}, on the "
+        f"{calibration['n_training_points']} training points of `GP_training.m`. It is this "
+        "variant's exact GP, so it is the simulated human of both controllers and the exact GP "
+        "of the RMSE table above.", "",
+        markdown_table(
+            ["fit", "length scale (m/s)", "sigma_n^2 / sigma_f^2", "beta (m/s)",
+             "RMS error vs the published means (m/s)"],
+            [("calibrated to the published runs", calibration["lengthscale"],
+              calibration["noise_to_signal"], calibration["beta"],
+              calibration["rms_mean_error_mps"]),
+             ("ML-II of the same family (reported, not used)", ml2["lengthscale"],
+              ml2["noise_to_signal"], ml2["beta"], ml2.get("rms_mean_error_mps"))]),
+        "", "The pipeline's run of the same scenario beside the published runs "
+        "(`tables/published_comparison.csv`; figures `published_vs_pipeline_<controller>`):", ""]
+    rows = []
+    for r in comparison.itertuples():
+        for name in ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "control_cost"):
+            value, published = getattr(r, name), getattr(r, f"published_{name}")
+            rows.append((r.controller, name, value, published, rel_diff(value, published)))
+    parts += [markdown_table(["controller", "metric", "pipeline", "published", "rel. diff"],
+                             rows), ""]
+    parts += [markdown_table(
+        ["controller", "RMS HV velocity diff (m/s)", "RMS AV 2 position diff (m)",
+         "max AV 2 position diff (m)", "first step an AV velocity parts"],
+        [(r.controller, r.rms_v_hv_mps, r.rms_p_av2_m, r.max_abs_p_av2_m,
+          f"{int(r.first_parting_step)} (t = {r.first_parting_t_s:g} s)"
+          if r.first_parting_step >= 0 else "never") for r in comparison.itertuples()])]
+    return "\n".join(parts)
 
 
 FINAL_POSITIONS = ("final_p_av1", "final_p_av2", "final_p_hv")
@@ -300,11 +431,13 @@ def differences_section(results: Path, config: Mapping[str, Any]) -> str:
     return "\n".join(parts)
 
 
-def timing_section(results: Path) -> str:
+def timing_section(results: Path, variants: Sequence[str] | None = None) -> str:
     rows = []
     for path in sorted(results.rglob("benchmarks/*.tsv")):
-        frame = pd.read_csv(path, sep="\t")
         scope = path.parent.parent.relative_to(results).as_posix() or "(shared)"
+        if variants is not None and scope not in (".", *variants):
+            continue  # another dataset's results (results/<dataset>/), or not a run variant
+        frame = pd.read_csv(path, sep="\t")
         rows.append((path.stem, scope if scope != "." else "(shared)", float(frame["s"].iloc[0]),
                      float(frame["max_rss"].iloc[0]) if "max_rss" in frame else None))
     if not rows:
@@ -353,11 +486,14 @@ def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping
                   "### GP correction: RMSE and prediction time", "", gp_section(vdir, paper), "",
                   "### Closed loop", "", closed_loop_section(vdir, paper), "",
                   "#### Sensitivity", "", sensitivity_section(vdir, paper), "",
-                  "#### MPC solvers", "", solver_benchmark_section(vdir)]
+                  "#### MPC solvers", "", solver_benchmark_section(vdir), "",
+                  "#### Controller scaling", "", scaling_section(vdir), "",
+                  "### The authors' published runs", "", published_section(vdir)]
+        parts += ["", "### Generalisation across drivers", "", generalisation_section(vdir)]
     parts += ["", "## Where the variants differ", "", differences_section(results, config)]
     parts += ["", "## Pipeline timing", "",
               "Wall time and peak resident memory of each job (Snakemake `benchmark:`).", "",
-              timing_section(results), ""]
+              timing_section(results, list(config["run_variants"])), ""]
     return "\n".join(parts)
 
 

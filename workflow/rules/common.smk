@@ -18,6 +18,19 @@ VARIANTS = list(config["run_variants"])
 DATASET = config["dataset"]
 DATASET_DIR = f"data/raw/{DATASET['name']}"
 LOG_IDS = sorted(set(DATASET["train"]) | set(DATASET["test"]))
+# Where this dataset's results go: results/ for the default dataset, results/<name>/ for any
+# other, so two studies live side by side (README, "Your own data"). Every rule's paths start
+# with RESULTS; the checks and the report get it as --results.
+DEFAULT_DATASET = "g1"
+RESULTS = "results" if DATASET["name"] == DEFAULT_DATASET else f"results/{DATASET['name']}"
+# Top-level folders of results/ that a dataset's results/<name>/ must not land on.
+RESERVED_RESULT_DIRS = {*config["variants"], "logs", "benchmarks", "report", "generalisation"}
+if RESULTS != "results" and DATASET["name"] in RESERVED_RESULT_DIRS:
+    raise ValueError(
+        f"config dataset.name: {DATASET['name']!r} would put its results in results/"
+        f"{DATASET['name']}/, a folder of the default dataset's results; expected a name other "
+        f"than {sorted(RESERVED_RESULT_DIRS)}"
+    )
 
 unknown_variants = sorted(set(VARIANTS) - set(config["variants"]))
 if unknown_variants:
@@ -90,7 +103,7 @@ def figure_outputs(names, category):
     """PNG (shown in the HTML report, per variant) and PDF outputs of figures ``names``."""
     outputs = []
     for name in names:
-        stem = f"results/{{variant}}/figures/{name}"
+        stem = f"{RESULTS}/{{variant}}/figures/{name}"
         outputs.append(report(f"{stem}.png", caption=figure_caption(name), category=category,
                               subcategory="{variant}", labels={"figure": name}))
         outputs.append(f"{stem}.pdf")
@@ -103,12 +116,19 @@ def table_output(path, category, caption="../report/table.rst"):
                   labels={"table": path.rsplit("/", 1)[-1]})
 
 
+def run_dir(wildcards):
+    """Where a job's stage folders are: RESULTS/<v> for the main run, and
+    RESULTS/<v>/generalisation/<split> for a data split's job (one with a `split` wildcard)."""
+    base = f"{RESULTS}/{wildcards.variant}"
+    return f"{base}/generalisation/{wildcards.split}" if hasattr(wildcards, "split") else base
+
+
 def rule_log(stage):
-    return f"results/{{variant}}/logs/{stage}.log"
+    return f"{RESULTS}/{{variant}}/logs/{stage}.log"
 
 
 def rule_benchmark(stage):
-    return f"results/{{variant}}/benchmarks/{stage}.tsv"
+    return f"{RESULTS}/{{variant}}/benchmarks/{stage}.tsv"
 
 
 # Each rules file appends the final artifacts of its stage; rule `all` asks for all of them.

@@ -16,11 +16,12 @@ wildcard_constraints:
 
 def control_params_json(*blocks):
     """A params function: the control keys, with only the named study blocks (``benchmark``,
-    ``sensitivity``) of the control config kept, so editing one study reruns no other."""
+    ``sensitivity``, ``scaling``) of the control config kept, so editing one study reruns no
+    other."""
 
     def params(wildcards):
         control = stage_params(config, wildcards.variant, "control")
-        for block in {"benchmark", "sensitivity"} - set(blocks):
+        for block in {"benchmark", "sensitivity", "scaling"} - set(blocks):
             control.pop(block)
         return json.dumps(control, sort_keys=True)
 
@@ -51,19 +52,19 @@ def named_scenario_json(block):
 
 
 CONTROL_INPUTS = {
-    "arx": "results/{variant}/identify/arx.json",
-    "gp_exact": "results/{variant}/gp/exact.npz",
-    "gp_sparse": "results/{variant}/gp/sparse.npz",
+    "arx": RESULTS + "/{variant}/identify/arx.json",
+    "gp_exact": RESULTS + "/{variant}/gp/exact.npz",
+    "gp_sparse": RESULTS + "/{variant}/gp/sparse.npz",
 }
 
 
 rule simulate_platoon:
     output:
-        traces=expand("results/{{variant}}/closed_loop/{{scenario}}/{controller}.csv",
+        traces=expand(RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.csv",
                       controller=CONTROLLERS),
-        runs=expand("results/{{variant}}/closed_loop/{{scenario}}/{controller}.json",
+        runs=expand(RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.json",
                     controller=CONTROLLERS),
-        manifest="results/{variant}/closed_loop/{scenario}/manifest.json",
+        manifest=RESULTS + "/{variant}/closed_loop/{scenario}/manifest.json",
     input:
         **CONTROL_INPUTS,
         code=module_files("closed_loop"),
@@ -71,6 +72,9 @@ rule simulate_platoon:
         json=control_params_json(),
         scenario=lambda wildcards: scenario_json(wildcards.scenario),
     threads: ALL_CORES
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=30,  # minutes
     log:
         rule_log("simulate_{scenario}"),
     benchmark:
@@ -79,14 +83,15 @@ rule simulate_platoon:
         "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
         " --params {params.json:q} --scenario {params.scenario:q}"
-        " --out-dir results/{wildcards.variant}/closed_loop/{wildcards.scenario} 2>&1"
+        " --out-dir " + RESULTS + "/{wildcards.variant}/closed_loop/{wildcards.scenario} 2>&1"
         " | tee {log}"
 
 
 rule benchmark_mpc_solvers:
     output:
-        table=table_output("results/{variant}/tables/mpc_solver_benchmark.csv", "4. Closed loop"),
-        manifest="results/{variant}/solver_benchmark/manifest.json",
+        table=table_output(RESULTS + "/{variant}/tables/mpc_solver_benchmark.csv",
+                           "4. Closed loop"),
+        manifest=RESULTS + "/{variant}/solver_benchmark/manifest.json",
     input:
         **CONTROL_INPUTS,
         code=module_files("bench_mpc"),
@@ -94,6 +99,9 @@ rule benchmark_mpc_solvers:
         json=control_params_json("benchmark"),
         scenario=named_scenario_json("benchmark"),
     threads: ALL_CORES
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=20,  # minutes
     log:
         rule_log("benchmark_mpc_solvers"),
     benchmark:
@@ -101,23 +109,26 @@ rule benchmark_mpc_solvers:
     shell:
         "python -m mixedplatoon.bench_mpc --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --scenario {params.scenario:q}"
-        " --out {output.table} --manifest-dir results/{wildcards.variant}/solver_benchmark"
+        " --out {output.table} --manifest-dir " + RESULTS + "/{wildcards.variant}/solver_benchmark"
         " 2>&1 | tee {log}"
 
 
 rule analyse_closed_loop_sensitivity:
     output:
-        table=table_output("results/{variant}/tables/closed_loop_sensitivity.csv",
+        table=table_output(RESULTS + "/{variant}/tables/closed_loop_sensitivity.csv",
                            "4. Closed loop"),
-        manifest="results/{variant}/sensitivity/manifest.json",
+        manifest=RESULTS + "/{variant}/sensitivity/manifest.json",
     input:
         **CONTROL_INPUTS,
-        residuals="results/{variant}/gp/residuals.npz",
+        residuals=RESULTS + "/{variant}/gp/residuals.npz",
         code=module_files("sensitivity"),
     params:
         json=control_params_json(),
         sensitivity=sensitivity_json,
         scenario=named_scenario_json("sensitivity"),
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=30,  # minutes
     log:
         rule_log("analyse_closed_loop_sensitivity"),
     benchmark:
@@ -127,13 +138,13 @@ rule analyse_closed_loop_sensitivity:
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --residuals {input.residuals}"
         " --params {params.json:q} --sensitivity {params.sensitivity:q}"
         " --scenario {params.scenario:q} --out {output.table}"
-        " --manifest-dir results/{wildcards.variant}/sensitivity 2>&1 | tee {log}"
+        " --manifest-dir " + RESULTS + "/{wildcards.variant}/sensitivity 2>&1 | tee {log}"
 
 
 rule tabulate_closed_loop:
     output:
-        table=table_output("results/{variant}/tables/closed_loop.csv", "4. Closed loop"),
-        manifest="results/{variant}/closed_loop/manifest.json",
+        table=table_output(RESULTS + "/{variant}/tables/closed_loop.csv", "4. Closed loop"),
+        manifest=RESULTS + "/{variant}/closed_loop/manifest.json",
         figures=figure_outputs([f"closed_loop_{s}_{c}" for s in SCENARIOS for c in CONTROLLERS]
                                + [f"closed_loop_{s}_gap_overlay" for s in SCENARIOS],
                                "4. Closed loop"),
@@ -144,14 +155,18 @@ rule tabulate_closed_loop:
     params:
         json=control_params_json(),
         scenarios=lambda wildcards: json.dumps(config["scenarios"], sort_keys=True),
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
     log:
         rule_log("tabulate_closed_loop"),
     benchmark:
         rule_benchmark("tabulate_closed_loop")
     shell:
         "python -m mixedplatoon.closed_loop_tables --params {params.json:q}"
-        " --scenarios {params.scenarios:q} --run-dir results/{wildcards.variant}/closed_loop"
-        " --out {output.table} --fig-dir results/{wildcards.variant}/figures"
+        " --scenarios {params.scenarios:q}"
+        " --run-dir " + RESULTS + "/{wildcards.variant}/closed_loop"
+        " --out {output.table} --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
         " --inputs {input.arx} {input.gp_exact} {input.gp_sparse} 2>&1 | tee {log}"
 
 

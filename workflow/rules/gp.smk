@@ -2,26 +2,49 @@
 # sparse (inducing-point) GP, exported as closed-form predictors and checked against GPyTorch.
 
 
+def gp_stage_inputs(wildcards):
+    """The gp stage's inputs beside the data and the code, for `train_gp_models` and the data
+    splits' `train_split_gp_models` alike (each rule unpacks it; a new input of the stage is
+    added here, once): today the ARX the residuals are taken from, the identify stage's of the
+    same run (`run_dir`: the main run's, or the split's)."""
+    inputs = {"arx": f"{run_dir(wildcards)}/identify/arx.json"}
+    if stage_params(config, wildcards.variant, "gp")["exact"]["hyperparameters"] == "calibrated":
+        # The published plant's hyperparameters, recovered from the authors' runs (published.smk)
+        inputs["calibration"] = f"{RESULTS}/{wildcards.variant}/published/plant_calibration.json"
+    return inputs
+
+
+def gp_calibration_option(wildcards, input):
+    """The gp CLI's --calibration option when the stage has a calibration input."""
+    return f"--calibration {input.calibration}" if "calibration" in input.keys() else ""
+
+
 rule train_gp_models:
     output:
-        exact="results/{variant}/gp/exact.npz",
-        sparse="results/{variant}/gp/sparse.npz",
-        residuals="results/{variant}/gp/residuals.npz",
-        training=table_output("results/{variant}/gp/training.json", "2. GP models"),
-        manifest="results/{variant}/gp/manifest.json",
+        exact=RESULTS + "/{variant}/gp/exact.npz",
+        sparse=RESULTS + "/{variant}/gp/sparse.npz",
+        residuals=RESULTS + "/{variant}/gp/residuals.npz",
+        training=table_output(RESULTS + "/{variant}/gp/training.json", "2. GP models"),
+        manifest=RESULTS + "/{variant}/gp/manifest.json",
     input:
+        unpack(gp_stage_inputs),
         data=dataset_files(),
-        arx="results/{variant}/identify/arx.json",
         code=module_files("gp"),
     params:
         json=stage_params_json("gp"),
+        calibration=gp_calibration_option,
+    resources:
+        mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=20,  # minutes
     log:
         rule_log("gp"),
     benchmark:
         rule_benchmark("gp")
     shell:
         "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --arx {input.arx}"
-        " --params {params.json:q} --out-dir results/{wildcards.variant}/gp 2>&1 | tee {log}"
+        " --params {params.json:q} {params.calibration}"
+        " --out-dir " + RESULTS + "/{wildcards.variant}/gp"
+        " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.train_gp_models.output, variant=VARIANTS)

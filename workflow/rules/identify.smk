@@ -4,10 +4,10 @@
 
 rule identify_driver_model:
     output:
-        tf=table_output("results/{variant}/identify/tf.json", "1. Identification"),
-        arx=table_output("results/{variant}/identify/arx.json", "1. Identification"),
-        rmse=table_output("results/{variant}/identify/arx_rmse.csv", "1. Identification"),
-        manifest="results/{variant}/identify/manifest.json",
+        tf=table_output(RESULTS + "/{variant}/identify/tf.json", "1. Identification"),
+        arx=table_output(RESULTS + "/{variant}/identify/arx.json", "1. Identification"),
+        rmse=table_output(RESULTS + "/{variant}/identify/arx_rmse.csv", "1. Identification"),
+        manifest=RESULTS + "/{variant}/identify/manifest.json",
         figures=figure_outputs(["identify_profiles", "identify_arx_test_logs"],
                                "1. Identification"),
     input:
@@ -15,14 +15,17 @@ rule identify_driver_model:
         code=module_files("identify"),
     params:
         json=stage_params_json("identify"),
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
     log:
         rule_log("identify"),
     benchmark:
         rule_benchmark("identify")
     shell:
         "python -m mixedplatoon.identify --dataset " + DATASET_DIR + " --params {params.json:q}"
-        " --out-dir results/{wildcards.variant}/identify"
-        " --fig-dir results/{wildcards.variant}/figures 2>&1 | tee {log}"
+        " --out-dir " + RESULTS + "/{wildcards.variant}/identify"
+        " --fig-dir " + RESULTS + "/{wildcards.variant}/figures 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.identify_driver_model.output, variant=VARIANTS)

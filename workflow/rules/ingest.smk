@@ -13,10 +13,13 @@ if DATASET["source"] == "g1_mat":
         params:
             url=config["raw_url"],
             sha256=config["raw_sha256"],
+        resources:
+            mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+            runtime=5,  # minutes
         log:
-            "results/logs/fetch_raw_data.log",
+            RESULTS + "/logs/fetch_raw_data.log",
         benchmark:
-            "results/benchmarks/fetch_raw_data.tsv"
+            RESULTS + "/benchmarks/fetch_raw_data.tsv"
         run:
             source = f"--source {config['raw_mat']!r}" if config.get("raw_mat") else ""
             shell(
@@ -34,10 +37,13 @@ if DATASET["source"] == "g1_mat":
             name=DATASET["name"],
             train=" ".join(DATASET["train"]),
             test=" ".join(DATASET["test"]),
+        resources:
+            mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+            runtime=5,  # minutes
         log:
-            "results/logs/convert_raw_data.log",
+            RESULTS + "/logs/convert_raw_data.log",
         benchmark:
-            "results/benchmarks/convert_raw_data.tsv"
+            RESULTS + "/benchmarks/convert_raw_data.tsv"
         shell:
             "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir " + DATASET_DIR
             + " --name {params.name} --train {params.train} --test {params.test} 2>&1 | tee {log}"

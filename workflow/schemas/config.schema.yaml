@@ -1,13 +1,27 @@
 $schema: "https://json-schema.org/draft/2020-12/schema"
 description: configuration of the mixed-platoon pipeline (workflow/config.yaml)
 type: object
-required: [raw_url, raw_sha256, dataset, run_variants, defaults, variants]
+required: [raw_url, raw_sha256, dataset, splits, run_variants, defaults, variants]
 properties:
   raw_mat:
     type: [string, "null"]
     description: path to G1.mat; null downloads raw_url
   raw_url: {type: string}
   raw_sha256: {type: string, pattern: "^[0-9a-f]{64}$"}
+  published_dir:
+    type: [string, "null"]
+    description: folder holding the published runs' files; null downloads them
+  published_runs:
+    type: object
+    required: [nominal, gpmpc]
+    additionalProperties:
+      type: object
+      required: [file, url, sha256]
+      properties:
+        file: {type: string}
+        url: {type: string}
+        sha256: {type: string, pattern: "^[0-9a-f]{64}$"}
+      additionalProperties: false
   dataset:
     type: object
     required: [name, source, train, test]
@@ -17,6 +31,24 @@ properties:
       train: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
       test: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
     additionalProperties: false
+  splits:
+    description: per dataset name, split name -> train and test log ids (mixedplatoon.splits)
+    type: [object, "null"]
+    propertyNames: {pattern: "^[A-Za-z0-9_.-]+$"}
+    additionalProperties:
+      type: [object, "null"]
+      propertyNames: {pattern: "^[A-Za-z0-9_]+$"}
+      additionalProperties:
+        type: object
+        required: [train, test]
+        properties:
+          train: {type: array, items: {type: string}}
+          test: {type: array, items: {type: string}}
+        additionalProperties: false
+  run_splits:
+    description: the splits of the dataset that run (null - all of them)
+    type: [array, "null"]
+    items: {type: string}
   run_variants:
     type: array
     minItems: 1
@@ -29,6 +61,7 @@ properties:
       gp: {$ref: "#/$defs/gp"}
       evaluate: {$ref: "#/$defs/evaluate"}
       control: {$ref: "#/$defs/control"}
+      published: {$ref: "#/$defs/published"}
   variants:
     type: object
     additionalProperties:
@@ -38,6 +71,7 @@ properties:
         gp: {type: object}
         evaluate: {type: object}
         control: {type: object}
+        published: {type: object}
       additionalProperties: false
   scenarios:
     type: object
@@ -57,11 +91,12 @@ $defs:
     additionalProperties: false
   identify:
     type: object
-    required: [model_dt_s, tf_source, profiles_from, reference_tf, fit]
+    required: [model_dt_s, tf_source, profiles_from, scoring, reference_tf, fit]
     properties:
       model_dt_s: {type: number, exclusiveMinimum: 0}
       tf_source: {enum: [fitted, reference]}
       profiles_from: {enum: [all, train]}
+      scoring: {$ref: "#/$defs/scoring"}
       reference_tf: {$ref: "#/$defs/tf"}
       fit:
         type: object
@@ -80,6 +115,9 @@ $defs:
             minItems: 1
             items: {$ref: "#/$defs/tf"}
     additionalProperties: false
+  scoring:
+    description: which samples score a model and train the GP (mixedplatoon.scoring)
+    enum: [pipeline, published]
   gp_relative_pair:
     type: array
     items: {type: number, exclusiveMinimum: 0}
@@ -87,17 +125,19 @@ $defs:
     maxItems: 2
   gp:
     type: object
-    required: [stride, min_points, seed, threads, check_points, exact, sparse]
+    required: [stride, scoring, min_points, seed, threads, check_points, exact, sparse]
     properties:
       stride: {type: integer, minimum: 1}
+      scoring: {$ref: "#/$defs/scoring"}
       min_points: {type: integer, minimum: 2}
       seed: {type: integer, minimum: 0}
       threads: {type: integer, minimum: 1}
       check_points: {type: integer, minimum: 1}
       exact:
         type: object
-        required: [starts, bounds, screen_stride, max_iterations]
+        required: [hyperparameters, starts, bounds, screen_stride, max_iterations]
         properties:
+          hyperparameters: {enum: [ml2, calibrated]}
           starts:
             type: array
             minItems: 1
@@ -133,8 +173,9 @@ $defs:
     additionalProperties: false
   evaluate:
     type: object
-    required: [timing, band_sigma, comparison_log]
+    required: [timing, band_sigma, comparison_log, scoring]
     properties:
+      scoring: {$ref: "#/$defs/scoring"}
       timing:
         type: object
         required: [points, calls, warmup_calls, max_seconds, rounds, seed]
@@ -156,7 +197,7 @@ $defs:
                gp_include_noise, gp_plan_shift_steps, hv_velocity_delay_steps, reference_preview,
                plant_v_hv_min_mps, arx_round_decimals, feasibility_tol, warm_start,
                jit_plan_function, timing_repeats, formulation, solver, solver_options, benchmark,
-               sensitivity]
+               sensitivity, sparse_solver, auto_sparse_min_accelerations, scaling]
     properties:
       dt_s: {type: number, exclusiveMinimum: 0}
       horizon: {type: integer, minimum: 2}
@@ -184,8 +225,24 @@ $defs:
       warm_start: {type: boolean}
       jit_plan_function: {type: boolean}
       timing_repeats: {type: integer, minimum: 1}
-      formulation: {enum: [condensed]}
-      solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, ipopt]}
+      formulation: {enum: [condensed, sparse, auto]}
+      solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt]}
+      sparse_solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt]}
+      auto_sparse_min_accelerations: {type: integer, minimum: 1}
+      scaling:
+        type: object
+        required: [n_av, horizons, scenario, record_with, cases, jit_plan_function, max_case_s,
+                   budget_s]
+        properties:
+          n_av: {type: array, minItems: 1, items: {type: integer, minimum: 1}}
+          horizons: {type: array, minItems: 1, items: {type: integer, minimum: 2}}
+          scenario: {type: object}
+          record_with: {$ref: "#/$defs/scaling_case"}
+          cases: {type: array, minItems: 1, items: {$ref: "#/$defs/scaling_case"}}
+          jit_plan_function: {type: boolean}
+          max_case_s: {type: number, exclusiveMinimum: 0}
+          budget_s: {type: number, exclusiveMinimum: 0}
+        additionalProperties: false
       solver_options:
         type: object
         additionalProperties: {type: object}
@@ -204,7 +261,8 @@ $defs:
               type: object
               required: [solver, rebuild]
               properties:
-                solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, ipopt]}
+                solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop,
+                                ipopt]}
                 rebuild: {type: boolean}
               additionalProperties: false
         additionalProperties: false
@@ -226,6 +284,13 @@ $defs:
                 control: {type: object}
               additionalProperties: false
         additionalProperties: false
+    additionalProperties: false
+  scaling_case:
+    type: object
+    required: [formulation, solver]
+    properties:
+      formulation: {enum: [condensed, sparse]}
+      solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt]}
     additionalProperties: false
   scenario:
     type: object
@@ -250,3 +315,26 @@ $defs:
       - {required: [initial_positions_m]}
       - {required: [initial_gaps_m]}
     additionalProperties: false
+  published:
+    type: object
+    required: [enabled, scenario, parting_mps, calibration]
+    properties:
+      enabled: {type: boolean}
+      scenario: {type: string}
+      parting_mps: {type: number, exclusiveMinimum: 0}
+      calibration:
+        type: object
+        required: [starts, ml2_starts]
+        properties:
+          starts: {$ref: "#/$defs/calibration_starts"}
+          ml2_starts: {$ref: "#/$defs/calibration_starts"}
+        additionalProperties: false
+    additionalProperties: false
+  calibration_starts:
+    type: array
+    minItems: 1
+    items:
+      type: array
+      items: {type: number, exclusiveMinimum: 0}
+      minItems: 2
+      maxItems: 2

@@ -1,0 +1,313 @@
+"""Data splits: a bad split is refused naming the split, the log and what was expected; what a
+split holds out is derived from the log ids; the config's g1 splits are the leave-one-driver-out
+and leave-one-scenario-out splits of its logs; a split's description reads back; the
+generalisation table and the summary's section."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pandas as pd
+import pytest
+
+from conftest import ROOT
+from mixedplatoon import checks, generalisation, report
+from mixedplatoon.config import load_config, stage_params
+from mixedplatoon.logs import read_description
+from mixedplatoon.splits import (
+    PAPER,
+    SplitError,
+    configured_splits,
+    held_out_of,
+    leave_one_driver_out,
+    leave_one_scenario_out,
+    main,
+    make_split,
+    split_stage_params,
+)
+
+LOGS = [f"{s}_{d}" for s in "123" for d in ("YN", "ZH", "RZ")]
+
+
+@pytest.fixture
+def config() -> dict:
+    return load_config(ROOT / "workflow/config.yaml")
+
+
+# --- refused at start -------------------------------------------------------------------------
+
+def test_unknown_log_is_refused_naming_split_log_and_the_dataset_logs():
+    with pytest.raises(SplitError) as err:
+        make_split("lodo_XX", ["1_YN"], ["4_XX"], LOGS, "config splits.g1")
+    message = str(err.value)
+    assert "config splits.g1" in message and "'lodo_XX'" in message
+    assert "test log '4_XX' is not a log of the dataset" in message
+    assert "expected one of 1_RZ, 1_YN" in message
+
+
+def test_overlap_is_refused_naming_the_log():
+    with pytest.raises(SplitError, match=r"split 'both': log '2_ZH' is in both train and test; "
+                                         r"expected disjoint"):
+        make_split("both", ["1_YN", "2_ZH"], ["2_ZH", "3_RZ"], LOGS, "config splits.g1")
+
+
+def test_empty_train_is_refused():
+    with pytest.raises(SplitError, match=r"split 'none': train is empty; expected at least one"):
+        make_split("none", [], ["1_YN"], LOGS, "config splits.g1")
+
+
+def test_empty_test_is_refused():
+    with pytest.raises(SplitError, match=r"split 'none': test is empty"):
+        make_split("none", ["1_YN"], [], LOGS, "config splits.g1")
+
+
+def test_a_log_named_twice_is_refused():
+    with pytest.raises(SplitError, match=r"train names log '1_YN' more than once"):
+        make_split("twice", ["1_YN", "1_YN"], ["2_YN"], LOGS, "here")
+
+
+def test_malformed_log_id_is_refused():
+    with pytest.raises(SplitError, match=r"split 'bad': train: log id 'YN'"):
+        make_split("bad", ["YN"], ["2_YN"], LOGS, "here")
+
+
+def test_configured_split_with_a_missing_log_is_refused(config):
+    config["splits"]["g1"]["lodo_YN"]["test"].append("4_YN")
+    with pytest.raises(SplitError, match=r"config splits.g1: split 'lodo_YN': test log '4_YN'"):
+        configured_splits(config)
+
+
+def test_configured_split_with_empty_train_is_refused(config):
+    config["splits"]["g1"]["loso_1"]["train"] = []
+    with pytest.raises(SplitError, match=r"split 'loso_1': train is empty"):
+        configured_splits(config)
+
+
+def test_paper_is_reserved(config):
+    config["splits"]["g1"][PAPER] = {"train": ["1_YN"], "test": ["2_YN"]}
+    with pytest.raises(SplitError, match="'paper' is reserved"):
+        configured_splits(config)
+
+
+def test_run_splits_naming_an_undefined_split_is_refused(config):
+    config["run_splits"] = ["lodo_YN", "lodo_AB"]
+    with pytest.raises(SplitError, match=r"run_splits: split 'lodo_AB' is not defined for "
+                                         r"dataset 'g1'"):
+        configured_splits(config)
+
+
+def test_another_dataset_gets_only_its_own_splits(config):
+    config["dataset"] = {"name": "mystudy", "source": "csv", "train": ["1_A", "2_A", "1_B"],
+                         "test": ["2_B"]}
+    assert [s.name for s in configured_splits(config)] == [PAPER]
+    config["splits"]["mystudy"] = {"lodo_A": {"train": ["1_B", "2_B"], "test": ["1_A", "2_A"]}}
+    splits = configured_splits(config)
+    assert [(s.name, s.held_out) for s in splits] == [(PAPER, "2_B"), ("lodo_A", "A")]
+
+
+def test_another_dataset_with_a_g1_split_is_refused_naming_the_log(config):
+    config["dataset"] = {"name": "mystudy", "source": "csv", "train": ["1_A"], "test": ["2_B"]}
+    config["splits"]["mystudy"] = copy.deepcopy(config["splits"]["g1"])
+    with pytest.raises(SplitError, match=r"config splits.mystudy: split 'lodo_YN': train log "
+                                         r"'1_RZ' is not a log of the dataset; expected one "
+                                         r"of 1_A, 2_B"):
+        configured_splits(config)
+
+
+# --- what the config holds ----------------------------------------------------------------------
+
+def test_config_splits_are_the_lodo_and_loso_splits_of_g1(config):
+    logs = sorted(set(config["dataset"]["train"]) | set(config["dataset"]["test"]))
+    generated = {**leave_one_driver_out(logs), **leave_one_scenario_out(logs)}
+    configured = {name: {k: sorted(v) for k, v in entry.items()}
+                  for name, entry in config["splits"]["g1"].items()}
+    assert configured == generated
+    assert set(generated) == {"lodo_YN", "lodo_ZH", "lodo_RZ", "loso_1", "loso_2", "loso_3"}
+
+
+def test_configured_splits_paper_first_then_config_order(config):
+    splits = configured_splits(config)
+    assert [s.name for s in splits] == [PAPER, "lodo_YN", "lodo_ZH", "lodo_RZ", "loso_1",
+                                        "loso_2", "loso_3"]
+    paper = splits[0]
+    assert paper.train == tuple(config["dataset"]["train"])
+    assert paper.test == tuple(config["dataset"]["test"])
+    config["run_splits"] = ["loso_2", PAPER, "lodo_RZ"]
+    assert [s.name for s in configured_splits(config)] == [PAPER, "loso_2", "lodo_RZ"]
+
+
+def test_held_out_is_the_driver_for_lodo_else_the_test_logs():
+    lodo = leave_one_driver_out(LOGS)["lodo_ZH"]
+    assert held_out_of(lodo["train"], lodo["test"], LOGS) == "ZH"
+    loso = leave_one_scenario_out(LOGS)["loso_2"]
+    assert held_out_of(loso["train"], loso["test"], LOGS) == "2_RZ 2_YN 2_ZH"
+    # the paper's split: every test driver is also seen in training
+    paper_train = ["1_YN", "1_ZH", "2_ZH", "2_RZ", "3_ZH", "3_RZ"]
+    assert held_out_of(paper_train, ["1_RZ", "2_YN", "3_YN"], LOGS) == "1_RZ 2_YN 3_YN"
+    # two drivers held out together
+    assert held_out_of(["1_RZ", "2_RZ", "3_RZ"], [i for i in LOGS if "RZ" not in i],
+                       LOGS) == "YN ZH"
+    # a driver's logs only partly in test: not a held-out driver
+    assert held_out_of(["1_YN", "2_ZH"], ["2_YN", "3_YN"], LOGS) == "2_YN 3_YN"
+    assert held_out_of(["1_ZH"], ["2_YN", "3_YN"], LOGS) == "2_YN 3_YN"  # 1_YN in neither set
+
+
+def test_split_stage_params_fit_on_train_and_compare_on_a_split_test_log(config):
+    split = configured_splits(config)[1]
+    identify = split_stage_params(stage_params(config, "consistent", "identify"), "identify",
+                                  split)
+    assert identify["profiles_from"] == "train"
+    evaluate = split_stage_params(stage_params(config, "consistent", "evaluate"), "evaluate",
+                                  split)
+    assert evaluate["comparison_log"] == split.test[0]
+    assert evaluate["timing"]["seed"] == stage_params(config, "consistent",
+                                                      "evaluate")["timing"]["seed"]
+    gp = stage_params(config, "reference", "gp")
+    assert split_stage_params(gp, "gp", split) == gp
+
+
+# --- the description a split's jobs read ----------------------------------------------------------
+
+def _dataset(folder, logs=LOGS, train=tuple(LOGS[:6]), test=tuple(LOGS[6:])):
+    folder.mkdir(parents=True)
+    for log_id in logs:
+        (folder / f"{log_id}.csv").write_text("t_s\n0\n")
+    (folder / "dataset.json").write_text(json.dumps(
+        {"name": "g1", "train": list(train), "test": list(test)}))
+    return folder
+
+
+def test_written_description_reads_back_as_the_split(tmp_path):
+    folder = _dataset(tmp_path / "g1")
+    split = leave_one_driver_out(LOGS)["lodo_RZ"]
+    out = tmp_path / "results/generalisation/lodo_RZ/dataset.json"
+    code = main(["write", "--dataset", str(folder), "--split",
+                 json.dumps({"name": "lodo_RZ", **split}), "--out", str(out)])
+    assert code == 0
+    description = read_description(folder, out)
+    assert description.train == tuple(split["train"]) and description.test == tuple(split["test"])
+    written = json.loads(out.read_text())
+    assert written["split"] == "lodo_RZ" and written["held_out"] == "RZ"
+    assert (out.parent / "manifest.json").is_file()
+
+
+def test_writing_a_split_of_logs_the_folder_lacks_is_refused(tmp_path, capsys):
+    folder = _dataset(tmp_path / "g1", logs=["1_YN", "2_YN"], train=("1_YN",), test=("2_YN",))
+    out = tmp_path / "dataset.json"
+    code = main(["write", "--dataset", str(folder), "--split",
+                 json.dumps({"name": "s", "train": ["1_YN"], "test": ["3_YN"]}),
+                 "--out", str(out)])
+    assert code == 2
+    assert "test log '3_YN' is not a log of the dataset" in capsys.readouterr().err
+    assert not out.exists()
+
+
+# --- the collection and the summary -------------------------------------------------------------
+
+def _rmse(test, arx=2.0, gp=1.5, sparse=1.6):
+    rows = [(m, d, base + 0.01 * i) for m, base in (("arx", arx), ("gp_arx", gp),
+                                                     ("sparse_gp_arx", sparse))
+            for i, d in enumerate([*test, "mean"])]
+    return pd.DataFrame(rows, columns=["model", "dataset", "rmse"])
+
+
+#: A small config of dataset and splits for the collection, the summary and the checks.
+SMALL = {"dataset": {"name": "g1", "train": ["1_ZH", "2_ZH", "1_YN"], "test": ["2_YN"]},
+         "splits": {"g1": {"lodo_YN": {"train": ["1_ZH", "2_ZH"], "test": ["1_YN", "2_YN"]}}},
+         "run_variants": ["v"]}
+
+
+def _collect(tmp_path, gp_lodo=1.5):
+    splits = configured_splits(SMALL)
+    paper = tmp_path / "v/tables/rmse.csv"
+    paper.parent.mkdir(parents=True)
+    _rmse(["2_YN"]).to_csv(paper, index=False)
+    lodo = tmp_path / "v/generalisation/lodo_YN/tables/rmse.csv"
+    lodo.parent.mkdir(parents=True)
+    _rmse(["1_YN", "2_YN"], gp=gp_lodo).to_csv(lodo, index=False)
+    outputs = generalisation.run([s.to_json() for s in splits], "g1", paper, "all",
+                                 tmp_path / "v/generalisation",
+                                 tmp_path / "v/tables/generalisation.csv", tmp_path / "v/figures")
+    return tmp_path / "v", outputs
+
+
+def test_collection_has_every_split_model_and_test_log(tmp_path):
+    vdir, _ = _collect(tmp_path)
+    table = pd.read_csv(vdir / "tables/generalisation.csv")
+    assert list(table.columns) == list(generalisation.GENERALISATION_COLUMNS)
+    assert len(table) == 3 * 2 + 3 * 3
+    paper = table[table["split"] == PAPER]
+    assert set(paper["profiles_from"]) == {"all"} and set(paper["held_out"]) == {"2_YN"}
+    lodo = table[table["split"] == "lodo_YN"]
+    assert set(lodo["held_out"]) == {"YN"} and set(lodo["profiles_from"]) == {"train"}
+    assert set(lodo["dataset"]) == {"1_YN", "2_YN", "mean"}
+    assert (vdir / "figures/generalisation_rmse.png").is_file()
+    assert (vdir / "figures/generalisation_rmse.pdf").is_file()
+    assert (vdir / "generalisation/manifest.json").is_file()
+
+
+def test_collection_refuses_a_split_table_missing_a_test_log(tmp_path):
+    path = tmp_path / "lodo/tables/rmse.csv"
+    path.parent.mkdir(parents=True)
+    _rmse(["1_YN"]).to_csv(path, index=False)
+    split = make_split("lodo", ["1_ZH"], ["1_YN", "2_YN"], LOGS, "x").to_json()
+    with pytest.raises(generalisation.GeneralisationError, match=r"split 'lodo'.*'2_YN'"):
+        generalisation.split_rows(split, pd.read_csv(path), str(path), "train")
+
+
+def test_summary_reports_improvement_and_says_where_the_gp_does_not_transfer(tmp_path):
+    vdir, _ = _collect(tmp_path, gp_lodo=2.5)
+    text = report.generalisation_section(vdir)
+    assert "| `paper` (main run) | 2_YN | all |" in text
+    assert "+24.9 %" in text  # paper: 1 - 1.51 / 2.01
+    assert "-24.8 %" in text  # lodo_YN: 1 - 2.52 / 2.02
+    assert "does not transfer in split `lodo_YN` (held out: YN): GP+ARX 2.5200 m/s is worse" in text
+    assert "does not transfer in split `paper`" not in text
+
+
+def test_summary_says_when_the_gp_transfers_everywhere(tmp_path):
+    vdir, _ = _collect(tmp_path, gp_lodo=1.5)
+    text = report.generalisation_section(vdir)
+    assert "does not transfer" not in text
+    assert "GP+ARX beats the ARX in every split" in text
+
+
+def test_summary_counts_a_marginal_improvement_as_no_transfer(tmp_path):
+    vdir, _ = _collect(tmp_path, gp_lodo=1.98)  # lodo: 1 - 1.99 / 2.02 = 1.5 %
+    text = report.generalisation_section(vdir)
+    assert "does not transfer in split `lodo_YN`" in text and "is within 5 % of" in text
+
+
+def _contract(vdir) -> list[str]:
+    problems: list[str] = []
+    checks.check_generalisation(vdir, SMALL, problems)
+    return problems
+
+
+def test_checks_pass_a_complete_generalisation_table_and_name_what_is_missing(tmp_path):
+    vdir, _ = _collect(tmp_path)
+    for stage in ("identify", "gp", "evaluate"):
+        (vdir / f"generalisation/lodo_YN/{stage}").mkdir(parents=True, exist_ok=True)
+        (vdir / f"generalisation/lodo_YN/{stage}/manifest.json").write_text('{"outputs": []}')
+    assert _contract(vdir) == []
+    path = vdir / "tables/generalisation.csv"
+    table = pd.read_csv(path)
+    table.drop(index=table.index[(table["split"] == "lodo_YN") & (table["model"] == "gp_arx")
+                                 & (table["dataset"] == "1_YN")]).to_csv(path, index=False)
+    assert _contract(vdir) == [f"{path}: missing (split, model, dataset) rows "
+                               "[('lodo_YN', 'gp_arx', '1_YN')] (1 in all)"]
+    table.loc[table["split"] == PAPER, "rmse"] += 0.1
+    table.to_csv(path, index=False)
+    assert _contract(vdir) == [f"{path}: the 'paper' split's rows differ from "
+                               f"{vdir / 'tables/rmse.csv'}"]
+    (vdir / "generalisation/lodo_YN/gp/manifest.json").unlink()
+    assert _contract(vdir)[-1] == f"{vdir / 'generalisation/lodo_YN/gp/manifest.json'}: missing"
+
+
+def test_held_out_labels_of_the_figure():
+    assert generalisation.held_out_label(PAPER, "1_RZ 2_YN") == "(main run)"
+    assert generalisation.held_out_label("lodo_YN", "YN") == "driver YN"
+    assert generalisation.held_out_label("two", "YN ZH") == "drivers YN ZH"
+    assert generalisation.held_out_label("loso_2", "2_RZ 2_YN 2_ZH") == "scenario 2"
+    assert generalisation.held_out_label("mixed", "1_RZ 2_YN") == "1_RZ 2_YN"

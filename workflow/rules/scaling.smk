@@ -1,0 +1,29 @@
+# Controller scaling (issue 14): the GP-MPC's step time against platoon size and horizon, both
+# QP formulations and their solvers, on recorded closed-loop problems of a scenario with that
+# many AVs. Timed, so it takes every core; it sees the control keys and its own `scaling`
+# block only (control_params_json), so editing another study reruns nothing here.
+
+
+rule analyse_controller_scaling:
+    output:
+        table=table_output(RESULTS + "/{variant}/tables/scaling.csv", "4. Closed loop"),
+        figures=figure_outputs(["scaling_step_time"], "4. Closed loop"),
+        manifest=RESULTS + "/{variant}/scaling/manifest.json",
+    input:
+        **CONTROL_INPUTS,
+        code=module_files("scaling"),
+    params:
+        json=control_params_json("scaling"),
+    threads: ALL_CORES
+    log:
+        rule_log("analyse_controller_scaling"),
+    benchmark:
+        rule_benchmark("analyse_controller_scaling")
+    shell:
+        "python -m mixedplatoon.scaling --arx {input.arx} --gp-exact {input.gp_exact}"
+        " --gp-sparse {input.gp_sparse} --params {params.json:q} --out {output.table}"
+        " --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
+        " --manifest-dir " + RESULTS + "/{wildcards.variant}/scaling 2>&1 | tee {log}"
+
+
+FINAL_TARGETS += expand(rules.analyse_controller_scaling.output, variant=VARIANTS)

@@ -25,6 +25,7 @@ include: "workflow/rules/control.smk"
 include: "workflow/rules/generalisation.smk"
 include: "workflow/rules/published.smk"
 include: "workflow/rules/scaling.smk"
+include: "workflow/rules/monte_carlo.smk"
 # Stage rule files go above this line; report.smk reads their targets and stays last.
 include: "workflow/rules/report.smk"
 

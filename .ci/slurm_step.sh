@@ -28,11 +28,9 @@ COMPARED=(
     "results/$VARIANT/gp/exact.npz" "results/$VARIANT/gp/sparse.npz"
     "results/$VARIANT/gp/residuals.npz"
 )
-if [[ -n ${MIXEDPLATOON_SLURM_MC_BATCHES:-} ]]; then
-    read -r -a batches <<<"$MIXEDPLATOON_SLURM_MC_BATCHES"
-    COMPARED+=("${batches[@]}")
-fi
-CANCELLED=${MIXEDPLATOON_SLURM_CANCEL_TARGET:-}
+CELL="results/$VARIANT/safety/stress_braking/batches/nominal_gp_sample_p0.95"
+COMPARED+=("$CELL/batch0/rows.csv" "$CELL/batch1/rows.csv")
+CANCELLED="$CELL/batch1/rows.csv"        # cancelled mid-run in step 4, then rerun
 
 trap '"$here/.ci/local_slurm.sh" stop' EXIT
 "$here/.ci/local_slurm.sh" start
@@ -64,7 +62,7 @@ grep -q "Nothing to be done" <<<"$plan" || { echo "$plan" | tail -20; say "jobs 
 
 if [[ -n $CANCELLED ]]; then
     say "4. cancel a running Monte Carlo batch ($CANCELLED), then rerun"
-    rm -f "$CANCELLED"
+    rm -f "$(dirname "$CANCELLED")"/*
     run "$CANCELLED" >cancel.log 2>&1 &
     snake=$!
     for _ in $(seq 1 120); do
@@ -76,7 +74,8 @@ if [[ -n $CANCELLED ]]; then
     sleep 2
     scancel "$id"
     if wait "$snake"; then tail -20 cancel.log; say "snakemake did not see the cancelled job fail"; exit 1; fi
-    [[ ! -e $CANCELLED ]] || { say "the cancelled batch left $CANCELLED behind"; exit 1; }
+    left=$(ls -A "$(dirname "$CANCELLED")" 2>/dev/null || true)
+    [[ -z $left ]] || { say "the cancelled batch left files behind: $left"; exit 1; }
     plan=$(run -n "${COMPARED[@]}" "$CANCELLED" 2>&1)
     planned=$(grep -cE "^rule |^localrule " <<<"$plan" || true)
     [[ $planned -eq 1 ]] || { echo "$plan" | tail -30; say "expected 1 job to rerun, planned $planned"; exit 1; }

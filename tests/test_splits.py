@@ -122,6 +122,9 @@ def test_config_splits_are_the_lodo_and_loso_splits_of_g1(config):
     generated = {**leave_one_driver_out(logs), **leave_one_scenario_out(logs)}
     configured = {name: {k: sorted(v) for k, v in entry.items()}
                   for name, entry in config["splits"]["g1"].items()}
+    # only_YN (the Monte Carlo's other_driver plant) is lodo_YN with train and test swapped
+    only = configured.pop("only_YN")
+    assert only == {"train": generated["lodo_YN"]["test"], "test": generated["lodo_YN"]["train"]}
     assert configured == generated
     assert set(generated) == {"lodo_YN", "lodo_ZH", "lodo_RZ", "loso_1", "loso_2", "loso_3"}
 
@@ -129,7 +132,7 @@ def test_config_splits_are_the_lodo_and_loso_splits_of_g1(config):
 def test_configured_splits_paper_first_then_config_order(config):
     splits = configured_splits(config)
     assert [s.name for s in splits] == [PAPER, "lodo_YN", "lodo_ZH", "lodo_RZ", "loso_1",
-                                        "loso_2", "loso_3"]
+                                        "loso_2", "loso_3", "only_YN"]
     paper = splits[0]
     assert paper.train == tuple(config["dataset"]["train"])
     assert paper.test == tuple(config["dataset"]["test"])

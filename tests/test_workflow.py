@@ -24,6 +24,8 @@ GP = {"train_gp_models", "evaluate_models"}
 CONTROL = {"simulate_platoon", "tabulate_closed_loop", "benchmark_mpc_solvers",
            "analyse_closed_loop_sensitivity", "analyse_controller_scaling"}
 REPORT = {"check_artifacts", "write_summary", "all"}
+#: The Monte Carlo's rules (its batches are closed-loop runs too).
+MONTE_CARLO = {"prepare_safety_human", "simulate_safety_batch", "tabulate_safety"}
 
 
 def snakemake(workdir: Path, *args: str) -> str:
@@ -95,14 +97,19 @@ def test_touching_a_module_is_not_a_change(project):
     assert planned_jobs(project) == {}
 
 
-#: Job counts of everything downstream of the GP models, both variants, three scenarios.
-AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 6, "benchmark_mpc_solvers": 2,
+#: Job counts of everything downstream of the GP models, both variants, four scenarios.
+AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 8, "benchmark_mpc_solvers": 2,
             "analyse_closed_loop_sensitivity": 2, "analyse_controller_scaling": 2,
             "tabulate_closed_loop": 2}
 REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
-#: The data splits' GP jobs (6 splits x 2 variants) and their collection.
-SPLIT_GP = {"train_split_gp_models": 12, "evaluate_split_models": 12,
+#: The data splits' GP jobs (7 splits x 2 variants) and their collection.
+SPLIT_GP = {"train_split_gp_models": 14, "evaluate_split_models": 14,
             "tabulate_generalisation": 2}
+#: Every Monte Carlo job (3 humans, 18 batches and the collection per variant) ...
+MC_ALL = {"prepare_safety_human": 6, "simulate_safety_batch": 36, "tabulate_safety": 2}
+#: ... and those that read a GP: not the residual_replay human's data, nor its nominal MPC's
+#: batches (2 per variant).
+MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 32, "tabulate_safety": 2}
 #: The reference variant's plant calibration (it reads the gp stage's training set) and the
 #: comparison with the published runs (it reads the closed loop).
 PUBLISHED = {"calibrate_plant_gp": 1, "compare_published_runs": 1}
@@ -111,22 +118,22 @@ PUBLISHED = {"calibrate_plant_gp": 1, "compare_published_runs": 1}
 def test_identify_module_change_replans_identify_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/identify.py")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     "identify_split": 12, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
-                                     **REPORT_JOBS}
+                                     "identify_split": 14, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
+                                     **MC_ALL, **REPORT_JOBS}
 
 
 def test_gp_module_change_replans_gp_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/gp.py")
     assert planned_jobs(project) == {"train_gp_models": 2, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
-                                     **REPORT_JOBS}
+                                     **MC_GP, **REPORT_JOBS}
 
 
 def test_data_csv_change_replans_every_stage_after_ingest(project):
     path = project / "data/raw/g1/1_RZ.csv"
     path.write_text(path.read_text() + "\n")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     "identify_split": 12, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
-                                     **REPORT_JOBS}
+                                     "identify_split": 14, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
+                                     **MC_ALL, **REPORT_JOBS}
 
 
 def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(project):
@@ -157,6 +164,20 @@ def test_scaling_cells_replan_the_scaling_stage_only(project):
     assert planned_jobs(project) == {"analyse_controller_scaling": 2, **REPORT_JOBS}
 
 
+def test_more_monte_carlo_runs_plan_only_the_new_batches(project):
+    """A cell's seeds keep their batches: 1000 -> 1200 headline runs (batches of 500) adds one
+    batch per headline cell and variant; control.p_def (each batch has its own) reruns none."""
+    edit_config(project, lambda c: c["monte_carlo"]["run_presets"]["default"].update(
+        headline=1200))
+    assert planned_jobs(project) == {"simulate_safety_batch": 4, "tabulate_safety": 2,
+                                     **REPORT_JOBS}
+
+
+def test_control_p_def_replans_no_monte_carlo_batch(project):
+    edit_config(project, lambda c: c["defaults"]["control"].update(p_def=0.9))
+    assert not set(planned_jobs(project)) & {"prepare_safety_human", "simulate_safety_batch"}
+
+
 def test_identify_parameter_of_one_variant_replans_only_that_variant(project):
     edit_config(project, lambda c: c["variants"]["consistent"]["identify"].update(
         tf_source="reference"))
@@ -179,14 +200,14 @@ def test_mpc_parameter_replans_closed_loop_and_report_only(project):
         q_ref=float(c["defaults"]["control"]["q_ref"]) + 1.0))
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
-    assert planned <= CONTROL | REPORT | {"compare_published_runs"}
+    assert planned <= CONTROL | MONTE_CARLO | REPORT | {"compare_published_runs"}
 
 
 def test_control_module_change_replans_closed_loop_and_report_only(project):
     append_comment(project / "src/mixedplatoon/mpc.py")
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
-    assert planned <= CONTROL | REPORT | {"compare_published_runs"}
+    assert planned <= CONTROL | MONTE_CARLO | REPORT | {"compare_published_runs"}
 
 
 # --- data splits and datasets side by side ----------------------------------------------------

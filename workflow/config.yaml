@@ -44,6 +44,9 @@ splits:
     loso_1: {train: [2_RZ, 2_YN, 2_ZH, 3_RZ, 3_YN, 3_ZH], test: [1_RZ, 1_YN, 1_ZH]}
     loso_2: {train: [1_RZ, 1_YN, 1_ZH, 3_RZ, 3_YN, 3_ZH], test: [2_RZ, 2_YN, 2_ZH]}
     loso_3: {train: [1_RZ, 1_YN, 1_ZH, 2_RZ, 2_YN, 2_ZH], test: [3_RZ, 3_YN, 3_ZH]}
+    # one driver's logs only: the plant GP of the Monte Carlo's other_driver human (issue 10),
+    # whose controller has lodo_YN's models (the other two drivers')
+    only_YN: {train: [1_YN, 2_YN, 3_YN], test: [1_RZ, 1_ZH, 2_RZ, 2_ZH, 3_RZ, 3_ZH]}
 run_splits: null                    # null: every split of the dataset; or a list of their names
 
 run_variants: [reference, consistent]
@@ -202,12 +205,12 @@ defaults:
       cases:                        # formulation and solver; the first is the reference of max_accel_diff
         - {formulation: condensed, solver: daqp}
         - {formulation: sparse, solver: piqp}
-        - {formulation: sparse, solver: hpipm}
+        # (sparse + hpipm: measured 5-10x slower than piqp from 5 AVs up; add it back to see)
       # The plan function (rollout, checks, GP) is the same for every case; interpreted here so
       # the stage compiles nothing per cell (it adds the same few microseconds to each case).
       jit_plan_function: false
       max_case_s: 8.0               # a case whose projected time in a cell exceeds this is skipped
-      budget_s: 80.0                # ... and so is one that would not fit in what is left of this
+      budget_s: 50.0                # ... and so is one that would not fit in what is left of this
   published:                        # the authors' published runs: plant calibration, comparison
     enabled: false                  # run the calibration and the comparison for this variant
     scenario: emergency_braking     # the pipeline's run compared with the published runs
@@ -271,3 +274,57 @@ scenarios:
     reference_mps: [[0.0, 20.0], [30.0, 10.0]]
     initial_gaps_m: 24.0
     initial_velocities_mps: 20.0
+    timing_repeats: 3               # about 4.5 s a timing run here: 3, not 15 (control.timing_repeats)
+  # Issue 10's stress case: at 15 m/s the lead stops (reference 0 from t = 5 s) while the HV,
+  # 23 m behind the last AV, drives 1 m/s faster. The HV does not stop (the plant's HV, ARX +
+  # GP mean, keeps rolling), so the AVs are squeezed between the lead and the HV and the HV
+  # gap constraint is active again and again. The nominal MPC predicts the HV with the ARX
+  # alone, which the plant outruns by the GP's mean: with the deterministic plant its HV gap
+  # falls to 19.23 m (reference) and 19.01 m (consistent); the GP-MPC keeps 21.41 m and
+  # 20.84 m. At 20 m/s or with the HV 2 m/s faster, the HV overruns the platoon for both
+  # controllers (the AVs run into v_max fleeing it), which tests nothing of the constraint.
+  stress_braking:
+    n_av: 2
+    duration_s: 60.0
+    reference_mps: [[0.0, 15.0], [5.0, 0.0]]
+    initial_gaps_m: [22.0, 23.0]
+    initial_velocities_mps: [15.0, 15.0, 16.0]
+
+# --- Monte Carlo safety (issue 10; README "Monte Carlo safety") ------------------------------
+# Cells: per scenario, human and controller, one at headline.p_def (the nominal MPC has no
+# p_def: its cells carry the one they are compared with); on the headline scenario with the
+# headline human the GP-MPC also runs every p_def of p_def_sweep. A cell's runs are the seeds
+# base_seed + 0 .. runs - 1, in batches of batch_size seeds (one job each). Run counts per
+# cell role come from the preset `runs` names: `default` keeps the pipeline within 10 minutes
+# on 2 cores; `full` (10,000 runs a cell) is meant for a cluster:
+#   snakemake --config 'monte_carlo={runs: full}' --profile workflow/profiles/slurm ...
+monte_carlo:
+  runs: default
+  run_presets:
+    default: {headline: 1000, p_def_sweep: 200, humans: 200, scenarios: 100}
+    full: {headline: 10000, p_def_sweep: 10000, humans: 10000, scenarios: 10000,
+           batch_size: 1000}
+  batch_size: 500                   # seeds per job (a preset may set its own)
+  base_seed: 0
+  scenarios: [stress_braking, emergency_braking]
+  headline: {scenario: stress_braking, human: gp_sample, p_def: 0.95}
+  p_def_sweep: [0.5, 0.8, 0.9, 0.95, 0.99]      # the GP-MPC's, headline scenario and human
+  humans:                           # one entry each; every entry runs
+    gp_sample:                      # ARX + the plant GP's mean + its predictive std x N(0, 1)
+      # the predictive distribution the controller assumes: with the noise variance when
+      # control.gp_include_noise (reference), the latent GP's alone when not (consistent);
+      # true / false to choose
+      include_noise: controller
+      grid: &std_grid               # the exact GP's std, tabulated once, bilinear per step
+        v_min_mps: -1.0             # box of both inputs (HV, last-AV velocity); outside: exact
+        v_max_mps: 36.0
+        points_per_lengthscale: 10  # grid spacing = each input's length scale / this
+        check_points: 2000          # random points the interpolation error is measured on
+        check_seed: 0
+        max_abs_error_mps: 0.05     # a coarser table is refused
+    residual_replay:                # ARX + blocks of the test logs' real residuals
+      block_steps: 40               # consecutive residual samples per block (ARX samples)
+    other_driver:                   # plant: split only_<driver>; controller: split lodo_<driver>
+      drivers: {g1: YN}             # per dataset; a dataset without one does not run it
+      include_noise: controller
+      grid: *std_grid

@@ -12,10 +12,14 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
-from scipy.signal import lfilter
+
+# python-control and scipy.signal are imported where they are used: loading them takes about a
+# second, which every job that only runs an ARX (the Monte Carlo's batches) would pay.
+if TYPE_CHECKING:
+    import control
 
 ARX_ORDER = 4
 PADE_ORDER = 2
@@ -44,6 +48,8 @@ class TransferFunction:
 
     def rational_part(self) -> control.TransferFunction:
         """The delay-free factor ``K (1 + Tz s) / (1 + 2 gamma Tw s + Tw^2 s^2)``."""
+        import control
+
         return control.tf(
             [self.K * self.Tz, self.K], [self.Tw**2, 2.0 * self.gamma * self.Tw, 1.0]
         )
@@ -78,6 +84,8 @@ def discretise(tf: TransferFunction, dt_s: float) -> ArxModel:
     The product is strictly proper of order 4, so its ZOH discretisation is
     ``(b1 z^3 + ... + b4) / (z^4 + c1 z^3 + ... + c4)``, which is eq. (2).
     """
+    import control
+
     pade_num, pade_den = control.pade(tf.Td, PADE_ORDER)
     continuous = control.tf(pade_num, pade_den) * tf.rational_part()
     discrete = control.c2d(continuous, dt_s, method="zoh")
@@ -103,6 +111,8 @@ def free_run(model: ArxModel, u_mps: np.ndarray, held_outputs: int = 0) -> np.nd
     ``held_outputs = 4``); both agree when the inputs before that sample are zero.
     """
     if held_outputs == 0:
+        from scipy.signal import lfilter
+
         return lfilter(np.concatenate([[0.0], model.b]), np.concatenate([[1.0], model.c]), u_mps)
     if held_outputs < ARX_ORDER:
         raise ValueError(f"held_outputs = {held_outputs}: expected 0 or at least {ARX_ORDER}")

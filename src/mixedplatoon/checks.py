@@ -327,6 +327,60 @@ def check_published(vdir: Path, problems: list[str]) -> None:
             problems.append(f"{vdir / stage / 'manifest.json'}: missing")
 
 
+def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> None:
+    """The Monte Carlo's artifacts (DESIGN.md section 5): ``tables/safety.csv`` with one row per
+    configured cell and its configured runs, rates and Clopper-Pearson intervals in [0, 1]
+    around them; every cell's run file with those seeds; the figures, throughput and manifest."""
+    from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
+    from mixedplatoon.monte_carlo import configured_cells
+
+    cells = configured_cells(config)
+    base_seed = int(config["monte_carlo"]["base_seed"])
+    path = vdir / "tables/safety.csv"
+    frame = _read_csv(path, problems)
+    if frame is not None and _require_columns(path, frame, SAFETY_COLUMNS, problems):
+        frame = frame.astype({"p_def": str})
+        found = {(r.scenario, r.controller, r.human, r.p_def): r for r in frame.itertuples()}
+        expected = {(c.scenario, c.controller, c.human, c.p_def): c for c in cells}
+        for what, keys in (("missing", expected.keys() - found.keys()),
+                           ("unexpected", found.keys() - expected.keys())):
+            if keys:
+                problems.append(f"{path}: {what} (scenario, controller, human, p_def) rows "
+                                f"{sorted(keys)}")
+        _require_finite(path, frame, [c for c in SAFETY_COLUMNS if c not in
+                                      ("scenario", "controller", "human", "p_def", "role",
+                                       "min_min_gap_av")], problems)
+        for key in expected.keys() & found.keys():
+            row = found[key]
+            if int(row.runs) != expected[key].runs:
+                problems.append(f"{path}: cell {key}: {row.runs} runs, the config asks for "
+                                f"{expected[key].runs}")
+            for rate, low, high in (("p_any_violation", "ci_low", "ci_high"),
+                                    ("max_step_violation_rate", "max_step_ci_low",
+                                     "max_step_ci_high")):
+                values = [getattr(row, c) for c in (low, rate, high)]
+                if not 0.0 <= values[0] <= values[1] <= values[2] <= 1.0:
+                    problems.append(f"{path}: cell {key}: {low} <= {rate} <= {high} in [0, 1] "
+                                    f"does not hold ({values})")
+    for cell in cells:
+        path = vdir / f"safety/{cell.scenario}/{cell.name}.csv"
+        runs = _read_csv(path, problems)
+        if runs is None or not _require_columns(path, runs, SAFETY_RUN_COLUMNS, problems):
+            continue
+        _require_finite(path, runs, ("seed", "min_gap_hv", "violation_steps", "any_violation",
+                                     "final_p_hv", "control_cost", "failed_steps"), problems)
+        if runs["seed"].tolist() != list(range(base_seed, base_seed + cell.runs)):
+            problems.append(f"{path}: seeds are not {base_seed} .. {base_seed + cell.runs - 1}")
+    for scenario in config["monte_carlo"]["scenarios"]:
+        for kind in ("min_gap", "calibration", "cost_tradeoff"):
+            png = vdir / f"figures/safety_{kind}_{scenario}.png"
+            if not png.is_file() or png.stat().st_size == 0:
+                problems.append(f"{png}: missing or empty")
+    for name in ("throughput.json", "manifest.json"):
+        if not (vdir / "safety" / name).is_file():
+            problems.append(f"{vdir / 'safety' / name}: missing")
+
+
 def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
     """Every contract problem of every variant's artifacts, one line each."""
     problems: list[str] = []
@@ -351,6 +405,8 @@ def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
         if "published" in config["defaults"] and stage_params(config, variant,
                                                               "published")["enabled"]:
             check_published(vdir, problems)
+        if "monte_carlo" in config:
+            check_safety(vdir, config, problems)
     return problems
 
 

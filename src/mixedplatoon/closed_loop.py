@@ -34,6 +34,8 @@ from mixedplatoon.timing import run_controllers
 def simulate_scenario(args) -> int:
     params = json.loads(args.params)
     entry = json.loads(args.scenario)
+    if "timing_repeats" in entry:       # the scenario's own, e.g. fewer for a long one
+        params = {**params, "timing_repeats": int(entry.pop("timing_repeats"))}
     scenario = Scenario.from_config(entry.pop("name"), entry)
     arx = ArxModel.read(args.arx)
     runs = run_controllers(arx, GPPredictor.from_npz(args.gp_exact),

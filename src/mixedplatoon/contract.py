@@ -58,3 +58,18 @@ def closed_loop_columns(max_n_av: int) -> list[str]:
     """Columns of ``tables/closed_loop.csv`` for scenarios of up to ``max_n_av`` AVs."""
     return [*CLOSED_LOOP_HEAD, *(f"final_p_av{i + 1}" for i in range(max_n_av)),
             *CLOSED_LOOP_TAIL]
+
+
+#: Monte Carlo (DESIGN.md section 5): one row per run of ``safety/<scenario>/<cell>.csv``, the
+#: contract's columns, then the smallest AV-AV gap and the samples below Delta as ranges
+#: (``"31-34 40"``: what the worst step's share of runs is taken from).
+SAFETY_RUN_COLUMNS = ("seed", "min_gap_hv", "violation_steps", "any_violation", "final_p_hv",
+                      "control_cost", "failed_steps", "min_gap_av", "violated_steps")
+#: Columns of ``tables/safety.csv``: the cell, the contract's columns (Clopper-Pearson 95 %
+#: intervals), then the worst step, the mean cost's 95 % interval, the cell's role and seeds.
+SAFETY_COLUMNS = ("scenario", "controller", "human", "p_def", "runs", "p_any_violation",
+                  "ci_low", "ci_high", "max_step_violation_rate", "max_step_ci_low",
+                  "max_step_ci_high", "mean_min_gap_hv", "q05_min_gap_hv", "mean_control_cost",
+                  "failed_steps", "worst_step", "mean_violation_steps",
+                  "mean_control_cost_ci_low", "mean_control_cost_ci_high", "min_min_gap_av",
+                  "role", "first_seed", "last_seed")

@@ -15,7 +15,6 @@ import dataclasses
 import functools
 from collections.abc import Mapping
 from statistics import NormalDist
-from typing import Protocol
 
 import casadi as ca
 import numpy as np
@@ -211,16 +210,14 @@ ROLLOUT_OUTPUTS = ("v_av", "p_av", "v_hv_arx", "v_hv_gp", "p_hv", "var_p_hv", "t
                    "violation", "shortfall")
 
 
-ROLLOUT_OUTPUTS = ("v_av", "p_av", "v_hv_arx", "v_hv_gp", "p_hv", "var_p_hv", "tightening",
-                   "violation", "shortfall")
-
-
-class QpProblem(Protocol):
+@dataclasses.dataclass(frozen=True, eq=False)
+class QpProblem:
     """What the controller needs of a formulation: the CasADi problem and its variable layout.
 
     ``x``, ``p`` (= theta, laid out by ``layout``), ``f``, ``g`` and the bounds define the
     problem; ``rollout`` maps ``(a, theta)`` (``a``: the ``n_acc`` accelerations, AV-major) to
-    :data:`ROLLOUT_OUTPUTS`, the states rolled out by the dynamics and the plan checks.
+    :data:`ROLLOUT_OUTPUTS`, the states rolled out by the dynamics and the plan checks. A
+    formulation subclasses it and says where the accelerations sit in ``x``.
     """
 
     layout: ParameterLayout
@@ -232,27 +229,37 @@ class QpProblem(Protocol):
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    rollout: ca.Function
+    rollout: ca.Function     # (a, theta) -> ROLLOUT_OUTPUTS, (N+1, M) matrices for the AVs
 
     @property
     def n_acc(self) -> int:
         """Number of accelerations (``n_av * horizon_steps``)."""
+        return self.layout.n_av * self.layout.horizon_steps
+
+    @property
+    def n_x(self) -> int:
+        return self.x.numel()
 
     @property
     def n_g(self) -> int:
         """Number of constraint rows (the size of the constraint multipliers)."""
+        return self.g.numel()
 
     def solver_structure(self, solver: str) -> dict:
         """CasADi options that tell ``solver`` the problem's structure (the OCP sizes HPIPM
         and Fatrop need for a stage-wise QP); ``{}`` when it needs none."""
+        return {}
 
     def accelerations(self, x: np.ndarray) -> np.ndarray:
         """The accelerations in decision vector ``x``, shape (n_av, N)."""
+        raise NotImplementedError
 
     def decision_vector(self, a: np.ndarray) -> np.ndarray:
         """A decision vector whose accelerations are ``a`` (n_av, N), the rest zero."""
+        raise NotImplementedError
 
     def write_warm_start(self, previous_x: np.ndarray, previous_a: np.ndarray,
                          x0: np.ndarray) -> None:
         """Write into ``x0`` the initial guess from the previous step's solution: its
         accelerations ``previous_a`` shifted by one step, the rest of ``previous_x`` kept."""
+        raise NotImplementedError

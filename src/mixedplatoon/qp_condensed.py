@@ -53,6 +53,7 @@ from mixedplatoon.mpc_problem import (
     ROLLOUT_OUTPUTS,
     MpcSettings,
     ParameterLayout,
+    QpProblem,
     plan_checks,
 )
 
@@ -107,35 +108,8 @@ def _predict_symbolic(settings: MpcSettings, arx: ArxModel, layout: ParameterLay
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class CondensedQp:
-    """The condensed QP (a :class:`~mixedplatoon.mpc_problem.QpProblem`):
-    ``x = [a (M*N, AV-major); slack (M*N)]``, parameter ``p`` (theta)."""
-
-    layout: ParameterLayout
-    x: ca.SX
-    p: ca.SX
-    f: ca.SX
-    g: ca.SX
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    rollout: ca.Function     # (a, theta) -> ROLLOUT_OUTPUTS, (N+1, M) matrices for the AVs
-
-    @property
-    def n_acc(self) -> int:
-        return self.layout.n_av * self.layout.horizon_steps
-
-    @property
-    def n_x(self) -> int:
-        return self.x.numel()
-
-    @property
-    def n_g(self) -> int:
-        return self.g.numel()
-
-    def solver_structure(self, solver: str) -> dict:
-        return {}
+class CondensedQp(QpProblem):
+    """The condensed QP: ``x = [a (M*N, AV-major); slack (M*N)]``, parameter ``p`` (theta)."""
 
     def accelerations(self, x: np.ndarray) -> np.ndarray:
         return x[: self.n_acc].reshape(self.layout.n_av, self.layout.horizon_steps)

@@ -39,7 +39,13 @@ import casadi as ca
 import numpy as np
 
 from mixedplatoon.arx import ARX_ORDER, ArxModel
-from mixedplatoon.mpc_problem import ROLLOUT_OUTPUTS, MpcSettings, ParameterLayout, plan_checks
+from mixedplatoon.mpc_problem import (
+    ROLLOUT_OUTPUTS,
+    MpcSettings,
+    ParameterLayout,
+    QpProblem,
+    plan_checks,
+)
 from mixedplatoon.qp_condensed import _predict_symbolic
 
 #: Solvers that need the OCP structure (CasADi options ``N``, ``nx``, ``nu``, ``ng``).
@@ -104,33 +110,11 @@ class StageLayout:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class SparseQp:
-    """The stage-wise QP (a :class:`~mixedplatoon.mpc_problem.QpProblem`); the decision vector
-    as :class:`StageLayout` says, parameter ``p`` (theta)."""
+class SparseQp(QpProblem):
+    """The stage-wise QP: the decision vector as :class:`StageLayout` says, parameter ``p``
+    (theta)."""
 
-    layout: ParameterLayout
     stages: StageLayout
-    x: ca.SX
-    p: ca.SX
-    f: ca.SX
-    g: ca.SX
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    rollout: ca.Function
-
-    @property
-    def n_acc(self) -> int:
-        return self.layout.n_av * self.layout.horizon_steps
-
-    @property
-    def n_x(self) -> int:
-        return self.x.numel()
-
-    @property
-    def n_g(self) -> int:
-        return self.g.numel()
 
     def accelerations(self, x: np.ndarray) -> np.ndarray:
         return x[self.stages.acceleration_index]
@@ -263,5 +247,5 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
     pred.update(plan_checks(settings, a_sym, pred))
     rollout = ca.Function("rollout", [a_sym, theta], [pred[name] for name in ROLLOUT_OUTPUTS],
                           ["a", "theta"], list(ROLLOUT_OUTPUTS))
-    return SparseQp(layout, stages, w, theta, cost, ca.vertcat(*g), lbx, ubx, np.array(lbg),
-                    np.array(ubg), rollout)
+    return SparseQp(layout, w, theta, cost, ca.vertcat(*g), lbx, ubx, np.array(lbg),
+                    np.array(ubg), rollout, stages)

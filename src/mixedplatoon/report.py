@@ -13,6 +13,7 @@ Everything in the summary is read from the artifacts on disk and the paper's num
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -306,6 +307,185 @@ def generalisation_section(vdir: Path) -> str:
     return "\n".join(parts)
 
 
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def _rate(row, rate: str, low: str, high: str) -> str:
+    return f"{_pct(getattr(row, rate))} [{_pct(getattr(row, low))}, {_pct(getattr(row, high))}]"
+
+
+def _safer(nominal, gpmpc) -> str:
+    """Whether the GP-MPC's share of runs below Delta is below the nominal MPC's, judged by
+    their 95 % intervals."""
+    if gpmpc.ci_high < nominal.ci_low:
+        return "safer (the 95 % intervals do not overlap)"
+    if gpmpc.ci_low > nominal.ci_high:
+        return "less safe (the 95 % intervals do not overlap)"
+    return "not distinguishably safer (the 95 % intervals overlap)"
+
+
+def _promise(row, who: str = "the GP-MPC") -> str:
+    """The worst step's share of runs below Delta against the promised 1 - p_def, and the
+    share of runs below Delta at any step beside it."""
+    q = 1.0 - float(row.p_def)
+    if row.worst_step < 0:
+        return f"no run of {who} fell below Delta: within its promise of at most {_pct(q)}"
+    if row.max_step_ci_low > q:
+        verdict = f"above its promise of at most 1 - p_def = {_pct(q)}, significantly"
+    elif row.max_step_violation_rate > q:
+        verdict = f"above its promise of at most 1 - p_def = {_pct(q)}, but within the interval"
+    else:
+        verdict = f"within its promise of at most 1 - p_def = {_pct(q)}"
+    per_run = "above" if row.p_any_violation > q else "at or below"
+    return (f"{who}'s worst step (sample {int(row.worst_step)}) had "
+            f"{_rate(row, 'max_step_violation_rate', 'max_step_ci_low', 'max_step_ci_high')} of "
+            f"runs below Delta: {verdict} (counted per run, at any step, its share "
+            f"{_pct(row.p_any_violation)} is {per_run} 1 - p_def)")
+
+
+def safety_section(vdir: Path, config: Mapping[str, Any]) -> str:
+    """The Monte Carlo: every cell of ``tables/safety.csv``, then the finding in words, from
+    the numbers (is the GP-MPC safer, does it keep its promise, what does it cost), and the
+    loop's throughput."""
+    path = vdir / "tables/safety.csv"
+    if "monte_carlo" not in config or not path.is_file():
+        return _missing(path)
+    from mixedplatoon.config import stage_params
+
+    table = pd.read_csv(path, dtype={"p_def": str})
+    mc, control = config["monte_carlo"], stage_params(config, vdir.name, "control")
+    head = mc["headline"]
+    hp = f"{float(head['p_def']):g}"
+    cells = {(r.scenario, r.controller, r.human, r.p_def): r for r in table.itertuples()}
+    rows = [(f"`{r.scenario}`", r.controller, r.human, r.p_def, str(int(r.runs)),
+             _rate(r, "p_any_violation", "ci_low", "ci_high"),
+             _rate(r, "max_step_violation_rate", "max_step_ci_low", "max_step_ci_high"),
+             r.mean_min_gap_hv, r.q05_min_gap_hv, r.mean_control_cost, str(int(r.failed_steps)))
+            for r in table.itertuples()]
+    spread = (f"the GP's {'standard deviation' if control['gp_spread'] == 'std' else 'variance'}"
+              f" ({'with' if control['gp_include_noise'] else 'without'} the noise variance)")
+    parts = [
+        f"Closed-loop runs with a random human (`tables/safety.csv`; per run: "
+        f"`safety/<scenario>/<controller>_<human>_p<p_def>.csv`). A cell's runs are the seeds "
+        f"{mc['base_seed']} .. {mc['base_seed']} + runs - 1 (preset `{mc['runs']}`), the same "
+        "draws for both controllers. \"below Delta\": the HV gap under Delta = "
+        f"{control['gap_m']:g} m at some sample of the run (95 % Clopper-Pearson intervals); "
+        "\"worst step\": the sample with the largest share of runs below Delta, which eq. "
+        "(17g) promises to keep at most 1 - p_def (the constraint is per step, so the share "
+        "of runs below Delta at any of 240 samples may exceed it without breaking the "
+        f"promise). This variant's GP-MPC adds {spread} in its variance recursion.", "",
+        markdown_table(["scenario", "controller", "human", "p_def", "runs", "below Delta",
+                        "worst step", "mean min gap (m)", "5 % min gap (m)", "mean cost",
+                        "failed"], rows), ""]
+    nominal = cells.get((head["scenario"], "nominal", head["human"], hp))
+    gpmpc = cells.get((head["scenario"], "gpmpc", head["human"], hp))
+    if nominal is not None and gpmpc is not None:
+        cost = gpmpc.mean_control_cost / nominal.mean_control_cost - 1.0
+        parts += [
+            f"**Finding.** On `{head['scenario']}` with the `{head['human']}` human "
+            f"({int(gpmpc.runs)} runs each), the GP-MPC (p_def {hp}) let the HV gap fall below "
+            f"Delta in {_rate(gpmpc, 'p_any_violation', 'ci_low', 'ci_high')} of runs, the "
+            f"nominal MPC in {_rate(nominal, 'p_any_violation', 'ci_low', 'ci_high')}: the "
+            f"GP-MPC is {_safer(nominal, gpmpc)}. {_promise(gpmpc, 'The GP-MPC')}; the nominal "
+            f"MPC's worst step had {_pct(nominal.max_step_violation_rate)}. The price: a mean "
+            f"control cost {100 * cost:+.1f} % from the nominal MPC's "
+            f"({fmt(gpmpc.mean_control_cost)} vs {fmt(nominal.mean_control_cost)}).", ""]
+    sweep = sorted((r for r in table.itertuples() if (r.scenario, r.controller, r.human)
+                    == (head["scenario"], "gpmpc", head["human"])), key=lambda r: float(r.p_def))
+    if len(sweep) > 1:
+        breaks = []
+        for lo, hi in itertools.pairwise(sweep):
+            if hi.p_any_violation > lo.ci_high:
+                breaks.append(f"p_def {hi.p_def} has more runs below Delta than p_def "
+                              f"{lo.p_def}'s interval allows")
+            if hi.max_step_violation_rate > lo.max_step_ci_high:
+                breaks.append(f"p_def {hi.p_def}'s worst step is above p_def {lo.p_def}'s "
+                              "interval")
+            if hi.mean_control_cost < lo.mean_control_cost_ci_low:
+                breaks.append(f"p_def {hi.p_def} costs less than p_def {lo.p_def}'s interval "
+                              "allows")
+        rates = [r.p_any_violation for r in sweep]
+        strictly = all(b <= a for a, b in itertools.pairwise(rates))
+        kept = [r.p_def for r in sweep if r.max_step_violation_rate <= 1 - float(r.p_def)]
+        missed = [r.p_def for r in sweep if r.max_step_ci_low > 1 - float(r.p_def)]
+        between = [r.p_def for r in sweep if r.p_def not in kept + missed]
+        parts += [
+            "The p_def sweep (GP-MPC, same scenario and human): "
+            + "; ".join(f"p_def {r.p_def}: {_pct(r.p_any_violation)} below Delta, worst step "
+                        f"{_pct(r.max_step_violation_rate)}, cost {fmt(r.mean_control_cost)}"
+                        for r in sweep) + ". "
+            + ("It is monotone within its intervals (a higher p_def, no higher violation rate, "
+               "no lower mean cost)" if not breaks else "It is NOT monotone within its "
+               "intervals: " + "; ".join(breaks))
+            + (", and so are the point estimates of the share below Delta. " if strictly else
+               "; the point estimates of the share below Delta are not monotone. ")
+            + (f"The worst step keeps 1 - p_def at p_def {', '.join(kept)}" if kept else
+               "The worst step keeps 1 - p_def at no p_def")
+            + (f"; it is above it within the interval at p_def {', '.join(between)}"
+               if between else "")
+            + (f"; it is significantly above it at p_def {', '.join(missed)}." if missed
+               else "; it is nowhere significantly above it."), ""]
+    humans = list(dict.fromkeys(table["human"]))
+    others = [(s, h) for s in mc["scenarios"] for h in humans
+              if (s, h) != (head["scenario"], head["human"])]
+    for s, h in others:
+        n, g = cells.get((s, "nominal", h, hp)), cells.get((s, "gpmpc", h, hp))
+        if n is None or g is None:
+            continue
+        parts.append(f"- `{s}`, `{h}` ({int(g.runs)} runs): below Delta "
+                     f"{_rate(g, 'p_any_violation', 'ci_low', 'ci_high')} (GP-MPC) vs "
+                     f"{_rate(n, 'p_any_violation', 'ci_low', 'ci_high')} (nominal): the GP-MPC "
+                     f"is {_safer(n, g)}; {_promise(g)}; cost "
+                     f"{100 * (g.mean_control_cost / n.mean_control_cost - 1):+.1f} %; mean "
+                     f"smallest HV gap {fmt(g.mean_min_gap_hv)} vs {fmt(n.mean_min_gap_hv)} m.")
+    parts += ["", *safety_throughput_lines(vdir, humans)]
+    return "\n".join(parts)
+
+
+def safety_throughput_lines(vdir: Path, humans: Sequence[str]) -> list[str]:
+    """The Monte Carlo loop's runs per second per core (from the batch jobs' own timing), the
+    stage's job time, and the std tables' interpolation error."""
+    speed = _read_json(vdir / "safety/throughput.json")
+    lines = []
+    if speed and "headline" in speed:
+        h = speed["headline"]
+        per = ", ".join(f"{c} {h[c]['runs_per_s']:.1f} (slowest batch "
+                        f"{h[c]['slowest_batch_runs_per_s']:.1f})" for c in CONTROLLERS if c in h)
+        lines.append(f"**Throughput** (benchmark: the batch jobs' own timing of their loops, one "
+                     f"thread each, build and I/O excluded): {h['n_av']} AVs, "
+                     f"{h['steps_per_run']} steps, `{h['human']}` human: {per} closed-loop runs "
+                     f"per second per core; over every batch of the stage "
+                     f"{speed['all']['runs_per_s']:.1f} ({speed['all']['runs']} runs in "
+                     f"{speed['all']['batches']} batches).")
+    jobs = sorted((vdir / "benchmarks/safety").glob("*.tsv"))
+    others = [vdir / f"benchmarks/{name}.tsv" for name in
+              [f"prepare_safety_human_{h}" for h in humans] + ["tabulate_safety"]]
+    if jobs:
+        batch_s = sum(float(pd.read_csv(p, sep="\t")["s"].iloc[0]) for p in jobs)
+        rest = sum(float(pd.read_csv(p, sep="\t")["s"].iloc[0]) for p in others if p.is_file())
+        lines.append(f"Stage time: {len(jobs)} batch jobs, {batch_s:.0f} s of job wall time "
+                     f"(`benchmarks/safety/`), plus {rest:.0f} s for the humans' data and the "
+                     "collection.")
+    for human in humans:
+        info = _read_json(vdir / f"safety/humans/{human}/human.json")
+        if info and "interpolation_error" in info:
+            e = info["interpolation_error"]
+            noise = "with" if info["include_noise"] else "without"
+            lines.append(f"- `{human}`: the exact GP's predictive std ({noise} noise, "
+                         f"{e['std_min_mps']:.2f}-{e['std_max_mps']:.2f} m/s) tabulated on "
+                         f"{info['shape'][0]} x {info['shape'][1]} points and interpolated "
+                         f"bilinearly: error at most {e['max_abs_error_mps']:.4f} m/s "
+                         f"({100 * e['max_rel_error']:.2f} %) on {e['points']} random points "
+                         f"(tolerance {info['max_abs_error_mps']} m/s).")
+        elif info and "logs" in info:
+            logs = ", ".join(f"{k} {v['samples']}" for k, v in info["logs"].items())
+            lines.append(f"- `{human}`: blocks of {info['block_steps']} residual samples of "
+                         f"the test logs (scoring `{info['scoring']}`, ARX dt "
+                         f"{info['arx_dt_s']:g} s; samples per log: {logs}).")
+    return lines
+
+
 def published_section(vdir: Path) -> str:
     """The plant GP recovered from the authors' runs, and the pipeline's run beside theirs."""
     calibration = _read_json(vdir / "published/plant_calibration.json")
@@ -433,16 +613,22 @@ def differences_section(results: Path, config: Mapping[str, Any]) -> str:
 
 def timing_section(results: Path, variants: Sequence[str] | None = None) -> str:
     rows = []
-    for path in sorted(results.rglob("benchmarks/*.tsv")):
-        scope = path.parent.parent.relative_to(results).as_posix() or "(shared)"
+    for path in sorted(results.rglob("benchmarks/**/*.tsv")):
+        folder = next(p for p in path.parents if p.name == "benchmarks")
+        scope = folder.parent.relative_to(results).as_posix() or "(shared)"
         if variants is not None and scope not in (".", *variants):
             continue  # another dataset's results (results/<dataset>/), or not a run variant
         frame = pd.read_csv(path, sep="\t")
         rows.append((path.stem, scope if scope != "." else "(shared)", float(frame["s"].iloc[0]),
-                     float(frame["max_rss"].iloc[0]) if "max_rss" in frame else None))
+                     float(frame["max_rss"].iloc[0]) if "max_rss" in frame else None,
+                     float(frame["cpu_time"].iloc[0]) if "cpu_time" in frame else 0.0))
     if not rows:
         return "_No benchmark files found._"
-    return markdown_table(["stage", "variant", "wall time (s)", "peak memory (MB)"], rows)
+    cost = (f"{len(rows)} jobs; {sum(r[2] for r in rows) / 3600:.3f} job-hours of wall time and "
+            f"{sum(r[4] for r in rows) / 3600:.3f} core-hours of CPU time in all (what the same "
+            "DAG asks of a cluster, one job per row).")
+    return cost + "\n\n" + markdown_table(
+        ["stage", "variant", "wall time (s)", "peak memory (MB)", "CPU time (s)"], rows)
 
 
 def checks_section(checks: Mapping[str, Any] | None) -> str:
@@ -490,6 +676,7 @@ def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping
                   "#### Controller scaling", "", scaling_section(vdir), "",
                   "### The authors' published runs", "", published_section(vdir)]
         parts += ["", "### Generalisation across drivers", "", generalisation_section(vdir)]
+        parts += ["", "### Monte Carlo safety", "", safety_section(vdir, config)]
     parts += ["", "## Where the variants differ", "", differences_section(results, config)]
     parts += ["", "## Pipeline timing", "",
               "Wall time and peak resident memory of each job (Snakemake `benchmark:`).", "",

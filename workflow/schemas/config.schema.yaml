@@ -78,7 +78,87 @@ properties:
     minProperties: 1
     propertyNames: {pattern: "^[A-Za-z0-9_]+$"}
     additionalProperties: {$ref: "#/$defs/scenario"}
+  monte_carlo: {$ref: "#/$defs/monte_carlo"}
 $defs:
+  monte_carlo:
+    description: Monte Carlo safety (mixedplatoon.monte_carlo; parse-time checks in monte_carlo.smk)
+    type: object
+    required: [runs, run_presets, batch_size, base_seed, scenarios, headline, p_def_sweep, humans]
+    properties:
+      runs: {type: string}
+      run_presets:
+        type: object
+        minProperties: 1
+        additionalProperties:
+          type: object
+          required: [headline, p_def_sweep, humans, scenarios]
+          properties:
+            headline: {type: integer, minimum: 1}
+            p_def_sweep: {type: integer, minimum: 1}
+            humans: {type: integer, minimum: 1}
+            scenarios: {type: integer, minimum: 1}
+            batch_size: {type: integer, minimum: 1}
+          additionalProperties: false
+      batch_size: {type: integer, minimum: 1}
+      base_seed: {type: integer, minimum: 0}
+      scenarios: {type: array, minItems: 1, items: {type: string}}
+      headline:
+        type: object
+        required: [scenario, human, p_def]
+        properties:
+          scenario: {type: string}
+          human: {$ref: "#/$defs/mc_human_name"}
+          p_def: {$ref: "#/$defs/mc_p_def"}
+        additionalProperties: false
+      p_def_sweep: {type: array, minItems: 1, items: {$ref: "#/$defs/mc_p_def"}}
+      humans:
+        type: object
+        minProperties: 1
+        propertyNames: {$ref: "#/$defs/mc_human_name"}
+        properties:
+          gp_sample:
+            type: object
+            required: [include_noise, grid]
+            properties:
+              include_noise: {enum: [controller, true, false]}
+              grid: {$ref: "#/$defs/mc_std_grid"}
+            additionalProperties: false
+          residual_replay:
+            type: object
+            required: [block_steps]
+            properties:
+              block_steps: {type: integer, minimum: 1}
+            additionalProperties: false
+          other_driver:
+            type: object
+            required: [drivers, include_noise, grid]
+            properties:
+              drivers:
+                description: per dataset name, the driver D (splits only_<D>, lodo_<D>)
+                type: object
+                additionalProperties: {type: string, pattern: "^[A-Za-z0-9]+$"}
+              include_noise: {enum: [controller, true, false]}
+              grid: {$ref: "#/$defs/mc_std_grid"}
+            additionalProperties: false
+    additionalProperties: false
+  mc_human_name: {enum: [gp_sample, residual_replay, other_driver]}
+  mc_p_def:
+    description: the chance constraint's probability; 0.5 (no tightening, the GP mean only) is allowed, as the controller allows it
+    type: number
+    minimum: 0.5
+    exclusiveMaximum: 1
+  mc_std_grid:
+    type: object
+    required: [v_min_mps, v_max_mps, points_per_lengthscale, check_points, check_seed,
+               max_abs_error_mps]
+    properties:
+      v_min_mps: {type: number}
+      v_max_mps: {type: number}
+      points_per_lengthscale: {type: number, exclusiveMinimum: 0}
+      check_points: {type: integer, minimum: 1}
+      check_seed: {type: integer, minimum: 0}
+      max_abs_error_mps: {type: number, exclusiveMinimum: 0}
+    additionalProperties: false
   tf:
     type: object
     required: [K, Tz, Tw, gamma, Td]
@@ -311,6 +391,10 @@ $defs:
         oneOf:
           - {type: number}
           - {type: array, items: {type: number}, minItems: 2}
+      timing_repeats:
+        description: this scenario's control.timing_repeats (a long scenario times fewer runs)
+        type: integer
+        minimum: 1
     oneOf:
       - {required: [initial_positions_m]}
       - {required: [initial_gaps_m]}

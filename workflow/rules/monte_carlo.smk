@@ -1,0 +1,211 @@
+# Monte Carlo safety (issue 10): does the GP-MPC's chance constraint (eq. 17g) deliver what it
+# promises when the human is random? Per variant: each random human's data once (the plant
+# GP's std table, or the test logs' residual sequences), then per cell (scenario, controller,
+# human, p_def; mixedplatoon.monte_carlo.configured_cells) its seeds in batches, one job each
+# (single-threaded, so the DAG fans out over cores or cluster nodes), and one collection:
+# tables/safety.csv, the per-cell run files, safety/throughput.json and the figures. The
+# config block `monte_carlo` is checked here, at parse time, beyond what the schema checks
+# (the block length against the residual logs' length, the other_driver human's splits).
+
+import dataclasses
+
+from mixedplatoon.monte_carlo import (
+    CONTROLLER_SPLIT,
+    GP_HUMANS,
+    PLANT_SPLIT,
+    active_humans,
+    check_config,
+    configured_cells,
+    human_entry,
+    other_driver,
+    run_preset,
+)
+from mixedplatoon.simulation import LOOP_KEYS
+
+MC = config["monte_carlo"]
+check_config(config, DATASET_DIR, SPLIT_NAMES)
+MC_CELLS = configured_cells(config)
+MC_BATCH_SIZE = run_preset(MC)["batch_size"]
+MC_CELL = {(c.scenario, c.name): c for c in MC_CELLS}
+MC_HUMANS = active_humans(config)
+SAFETY = RESULTS + "/{variant}/safety"
+SAFETY_BATCH = (SAFETY + "/{scenario}/batches/{mc_controller}_{mc_human}_p{mc_p_def}"
+                "/batch{mc_batch}")
+SAFETY_FIGURES = [f"safety_{kind}_{s}" for s in MC["scenarios"]
+                  for kind in ("min_gap", "calibration", "cost_tradeoff")]
+
+
+wildcard_constraints:
+    mc_controller="|".join(CONTROLLERS),
+    mc_human="|".join(MC_HUMANS),
+    mc_p_def=r"0\.\d+",
+    mc_batch=r"\d+",
+
+
+def mc_human_json(wildcards):
+    """The human's entry as this variant runs it (include_noise resolved)."""
+    return json.dumps(human_entry(config, wildcards.variant, wildcards.mc_human), sort_keys=True)
+
+
+def mc_split_dirs(wildcards):
+    """(the controller's, the plant's) model folders of a human: the main run's, or for
+    other_driver the splits lodo_<D> (controller) and only_<D> (plant)."""
+    base = f"{RESULTS}/{wildcards.variant}"
+    if wildcards.mc_human != "other_driver":
+        return base, base
+    driver = other_driver(config)
+    return (f"{base}/generalisation/{CONTROLLER_SPLIT.format(driver=driver)}",
+            f"{base}/generalisation/{PLANT_SPLIT.format(driver=driver)}")
+
+
+def mc_human_inputs(wildcards):
+    """A human's prepare inputs: the plant's exact GP (GP humans), or the ARX and the test
+    logs (residual_replay)."""
+    if wildcards.mc_human in GP_HUMANS:
+        return {"gp_exact": f"{mc_split_dirs(wildcards)[1]}/gp/exact.npz"}
+    return {"arx": f"{RESULTS}/{wildcards.variant}/identify/arx.json",
+            "logs": [f"{DATASET_DIR}/{i}.csv" for i in DATASET["test"]]}
+
+
+def mc_prepare_options(wildcards, input):
+    if wildcards.mc_human in GP_HUMANS:
+        return f"--gp-exact {input.gp_exact}"
+    loop = {k: stage_params(config, wildcards.variant, "control")[k] for k in LOOP_KEYS}
+    scoring = stage_params(config, wildcards.variant, "gp")["scoring"]
+    return (f"--arx {input.arx} --params '{json.dumps(loop, sort_keys=True)}'"
+            f" --dataset {DATASET_DIR} --logs {' '.join(DATASET['test'])} --scoring {scoring}")
+
+
+rule prepare_safety_human:
+    output:
+        data=SAFETY + "/humans/{mc_human}/human.npz",
+        info=SAFETY + "/humans/{mc_human}/human.json",
+        manifest=SAFETY + "/humans/{mc_human}/manifest.json",
+    input:
+        unpack(mc_human_inputs),
+        code=module_files("monte_carlo"),
+    params:
+        human=mc_human_json,
+        options=mc_prepare_options,
+    log:
+        rule_log("prepare_safety_human_{mc_human}"),
+    benchmark:
+        rule_benchmark("prepare_safety_human_{mc_human}")
+    shell:
+        "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo prepare"
+        " --human {params.human:q} {params.options}"
+        " --out-dir " + RESULTS + "/{wildcards.variant}/safety/humans/{wildcards.mc_human}"
+        " 2>&1 | tee {log}"
+
+
+def mc_cell(wildcards):
+    key = (wildcards.scenario,
+           f"{wildcards.mc_controller}_{wildcards.mc_human}_p{wildcards.mc_p_def}")
+    if key not in MC_CELL:
+        raise ValueError(f"no Monte Carlo cell {key[0]}/{key[1]} in the config")
+    return MC_CELL[key]
+
+
+def mc_batch_inputs(wildcards):
+    controller_dir, plant_dir = mc_split_dirs(wildcards)
+    inputs = {"arx": f"{controller_dir}/identify/arx.json",
+              "plant_arx": f"{plant_dir}/identify/arx.json",
+              "human_data": f"{RESULTS}/{wildcards.variant}/safety/humans/{wildcards.mc_human}"
+                            "/human.npz"}
+    if wildcards.mc_controller == "gpmpc":
+        inputs["gp_sparse"] = f"{controller_dir}/gp/sparse.npz"
+    if wildcards.mc_human in GP_HUMANS:
+        inputs["plant_gp"] = f"{plant_dir}/gp/exact.npz"
+    return inputs
+
+
+def mc_batch_options(wildcards, input):
+    options = [f"--{key.replace('_', '-')} {input[key]}" for key in ("gp_sparse", "plant_gp")
+               if key in input.keys()]
+    for index, first, count in mc_cell(wildcards).batches(MC_BATCH_SIZE, MC["base_seed"]):
+        if index == int(wildcards.mc_batch):
+            return " ".join([*options, f"--first-seed {first} --count {count}"])
+    raise ValueError(f"Monte Carlo cell {wildcards.scenario}/{mc_cell(wildcards).name} has no "
+                     f"batch {wildcards.mc_batch}")
+
+
+def mc_control_json(wildcards):
+    """The control keys without the study blocks and without p_def (the batch's own is
+    --p-def), so editing control.p_def reruns no Monte Carlo batch."""
+    control = json.loads(control_params_json()(wildcards))
+    control.pop("p_def")
+    return json.dumps(control, sort_keys=True)
+
+
+# One batch of a cell's seeds; single-threaded (OMP/BLAS too), so its runs per second are per
+# core. Its log and benchmark go to a folder of their own (there are many).
+rule simulate_safety_batch:
+    output:
+        rows=SAFETY_BATCH + "/rows.csv",
+        run=SAFETY_BATCH + "/run.json",
+        manifest=SAFETY_BATCH + "/manifest.json",
+    input:
+        unpack(mc_batch_inputs),
+        code=module_files("monte_carlo"),
+    params:
+        control=mc_control_json,
+        human=mc_human_json,
+        scenario=lambda wildcards: scenario_json(wildcards.scenario),
+        options=mc_batch_options,
+    threads: 1
+    log:
+        RESULTS + "/{variant}/logs/safety/{scenario}_{mc_controller}_{mc_human}_p{mc_p_def}"
+        "_batch{mc_batch}.log",
+    benchmark:
+        RESULTS + "/{variant}/benchmarks/safety/{scenario}_{mc_controller}_{mc_human}"
+        "_p{mc_p_def}_batch{mc_batch}.tsv"
+    shell:
+        "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo batch"
+        " --controller {wildcards.mc_controller} --p-def {wildcards.mc_p_def}"
+        " --arx {input.arx} --plant-arx {input.plant_arx} --human-data {input.human_data}"
+        " {params.options} --params {params.control:q} --human {params.human:q}"
+        " --scenario {params.scenario:q}"
+        " --out-dir " + RESULTS + "/{wildcards.variant}/safety/{wildcards.scenario}/batches/"
+        "{wildcards.mc_controller}_{wildcards.mc_human}_p{wildcards.mc_p_def}"
+        "/batch{wildcards.mc_batch} 2>&1 | tee {log}"
+
+
+def mc_batch_files():
+    """Every batch's rows.csv and run.json of the configured cells (`{variant}` left open)."""
+    files = []
+    for cell in MC_CELLS:
+        for index, _, _ in cell.batches(MC_BATCH_SIZE, MC["base_seed"]):
+            stem = f"{SAFETY}/{cell.scenario}/batches/{cell.name}/batch{index}"
+            files += [f"{stem}/rows.csv", f"{stem}/run.json"]
+    return files
+
+
+rule tabulate_safety:
+    output:
+        table=table_output(RESULTS + "/{variant}/tables/safety.csv", "6. Monte Carlo safety"),
+        cells=[f"{SAFETY}/{c.scenario}/{c.name}.csv" for c in MC_CELLS],
+        throughput=SAFETY + "/throughput.json",
+        manifest=SAFETY + "/manifest.json",
+        figures=figure_outputs(SAFETY_FIGURES, "6. Monte Carlo safety"),
+    input:
+        batches=mc_batch_files(),
+        humans=expand(SAFETY + "/humans/{mc_human}/human.json", mc_human=MC_HUMANS,
+                      allow_missing=True),
+        code=module_files("safety"),
+    params:
+        cells=json.dumps([dataclasses.asdict(c) for c in MC_CELLS], sort_keys=True),
+        headline=json.dumps(MC["headline"], sort_keys=True),
+        gap_m=lambda wildcards: stage_params(config, wildcards.variant, "control")["gap_m"],
+    log:
+        rule_log("tabulate_safety"),
+    benchmark:
+        rule_benchmark("tabulate_safety")
+    shell:
+        "python -m mixedplatoon.safety --cells {params.cells:q} --headline {params.headline:q}"
+        " --batch-size " + str(MC_BATCH_SIZE) + " --base-seed " + str(MC["base_seed"]) +
+        " --safety-dir " + RESULTS + "/{wildcards.variant}/safety --gap-m {params.gap_m}"
+        " --out {output.table} --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
+        " --inputs {input.humans} 2>&1 | tee {log}"
+
+
+FINAL_TARGETS += expand(rules.tabulate_safety.output, variant=VARIANTS)

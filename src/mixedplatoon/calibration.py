@@ -58,13 +58,6 @@ PUBLISHED_ARRAYS = {
 _ROW_MEANING = {STATE_ROWS: "one state per loop step k = 0 .. 240",
                 STEP_ROWS: "one value per loop step k = 0 .. 239"}
 
-#: The authors' two published runs (``data/published/README.md``): file name -> sha256.
-PUBLISHED_RUNS = {
-    "nominal_q5_r20_60s.mat": "93232f75bb44724e2e68902af78556267c8cb70309900f42c8a87335ed012491",
-    "gpmpc_q5_r20_60s.mat": "dbeebe9b316c1678f3f4664f8b30094a54c77a7d44b0ac76b36ad882b8ac4f64",
-}
-
-
 #: Search box of the calibration and of ML-II: length scale (m/s) and sigma_n^2 / sigma_f^2.
 LENGTHSCALE_BOUNDS_MPS = (1e-2, 1e3)
 NOISE_TO_SIGNAL_BOUNDS = (1e-8, 1e4)

@@ -58,8 +58,7 @@ class ArxGpHuman:
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
               rng: np.random.Generator | None = None) -> ArxGpPlant:
-        return ArxGpPlant(self, float(v0_hv_mps), np.full(ARX_ORDER, float(v0_hv_mps)),
-                          np.full(ARX_ORDER, float(v0_last_mps)))
+        return ArxGpPlant(self, *initial_state(v0_hv_mps, v0_last_mps))
 
     def gp_mean(self, v_hv_mps: float, v_last_mps: float) -> float:
         return 0.0 if self.gp is None else self.gp.mean_one(v_hv_mps, v_last_mps)
@@ -80,6 +79,14 @@ class ArxGpPlant:
         v_hv = v_arx + self.model.gp_mean(self.v_mps, v_last_mps)
         self.v_mps = v_hv = floored(v_hv, self.model.v_min_mps)
         return v_hv
+
+
+def initial_state(v0_hv_mps: float, v0_last_mps: float
+                  ) -> tuple[float, np.ndarray, np.ndarray]:
+    """A plant's state at t = 0: its velocity and the ARX's histories (own velocities, the last
+    AV's), both vehicles having held their initial velocities before the start."""
+    return (float(v0_hv_mps), np.full(ARX_ORDER, float(v0_hv_mps)),
+            np.full(ARX_ORDER, float(v0_last_mps)))
 
 
 def arx_next(arx: ArxModel, v_arx_hist_mps: np.ndarray, v_last_hist_mps: np.ndarray,
@@ -272,8 +279,7 @@ class GpSampleHuman:
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
               rng: np.random.Generator) -> GpSamplePlant:
-        return GpSamplePlant(self, rng, float(v0_hv_mps), np.full(ARX_ORDER, float(v0_hv_mps)),
-                             np.full(ARX_ORDER, float(v0_last_mps)))
+        return GpSamplePlant(self, rng, *initial_state(v0_hv_mps, v0_last_mps))
 
 
 @dataclasses.dataclass(eq=False)
@@ -332,9 +338,7 @@ class ResidualReplayHuman:
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
               rng: np.random.Generator) -> ResidualReplayPlant:
-        return ResidualReplayPlant(self, rng, float(v0_hv_mps),
-                                   np.full(ARX_ORDER, float(v0_hv_mps)),
-                                   np.full(ARX_ORDER, float(v0_last_mps)))
+        return ResidualReplayPlant(self, rng, *initial_state(v0_hv_mps, v0_last_mps))
 
 
 @dataclasses.dataclass(eq=False)

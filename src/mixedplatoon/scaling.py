@@ -263,18 +263,14 @@ def plot_scaling(table: pd.DataFrame, stem: Path) -> list[Path]:
     fig, axes = subplots(1, 2, figsize=(12.0, 4.4))
     markers = {"condensed": "o", "sparse": "s"}
     for (formulation, solver), group in ran.groupby(["formulation", "solver"], sort=False):
-        for n_av, line in group.groupby("n_av"):
-            line = line.sort_values("horizon")
-            axes[0, 0].plot(line["horizon"], line["median_step_s"] * 1e3,
-                            marker=markers.get(formulation, "x"),
-                            linestyle="-" if formulation == "sparse" else "--",
-                            label=f"{formulation}/{solver}, {n_av} AV")
-        for horizon, line in group.groupby("horizon"):
-            line = line.sort_values("n_av")
-            axes[0, 1].plot(line["n_av"], line["median_step_s"] * 1e3,
-                            marker=markers.get(formulation, "x"),
-                            linestyle="-" if formulation == "sparse" else "--",
-                            label=f"{formulation}/{solver}, N = {horizon}")
+        style = {"marker": markers.get(formulation, "x"),
+                 "linestyle": "-" if formulation == "sparse" else "--"}
+        for ax, x, per, label in ((axes[0, 0], "horizon", "n_av", "{} AV"),
+                                  (axes[0, 1], "n_av", "horizon", "N = {}")):
+            for value, line in group.groupby(per):
+                line = line.sort_values(x)
+                ax.plot(line[x], line["median_step_s"] * 1e3, **style,
+                        label=f"{formulation}/{solver}, {label.format(value)}")
     for ax, xlabel in zip(axes[0], ("horizon N (steps)", "AVs in the platoon")):
         ax.set_xscale("log")
         ax.set_yscale("log")

@@ -18,15 +18,16 @@ SCALING = {
     "n_av": [1, 2], "horizons": [3, 4],
     "scenario": {"duration_s": 1.5, "reference_mps": [[0.0, 20.0], [0.5, 10.0]],
                  "initial_gaps_m": 24.0, "initial_velocities_mps": 20.0},
-    "record_with": {"formulation": "sparse", "solver": "piqp"},
+    "record_with": {"formulation": "sparse", "solver": "piqp_native"},
     "cases": [{"formulation": "condensed", "solver": "daqp"},
-              {"formulation": "sparse", "solver": "piqp"}],
+              {"formulation": "sparse", "solver": "piqp_native"}],
     "jit_plan_function": False, "max_case_s": 60.0, "budget_s": 600.0,
+    "reference_sample_steps": 2,
 }
 
 
 def params(**overrides) -> dict:
-    return {**CONTROL, "solver_options": SOLVER_OPTIONS, "sparse_solver": "piqp",
+    return {**CONTROL, "solver_options": SOLVER_OPTIONS, "sparse_solver": "piqp_native",
             "scaling": {**SCALING, **overrides}}
 
 
@@ -47,6 +48,7 @@ def test_every_cell_and_case_has_a_row_and_the_formulations_agree(table):
     assert (table["status"] == "ran").all()
     assert (table["steps"] == 6).all() and (table["failed_steps"] == 0).all()
     assert (table["reference"] == "condensed/daqp").all()
+    assert (table["compared_steps"] == 6).all()
     assert table["max_accel_diff"].max() <= 1e-6
     assert (table.loc[table["formulation"] == "condensed", "max_accel_diff"] == 0.0).all()
     assert (table["median_step_s"] > 0).all()
@@ -65,11 +67,37 @@ def test_cells_over_budget_are_skipped_with_the_reason(gps):
     assert later["median_step_s"].isna().all()
 
 
+def test_a_reference_too_slow_to_time_still_compares_a_sample(gps, monkeypatch):
+    """The reference case projected at 1 s a problem (6 s for a cell, over max_case_s 3 s):
+    skipped for timing, it still solves reference_sample_steps = 2 problems, and the sparse
+    case is compared on those two."""
+
+    class SlowReference(scaling.Projection):
+        def __call__(self, key, n_acc, steps):
+            if key == "condensed/daqp":
+                return float(steps), f"projected {steps} s"
+            return super().__call__(key, n_acc, steps)
+
+    monkeypatch.setattr(scaling, "Projection", SlowReference)
+    table = scaling.scaling_table(params(max_case_s=3.0, n_av=[2], horizons=[3]), ARX, *gps,
+                                  log=lambda _: None)
+    reference, sparse = table.iloc[0], table.iloc[1]
+    assert reference["status"] == "skipped" and "projected 6 s" in reference["skipped_reason"]
+    assert sparse["status"] == "ran" and sparse["steps"] == 6
+    assert sparse["compared_steps"] == 2 and sparse["reference"] == "condensed/daqp"
+    assert sparse["max_accel_diff"] <= 1e-6
+    # no sample at all when even the sample would take too long
+    none = scaling.scaling_table(params(max_case_s=1.5, n_av=[2], horizons=[3]), ARX, *gps,
+                                 log=lambda _: None).iloc[1]
+    assert none["compared_steps"] == 0 and none["reference"] == "none"
+    assert np.isnan(none["max_accel_diff"])
+
+
 def test_growth_exponents_are_log_log_slopes():
-    rows = [{"n_av": m, "horizon": n, "formulation": "sparse", "solver": "piqp",
+    rows = [{"n_av": m, "horizon": n, "formulation": "sparse", "solver": "piqp_native",
              "status": "ran", "median_step_s": 1e-4 * n**1.5 * m**2}
             for m in (1, 2, 5, 10) for n in (6, 10, 20)]
-    rows.append({"n_av": 50, "horizon": 6, "formulation": "sparse", "solver": "piqp",
+    rows.append({"n_av": 50, "horizon": 6, "formulation": "sparse", "solver": "piqp_native",
                  "status": "skipped", "median_step_s": np.nan})
     fits = scaling.growth_exponents(pd.DataFrame(rows)).iloc[0]
     assert fits["exponent_N"] == pytest.approx(1.5)

@@ -139,17 +139,21 @@ defaults:
     # and slacks per stage, the dynamics as equality constraints) or auto: sparse when
     # n_av * horizon >= auto_sparse_min_accelerations, else condensed. The crossover is measured
     # by the scaling stage (tables/scaling.csv, consistent variant, GP-MPC on recorded closed-loop
-    # problems, median step of condensed/DAQP against sparse/PIQP, 2 shared cores): the two
-    # are within 20 % of each other at 60 accelerations (2 AVs N = 30: 1.5 vs 1.8 ms; 10 AVs
-    # N = 6: 1.4 vs 1.3 ms), condensed is 3-6x faster below (2 AVs N = 6: 0.05 vs 0.29 ms),
-    # sparse 2-20x faster above (10 AVs N = 20: 62 vs 5.8 ms).
+    # problems, median step of condensed/DAQP against sparse/PIQP native, 2 shared cores): the
+    # two are within 10 % of each other at 50 accelerations (5 AVs N = 10: 0.87 vs 0.81 ms),
+    # condensed is 1.3-3.4x faster below (2 AVs N = 6: 0.051 vs 0.176 ms; 2 AVs N = 20: 0.51
+    # vs 0.67 ms), sparse 1.5-14x faster from 60 up (2 AVs N = 30: 1.60 vs 1.04 ms; 10 AVs
+    # N = 20: 49 vs 4.1 ms).
     formulation: auto
-    auto_sparse_min_accelerations: 60
+    auto_sparse_min_accelerations: 50
     solver: daqp                    # the condensed QP's solver (a qpsol plugin or ipopt); see benchmark_mpc_solvers
-    sparse_solver: piqp             # the sparse QP's solver; see the scaling stage
+    sparse_solver: piqp_native      # the sparse QP's solver; see the scaling stage
     solver_options:                 # CasADi options per solver (error_on_fail is set by the code)
       qpoases: {printLevel: none}
-      daqp: {}
+      # DAQP's default primal tolerance (1e-6) leaves plans up to 1e-5 off the exact optimum
+      # (measured against qpOASES and PIQP on the scaling stage's 20-AV problems); 1e-9 costs
+      # no measurable time
+      daqp: {daqp: {primal_tol: 1.0e-9}}
       osqp: {warm_start_primal: true, warm_start_dual: true,
              osqp: {verbose: false, eps_abs: 1.0e-7, eps_rel: 1.0e-7, polish: true,
                     max_iter: 20000}}
@@ -159,9 +163,15 @@ defaults:
       qrqp: {print_iter: false, print_header: false, print_info: false}
       hpipm: {inf: 1.0e+5, hpipm: {mode: robust}}  # |bounds| beyond 1e5 are none (1e8 stalls it)
       # PIQP: sparse LDL^T of the KKT system; the cost scaled (the slacks' 1e5 weight otherwise
-      # leaves the plans 1e-4 off) and tolerances tight enough for plans within 1e-6 of DAQP's
+      # leaves the plans 1e-4 off) and tolerances tight enough for plans within 1e-6 of DAQP's.
+      # Its regularisation floor stays at the default 1e-10: 1e-8 saves 1-3 iterations on the
+      # 20-AV problems but stops with dual residuals of 1e-6 and plans 3e-5 off (5 AVs, N = 6).
       piqp: {piqp: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
                     eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 1000}}
+      # The same settings for PIQP 0.7 through its own package (mixedplatoon.qp_native)
+      piqp_native: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
+                    eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 1000,
+                    kkt_solver: sparse_ldlt}
       ipopt: {print_time: false, ipopt: {print_level: 0, sb: "yes", tol: 1.0e-9}}
     benchmark:                      # rule benchmark_mpc_solvers: per-step time of each solver
       scenario: emergency_braking
@@ -201,16 +211,18 @@ defaults:
         reference_mps: [[0.0, 20.0], [2.5, 10.0]]
         initial_gaps_m: 24.0
         initial_velocities_mps: 20.0
-      record_with: {formulation: sparse, solver: piqp}   # the closed loop whose problems are timed
+      record_with: {formulation: sparse, solver: piqp_native}   # the closed loop whose problems are timed
       cases:                        # formulation and solver; the first is the reference of max_accel_diff
         - {formulation: condensed, solver: daqp}
-        - {formulation: sparse, solver: piqp}
+        - {formulation: sparse, solver: piqp_native}
+        - {formulation: sparse, solver: piqp}    # CasADi's bundled PIQP, for comparison
         # (sparse + hpipm: measured 5-10x slower than piqp from 5 AVs up; add it back to see)
       # The plan function (rollout, checks, GP) is the same for every case; interpreted here so
       # the stage compiles nothing per cell (it adds the same few microseconds to each case).
       jit_plan_function: false
       max_case_s: 8.0               # a case whose projected time in a cell exceeds this is skipped
       budget_s: 50.0                # ... and so is one that would not fit in what is left of this
+      reference_sample_steps: 3     # where the reference case is skipped: problems it still solves (untimed) to compare plans
   published:                        # the authors' published runs: plant calibration, comparison
     enabled: false                  # run the calibration and the comparison for this variant
     scenario: emergency_braking     # the pipeline's run compared with the published runs

@@ -133,20 +133,30 @@ bands:
     for_each: {scenario: "@scenarios", controller: [nominal, gpmpc]}
     metric: "tables/closed_loop.csv[scenario={scenario},controller={controller}]:failed_steps"
     eq: 0
+  # Step times: the paper-sized platoons (2-5 AVs, the condensed QP) within 1 and 5 ms; the
+  # 20-AV platoon (the sparse QP) within 5 ms (median) and the 0.25-s loop (slowest step).
   - name: GP-MPC median step at most 1 ms in {scenario}
-    for_each: {scenario: "@scenarios"}
+    for_each: {scenario: [emergency_braking, five_av_hard_braking, stress_braking]}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:median_step_s"
     max: 0.001
     severity: warn
   - name: GP-MPC max step at most 5 ms in {scenario}
-    for_each: {scenario: "@scenarios"}
+    for_each: {scenario: [emergency_braking, five_av_hard_braking, stress_braking]}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:max_step_s"
     max: 0.005
     severity: warn
   - name: GP-MPC slowest single step of any timing run at most 5 ms in {scenario}
-    for_each: {scenario: "@scenarios"}
+    for_each: {scenario: [emergency_braking, five_av_hard_braking, stress_braking]}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:max_step_any_repeat_s"
     max: 0.005
+    severity: warn
+  - name: GP-MPC median step at most 5 ms with 20 AVs
+    metric: "tables/closed_loop.csv[scenario=twenty_av_braking,controller=gpmpc]:median_step_s"
+    max: 0.005
+    severity: warn
+  - name: GP-MPC slowest single step of any timing run within the 0.25-s loop with 20 AVs
+    metric: "tables/closed_loop.csv[scenario=twenty_av_braking,controller=gpmpc]:max_step_any_repeat_s"
+    max: 0.25
     severity: warn
   - name: GP-MPC mean step at most 1.10x the nominal MPC's in {scenario}
     for_each: {scenario: "@scenarios"}
@@ -186,34 +196,37 @@ bands:
     max: 1.2
 
   # --- controller scaling (issue 14) ---------------------------------------------------------
-  # Rows that ran and have the condensed reference beside them: the sparse QP's first
-  # accelerations equal the condensed QP's on every recorded problem. Issue 14 is open: PIQP at
-  # its configured tolerances leaves up to about 1e-5 on some cells (and DAQP, the reference,
-  # is itself 1e-5 from a tight qpOASES solution there), so this reports, it does not fail, until
-  # the sparse solver's settings reach 1e-6 everywhere.
-  - name: sparse and condensed plans agree to 1e-6 on every recorded scaling problem
-    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver=piqp]:max_accel_diff"
+  # Rows compared with the condensed reference (on every recorded problem, or on a sample where
+  # the condensed QP is too slow to time: compared_steps): the sparse QP's first accelerations
+  # equal the condensed QP's, and the sparse QP's solver fails no step. Both deterministic.
+  - name: sparse and condensed plans agree to 1e-6 on the recorded scaling problems
+    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver=piqp_native]:max_accel_diff"
     max: 1.0e-6
-    severity: warn
   - name: the sparse QP fails no step of the scaling stage
-    metric: "tables/scaling.csv[status=ran,formulation=sparse,solver=piqp]:failed_steps"
+    metric: "tables/scaling.csv[status=ran,formulation=sparse,solver=piqp_native]:failed_steps"
     eq: 0
-    severity: warn
+  # Issue 14's step-time targets, stated for the consistent variant's GP-MPC (the reference
+  # variant's cost has the r_da smoothing term, which about doubles PIQP's time per iteration;
+  # its numbers are in its own summary). Wall clock on a shared machine: reported, not failed.
   - name: sparse GP-MPC median step at most 20 ms with 20 AVs and N = 30
-    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp]:median_step_s"
+    variants: [consistent]
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp_native]:median_step_s"
     max: 0.020
     severity: warn
   - name: sparse GP-MPC median step at most 5 ms with 10 AVs and N = 20
-    metric: "tables/scaling.csv[n_av=10,horizon=20,formulation=sparse,solver=piqp]:median_step_s"
+    variants: [consistent]
+    metric: "tables/scaling.csv[n_av=10,horizon=20,formulation=sparse,solver=piqp_native]:median_step_s"
     max: 0.005
     severity: warn
   # N log N from N = 6 to 30 is a factor 5 ln 30 / ln 6 = 9.49.
   - name: sparse GP-MPC step grows no faster than N log N from N = 6 to 30 at 20 AVs
-    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp]:median_step_s"
-    max_metric: "tables/scaling.csv[n_av=20,horizon=6,formulation=sparse,solver=piqp]:median_step_s"
+    variants: [consistent]
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp_native]:median_step_s"
+    max_metric: "tables/scaling.csv[n_av=20,horizon=6,formulation=sparse,solver=piqp_native]:median_step_s"
     factor: 9.49
     severity: warn
   - name: the paper's 2-AV GP-MPC step stays at most 45 microseconds (median) with auto
+    variants: [consistent]
     metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=gpmpc]:median_step_s"
     max: 0.000045
     severity: warn

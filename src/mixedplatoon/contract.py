@@ -34,12 +34,13 @@ SOLVER_BENCHMARK_COLUMNS = ("solver", "rebuilt_every_step", "options", "steps", 
                             "failed_steps", "max_abs_accel_diff_mps2", "error")
 
 #: Columns of ``tables/scaling.csv``: the contract's (DESIGN.md section 5; ``max_accel_diff``
-#: over the first, applied, accelerations), then the same difference over the whole plan, the
-#: reference case they are taken against (``none`` where it did not run), whether the row ran
-#: (``ran`` or ``skipped``) and why not.
+#: over the first, applied, accelerations) and ours: the solver's median iterations a step
+#: (NaN where it reports none), the same difference over the whole plan, the number of
+#: problems compared, the reference case they are taken against (``none`` where it solved
+#: none), whether the row ran (``ran`` or ``skipped``) and why not.
 SCALING_COLUMNS = ("n_av", "horizon", "solver", "formulation", "median_step_s", "max_step_s",
-                   "build_s", "steps", "failed_steps", "max_accel_diff", "max_plan_diff",
-                   "reference", "status", "skipped_reason")
+                   "build_s", "steps", "failed_steps", "median_iterations", "max_accel_diff",
+                   "max_plan_diff", "compared_steps", "reference", "status", "skipped_reason")
 
 
 #: Trace columns that hold text, not numbers.

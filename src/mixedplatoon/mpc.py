@@ -1,8 +1,9 @@
 """Nominal MPC and chance-constrained GP-MPC of a platoon of ``n_av`` AVs and one HV (eq. 17).
 
 The controller is built once per run: a QP formulation (:mod:`mixedplatoon.mpc_problem` names
-them; :mod:`mixedplatoon.qp_condensed` is the condensed one) gives the parametric problem, CasADi
-``qpsol`` (or, as a config option, ``nlpsol`` with IPOPT) solves it, and every step feeds it one
+them; :mod:`mixedplatoon.qp_condensed` and :mod:`mixedplatoon.qp_sparse` build them) gives the
+parametric problem, CasADi ``qpsol`` (or, as a config option, ``nlpsol`` with IPOPT) or PIQP
+through its own package (:mod:`mixedplatoon.qp_native`) solves it, and every step feeds it one
 parameter vector ``theta``: AV states, the HV's measured velocity and position, the 4-step
 histories the ARX needs, the velocity reference and, for the GP-MPC, the GP means and spreads of
 the dynamic GP prediction. With those fixed the problem is a convex QP.
@@ -39,22 +40,26 @@ from mixedplatoon.arx import ArxModel
 from mixedplatoon.casadi_util import Bound, jit_compiled
 from mixedplatoon.gp_predict import check_gp_batch, gp_batch_function, spread_of
 from mixedplatoon.mpc_problem import (
+    NATIVE_SOLVERS,
     NLP_SOLVERS,
     QP_SOLVERS,
     ROLLOUT_OUTPUTS,
+    SOLVERS,
     MpcSettings,
     QpProblem,
 )
 from mixedplatoon.qp_condensed import build_condensed_qp
+from mixedplatoon.qp_native import NativePiqp
 from mixedplatoon.qp_sparse import build_sparse_qp
 
 #: The problem builder of each formulation (``control.formulation``; ``auto`` is resolved to
 #: one of them by :meth:`MpcSettings.for_platoon` before a problem is built).
 PROBLEM_BUILDERS = {"condensed": build_condensed_qp, "sparse": build_sparse_qp}
 
-#: Solvers whose CasADi interface takes no initial guess (DAQP sets up and solves every QP
-#: from scratch): the controller does not prepare a warm start for them.
-COLD_START_SOLVERS = ("daqp",)
+#: Solvers that take no initial guess (DAQP's CasADi interface sets up and solves every QP from
+#: scratch; PIQP, an interior-point method, starts from its own point): the controller does not
+#: prepare a warm start for them.
+COLD_START_SOLVERS = ("daqp", "piqp_native")
 #: DAQP's exit flags (``stats()["return_status"]``), named in a failed step's solver status.
 DAQP_EXIT_FLAGS = {2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
                    -4: "iteration limit", -5: "nonconvex",
@@ -145,21 +150,28 @@ class Plan:
         return np.column_stack([self.v_hv_gp_mps, self.v_av_mps[-1]])
 
 
-def make_solver(problem: QpProblem, solver: str, options: Mapping[str, object]) -> ca.Function:
-    """A CasADi solver for ``problem``: ``qpsol`` for the QP plugins, ``nlpsol`` for IPOPT.
+def make_solver(problem: QpProblem, solver: str, options: Mapping[str, object],
+                args: Mapping[str, np.ndarray] | None = None,
+                res: Mapping[str, np.ndarray] | None = None) -> Bound | NativePiqp:
+    """A solver for ``problem`` bound to the arrays ``args``/``res`` (zeros where not given):
+    CasADi ``qpsol`` for the QP plugins, ``nlpsol`` for IPOPT, or a native solver
+    (:mod:`mixedplatoon.qp_native`), all with the interface of :class:`Bound`.
 
     ``error_on_fail`` is off: the controller reads ``stats()["success"]`` after every solve and
     turns a failure (or a hit limit) into a recorded fallback.
     """
+    if solver in NATIVE_SOLVERS:
+        return NativePiqp(problem, options, args, res)
     spec = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
     opts = {**problem.solver_structure(solver), **dict(options), "error_on_fail": False}
     if solver in NLP_SOLVERS:
         # No parameter multipliers: d sqrt(Sigma)/dp is infinite where Sigma = 0.
-        return ca.nlpsol("mpc", solver, spec, {"calc_lam_p": False, **opts})
-    if solver in QP_SOLVERS:
-        return ca.qpsol("mpc", solver, spec, opts)
-    raise ValueError(f"control parameter 'solver' = {solver!r}: expected one of "
-                     f"{QP_SOLVERS + NLP_SOLVERS}")
+        function = ca.nlpsol("mpc", solver, spec, {"calc_lam_p": False, **opts})
+    elif solver in QP_SOLVERS:
+        function = ca.qpsol("mpc", solver, spec, opts)
+    else:
+        raise ValueError(f"control parameter 'solver' = {solver!r}: expected one of {SOLVERS}")
+    return Bound.bind(function, args, res)
 
 
 
@@ -206,7 +218,7 @@ class MpcController:
         self.problem: QpProblem = PROBLEM_BUILDERS[settings.formulation](
             settings, arx, n_av, self.use_gp)
         self.theta = np.zeros(self.problem.layout.size)
-        self.solver = Bound.bind(self._make_solver(), args={
+        self.solver = self._make_solver(args={
             "p": self.theta, "lbx": self.problem.lbx.copy(), "ubx": self.problem.ubx.copy(),
             "lbg": self.problem.lbg.copy(), "ubg": self.problem.ubg.copy()})
         function, self.plan_function_kind = plan_function(self.problem, gp_function), \
@@ -231,14 +243,14 @@ class MpcController:
     def name(self) -> str:
         return "gpmpc" if self.use_gp else "nominal"
 
-    def _make_solver(self) -> ca.Function:
-        return make_solver(self.problem, self.settings.solver, self.settings.solver_options)
+    def _make_solver(self, args=None, res=None) -> Bound | NativePiqp:
+        return make_solver(self.problem, self.settings.solver, self.settings.solver_options,
+                           args, res)
 
     def reset_solver(self) -> None:
         """A new solver on the same arrays: its internal state (e.g. a qpOASES hot start that a
         failed solve left broken, or the last solve of an earlier run) starts afresh."""
-        self.solver = Bound.bind(self._make_solver(), args=self.solver.args,
-                                 res=self.solver.res)
+        self.solver = self._make_solver(args=self.solver.args, res=self.solver.res)
 
     def _set_parameters(self, meas: Measurement, gp: GpTerms | None) -> None:
         if len(meas.p_av_m) != self.n_av:

@@ -22,9 +22,12 @@ import numpy as np
 from mixedplatoon.arx import ARX_ORDER
 from mixedplatoon.gp_predict import GP_SPREADS
 
-#: Solver names: CasADi ``qpsol`` plugins, plus ``ipopt`` through ``nlpsol``.
+#: Solver names: CasADi ``qpsol`` plugins, ``ipopt`` through ``nlpsol``, and solvers called
+#: through their own packages (:mod:`mixedplatoon.qp_native`).
 QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "proxqp", "highs", "qrqp", "piqp", "fatrop")
 NLP_SOLVERS = ("ipopt",)
+NATIVE_SOLVERS = ("piqp_native",)
+SOLVERS = QP_SOLVERS + NLP_SOLVERS + NATIVE_SOLVERS
 #: QP formulations (config ``control.formulation``); each is a builder of a :class:`QpProblem`,
 #: except ``auto``, which picks one of the two by the platoon's size
 #: (:meth:`MpcSettings.for_platoon`).
@@ -86,10 +89,8 @@ class MpcSettings:
             ("gp_spread", self.gp_spread in GP_SPREADS, f"one of {GP_SPREADS}"),
             ("gp_plan_shift_steps", self.gp_plan_shift_steps in (0, 1), "0 or 1"),
             ("formulation", self.formulation in FORMULATIONS, f"one of {FORMULATIONS}"),
-            ("solver", self.solver in QP_SOLVERS + NLP_SOLVERS,
-             f"one of {QP_SOLVERS + NLP_SOLVERS}"),
-            ("sparse_solver", self.sparse_solver in QP_SOLVERS + NLP_SOLVERS,
-             f"one of {QP_SOLVERS + NLP_SOLVERS}"),
+            ("solver", self.solver in SOLVERS, f"one of {SOLVERS}"),
+            ("sparse_solver", self.sparse_solver in SOLVERS, f"one of {SOLVERS}"),
             ("auto_sparse_min_accelerations", self.auto_sparse_min_accelerations >= 1,
              "an integer >= 1"),
             ("slack_l1_weight", self.slack_l1_weight > 0, "a positive number"),

@@ -4,26 +4,40 @@ equality constraints, so a structure-exploiting solver can use the banded struct
 The same problem as the condensed QP (:mod:`mixedplatoon.qp_condensed`, whose docstring states
 it: cost, ARX recursion on ARX velocities, GP terms, variance recursion, slacks with the L1+L2
 penalty); only the variables differ. Horizon index ``j = 0..N`` (``j = 0`` the measured state,
-a parameter, not a variable), AV ``m = 0..M-1``, stage ``k = 0..N-1``:
+a parameter, not a variable), AV ``m = 0..M-1``, stage ``k = 0..N-1``.
 
-- State ``x_j`` (``j = 1..N``, ``nx = 2M + 8`` values, ``+ M`` with the ``r_da`` term):
-  ``p[0..M-1], v[0..M-1], vh[j], vh[j-1], vh[j-2], vh[j-3], v_last[j-1], v_last[j-2],
-  v_last[j-3], ph[j]`` and, when ``r_da > 0``, the previous accelerations ``a[., j-1]`` (so the
-  smoothing term ``r_da (a[j] - a[j-1])^2`` is a stage cost). ``vh`` are the HV's ARX
-  velocities, ``ph`` its GP-corrected position mean; the lagged entries hold the ARX's memory,
-  and at ``j <= 3`` the measured histories (``v_hv_hist``, ``v_last_hist``) through the
-  dynamics of stage 0.
+Two forms of the state (:class:`StageLayout`), by what the solver needs:
+
+- **Markov** (``markov=True``, for the OCP solvers HPIPM and Fatrop, which need every stage to
+  depend on the previous stage only): ``x_j`` (``nx = 2M + 8``, ``+ M`` with the ``r_da``
+  term) is ``p[0..M-1], v[0..M-1], vh[j], vh[j-1], vh[j-2], vh[j-3], v_last[j-1],
+  v_last[j-2], v_last[j-3], ph[j]`` and, when ``r_da > 0``, the previous accelerations
+  ``a[., j-1]`` (so the smoothing term ``r_da (a[j] - a[j-1])^2`` is a stage cost). The lagged
+  entries hold the ARX's memory and are copied forward by the dynamics.
+- **Banded** (``markov=False``, for a general sparse solver such as PIQP): ``x_j``
+  (``nx = 2M + 2``) is ``p, v, vh[j], ph[j]`` only. The ARX recursion reads the HV and
+  last-AV velocities of the three stages before directly, and the smoothing term the previous
+  stage's accelerations: the KKT system stays banded (bandwidth four stages), with
+  ``6 + M`` fewer variables and equality rows a stage than the Markov form.
+
+``vh`` are the HV's ARX velocities, ``ph`` its GP-corrected position mean; at ``j <= 0`` the
+measured values and histories (``v_hv``, ``v_hv_hist``, ``v_last_hist``) stand in.
+
 - Input ``u_k`` (``nu = 2M``): the accelerations ``a[., k]``, then the slacks of the gaps at
   ``j = k + 1``: the ``M - 1`` AV-AV gaps, then the HV gap.
 - Decision vector, stage-wise as HPIPM and Fatrop require: ``[u_0, x_1, u_1, x_2, ..., u_{N-1},
   x_N]`` (no ``x_0``: the measured state enters the dynamics of stage 0 as a constant).
 - Constraints, in the order ``[dyn_0, gaps_0, dyn_1, gaps_1, ...]``: ``dyn_k``:
-  ``f(x_k, u_k; theta) - x_{k+1} = 0`` (ARX shift, ``ph[k+1] = ph[k] + T (vh[k] + mu[k])``, AV
-  double integrators); ``gaps_k``: the gaps at ``j = k + 1`` written with ``x_k`` and ``u_k``
-  (``p[m, k+1] = p[m, k] + T v[m, k]``), each with its slack, ``>= Delta`` (the HV gap minus
-  the tightening ``Phi^-1(p_def) sqrt(Sigma[k+1])``, a function of the GP parameters only).
-  Velocity bounds are bounds on the states, acceleration bounds and ``slack >= 0`` on the
-  inputs.
+  ``f(x_k, u_k; theta) - x_{k+1} = 0`` (ARX recursion, ``ph[k+1] = ph[k] + T (vh[k] +
+  mu[k])``, AV double integrators, and in the Markov form the shifts of the lags);
+  ``gaps_k``: the gaps at ``j = k + 1`` written with ``x_k`` and ``u_k`` (``p[m, k+1] =
+  p[m, k] + T v[m, k]``), each with its slack, ``>= Delta`` (the HV gap minus the tightening
+  ``Phi^-1(p_def) sqrt(Sigma[k+1])``, a function of the GP parameters only). Velocity bounds
+  are bounds on the states, acceleration bounds and ``slack >= 0`` on the inputs.
+
+The Hessian and the constraint Jacobian do not depend on the parameters (the GP terms and
+measurements enter the linear cost and the constraints' constants only), which a solver that
+factorises once may use (:mod:`mixedplatoon.qp_native`).
 
 The plan checks and the rollout (:attr:`SparseQp.rollout`) are the condensed formulation's own
 expressions of the accelerations and the parameters, so both formulations' plans are rolled out
@@ -50,8 +64,10 @@ from mixedplatoon.qp_condensed import _predict_symbolic
 
 #: Solvers that need the OCP structure (CasADi options ``N``, ``nx``, ``nu``, ``ng``).
 OCP_SOLVERS = ("hpipm", "fatrop")
-#: Number of HV entries of a state: 4 ARX velocities, 3 last-AV lags, the position mean.
-HV_STATES = ARX_ORDER + (ARX_ORDER - 1) + 1
+#: HV entries of a Markov state: 4 ARX velocities, 3 last-AV lags, the position mean.
+MARKOV_HV_STATES = ARX_ORDER + (ARX_ORDER - 1) + 1
+#: HV entries of a banded state: the ARX velocity and the position mean.
+BANDED_HV_STATES = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,11 +76,21 @@ class StageLayout:
 
     n_av: int
     horizon_steps: int
-    smoothing_states: bool       # the previous accelerations in the state (r_da > 0)
+    smoothing: bool              # the cost has the r_da term
+    markov: bool = True          # the Markov state (OCP solvers), else the banded one
+
+    @property
+    def hv_states(self) -> int:
+        return MARKOV_HV_STATES if self.markov else BANDED_HV_STATES
+
+    @property
+    def smoothing_states(self) -> bool:
+        """The previous accelerations are states (Markov form with the r_da term)."""
+        return self.markov and self.smoothing
 
     @property
     def nx(self) -> int:
-        return 2 * self.n_av + HV_STATES + (self.n_av if self.smoothing_states else 0)
+        return 2 * self.n_av + self.hv_states + (self.n_av if self.smoothing_states else 0)
 
     @property
     def nu(self) -> int:
@@ -157,49 +183,71 @@ def _parameter_terms(settings: MpcSettings, layout: ParameterLayout, theta: ca.S
 
 
 def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: bool) -> SparseQp:
-    """Eq. (17a-h) as a stage-wise parametric QP (see the module doc)."""
+    """Eq. (17a-h) as a stage-wise parametric QP (see the module doc): the Markov form for the
+    OCP solvers (``settings.solver`` in :data:`OCP_SOLVERS`), the banded form for the others."""
     if n_av < 1:
         raise ValueError(f"n_av = {n_av}: expected at least one AV")
     layout = ParameterLayout(n_av, settings.horizon_steps, use_gp)
     M, N, T = n_av, settings.horizon_steps, settings.dt_s
-    smoothing = settings.r_da > 0
-    stages = StageLayout(M, N, smoothing)
+    stages = StageLayout(M, N, settings.r_da > 0, markov=settings.solver in OCP_SOLVERS)
     w = ca.SX.sym("w", stages.size)
     theta = ca.SX.sym("theta", layout.size)
     par = {name: theta[s] for name, s in layout.slices.items()}
     mu, tight = _parameter_terms(settings, layout, theta)
-
-    def state(j):
-        """``x_j`` as a dict of expressions: parameters at ``j = 0``, variables after."""
-        if j == 0:
-            origin = par["p_av"][0]
-            return {"p": [par["p_av"][m] - origin for m in range(M)],
-                    "v": [par["v_av"][m] for m in range(M)],
-                    "vh": [par["v_hv"][0]] + [par["v_hv_hist"][i] for i in range(ARX_ORDER - 1)],
-                    "vl": [par["v_last_hist"][i] for i in range(ARX_ORDER - 1)],
-                    "ph": par["p_hv"][0] - origin, "a_prev": None}
-        o = stages.x_offset(j)
-        x = [w[o + i] for i in range(stages.nx)]
-        return {"p": x[:M], "v": x[M:2 * M], "vh": x[2 * M: 2 * M + ARX_ORDER],
-                "vl": x[2 * M + ARX_ORDER: 2 * M + 2 * ARX_ORDER - 1],
-                "ph": x[2 * M + 2 * ARX_ORDER - 1],
-                "a_prev": x[2 * M + HV_STATES:] if smoothing else None}
+    origin = par["p_av"][0]
 
     def variables(j):
+        """The entries of ``x_j``, ``j = 1..N``."""
         o = stages.x_offset(j)
         return [w[o + i] for i in range(stages.nx)]
+
+    def inputs(k):
+        """``(a, slack)`` of ``u_k``, ``k = 0..N-1``."""
+        o = stages.u_offset(k)
+        return [w[o + m] for m in range(M)], [w[o + M + m] for m in range(M)]
+
+    def hv_velocity(j):
+        """The HV's ARX velocity at ``j >= -3``: measured at ``j <= 0``, else a state."""
+        if j == 0:
+            return par["v_hv"][0]
+        return par["v_hv_hist"][-j - 1] if j < 0 else variables(j)[2 * M]
+
+    def last_velocity(j):
+        """The last AV's velocity at ``j >= -3``: measured at ``j <= 0``, else a state."""
+        if j == 0:
+            return par["v_av"][M - 1]
+        return par["v_last_hist"][-j - 1] if j < 0 else variables(j)[2 * M - 1]
+
+    def state(j):
+        """``x_j`` as a dict of expressions (parameters at ``j = 0``): ``vh`` the ARX velocities
+        at ``j..j-3``, ``vl`` the last AV's at ``j-1..j-3``, ``a_prev`` the accelerations of
+        stage ``j - 1`` (None at ``j = 0`` or without the r_da term)."""
+        if j == 0:
+            return {"p": [par["p_av"][m] - origin for m in range(M)],
+                    "v": [par["v_av"][m] for m in range(M)],
+                    "vh": [hv_velocity(-i) for i in range(ARX_ORDER)],
+                    "vl": [last_velocity(-i) for i in range(1, ARX_ORDER)],
+                    "ph": par["p_hv"][0] - origin, "a_prev": None}
+        x = variables(j)
+        if stages.markov:
+            hv = x[2 * M: 2 * M + MARKOV_HV_STATES]
+            return {"p": x[:M], "v": x[M:2 * M], "vh": hv[:ARX_ORDER],
+                    "vl": hv[ARX_ORDER: 2 * ARX_ORDER - 1], "ph": hv[-1],
+                    "a_prev": x[2 * M + MARKOV_HV_STATES:] if stages.smoothing else None}
+        return {"p": x[:M], "v": x[M:2 * M],
+                "vh": [hv_velocity(j - i) for i in range(ARX_ORDER)],
+                "vl": [last_velocity(j - i) for i in range(1, ARX_ORDER)], "ph": x[2 * M + 1],
+                "a_prev": inputs(j - 1)[0] if stages.smoothing else None}
 
     cost = 0
     g, lbg, ubg = [], [], []
     for k in range(N):
         xk = state(k)
-        uo = stages.u_offset(k)
-        a = [w[uo + m] for m in range(M)]
-        slack = [w[uo + M + m] for m in range(M)]
-        # stage cost of u_k (and of the smoothing term with x_k's previous accelerations)
+        a, slack = inputs(k)
+        # stage cost of u_k (and of the smoothing term with the previous accelerations)
         for m in range(M):
             cost += (settings.r_acc + settings.q_dv * T**2) * a[m] ** 2
-            if smoothing and k > 0:
+            if stages.smoothing and k > 0:
                 cost += settings.r_da * (a[m] - xk["a_prev"][m]) ** 2
         cost += settings.slack_l1_weight * sum(slack) \
             + settings.slack_l2_weight * sum(s**2 for s in slack)
@@ -207,13 +255,13 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
         vh, vl, v_last = xk["vh"], xk["vl"], xk["v"][M - 1]
         lags_u = [v_last] + vl                     # v_last[k], v_last[k-1], ..., v_last[k-3]
         vh_next = sum(-arx.c[i] * vh[i] + arx.b[i] * lags_u[i] for i in range(ARX_ORDER))
+        ph_next = xk["ph"] + T * (vh[0] + mu[k])
+        hv_next = ([vh_next] + vh[:ARX_ORDER - 1] + [v_last] + vl[:ARX_ORDER - 2] + [ph_next]
+                   if stages.markov else [vh_next, ph_next])
         nxt = ([xk["p"][m] + T * xk["v"][m] for m in range(M)]
                + [xk["v"][m] + T * a[m] for m in range(M)]
-               + [vh_next] + vh[:ARX_ORDER - 1]
-               + [v_last] + vl[:ARX_ORDER - 2]
-               + [xk["ph"] + T * (vh[0] + mu[k])]
-               + (a if smoothing else []))
-        for expr, var in zip(nxt, variables(k + 1)):
+               + hv_next + (a if stages.smoothing_states else []))
+        for expr, var in zip(nxt, variables(k + 1), strict=True):
             g.append(expr - var)
             lbg.append(0.0)
             ubg.append(0.0)
@@ -223,7 +271,6 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
             g.append(pos[m - 1] - pos[m] + slack[m - 1])
             lbg.append(settings.gap_m)
             ubg.append(np.inf)
-        ph_next = xk["ph"] + T * (vh[0] + mu[k])
         g.append(pos[M - 1] - ph_next - tight[k + 1] + slack[M - 1])
         lbg.append(settings.gap_m)
         ubg.append(np.inf)

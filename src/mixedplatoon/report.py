@@ -221,11 +221,17 @@ def scaling_section(vdir: Path) -> str:
              markdown_table(["n_av", "N", *cases], rows), ""]
     if len(compared):
         worst = compared.loc[compared["max_accel_diff"].idxmax()]
-        parts += [f"Sparse vs condensed plans on the same problems, where both ran: largest "
-                  f"first-acceleration difference {fmt(float(worst['max_accel_diff']))} m/s^2 "
+        sampled = compared[compared["compared_steps"] < compared["steps"]]
+        uncompared = table[(table["status"] == "ran") & (table["reference"] == "none")]
+        parts += [f"Sparse vs condensed plans on the same problems: largest first-acceleration "
+                  f"difference {fmt(float(worst['max_accel_diff']))} m/s^2 "
                   f"({worst['solver']}, {int(worst['n_av'])} AVs, N = {int(worst['horizon'])}; "
-                  f"whole plans: {fmt(float(compared['max_plan_diff'].max()))}); "
-                  f"{int(table['status'].eq('skipped').sum())} of {len(table)} rows skipped.", ""]
+                  f"whole plans: {fmt(float(compared['max_plan_diff'].max()))}) over "
+                  f"{int(compared['compared_steps'].sum())} problem solves; in "
+                  f"{len(sampled)} rows the condensed QP, too slow to time there, solved a "
+                  f"sample of the problems (`compared_steps`), and {len(uncompared)} rows that "
+                  f"ran have no comparison; {int(table['status'].eq('skipped').sum())} of "
+                  f"{len(table)} rows skipped.", ""]
     fits = growth_exponents(table)
     parts += ["Growth exponents (log-log least squares slope of the median step):", "",
               markdown_table(["case", "in N", "at", "over N", "in n_av", "at", "over n_av"],

@@ -19,7 +19,10 @@ problems, warm-started from its own previous plan, and its per-step time
 reference case's (the first case) on the same problems (those both solved: a step that fell
 back is counted in ``failed_steps``, not compared), ``max_plan_diff`` the same over the
 whole planned sequence (whose last inputs the cost pins down least, so solver tolerances show
-there first). Cells are run in order of size; a case (or a
+there first), ``compared_steps`` the number of problems compared, ``median_iterations`` the
+solver's iterations per step where it reports them (CasADi's PIQP plugin does not: NaN). Where the reference case is
+too slow to time, it still solves ``reference_sample_steps`` evenly spaced problems of the
+cell (untimed; :func:`sample_reference`), so the comparison covers every cell it can. Cells are run in order of size; a case (or a
 cell's recording) whose projected time, extrapolated from the case's smaller cells by a log-log
 fit, exceeds ``max_case_s`` or what is left of ``budget_s`` is skipped, with the reason in the
 row's ``skipped_reason``. The growth exponents (:func:`growth_exponents`) are log-log least
@@ -53,7 +56,7 @@ from mixedplatoon.simulation import LoopSettings
 
 #: Keys of ``control.scaling``.
 SCALING_KEYS = ("n_av", "horizons", "scenario", "record_with", "cases", "jit_plan_function",
-                "max_case_s", "budget_s")
+                "max_case_s", "budget_s", "reference_sample_steps")
 #: The projection's growth exponent in n_av * N is capped here (a dense QP's cost is cubic; a
 #: noisy pair of nearby cells must not project a cell out of the budget).
 MAX_PROJECTION_EXPONENT = 3.0
@@ -84,7 +87,7 @@ def time_case(params: Mapping[str, object], arx: ArxModel, n_av: int, gp_functio
     """One case on the recorded problems: build time, per-step times, plans, failures."""
     settings = MpcSettings.from_params(params)
     controller = MpcController(settings, arx, n_av, gp_function)
-    times, plans, failed, previous = [], [], [], None
+    times, plans, failed, iterations, previous = [], [], [], [], None
     gc_was_enabled = gc.isenabled()
     gc.collect()
     gc.disable()
@@ -95,11 +98,14 @@ def time_case(params: Mapping[str, object], arx: ArxModel, n_av: int, gp_functio
             times.append(time.perf_counter() - started)
             plans.append(plan.a_av_mps2)
             failed.append(plan.failed)
+            iterations.append(controller.solver.stats().get("iter_count", -1))
             previous = plan
     finally:
         if gc_was_enabled:
             gc.enable()
+    reported = [n for n in iterations if n is not None and n >= 0]
     return {"build_s": controller.build_s, "times": np.asarray(times), "plans": plans,
+            "median_iterations": float(np.median(reported)) if reported else math.nan,
             "failed": np.asarray(failed, dtype=bool), "failed_steps": int(np.sum(failed)),
             "solver": controller.settings.solver,
             "formulation": controller.settings.formulation}
@@ -183,7 +189,7 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
                 projection.add(record_key, n_acc, elapsed / max(len(problems), 1), 0.0)
         else:
             reason = f"recording skipped: {reason}"
-        reference_plans = None
+        reference_plans: dict[int, tuple[np.ndarray, bool]] = {}   # problem -> (plan, failed)
         for case in cases:
             key = case_name(case)
             row = {**base, "solver": case["solver"], "formulation": case["formulation"]}
@@ -191,6 +197,11 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
             if why:
                 rows.append({**row, "status": "skipped", "skipped_reason": why, "steps": 0})
                 log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} skipped: {why}")
+                if key == reference and problems:
+                    reference_plans = sample_reference(
+                        projection, key, n_acc, problems, scaling,
+                        lambda subset: time_case(case_params(params, scaling, horizon, case),
+                                                 arx, n_av, gp_function, subset), log)
                 continue
             try:
                 result = time_case(case_params(params, scaling, horizon, case), arx, n_av,
@@ -204,27 +215,45 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
             t = result["times"]
             projection.add(key, n_acc, float(np.median(t)), result["build_s"])
             if key == reference:
-                reference_plans, reference_failed = result["plans"], result["failed"]
-            diff, plan_diff = math.nan, math.nan
-            if reference_plans is not None:       # on the problems both solved (no fallback)
-                both = [(a, b) for a, b, fa, fb in zip(result["plans"], reference_plans,
-                                                       result["failed"], reference_failed)
-                        if not (fa or fb)]
-                diff = max((float(np.max(np.abs(a[:, 0] - b[:, 0]))) for a, b in both),
-                           default=math.nan)
-                plan_diff = max((float(np.max(np.abs(a - b))) for a, b in both),
-                                default=math.nan)
+                reference_plans = dict(enumerate(zip(result["plans"], result["failed"])))
+            # on the problems both solved (no fallback)
+            both = [(result["plans"][i], plan) for i, (plan, failed) in reference_plans.items()
+                    if not (failed or result["failed"][i])]
+            diff = max((float(np.max(np.abs(a[:, 0] - b[:, 0]))) for a, b in both),
+                       default=math.nan)
+            plan_diff = max((float(np.max(np.abs(a - b))) for a, b in both), default=math.nan)
             rows.append({**row, "median_step_s": float(np.median(t)), "max_step_s": float(t.max()),
                          "build_s": result["build_s"], "steps": len(t),
-                         "failed_steps": result["failed_steps"], "max_accel_diff": diff,
-                         "max_plan_diff": plan_diff,
-                         "reference": reference if reference_plans is not None else "none",
+                         "failed_steps": result["failed_steps"],
+                         "median_iterations": result["median_iterations"], "max_accel_diff": diff,
+                         "max_plan_diff": plan_diff, "compared_steps": len(both),
+                         "reference": reference if reference_plans else "none",
                          "status": "ran", "skipped_reason": ""})
             log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} median "
                 f"{np.median(t) * 1e3:9.3f} ms  max {t.max() * 1e3:9.2f} ms  build "
-                f"{result['build_s']:6.2f} s  failed {result['failed_steps']}  diff {diff:.1e}")
+                f"{result['build_s']:6.2f} s  failed {result['failed_steps']}  diff {diff:.1e} "
+                f"on {len(both)}")
     log(f"scaling: {time.perf_counter() - started:.1f} s in all")
     return pd.DataFrame(rows).reindex(columns=list(SCALING_COLUMNS))
+
+
+def sample_reference(projection: Projection, key: str, n_acc: int, problems: list[Recorded],
+                     scaling: Mapping[str, object], run, log=print
+                     ) -> dict[int, tuple[np.ndarray, bool]]:
+    """The reference case's plans on ``scaling["reference_sample_steps"]`` evenly spaced
+    recorded problems of a cell where it is too slow to time on all of them, so the other
+    cases' plans are still compared (``compared_steps`` says on how many); nothing when even
+    those would take more than ``max_case_s`` (projected). ``run(subset)`` solves a list of
+    problems (:func:`time_case`)."""
+    count = min(int(scaling["reference_sample_steps"]), len(problems))
+    projected, text = projection(key, n_acc, count)
+    if count < 1 or projected > float(scaling["max_case_s"]):
+        log(f"scaling: {key} compares no plan here ({text} for {count} problems)")
+        return {}
+    index = sorted({int(i) for i in np.linspace(0, len(problems) - 1, count).round()})
+    result = run([problems[i] for i in index])
+    return {i: (plan, failed) for i, plan, failed in zip(index, result["plans"],
+                                                          result["failed"])}
 
 
 def _slope(x, y) -> float:

@@ -80,6 +80,8 @@ properties:
     additionalProperties: {$ref: "#/$defs/scenario"}
   monte_carlo: {$ref: "#/$defs/monte_carlo"}
 $defs:
+  solver_name:                      # mixedplatoon.mpc_problem.SOLVERS
+    enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt, piqp_native]
   monte_carlo:
     description: Monte Carlo safety (mixedplatoon.monte_carlo; parse-time checks in monte_carlo.smk)
     type: object
@@ -306,13 +308,13 @@ $defs:
       jit_plan_function: {type: boolean}
       timing_repeats: {type: integer, minimum: 1}
       formulation: {enum: [condensed, sparse, auto]}
-      solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt]}
-      sparse_solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt]}
+      solver: {$ref: "#/$defs/solver_name"}
+      sparse_solver: {$ref: "#/$defs/solver_name"}
       auto_sparse_min_accelerations: {type: integer, minimum: 1}
       scaling:
         type: object
         required: [n_av, horizons, scenario, record_with, cases, jit_plan_function, max_case_s,
-                   budget_s]
+                   budget_s, reference_sample_steps]
         properties:
           n_av: {type: array, minItems: 1, items: {type: integer, minimum: 1}}
           horizons: {type: array, minItems: 1, items: {type: integer, minimum: 2}}
@@ -322,6 +324,7 @@ $defs:
           jit_plan_function: {type: boolean}
           max_case_s: {type: number, exclusiveMinimum: 0}
           budget_s: {type: number, exclusiveMinimum: 0}
+          reference_sample_steps: {type: integer, minimum: 0}
         additionalProperties: false
       solver_options:
         type: object
@@ -341,8 +344,7 @@ $defs:
               type: object
               required: [solver, rebuild]
               properties:
-                solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop,
-                                ipopt]}
+                solver: {$ref: "#/$defs/solver_name"}
                 rebuild: {type: boolean}
               additionalProperties: false
         additionalProperties: false
@@ -370,7 +372,7 @@ $defs:
     required: [formulation, solver]
     properties:
       formulation: {enum: [condensed, sparse]}
-      solver: {enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt]}
+      solver: {$ref: "#/$defs/solver_name"}
     additionalProperties: false
   scenario:
     type: object

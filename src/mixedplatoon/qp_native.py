@@ -1,0 +1,156 @@
+"""PIQP through its own Python package (solver ``piqp_native``): set up once, updated each step.
+
+Why not CasADi's ``piqp`` plugin: CasADi 3.8 bundles an older PIQP that, on the scaling stage's
+recorded problems, reports "primal infeasible" on problems whose slacks make them feasible (one
+step in 60 at 2 AVs N = 30 and at 5 AVs N = 30), and that accepts only some of PIQP's settings.
+The package's PIQP 0.7 solves the same problems, and from a constant KKT pattern.
+
+The controller's QPs have a Hessian and constraint Jacobian that do not depend on the parameters
+``theta`` (the measurements and GP terms enter the linear cost and the constraints' constants
+only; :func:`affine_parts` checks it). So the matrices are evaluated once, PIQP is set up once
+(ordering, symbolic factorisation) and each step updates only the vectors::
+
+    min 1/2 w' H w + c(theta)' w   s.t.   lbg <= J w + g0(theta) <= ubg,   lbx <= w <= ubx
+
+with the rows where ``lbg == ubg`` passed as PIQP's equalities, the others as its two-sided
+inequalities. :class:`NativePiqp` has the interface of a bound CasADi solver
+(:class:`~mixedplatoon.casadi_util.Bound`): ``args``, ``res``, a call, ``stats()``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from mixedplatoon.casadi_util import Bound
+from mixedplatoon.mpc_problem import QpProblem
+
+#: Inputs and outputs, named as CasADi's qpsol names them.
+SOLVER_INPUTS = ("p", "lbx", "ubx", "lbg", "ubg", "x0", "lam_x0", "lam_g0")
+SOLVER_OUTPUTS = ("x", "lam_x", "lam_g")
+
+
+def _constant_csc(expr: ca.SX, symbols: list[ca.SX], what: str) -> sp.csc_matrix:
+    """``expr`` as a scipy CSC matrix; refused when it depends on ``symbols``."""
+    for symbol in symbols:
+        if ca.depends_on(expr, symbol):
+            raise ValueError(f"piqp_native: the QP's {what} depends on its parameters; it must "
+                             "be constant (set up once, updated each step)")
+    value = ca.Function("constant", [], [expr])()["o0"]
+    return sp.csc_matrix(value.sparse())
+
+
+def affine_parts(problem: QpProblem) -> tuple[sp.csc_matrix, sp.csc_matrix, ca.Function]:
+    """The QP's constant Hessian ``H`` and Jacobian ``J`` (CSC), and ``theta -> (c, g0)``:
+    the cost's gradient and the constraints at ``w = 0``."""
+    w, theta = problem.x, problem.p
+    hessian = ca.hessian(problem.f, w)[0]
+    jacobian = ca.jacobian(problem.g, w)
+    H = _constant_csc(hessian, [w, theta], "Hessian")
+    J = _constant_csc(jacobian, [w, theta], "constraint Jacobian")
+    zero = ca.DM.zeros(w.shape)
+    linear = ca.Function("affine", [theta], [ca.substitute(ca.gradient(problem.f, w), w, zero),
+                                             ca.substitute(problem.g, w, zero)],
+                         ["p"], ["c", "g0"])
+    return H, J, linear
+
+
+def piqp_settings(solver, options: Mapping[str, object]) -> None:
+    """Write ``options`` (PIQP settings by name; ``kkt_solver`` by its name) to
+    ``solver.settings``; an unknown name is refused with the valid ones."""
+    import piqp
+
+    settings = solver.settings
+    valid = sorted(k for k in dir(settings) if not k.startswith("_"))
+    for key, value in options.items():
+        if key not in valid:
+            raise ValueError(f"control parameter 'solver_options.piqp_native': unknown PIQP "
+                             f"setting {key!r}; expected one of {valid}")
+        if key == "kkt_solver":
+            value = getattr(piqp.KKTSolver, str(value))
+        setattr(settings, key, value)
+
+
+class NativePiqp:
+    """PIQP on one :class:`~mixedplatoon.mpc_problem.QpProblem`, with a bound solver's interface.
+
+    ``args`` (``p, lbx, ubx, lbg, ubg``; ``x0, lam_x0, lam_g0`` are accepted and unused: PIQP is
+    an interior-point method and starts from its own point) are read at every call; ``res``
+    holds the solution and CasADi-convention multipliers (``lam_g = z_u - z_l`` on the
+    inequalities, ``y`` on the equalities; positive where an upper bound is active).
+    Which rows are equalities is fixed at construction, from ``lbg == ubg`` there.
+    """
+
+    def __init__(self, problem: QpProblem, options: Mapping[str, object],
+                 args: Mapping[str, np.ndarray] | None = None,
+                 res: Mapping[str, np.ndarray] | None = None):
+        import piqp
+
+        self._piqp = piqp
+        sizes = {"p": problem.layout.size, "lbx": problem.n_x, "ubx": problem.n_x,
+                 "lbg": problem.n_g, "ubg": problem.n_g, "x0": problem.n_x,
+                 "lam_x0": problem.n_x, "lam_g0": problem.n_g, "x": problem.n_x,
+                 "lam_x": problem.n_x, "lam_g": problem.n_g}
+        self.args = _arrays(SOLVER_INPUTS, sizes, args or {})
+        self.res = _arrays(SOLVER_OUTPUTS, sizes, res or {})
+        H, J, linear = affine_parts(problem)
+        self._H = sp.triu(H, format="csc")
+        self._equality = self.args["lbg"] == self.args["ubg"]
+        J = sp.csr_matrix(J)
+        self._A = sp.csc_matrix(J[self._equality])
+        self._G = sp.csc_matrix(J[~self._equality])
+        self._affine = Bound.bind(linear, args={"p": self.args["p"]})
+        self._options = dict(options)
+        self._solver = None
+        self._stats: dict = {}
+
+    def _vectors(self) -> dict:
+        self._affine()
+        c, g0 = self._affine.res["c"], self._affine.res["g0"]
+        eq, lbg, ubg = self._equality, self.args["lbg"], self.args["ubg"]
+        return {"c": c.copy(), "b": lbg[eq] - g0[eq], "h_l": lbg[~eq] - g0[~eq],
+                "h_u": ubg[~eq] - g0[~eq], "x_l": self.args["lbx"].copy(),
+                "x_u": self.args["ubx"].copy()}
+
+    def __call__(self) -> None:
+        started = time.perf_counter()
+        v = self._vectors()
+        if self._solver is None:
+            self._solver = self._piqp.SparseSolver()
+            piqp_settings(self._solver, self._options)
+            self._solver.setup(self._H, v["c"], self._A, v["b"], self._G, v["h_l"], v["h_u"],
+                               v["x_l"], v["x_u"])
+        else:
+            self._solver.update(c=v["c"], b=v["b"], h_l=v["h_l"], h_u=v["h_u"], x_l=v["x_l"],
+                                x_u=v["x_u"])
+        status = self._solver.solve()
+        result = self._solver.result
+        self.res["x"][:] = result.x
+        self.res["lam_x"][:] = result.z_bu - result.z_bl
+        self.res["lam_g"][self._equality] = result.y
+        self.res["lam_g"][~self._equality] = result.z_u - result.z_l
+        self._stats = {"success": status == self._piqp.PIQP_SOLVED,
+                       "return_status": status.name, "iter_count": int(result.info.iter),
+                       "t_wall_total": time.perf_counter() - started}
+
+    def stats(self) -> dict:
+        return dict(self._stats)
+
+
+def _arrays(names, sizes: Mapping[str, int], given: Mapping[str, np.ndarray]) -> dict:
+    """The named float64 arrays: ``given`` ones checked, the others zeros."""
+    out = {}
+    for name in names:
+        array = given.get(name)
+        if array is None:
+            array = np.zeros(sizes[name])
+        if array.size != sizes[name] or array.dtype != np.float64 or \
+                not array.flags.c_contiguous:
+            raise ValueError(f"piqp_native {name!r}: expected a contiguous float64 array of "
+                             f"{sizes[name]} values, got {array.shape} {array.dtype}")
+        out[name] = array
+    return out

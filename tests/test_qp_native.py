@@ -1,0 +1,103 @@
+"""PIQP through its own package (mixedplatoon.qp_native): the QP's constant matrices, CasADi's
+conventions for the multipliers, the set-up-once solver, clear refusals. Synthetic GPs only."""
+
+from __future__ import annotations
+
+import types
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from mixedplatoon.mpc import GpTerms, MpcController
+from mixedplatoon.mpc_problem import ParameterLayout
+from mixedplatoon.qp_native import NativePiqp, affine_parts
+from test_mpc import ARX, measurement, synthetic_gp
+from test_qp_sparse import settings
+
+
+@pytest.fixture(scope="module")
+def sparse_gp():
+    return synthetic_gp("sparse")
+
+
+def controllers(sparse_gp, n_av=3, **overrides):
+    """The sparse GP-MPC with PIQP native and with CasADi's PIQP plugin."""
+    return [MpcController.for_predictor(settings("sparse", sparse_solver=solver, **overrides),
+                                        ARX, n_av, sparse_gp)
+            for solver in ("piqp_native", "piqp")]
+
+
+def test_affine_parts_rebuild_the_cost_and_constraints(sparse_gp):
+    """1/2 w'Hw + c'w and J w + g0 equal the QP's own cost (up to its constant) and
+    constraints at random points and parameters."""
+    problem = controllers(sparse_gp)[0].problem
+    H, J, linear = affine_parts(problem)
+    f = ca.Function("f", [problem.x, problem.p], [problem.f])
+    g = ca.Function("g", [problem.x, problem.p], [problem.g])
+    rng = np.random.default_rng(0)
+    theta = rng.normal(size=problem.layout.size)
+    c, g0 = (np.asarray(v).ravel() for v in linear(theta))
+    f0 = float(f(np.zeros(problem.n_x), theta))
+    for _ in range(3):
+        w = rng.normal(size=problem.n_x)
+        np.testing.assert_allclose(0.5 * w @ (H @ w) + c @ w + f0, float(f(w, theta)),
+                                   rtol=1e-9)
+        np.testing.assert_allclose(J @ w + g0, np.asarray(g(w, theta)).ravel(), atol=1e-9)
+
+
+def test_native_and_casadi_piqp_give_the_same_solution_and_multipliers(sparse_gp):
+    """Same plan, and multipliers in CasADi's convention (sign and order) on a problem with
+    active gap, velocity and acceleration constraints."""
+    native, plugin = controllers(sparse_gp, q_dv=5.0, r_da=20.0)
+    meas = measurement(3, v=12.0, gap=21.0, hv_gap=19.0, v_ref=30.0, seed=3)
+    gp = GpTerms.of(np.full(7, 0.3), np.full(7, 0.4))
+    a, b = native.solve(meas, gp, None), plugin.solve(meas, gp, None)
+    assert not a.failed and not b.failed, (a.solver_status, b.solver_status)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+    assert np.max(np.abs(b.lam_g)) > 1.0                    # some constraint is active
+    np.testing.assert_allclose(a.lam_g, b.lam_g, atol=1e-4 * np.max(np.abs(b.lam_g)))
+    np.testing.assert_allclose(a.lam_x, b.lam_x, atol=1e-4 * max(np.max(np.abs(b.lam_x)), 1))
+    stats = native.solver.stats()
+    assert stats["success"] and stats["return_status"] == "PIQP_SOLVED"
+    assert stats["iter_count"] > 0
+
+
+def test_set_up_once_then_updated(sparse_gp):
+    """Later problems reuse the set-up solver (the same PIQP object) and still match a fresh
+    solver on each problem (to the 1e-6 the formulations agree to; the two paths round
+    differently): the update carries every changed vector."""
+    native = controllers(sparse_gp)[0]
+    rng = np.random.default_rng(5)
+    first_solver = None
+    for seed in range(4):
+        meas = measurement(3, seed=seed, gap=float(rng.uniform(21, 30)),
+                           v_ref=float(rng.uniform(5, 30)))
+        gp = GpTerms.of(rng.normal(0, 0.3, 7), rng.uniform(0, 0.6, 7))
+        plan = native.solve(meas, gp, None)
+        first_solver = first_solver or native.solver._solver
+        assert native.solver._solver is first_solver
+        fresh = controllers(sparse_gp)[0].solve(meas, gp, None)
+        np.testing.assert_allclose(plan.a_av_mps2, fresh.a_av_mps2, atol=1e-6)
+
+
+def test_parameter_dependent_hessian_is_refused():
+    """A QP whose Hessian depends on theta cannot be set up once: a clear error."""
+    w, theta = ca.SX.sym("w", 2), ca.SX.sym("theta", 1)
+    problem = types.SimpleNamespace(x=w, p=theta, f=theta[0] * ca.sumsqr(w), g=w[0] + w[1])
+    with pytest.raises(ValueError, match="Hessian depends on its parameters"):
+        affine_parts(problem)
+
+
+def test_unknown_setting_is_refused_by_name(sparse_gp):
+    problem = controllers(sparse_gp)[0].problem
+    solver = NativePiqp(problem, {"eps_absolute": 1e-9},
+                        args={"lbg": problem.lbg.copy(), "ubg": problem.ubg.copy()})
+    with pytest.raises(ValueError, match="unknown PIQP setting 'eps_absolute'"):
+        solver()
+
+
+def test_wrong_array_is_refused(sparse_gp):
+    problem = controllers(sparse_gp)[0].problem
+    with pytest.raises(ValueError, match="'p': expected a contiguous float64 array"):
+        NativePiqp(problem, {}, args={"p": np.zeros(ParameterLayout(1, 6, True).size)})

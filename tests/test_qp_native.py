@@ -13,7 +13,7 @@ from mixedplatoon.mpc import GpTerms, MpcController
 from mixedplatoon.mpc_problem import ParameterLayout
 from mixedplatoon.qp_native import NativePiqp, affine_parts
 from test_mpc import ARX, measurement, synthetic_gp
-from test_qp_sparse import settings
+from test_qp_sparse import SOLVER_OPTIONS, settings
 
 
 @pytest.fixture(scope="module")
@@ -75,10 +75,35 @@ def test_set_up_once_then_updated(sparse_gp):
                            v_ref=float(rng.uniform(5, 30)))
         gp = GpTerms.of(rng.normal(0, 0.3, 7), rng.uniform(0, 0.6, 7))
         plan = native.solve(meas, gp, None)
-        first_solver = first_solver or native.solver._solver
-        assert native.solver._solver is first_solver
+        first_solver = first_solver or native.solver._attempts[0][1]
+        assert native.solver._attempts[0][1] is first_solver
         fresh = controllers(sparse_gp)[0].solve(meas, gp, None)
         np.testing.assert_allclose(plan.a_av_mps2, fresh.a_av_mps2, atol=1e-6)
+
+
+def test_a_failed_attempt_is_retried_with_the_retry_settings(sparse_gp):
+    """First attempt capped at 2 iterations (it cannot converge), the retry without the cap:
+    the step succeeds with the retry's plan, and the status names both attempts."""
+    options = {**SOLVER_OPTIONS["piqp_native"], "max_iter": 2,
+               "retry": {"max_iter": 200}}
+    solver_options = {**SOLVER_OPTIONS, "piqp_native": options}
+    retried = MpcController.for_predictor(
+        settings("sparse", sparse_solver="piqp_native", solver_options=solver_options), ARX, 3,
+        sparse_gp)
+    plain = controllers(sparse_gp)[0]
+    meas = measurement(3, seed=11)
+    gp = GpTerms.of(np.full(7, 0.2), np.full(7, 0.3))
+    a, b = retried.solve(meas, gp, None), plain.solve(meas, gp, None)
+    stats = retried.solver.stats()
+    assert not a.failed and stats["attempts"] == 2
+    assert stats["return_status"] == "PIQP_MAX_ITER_REACHED; retry: PIQP_SOLVED"
+    np.testing.assert_allclose(a.a_av_mps2, b.a_av_mps2, atol=1e-6)
+    # without a retry the capped solver fails the step and the controller falls back
+    capped = {**SOLVER_OPTIONS, "piqp_native": {**SOLVER_OPTIONS["piqp_native"], "max_iter": 2}}
+    plan = MpcController.for_predictor(
+        settings("sparse", sparse_solver="piqp_native", solver_options=capped), ARX, 3,
+        sparse_gp).solve(meas, gp, None)
+    assert plan.failed and "PIQP_MAX_ITER_REACHED" in plan.solver_status
 
 
 def test_parameter_dependent_hessian_is_refused():

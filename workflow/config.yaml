@@ -168,10 +168,16 @@ defaults:
       # 20-AV problems but stops with dual residuals of 1e-6 and plans 3e-5 off (5 AVs, N = 6).
       piqp: {piqp: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
                     eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 1000}}
-      # The same settings for PIQP 0.7 through its own package (mixedplatoon.qp_native)
+      # The same settings for PIQP 0.7 through its own package (mixedplatoon.qp_native), at most
+      # 200 iterations (the scaling stage's steps take a median 12-19), then a retry with a floor
+      # of 1e-10 (default 1e-13) under the regularisation PIQP fine-tunes near the solution.
+      # Measured: with the default floor alone the 20-AV braking stalls at dual residuals of
+      # 1e-6..1e-3 in its last seconds (1000 iterations, 1-8 fallbacks a run); with the 1e-10
+      # floor alone it converges in 72 at most, but the scaling stage then fails 29 of 60 steps
+      # at 5 AVs N = 30 that the default floor solves.
       piqp_native: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
-                    eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 1000,
-                    kkt_solver: sparse_ldlt}
+                    eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 200,
+                    kkt_solver: sparse_ldlt, retry: {reg_finetune_lower_limit: 1.0e-10}}
       ipopt: {print_time: false, ipopt: {print_level: 0, sb: "yes", tol: 1.0e-9}}
     benchmark:                      # rule benchmark_mpc_solvers: per-step time of each solver
       scenario: emergency_braking
@@ -220,8 +226,8 @@ defaults:
       # The plan function (rollout, checks, GP) is the same for every case; interpreted here so
       # the stage compiles nothing per cell (it adds the same few microseconds to each case).
       jit_plan_function: false
-      max_case_s: 8.0               # a case whose projected time in a cell exceeds this is skipped
-      budget_s: 50.0                # ... and so is one that would not fit in what is left of this
+      max_case_s: 12.0              # a case whose projected time in a cell exceeds this is skipped
+      budget_s: 90.0                # ... and so is one that would not fit in what is left of this
       reference_sample_steps: 3     # where the reference case is skipped: problems it still solves (untimed) to compare plans
   published:                        # the authors' published runs: plant calibration, comparison
     enabled: false                  # run the calibration and the comparison for this variant

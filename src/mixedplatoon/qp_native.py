@@ -78,6 +78,10 @@ def piqp_settings(solver, options: Mapping[str, object]) -> None:
 class NativePiqp:
     """PIQP on one :class:`~mixedplatoon.mpc_problem.QpProblem`, with a bound solver's interface.
 
+    ``options`` are PIQP settings (:func:`piqp_settings`), and ``retry`` (optional) the settings
+    a second attempt changes when the first stops without a solution (an iteration limit, a
+    numerical failure): PIQP's stalls near its tolerances depend on its regularisation, so a
+    second attempt with another floor often converges in a few dozen iterations.
     ``args`` (``p, lbx, ubx, lbg, ubg``; ``x0, lam_x0, lam_g0`` are accepted and unused: PIQP is
     an interior-point method and starts from its own point) are read at every call; ``res``
     holds the solution and CasADi-convention multipliers (``lam_g = z_u - z_l`` on the
@@ -104,8 +108,10 @@ class NativePiqp:
         self._A = sp.csc_matrix(J[self._equality])
         self._G = sp.csc_matrix(J[~self._equality])
         self._affine = Bound.bind(linear, args={"p": self.args["p"]})
-        self._options = dict(options)
-        self._solver = None
+        options = dict(options)
+        retry = options.pop("retry", None)
+        # Each attempt: its settings and its PIQP solver (set up at its first use).
+        self._attempts = [[options, None]] + ([[{**options, **retry}, None]] if retry else [])
         self._stats: dict = {}
 
     def _vectors(self) -> dict:
@@ -116,25 +122,38 @@ class NativePiqp:
                 "h_u": ubg[~eq] - g0[~eq], "x_l": self.args["lbx"].copy(),
                 "x_u": self.args["ubx"].copy()}
 
+    def _solve(self, attempt: list, v: Mapping[str, np.ndarray]):
+        """One attempt on the vectors ``v``: set up at its first use, updated after."""
+        settings, solver = attempt
+        if solver is None:
+            attempt[1] = solver = self._piqp.SparseSolver()
+            piqp_settings(solver, settings)
+            solver.setup(self._H, v["c"], self._A, v["b"], self._G, v["h_l"], v["h_u"],
+                         v["x_l"], v["x_u"])
+        else:
+            solver.update(c=v["c"], b=v["b"], h_l=v["h_l"], h_u=v["h_u"], x_l=v["x_l"],
+                          x_u=v["x_u"])
+        return solver.solve(), solver.result
+
     def __call__(self) -> None:
+        """Solve; when the first settings stop without a solution and ``retry`` settings are
+        given, solve again with those (``stats()["return_status"]`` names both)."""
         started = time.perf_counter()
         v = self._vectors()
-        if self._solver is None:
-            self._solver = self._piqp.SparseSolver()
-            piqp_settings(self._solver, self._options)
-            self._solver.setup(self._H, v["c"], self._A, v["b"], self._G, v["h_l"], v["h_u"],
-                               v["x_l"], v["x_u"])
-        else:
-            self._solver.update(c=v["c"], b=v["b"], h_l=v["h_l"], h_u=v["h_u"], x_l=v["x_l"],
-                                x_u=v["x_u"])
-        status = self._solver.solve()
-        result = self._solver.result
+        statuses, iterations = [], 0
+        for attempt in self._attempts:
+            status, result = self._solve(attempt, v)
+            statuses.append(status.name)
+            iterations += int(result.info.iter)
+            if status == self._piqp.PIQP_SOLVED:
+                break
         self.res["x"][:] = result.x
         self.res["lam_x"][:] = result.z_bu - result.z_bl
         self.res["lam_g"][self._equality] = result.y
         self.res["lam_g"][~self._equality] = result.z_u - result.z_l
         self._stats = {"success": status == self._piqp.PIQP_SOLVED,
-                       "return_status": status.name, "iter_count": int(result.info.iter),
+                       "return_status": "; retry: ".join(statuses),
+                       "attempts": len(statuses), "iter_count": iterations,
                        "t_wall_total": time.perf_counter() - started}
 
     def stats(self) -> dict:

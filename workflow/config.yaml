@@ -227,7 +227,7 @@ defaults:
       # the stage compiles nothing per cell (it adds the same few microseconds to each case).
       jit_plan_function: false
       max_case_s: 12.0              # a case whose projected time in a cell exceeds this is skipped
-      budget_s: 90.0                # ... and so is one that would not fit in what is left of this
+      budget_s: 120.0               # ... and so is one that would not fit in what is left of this
       reference_sample_steps: 3     # where the reference case is skipped: problems it still solves (untimed) to compare plans
   published:                        # the authors' published runs: plant calibration, comparison
     enabled: false                  # run the calibration and the comparison for this variant

@@ -81,11 +81,16 @@ def test_set_up_once_then_updated(sparse_gp):
         np.testing.assert_allclose(plan.a_av_mps2, fresh.a_av_mps2, atol=1e-6)
 
 
-def test_a_failed_attempt_is_retried_with_the_retry_settings(sparse_gp):
-    """First attempt capped at 2 iterations (it cannot converge), the retry without the cap:
-    the step succeeds with the retry's plan, and the status names both attempts."""
-    options = {**SOLVER_OPTIONS["piqp_native"], "max_iter": 2,
-               "retry": {"max_iter": 200}}
+@pytest.mark.parametrize("retry, statuses", [
+    ({"max_iter": 200}, ["PIQP_MAX_ITER_REACHED", "PIQP_SOLVED"]),
+    ([{"max_iter": 3}, {"max_iter": 200}],
+     ["PIQP_MAX_ITER_REACHED", "PIQP_MAX_ITER_REACHED", "PIQP_SOLVED"]),
+])
+def test_a_failed_attempt_is_retried_with_the_retry_settings(retry, statuses, sparse_gp):
+    """First attempt capped at 2 iterations (it cannot converge), then the retries in turn:
+    the step succeeds with the plan of the attempt that solved it, and the status names every
+    attempt made."""
+    options = {**SOLVER_OPTIONS["piqp_native"], "max_iter": 2, "retry": retry}
     solver_options = {**SOLVER_OPTIONS, "piqp_native": options}
     retried = MpcController.for_predictor(
         settings("sparse", sparse_solver="piqp_native", solver_options=solver_options), ARX, 3,
@@ -95,14 +100,18 @@ def test_a_failed_attempt_is_retried_with_the_retry_settings(sparse_gp):
     gp = GpTerms.of(np.full(7, 0.2), np.full(7, 0.3))
     a, b = retried.solve(meas, gp, None), plain.solve(meas, gp, None)
     stats = retried.solver.stats()
-    assert not a.failed and stats["attempts"] == 2
-    assert stats["return_status"] == "PIQP_MAX_ITER_REACHED; retry: PIQP_SOLVED"
+    assert not a.failed and stats["attempts"] == len(statuses)
+    assert stats["return_status"] == "; retry: ".join(statuses)
     np.testing.assert_allclose(a.a_av_mps2, b.a_av_mps2, atol=1e-6)
-    # without a retry the capped solver fails the step and the controller falls back
-    capped = {**SOLVER_OPTIONS, "piqp_native": {**SOLVER_OPTIONS["piqp_native"], "max_iter": 2}}
+
+
+def test_without_a_retry_a_failed_attempt_falls_back(sparse_gp):
+    capped = {**SOLVER_OPTIONS, "piqp_native": {**SOLVER_OPTIONS["piqp_native"], "max_iter": 2,
+                                                "retry": []}}
     plan = MpcController.for_predictor(
         settings("sparse", sparse_solver="piqp_native", solver_options=capped), ARX, 3,
-        sparse_gp).solve(meas, gp, None)
+        sparse_gp).solve(measurement(3, seed=11), GpTerms.of(np.full(7, 0.2), np.full(7, 0.3)),
+                         None)
     assert plan.failed and "PIQP_MAX_ITER_REACHED" in plan.solver_status
 
 

@@ -169,15 +169,22 @@ defaults:
       piqp: {piqp: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
                     eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 1000}}
       # The same settings for PIQP 0.7 through its own package (mixedplatoon.qp_native), at most
-      # 200 iterations (the scaling stage's steps take a median 12-19), then a retry with a floor
-      # of 1e-10 (default 1e-13) under the regularisation PIQP fine-tunes near the solution.
-      # Measured: with the default floor alone the 20-AV braking stalls at dual residuals of
-      # 1e-6..1e-3 in its last seconds (1000 iterations, 1-8 fallbacks a run); with the 1e-10
-      # floor alone it converges in 72 at most, but the scaling stage then fails 29 of 60 steps
-      # at 5 AVs N = 30 that the default floor solves.
+      # 200 iterations (the scaling stage's steps take a median 12-26), then retries while an
+      # attempt stops without a solution: (1) a floor of 1e-10 (default 1e-13) under the
+      # regularisation PIQP fine-tunes near the solution, tolerances 1e-9; (2) a relative
+      # duality-gap tolerance of 1e-10 (1e-11 is at round-off where the objective is 1e4-1e5).
+      # Measured on the stage's recorded problems and the 20-AV braking: with the default floor
+      # alone the 20-AV braking stalls in its last seconds (dual residuals 1e-6..1e-3, 1-8
+      # fallbacks a run); the 1e-10 floor alone fails 29 of 60 steps at 5 AVs N = 30 that the
+      # default solves; at 50 AVs N = 30 the gap tolerance stalls 2-12 of 60 steps, solved by
+      # (1) in the consistent and by (2) in the reference variant; a gap tolerance of 1e-10 for
+      # every step leaves plans 3e-6 off the condensed QP's (5 AVs N = 6), so it is a retry.
       piqp_native: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
                     eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 200,
-                    kkt_solver: sparse_ldlt, retry: {reg_finetune_lower_limit: 1.0e-10}}
+                    kkt_solver: sparse_ldlt,
+                    retry: [{reg_finetune_lower_limit: 1.0e-10, eps_abs: 1.0e-9, eps_rel: 1.0e-10,
+                             eps_duality_gap_abs: 1.0e-9, eps_duality_gap_rel: 1.0e-10},
+                            {eps_duality_gap_rel: 1.0e-10}]}
       ipopt: {print_time: false, ipopt: {print_level: 0, sb: "yes", tol: 1.0e-9}}
     benchmark:                      # rule benchmark_mpc_solvers: per-step time of each solver
       scenario: emergency_braking

@@ -78,10 +78,11 @@ def piqp_settings(solver, options: Mapping[str, object]) -> None:
 class NativePiqp:
     """PIQP on one :class:`~mixedplatoon.mpc_problem.QpProblem`, with a bound solver's interface.
 
-    ``options`` are PIQP settings (:func:`piqp_settings`), and ``retry`` (optional) the settings
-    a second attempt changes when the first stops without a solution (an iteration limit, a
-    numerical failure): PIQP's stalls near its tolerances depend on its regularisation, so a
-    second attempt with another floor often converges in a few dozen iterations.
+    ``options`` are PIQP settings (:func:`piqp_settings`), and ``retry`` (optional; one mapping
+    or a list) the settings each further attempt changes, in turn, while the attempts before it
+    stop without a solution (an iteration limit, a numerical failure): where PIQP stalls near
+    its tolerances depends on its regularisation and tolerances, so an attempt with another
+    floor or gap tolerance often converges in a few dozen iterations.
     ``args`` (``p, lbx, ubx, lbg, ubg``; ``x0, lam_x0, lam_g0`` are accepted and unused: PIQP is
     an interior-point method and starts from its own point) are read at every call; ``res``
     holds the solution and CasADi-convention multipliers (``lam_g = z_u - z_l`` on the
@@ -109,9 +110,11 @@ class NativePiqp:
         self._G = sp.csc_matrix(J[~self._equality])
         self._affine = Bound.bind(linear, args={"p": self.args["p"]})
         options = dict(options)
-        retry = options.pop("retry", None)
+        retries = options.pop("retry", [])
+        if isinstance(retries, Mapping):
+            retries = [retries]
         # Each attempt: its settings and its PIQP solver (set up at its first use).
-        self._attempts = [[options, None]] + ([[{**options, **retry}, None]] if retry else [])
+        self._attempts = [[options, None]] + [[{**options, **dict(r)}, None] for r in retries]
         self._stats: dict = {}
 
     def _vectors(self) -> dict:
@@ -136,8 +139,8 @@ class NativePiqp:
         return solver.solve(), solver.result
 
     def __call__(self) -> None:
-        """Solve; when the first settings stop without a solution and ``retry`` settings are
-        given, solve again with those (``stats()["return_status"]`` names both)."""
+        """Solve with each attempt's settings in turn until one solves the problem
+        (``stats()["return_status"]`` names every attempt made)."""
         started = time.perf_counter()
         v = self._vectors()
         statuses, iterations = [], 0

@@ -170,15 +170,24 @@ def test_step_ranges_round_trip():
 
 # --- the command line: batches, reruns --------------------------------------------------------
 
+def prepare_gp_sample(tmp: Path, out: str, include_noise: bool, points_per_lengthscale: float,
+                      max_abs_error_mps: float) -> tuple[int, dict]:
+    """``monte_carlo prepare`` of a gp_sample human from ``tmp/exact.npz``: exit code, human."""
+    human = {"name": "gp_sample", "include_noise": include_noise,
+             "grid": {"v_min_mps": -1.0, "v_max_mps": 36.0,
+                      "points_per_lengthscale": points_per_lengthscale, "check_points": 200,
+                      "check_seed": 0, "max_abs_error_mps": max_abs_error_mps}}
+    code = monte_carlo.main(["prepare", "--human", json.dumps(human), "--gp-exact",
+                             str(tmp / "exact.npz"), "--out-dir", str(tmp / out)])
+    return code, human
+
+
 def write_inputs(tmp: Path, gps) -> dict[str, str]:
     (tmp / "arx.json").write_text(json.dumps(ARX.to_json()))
     gps[0].to_npz(tmp / "exact.npz")
     gps[1].to_npz(tmp / "sparse.npz")
-    human = {"name": "gp_sample", "include_noise": True,
-             "grid": {"v_min_mps": -1.0, "v_max_mps": 36.0, "points_per_lengthscale": 3,
-                      "check_points": 200, "check_seed": 0, "max_abs_error_mps": 0.01}}
-    assert monte_carlo.main(["prepare", "--human", json.dumps(human), "--gp-exact",
-                             str(tmp / "exact.npz"), "--out-dir", str(tmp / "human")]) == 0
+    code, human = prepare_gp_sample(tmp, "human", True, 3, 0.01)
+    assert code == 0
     return {"human": json.dumps(human), "arx": str(tmp / "arx.json")}
 
 
@@ -218,11 +227,7 @@ def test_batches_write_rows_that_any_batching_and_a_rerun_reproduce(tmp_path, gp
 
 def test_prepare_refuses_a_too_coarse_std_grid(tmp_path, gps, capsys):
     gps[0].to_npz(tmp_path / "exact.npz")
-    human = {"name": "gp_sample", "include_noise": False,
-             "grid": {"v_min_mps": -1.0, "v_max_mps": 36.0, "points_per_lengthscale": 0.3,
-                      "check_points": 200, "check_seed": 0, "max_abs_error_mps": 0.001}}
-    assert monte_carlo.main(["prepare", "--human", json.dumps(human), "--gp-exact",
-                             str(tmp_path / "exact.npz"), "--out-dir", str(tmp_path / "h")]) == 2
+    assert prepare_gp_sample(tmp_path, "h", False, 0.3, 0.001)[0] == 2
     err = capsys.readouterr().err
     assert "monte_carlo.humans.gp_sample.grid" in err and "max_abs_error_mps = 0.001" in err
     assert not (tmp_path / "h/human.npz").exists()

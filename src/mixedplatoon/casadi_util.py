@@ -38,14 +38,7 @@ class Bound:
              buffer.set_res),
         ):
             for i, (name, size) in enumerate(zip(names, sizes)):
-                array = given.get(name)
-                if array is None:
-                    array = np.zeros(size)
-                if array.size != size or array.dtype != np.float64 or \
-                        not array.flags.c_contiguous:
-                    raise ValueError(f"{function.name()} {kind} {name!r}: expected a contiguous "
-                                     f"float64 array of {size} values, got {array.shape} "
-                                     f"{array.dtype}")
+                array = bindable_array(given.get(name), size, f"{function.name()} {kind} {name!r}")
                 setter(i, memoryview(array.reshape(-1)))
                 out[name] = array
         return cls(function, bound_args, bound_res, buffer, evaluate)
@@ -55,6 +48,17 @@ class Bound:
 
     def stats(self) -> dict:
         return self.buffer.stats()
+
+
+def bindable_array(array: np.ndarray | None, size: int, what: str) -> np.ndarray:
+    """``array`` checked to be a contiguous float64 array of ``size`` values (zeros when None),
+    so a solver or Function can read and write it in place; ``what`` names it in the error."""
+    if array is None:
+        return np.zeros(size)
+    if array.size != size or array.dtype != np.float64 or not array.flags.c_contiguous:
+        raise ValueError(f"{what}: expected a contiguous float64 array of {size} values, got "
+                         f"{array.shape} {array.dtype}")
+    return array
 
 
 #: Compiler flags tried in turn by :func:`jit_compiled`; the code runs on the machine that

@@ -24,9 +24,10 @@ from collections.abc import Mapping
 
 import casadi as ca
 import numpy as np
+import piqp
 import scipy.sparse as sp
 
-from mixedplatoon.casadi_util import Bound
+from mixedplatoon.casadi_util import Bound, bindable_array
 from mixedplatoon.mpc_problem import QpProblem
 
 #: Inputs and outputs, named as CasADi's qpsol names them.
@@ -62,8 +63,6 @@ def affine_parts(problem: QpProblem) -> tuple[sp.csc_matrix, sp.csc_matrix, ca.F
 def piqp_settings(solver, options: Mapping[str, object]) -> None:
     """Write ``options`` (PIQP settings by name; ``kkt_solver`` by its name) to
     ``solver.settings``; an unknown name is refused with the valid ones."""
-    import piqp
-
     settings = solver.settings
     valid = sorted(k for k in dir(settings) if not k.startswith("_"))
     for key, value in options.items():
@@ -93,21 +92,22 @@ class NativePiqp:
     def __init__(self, problem: QpProblem, options: Mapping[str, object],
                  args: Mapping[str, np.ndarray] | None = None,
                  res: Mapping[str, np.ndarray] | None = None):
-        import piqp
-
-        self._piqp = piqp
         sizes = {"p": problem.layout.size, "lbx": problem.n_x, "ubx": problem.n_x,
                  "lbg": problem.n_g, "ubg": problem.n_g, "x0": problem.n_x,
                  "lam_x0": problem.n_x, "lam_g0": problem.n_g, "x": problem.n_x,
                  "lam_x": problem.n_x, "lam_g": problem.n_g}
-        self.args = _arrays(SOLVER_INPUTS, sizes, args or {})
-        self.res = _arrays(SOLVER_OUTPUTS, sizes, res or {})
+        args, res = args or {}, res or {}
+        self.args = {n: bindable_array(args.get(n), sizes[n], f"piqp_native {n!r}")
+                     for n in SOLVER_INPUTS}
+        self.res = {n: bindable_array(res.get(n), sizes[n], f"piqp_native {n!r}")
+                    for n in SOLVER_OUTPUTS}
         H, J, linear = affine_parts(problem)
         self._H = sp.triu(H, format="csc")
-        self._equality = self.args["lbg"] == self.args["ubg"]
+        equality = self.args["lbg"] == self.args["ubg"]
+        self._eq_rows, self._ineq_rows = np.flatnonzero(equality), np.flatnonzero(~equality)
         J = sp.csr_matrix(J)
-        self._A = sp.csc_matrix(J[self._equality])
-        self._G = sp.csc_matrix(J[~self._equality])
+        self._A = sp.csc_matrix(J[self._eq_rows])
+        self._G = sp.csc_matrix(J[self._ineq_rows])
         self._affine = Bound.bind(linear, args={"p": self.args["p"]})
         options = dict(options)
         retries = options.pop("retry", [])
@@ -118,18 +118,18 @@ class NativePiqp:
         self._stats: dict = {}
 
     def _vectors(self) -> dict:
+        """PIQP's vectors at the current ``args`` (PIQP copies what it is given)."""
         self._affine()
-        c, g0 = self._affine.res["c"], self._affine.res["g0"]
-        eq, lbg, ubg = self._equality, self.args["lbg"], self.args["ubg"]
-        return {"c": c.copy(), "b": lbg[eq] - g0[eq], "h_l": lbg[~eq] - g0[~eq],
-                "h_u": ubg[~eq] - g0[~eq], "x_l": self.args["lbx"].copy(),
-                "x_u": self.args["ubx"].copy()}
+        g0, eq, ineq = self._affine.res["g0"], self._eq_rows, self._ineq_rows
+        lbg, ubg = self.args["lbg"], self.args["ubg"]
+        return {"c": self._affine.res["c"], "b": lbg[eq] - g0[eq], "h_l": lbg[ineq] - g0[ineq],
+                "h_u": ubg[ineq] - g0[ineq], "x_l": self.args["lbx"], "x_u": self.args["ubx"]}
 
     def _solve(self, attempt: list, v: Mapping[str, np.ndarray]):
         """One attempt on the vectors ``v``: set up at its first use, updated after."""
         settings, solver = attempt
         if solver is None:
-            attempt[1] = solver = self._piqp.SparseSolver()
+            attempt[1] = solver = piqp.SparseSolver()
             piqp_settings(solver, settings)
             solver.setup(self._H, v["c"], self._A, v["b"], self._G, v["h_l"], v["h_u"],
                          v["x_l"], v["x_u"])
@@ -148,13 +148,13 @@ class NativePiqp:
             status, result = self._solve(attempt, v)
             statuses.append(status.name)
             iterations += int(result.info.iter)
-            if status == self._piqp.PIQP_SOLVED:
+            if status == piqp.PIQP_SOLVED:
                 break
         self.res["x"][:] = result.x
         self.res["lam_x"][:] = result.z_bu - result.z_bl
-        self.res["lam_g"][self._equality] = result.y
-        self.res["lam_g"][~self._equality] = result.z_u - result.z_l
-        self._stats = {"success": status == self._piqp.PIQP_SOLVED,
+        self.res["lam_g"][self._eq_rows] = result.y
+        self.res["lam_g"][self._ineq_rows] = result.z_u - result.z_l
+        self._stats = {"success": status == piqp.PIQP_SOLVED,
                        "return_status": "; retry: ".join(statuses),
                        "attempts": len(statuses), "iter_count": iterations,
                        "t_wall_total": time.perf_counter() - started}
@@ -162,17 +162,3 @@ class NativePiqp:
     def stats(self) -> dict:
         return dict(self._stats)
 
-
-def _arrays(names, sizes: Mapping[str, int], given: Mapping[str, np.ndarray]) -> dict:
-    """The named float64 arrays: ``given`` ones checked, the others zeros."""
-    out = {}
-    for name in names:
-        array = given.get(name)
-        if array is None:
-            array = np.zeros(sizes[name])
-        if array.size != sizes[name] or array.dtype != np.float64 or \
-                not array.flags.c_contiguous:
-            raise ValueError(f"piqp_native {name!r}: expected a contiguous float64 array of "
-                             f"{sizes[name]} values, got {array.shape} {array.dtype}")
-        out[name] = array
-    return out

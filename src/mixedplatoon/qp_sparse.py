@@ -210,13 +210,13 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
         """The HV's ARX velocity at ``j >= -3``: measured at ``j <= 0``, else a state."""
         if j == 0:
             return par["v_hv"][0]
-        return par["v_hv_hist"][-j - 1] if j < 0 else variables(j)[2 * M]
+        return par["v_hv_hist"][-j - 1] if j < 0 else w[stages.x_offset(j) + 2 * M]
 
     def last_velocity(j):
         """The last AV's velocity at ``j >= -3``: measured at ``j <= 0``, else a state."""
         if j == 0:
             return par["v_av"][M - 1]
-        return par["v_last_hist"][-j - 1] if j < 0 else variables(j)[2 * M - 1]
+        return par["v_last_hist"][-j - 1] if j < 0 else w[stages.x_offset(j) + 2 * M - 1]
 
     def state(j):
         """``x_j`` as a dict of expressions (parameters at ``j = 0``): ``vh`` the ARX velocities

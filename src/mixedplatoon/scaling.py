@@ -20,9 +20,10 @@ reference case's (the first case) on the same problems (those both solved: a ste
 back is counted in ``failed_steps``, not compared), ``max_plan_diff`` the same over the
 whole planned sequence (whose last inputs the cost pins down least, so solver tolerances show
 there first), ``compared_steps`` the number of problems compared, ``median_iterations`` the
-solver's iterations per step where it reports them (CasADi's PIQP plugin does not: NaN). Where the reference case is
-too slow to time, it still solves ``reference_sample_steps`` evenly spaced problems of the
-cell (untimed; :func:`sample_reference`), so the comparison covers every cell it can. Cells are run in order of size; a case (or a
+solver's iterations per step where it reports them (CasADi's PIQP plugin does not: NaN).
+Where the reference case is too slow to time, it still solves ``reference_sample_steps``
+evenly spaced problems of the cell (untimed; :func:`sample_reference`), so the comparison
+covers every cell it can. Cells are run in order of size; a case (or a
 cell's recording) whose projected time, extrapolated from the case's smaller cells by a log-log
 fit, exceeds ``max_case_s`` or what is left of ``budget_s`` is skipped, with the reason in the
 row's ``skipped_reason``. The growth exponents (:func:`growth_exponents`) are log-log least
@@ -193,19 +194,21 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
         for case in cases:
             key = case_name(case)
             row = {**base, "solver": case["solver"], "formulation": case["formulation"]}
+
+            def run(subset, case=case):
+                return time_case(case_params(params, scaling, horizon, case), arx, n_av,
+                                 gp_function, subset)
+
             why = reason or skip_reason(key, n_acc, len(problems))
             if why:
                 rows.append({**row, "status": "skipped", "skipped_reason": why, "steps": 0})
                 log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} skipped: {why}")
                 if key == reference and problems:
-                    reference_plans = sample_reference(
-                        projection, key, n_acc, problems, scaling,
-                        lambda subset: time_case(case_params(params, scaling, horizon, case),
-                                                 arx, n_av, gp_function, subset), log)
+                    reference_plans = sample_reference(projection, key, n_acc, problems,
+                                                       scaling, run, log)
                 continue
             try:
-                result = time_case(case_params(params, scaling, horizon, case), arx, n_av,
-                                   gp_function, problems)
+                result = run(problems)
             except RuntimeError as err:        # a solver that refuses the problem
                 lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
                 why = f"error: {(lines[-1] if lines else type(err).__name__)[:160]}"

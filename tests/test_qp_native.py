@@ -1,5 +1,6 @@
-"""PIQP through its own package (mixedplatoon.qp_native): the QP's constant matrices, CasADi's
-conventions for the multipliers, the set-up-once solver, clear refusals. Synthetic GPs only."""
+"""The natively called solvers (mixedplatoon.qp_native: PIQP through its own package, the dual
+active-set method): the QP's constant matrices, CasADi's conventions for the multipliers, the
+set-up-once solver, clear refusals. Synthetic GPs only."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 
 from mixedplatoon.mpc import GpTerms, MpcController
 from mixedplatoon.mpc_problem import ParameterLayout
-from mixedplatoon.qp_native import NativePiqp, affine_parts
+from mixedplatoon.qp_native import NativeActiveSet, NativePiqp, affine_parts
 from test_mpc import ARX, measurement, synthetic_gp
 from test_qp_sparse import SOLVER_OPTIONS, settings
 
@@ -21,11 +22,15 @@ def sparse_gp():
     return synthetic_gp("sparse")
 
 
-def controllers(sparse_gp, n_av=3, **overrides):
-    """The sparse GP-MPC with PIQP native and with CasADi's PIQP plugin."""
+#: The natively called solvers.
+NATIVE = ("piqp_native", "dual_active_set")
+
+
+def controllers(sparse_gp, n_av=3, native="piqp_native", **overrides):
+    """The sparse GP-MPC with the native solver ``native`` and with CasADi's PIQP plugin."""
     return [MpcController.for_predictor(settings("sparse", sparse_solver=solver, **overrides),
                                         ARX, n_av, sparse_gp)
-            for solver in ("piqp_native", "piqp")]
+            for solver in (native, "piqp")]
 
 
 def test_affine_parts_rebuild_the_cost_and_constraints(sparse_gp):
@@ -46,10 +51,11 @@ def test_affine_parts_rebuild_the_cost_and_constraints(sparse_gp):
         np.testing.assert_allclose(J @ w + g0, np.asarray(g(w, theta)).ravel(), atol=1e-9)
 
 
-def test_native_and_casadi_piqp_give_the_same_solution_and_multipliers(sparse_gp):
+@pytest.mark.parametrize("solver", NATIVE)
+def test_native_and_casadi_piqp_give_the_same_solution_and_multipliers(solver, sparse_gp):
     """Same plan, and multipliers in CasADi's convention (sign and order) on a problem with
     active gap, velocity and acceleration constraints."""
-    native, plugin = controllers(sparse_gp, q_dv=5.0, r_da=20.0)
+    native, plugin = controllers(sparse_gp, native=solver, q_dv=5.0, r_da=20.0)
     meas = measurement(3, v=12.0, gap=21.0, hv_gap=19.0, v_ref=30.0, seed=3)
     gp = GpTerms.of(np.full(7, 0.3), np.full(7, 0.4))
     a, b = native.solve(meas, gp, None), plugin.solve(meas, gp, None)
@@ -59,15 +65,23 @@ def test_native_and_casadi_piqp_give_the_same_solution_and_multipliers(sparse_gp
     np.testing.assert_allclose(a.lam_g, b.lam_g, atol=1e-4 * np.max(np.abs(b.lam_g)))
     np.testing.assert_allclose(a.lam_x, b.lam_x, atol=1e-4 * max(np.max(np.abs(b.lam_x)), 1))
     stats = native.solver.stats()
-    assert stats["success"] and stats["return_status"] == "PIQP_SOLVED"
-    assert stats["iter_count"] > 0
+    assert stats["success"] and stats["iter_count"] > 0
+    assert stats["return_status"] == {"piqp_native": "PIQP_SOLVED",
+                                      "dual_active_set": "solved"}[solver]
 
 
-def test_set_up_once_then_updated(sparse_gp):
-    """Later problems reuse the set-up solver (the same PIQP object) and still match a fresh
+def set_up_solver(controller):
+    """The object a native solver set up at its first solve."""
+    native = controller.solver
+    return native._attempts[0][1] if isinstance(native, NativePiqp) else native._solver
+
+
+@pytest.mark.parametrize("solver", NATIVE)
+def test_set_up_once_then_updated(solver, sparse_gp):
+    """Later problems reuse the set-up solver (the same object) and still match a fresh
     solver on each problem (to the 1e-6 the formulations agree to; the two paths round
     differently): the update carries every changed vector."""
-    native = controllers(sparse_gp)[0]
+    native = controllers(sparse_gp, native=solver)[0]
     rng = np.random.default_rng(5)
     first_solver = None
     for seed in range(4):
@@ -75,9 +89,9 @@ def test_set_up_once_then_updated(sparse_gp):
                            v_ref=float(rng.uniform(5, 30)))
         gp = GpTerms.of(rng.normal(0, 0.3, 7), rng.uniform(0, 0.6, 7))
         plan = native.solve(meas, gp, None)
-        first_solver = first_solver or native.solver._attempts[0][1]
-        assert native.solver._attempts[0][1] is first_solver
-        fresh = controllers(sparse_gp)[0].solve(meas, gp, None)
+        first_solver = first_solver or set_up_solver(native)
+        assert set_up_solver(native) is first_solver
+        fresh = controllers(sparse_gp, native=solver)[0].solve(meas, gp, None)
         np.testing.assert_allclose(plan.a_av_mps2, fresh.a_av_mps2, atol=1e-6)
 
 
@@ -129,6 +143,26 @@ def test_unknown_setting_is_refused_by_name(sparse_gp):
                         args={"lbg": problem.lbg.copy(), "ubg": problem.ubg.copy()})
     with pytest.raises(ValueError, match="unknown PIQP setting 'eps_absolute'"):
         solver()
+
+
+def test_unknown_active_set_option_is_refused_by_name(sparse_gp):
+    problem = controllers(sparse_gp)[0].problem
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['tolerance'\]"):
+        NativeActiveSet(problem, {"tolerance": 1e-9})
+
+
+def test_active_set_failure_falls_back_and_keeps_the_last_solution(sparse_gp):
+    """A solve stopped by its iteration limit is a failed step (the controller's fallback),
+    named by its status; ``res`` keeps the previous solution."""
+    options = {**SOLVER_OPTIONS, "dual_active_set": {"tol": 1e-9, "max_iter": 1}}
+    capped = MpcController.for_predictor(
+        settings("sparse", sparse_solver="dual_active_set", solver_options=options), ARX, 3,
+        sparse_gp)
+    capped.solver.res["x"][:] = 7.0
+    plan = capped.solve(measurement(3, v=12.0, gap=21.0, hv_gap=19.0, v_ref=30.0, seed=3),
+                        GpTerms.of(np.full(7, 0.3), np.full(7, 0.4)), None)
+    assert plan.failed and "iteration limit" in plan.solver_status
+    assert np.all(capped.solver.res["x"] == 7.0)
 
 
 def test_wrong_array_is_refused(sparse_gp):

@@ -14,15 +14,17 @@ from test_mpc import ARX, CONTROL, assert_plan_consistent, measurement, syntheti
 #: The solver options as configured (PIQP's defaults stop at 1e-6 or so, DAQP's default primal
 #: tolerance leaves plans 1e-5 off).
 _CONFIGURED = stage_params(load_config(), "consistent", "control")["solver_options"]
-SOLVER_OPTIONS = {**CONTROL["solver_options"], "daqp": _CONFIGURED["daqp"],
-                  "piqp": _CONFIGURED["piqp"], "piqp_native": _CONFIGURED["piqp_native"]}
-#: The sparse QP's solvers: PIQP through its own package, and CasADi's bundled PIQP.
-SPARSE_SOLVERS = ("piqp_native", "piqp")
+SOLVER_OPTIONS = {**CONTROL["solver_options"],
+                  **{name: _CONFIGURED[name]
+                     for name in ("daqp", "piqp", "piqp_native", "dual_active_set")}}
+#: The sparse QP's solvers: the dual active-set method, PIQP through its own package, and
+#: CasADi's bundled PIQP.
+SPARSE_SOLVERS = ("dual_active_set", "piqp_native", "piqp")
 
 
 def settings(formulation: str, **overrides) -> MpcSettings:
     return MpcSettings.from_params({**CONTROL, "formulation": formulation,
-                                    "sparse_solver": "piqp_native",
+                                    "sparse_solver": "dual_active_set",
                                     "solver_options": SOLVER_OPTIONS, **overrides})
 
 
@@ -155,10 +157,10 @@ def test_auto_picks_the_formulation_by_platoon_size():
     s = settings("auto", auto_sparse_min_accelerations=30)
     small, large = s.for_platoon(4), s.for_platoon(5)      # 24 and 30 accelerations (N = 6)
     assert (small.formulation, small.solver) == ("condensed", "daqp")
-    assert (large.formulation, large.solver) == ("sparse", "piqp_native")
+    assert (large.formulation, large.solver) == ("sparse", "dual_active_set")
     assert large.for_platoon(5) == large                    # resolving twice changes nothing
     explicit = settings("sparse").for_platoon(1)
-    assert (explicit.formulation, explicit.solver) == ("sparse", "piqp_native")
+    assert (explicit.formulation, explicit.solver) == ("sparse", "dual_active_set")
 
 
 def test_configured_auto_keeps_the_papers_case_condensed():

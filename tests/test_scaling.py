@@ -18,8 +18,9 @@ SCALING = {
     "n_av": [1, 2], "horizons": [3, 4],
     "scenario": {"duration_s": 1.5, "reference_mps": [[0.0, 20.0], [0.5, 10.0]],
                  "initial_gaps_m": 24.0, "initial_velocities_mps": 20.0},
-    "record_with": {"formulation": "sparse", "solver": "piqp_native"},
+    "record_with": {"formulation": "sparse", "solver": "dual_active_set"},
     "cases": [{"formulation": "condensed", "solver": "daqp"},
+              {"formulation": "sparse", "solver": "dual_active_set"},
               {"formulation": "sparse", "solver": "piqp_native"}],
     "jit_plan_function": False, "max_case_s": 60.0, "budget_s": 600.0,
     "reference_sample_steps": 2,
@@ -27,7 +28,7 @@ SCALING = {
 
 
 def params(**overrides) -> dict:
-    return {**CONTROL, "solver_options": SOLVER_OPTIONS, "sparse_solver": "piqp_native",
+    return {**CONTROL, "solver_options": SOLVER_OPTIONS, "sparse_solver": "dual_active_set",
             "scaling": {**SCALING, **overrides}}
 
 
@@ -43,7 +44,7 @@ def table(gps):
 
 def test_every_cell_and_case_has_a_row_and_the_formulations_agree(table):
     assert list(table.columns) == list(SCALING_COLUMNS)
-    assert len(table) == 4 * 2
+    assert len(table) == 4 * len(SCALING["cases"])
     assert set(zip(table["n_av"], table["horizon"])) == {(1, 3), (1, 4), (2, 3), (2, 4)}
     assert (table["status"] == "ran").all()
     assert (table["steps"] == 6).all() and (table["failed_steps"] == 0).all()
@@ -120,7 +121,7 @@ def test_cli_writes_table_figure_and_manifest(gps, tmp_path):
                          "--manifest-dir", str(tmp_path / "scaling")])
     assert code == 0
     written = pd.read_csv(tmp_path / "scaling.csv")
-    assert list(written.columns) == list(SCALING_COLUMNS) and len(written) == 2
+    assert list(written.columns) == list(SCALING_COLUMNS) and len(written) == len(SCALING["cases"])
     for suffix in ("png", "pdf"):
         assert (tmp_path / f"figures/scaling_step_time.{suffix}").stat().st_size > 0
     manifest = json.loads((tmp_path / "scaling/manifest.json").read_text())

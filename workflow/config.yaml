@@ -139,15 +139,15 @@ defaults:
     # and slacks per stage, the dynamics as equality constraints) or auto: sparse when
     # n_av * horizon >= auto_sparse_min_accelerations, else condensed. The crossover is measured
     # by the scaling stage (tables/scaling.csv, consistent variant, GP-MPC on recorded closed-loop
-    # problems, median step of condensed/DAQP against sparse/PIQP native, 2 shared cores): the
-    # two are within 10 % of each other at 50 accelerations (5 AVs N = 10: 0.87 vs 0.81 ms),
-    # condensed is 1.3-3.4x faster below (2 AVs N = 6: 0.051 vs 0.176 ms; 2 AVs N = 20: 0.51
-    # vs 0.67 ms), sparse 1.5-14x faster from 60 up (2 AVs N = 30: 1.60 vs 1.04 ms; 10 AVs
-    # N = 20: 49 vs 4.1 ms).
+    # problems, median step of condensed/DAQP against sparse/dual active set, 2 shared cores):
+    # condensed is 1.4-3.2x faster below 40 accelerations (2 AVs N = 6: 0.051 vs 0.165 ms;
+    # 5 AVs N = 6: 0.195 vs 0.409 ms), except 1 AV N = 30 (0.241 vs 0.197 ms); sparse is
+    # 1.8-52x faster from 40 up (2 AVs N = 20: 0.436 vs 0.238 ms; 5 AVs N = 10: 0.82 vs
+    # 0.43 ms; 10 AVs N = 20: 49 vs 0.94 ms).
     formulation: auto
-    auto_sparse_min_accelerations: 50
+    auto_sparse_min_accelerations: 40
     solver: daqp                    # the condensed QP's solver (a qpsol plugin or ipopt); see benchmark_mpc_solvers
-    sparse_solver: piqp_native      # the sparse QP's solver; see the scaling stage
+    sparse_solver: dual_active_set  # the sparse QP's solver; see the scaling stage
     solver_options:                 # CasADi options per solver (error_on_fail is set by the code)
       qpoases: {printLevel: none}
       # DAQP's default primal tolerance (1e-6) leaves plans up to 1e-5 off the exact optimum
@@ -185,6 +185,11 @@ defaults:
                     retry: [{reg_finetune_lower_limit: 1.0e-10, eps_abs: 1.0e-9, eps_rel: 1.0e-10,
                              eps_duality_gap_abs: 1.0e-9, eps_duality_gap_rel: 1.0e-10},
                             {eps_duality_gap_rel: 1.0e-10}]}
+      # The dual active-set method (mixedplatoon.qp_active_set): the KKT matrix of the
+      # equalities factorised once, a step adds the most violated constraint until none is
+      # violated by more than tol (metres, m/s, m/s^2). The scaling stage's steps take a median
+      # 3-13 iterations, at most a few hundred (50 AVs, braking).
+      dual_active_set: {tol: 1.0e-9, max_iter: 2000}
       ipopt: {print_time: false, ipopt: {print_level: 0, sb: "yes", tol: 1.0e-9}}
     benchmark:                      # rule benchmark_mpc_solvers: per-step time of each solver
       scenario: emergency_braking
@@ -224,9 +229,10 @@ defaults:
         reference_mps: [[0.0, 20.0], [2.5, 10.0]]
         initial_gaps_m: 24.0
         initial_velocities_mps: 20.0
-      record_with: {formulation: sparse, solver: piqp_native}   # the closed loop whose problems are timed
+      record_with: {formulation: sparse, solver: dual_active_set}   # the closed loop whose problems are timed
       cases:                        # formulation and solver; the first is the reference of max_accel_diff
         - {formulation: condensed, solver: daqp}
+        - {formulation: sparse, solver: dual_active_set}
         - {formulation: sparse, solver: piqp_native}
         - {formulation: sparse, solver: piqp}    # CasADi's bundled PIQP, for comparison
         # (sparse + hpipm: measured 5-10x slower than piqp from 5 AVs up; add it back to see)

@@ -197,32 +197,30 @@ bands:
 
   # --- controller scaling (issue 14) ---------------------------------------------------------
   # Rows compared with the condensed reference (on every recorded problem, or on a sample where
-  # the condensed QP is too slow to time: compared_steps): the sparse QP's first accelerations
-  # equal the condensed QP's, and the sparse QP's solver fails no step. Both deterministic.
-  - name: sparse and condensed plans agree to 1e-6 on the recorded scaling problems
-    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver=piqp_native]:max_accel_diff"
+  # the condensed QP is too slow to time: compared_steps): each sparse solver's first
+  # accelerations equal the condensed QP's, and it fails no step. Both deterministic.
+  - name: sparse ({solver}) and condensed plans agree to 1e-6 on the recorded scaling problems
+    for_each: {solver: [dual_active_set, piqp_native]}
+    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver={solver}]:max_accel_diff"
     max: 1.0e-6
-  - name: the sparse QP fails no step of the scaling stage
-    metric: "tables/scaling.csv[status=ran,formulation=sparse,solver=piqp_native]:failed_steps"
+  - name: the sparse QP ({solver}) fails no step of the scaling stage
+    for_each: {solver: [dual_active_set, piqp_native]}
+    metric: "tables/scaling.csv[status=ran,formulation=sparse,solver={solver}]:failed_steps"
     eq: 0
-  # Issue 14's step-time targets, stated for the consistent variant's GP-MPC (the reference
-  # variant's cost has the r_da smoothing term, which about doubles PIQP's time per iteration;
-  # its numbers are in its own summary). Wall clock on a shared machine: reported, not failed.
+  # Issue 14's step-time targets for the sparse formulation's configured solver, the dual
+  # active-set method, in both variants. Wall clock on a shared machine: reported, not failed.
   - name: sparse GP-MPC median step at most 20 ms with 20 AVs and N = 30
-    variants: [consistent]
-    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp_native]:median_step_s"
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=dual_active_set]:median_step_s"
     max: 0.020
     severity: warn
   - name: sparse GP-MPC median step at most 5 ms with 10 AVs and N = 20
-    variants: [consistent]
-    metric: "tables/scaling.csv[n_av=10,horizon=20,formulation=sparse,solver=piqp_native]:median_step_s"
+    metric: "tables/scaling.csv[n_av=10,horizon=20,formulation=sparse,solver=dual_active_set]:median_step_s"
     max: 0.005
     severity: warn
   # N log N from N = 6 to 30 is a factor 5 ln 30 / ln 6 = 9.49.
   - name: sparse GP-MPC step grows no faster than N log N from N = 6 to 30 at 20 AVs
-    variants: [consistent]
-    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp_native]:median_step_s"
-    max_metric: "tables/scaling.csv[n_av=20,horizon=6,formulation=sparse,solver=piqp_native]:median_step_s"
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=dual_active_set]:median_step_s"
+    max_metric: "tables/scaling.csv[n_av=20,horizon=6,formulation=sparse,solver=dual_active_set]:median_step_s"
     factor: 9.49
     severity: warn
   - name: the paper's 2-AV GP-MPC step stays at most 45 microseconds (median) with auto

@@ -2,8 +2,9 @@
 
 The controller is built once per run: a QP formulation (:mod:`mixedplatoon.mpc_problem` names
 them; :mod:`mixedplatoon.qp_condensed` and :mod:`mixedplatoon.qp_sparse` build them) gives the
-parametric problem, CasADi ``qpsol`` (or, as a config option, ``nlpsol`` with IPOPT) or PIQP
-through its own package (:mod:`mixedplatoon.qp_native`) solves it, and every step feeds it one
+parametric problem, CasADi ``qpsol`` (or, as a config option, ``nlpsol`` with IPOPT) or a solver
+set up once and called natively (:mod:`mixedplatoon.qp_native`: PIQP, or the dual active-set
+method of :mod:`mixedplatoon.qp_active_set`) solves it, and every step feeds it one
 parameter vector ``theta``: AV states, the HV's measured velocity and position, the 4-step
 histories the ARX needs, the velocity reference and, for the GP-MPC, the GP means and spreads of
 the dynamic GP prediction. With those fixed the problem is a convex QP.
@@ -49,7 +50,7 @@ from mixedplatoon.mpc_problem import (
     QpProblem,
 )
 from mixedplatoon.qp_condensed import build_condensed_qp
-from mixedplatoon.qp_native import NativePiqp
+from mixedplatoon.qp_native import NATIVE_QP_SOLVERS, NativeQp
 from mixedplatoon.qp_sparse import build_sparse_qp
 
 #: The problem builder of each formulation (``control.formulation``; ``auto`` is resolved to
@@ -57,9 +58,9 @@ from mixedplatoon.qp_sparse import build_sparse_qp
 PROBLEM_BUILDERS = {"condensed": build_condensed_qp, "sparse": build_sparse_qp}
 
 #: Solvers that take no initial guess (DAQP's CasADi interface sets up and solves every QP from
-#: scratch; PIQP, an interior-point method, starts from its own point): the controller does not
-#: prepare a warm start for them.
-COLD_START_SOLVERS = ("daqp", "piqp_native")
+#: scratch; PIQP, an interior-point method, starts from its own point; the dual active-set
+#: method from the unconstrained optimum): the controller does not prepare a warm start for them.
+COLD_START_SOLVERS = ("daqp", "piqp_native", "dual_active_set")
 #: DAQP's exit flags (``stats()["return_status"]``), named in a failed step's solver status.
 DAQP_EXIT_FLAGS = {2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
                    -4: "iteration limit", -5: "nonconvex",
@@ -152,7 +153,7 @@ class Plan:
 
 def make_solver(problem: QpProblem, solver: str, options: Mapping[str, object],
                 args: Mapping[str, np.ndarray] | None = None,
-                res: Mapping[str, np.ndarray] | None = None) -> Bound | NativePiqp:
+                res: Mapping[str, np.ndarray] | None = None) -> Bound | NativeQp:
     """A solver for ``problem`` bound to the arrays ``args``/``res`` (zeros where not given):
     CasADi ``qpsol`` for the QP plugins, ``nlpsol`` for IPOPT, or a native solver
     (:mod:`mixedplatoon.qp_native`), all with the interface of :class:`Bound`.
@@ -161,7 +162,7 @@ def make_solver(problem: QpProblem, solver: str, options: Mapping[str, object],
     turns a failure (or a hit limit) into a recorded fallback.
     """
     if solver in NATIVE_SOLVERS:
-        return NativePiqp(problem, options, args, res)
+        return NATIVE_QP_SOLVERS[solver](problem, options, args, res)
     spec = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
     opts = {**problem.solver_structure(solver), **dict(options), "error_on_fail": False}
     if solver in NLP_SOLVERS:
@@ -243,7 +244,7 @@ class MpcController:
     def name(self) -> str:
         return "gpmpc" if self.use_gp else "nominal"
 
-    def _make_solver(self, args=None, res=None) -> Bound | NativePiqp:
+    def _make_solver(self, args=None, res=None) -> Bound | NativeQp:
         return make_solver(self.problem, self.settings.solver, self.settings.solver_options,
                            args, res)
 

@@ -26,7 +26,7 @@ from mixedplatoon.gp_predict import GP_SPREADS
 #: through their own packages (:mod:`mixedplatoon.qp_native`).
 QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "proxqp", "highs", "qrqp", "piqp", "fatrop")
 NLP_SOLVERS = ("ipopt",)
-NATIVE_SOLVERS = ("piqp_native",)
+NATIVE_SOLVERS = ("piqp_native", "dual_active_set")
 SOLVERS = QP_SOLVERS + NLP_SOLVERS + NATIVE_SOLVERS
 #: QP formulations (config ``control.formulation``); each is a builder of a :class:`QpProblem`,
 #: except ``auto``, which picks one of the two by the platoon's size

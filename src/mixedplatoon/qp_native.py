@@ -1,4 +1,6 @@
-"""PIQP through its own Python package (solver ``piqp_native``): set up once, updated each step.
+"""QP solvers called natively, set up once and updated each step: PIQP through its own Python
+package (solver ``piqp_native``) and the dual active-set method of
+:mod:`mixedplatoon.qp_active_set` (solver ``dual_active_set``).
 
 Why not CasADi's ``piqp`` plugin: CasADi 3.8 bundles an older PIQP that, on the scaling stage's
 recorded problems, reports "primal infeasible" on problems whose slacks make them feasible (one
@@ -7,18 +9,20 @@ The package's PIQP 0.7 solves the same problems, and from a constant KKT pattern
 
 The controller's QPs have a Hessian and constraint Jacobian that do not depend on the parameters
 ``theta`` (the measurements and GP terms enter the linear cost and the constraints' constants
-only; :func:`affine_parts` checks it). So the matrices are evaluated once, PIQP is set up once
-(ordering, symbolic factorisation) and each step updates only the vectors::
+only; :func:`affine_parts` checks it). So the matrices are evaluated once, the solver is set up
+once (PIQP: ordering, symbolic factorisation; the active-set method: the factorised KKT matrix
+of the equalities) and each step updates only the vectors::
 
     min 1/2 w' H w + c(theta)' w   s.t.   lbg <= J w + g0(theta) <= ubg,   lbx <= w <= ubx
 
-with the rows where ``lbg == ubg`` passed as PIQP's equalities, the others as its two-sided
-inequalities. :class:`NativePiqp` has the interface of a bound CasADi solver
+with the rows where ``lbg == ubg`` passed as equalities, the others as two-sided inequalities.
+Both solvers have the interface of a bound CasADi solver
 (:class:`~mixedplatoon.casadi_util.Bound`): ``args``, ``res``, a call, ``stats()``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping
 
@@ -28,6 +32,7 @@ import piqp
 import scipy.sparse as sp
 
 from mixedplatoon.casadi_util import Bound, bindable_array
+from mixedplatoon.qp_active_set import SOLVED, DualActiveSet
 from mixedplatoon.mpc_problem import QpProblem
 
 #: Inputs and outputs, named as CasADi's qpsol names them.
@@ -35,24 +40,26 @@ SOLVER_INPUTS = ("p", "lbx", "ubx", "lbg", "ubg", "x0", "lam_x0", "lam_g0")
 SOLVER_OUTPUTS = ("x", "lam_x", "lam_g")
 
 
-def _constant_csc(expr: ca.SX, symbols: list[ca.SX], what: str) -> sp.csc_matrix:
+def _constant_csc(expr: ca.SX, symbols: list[ca.SX], what: str, solver: str) -> sp.csc_matrix:
     """``expr`` as a scipy CSC matrix; refused when it depends on ``symbols``."""
     for symbol in symbols:
         if ca.depends_on(expr, symbol):
-            raise ValueError(f"piqp_native: the QP's {what} depends on its parameters; it must "
+            raise ValueError(f"{solver}: the QP's {what} depends on its parameters; it must "
                              "be constant (set up once, updated each step)")
     value = ca.Function("constant", [], [expr])()["o0"]
     return sp.csc_matrix(value.sparse())
 
 
-def affine_parts(problem: QpProblem) -> tuple[sp.csc_matrix, sp.csc_matrix, ca.Function]:
+def affine_parts(problem: QpProblem, solver: str = "native solver"
+                 ) -> tuple[sp.csc_matrix, sp.csc_matrix, ca.Function]:
     """The QP's constant Hessian ``H`` and Jacobian ``J`` (CSC), and ``theta -> (c, g0)``:
-    the cost's gradient and the constraints at ``w = 0``."""
+    the cost's gradient and the constraints at ``w = 0``; ``solver`` names the one that needs
+    them in the refusal of parameter-dependent matrices."""
     w, theta = problem.x, problem.p
     hessian = ca.hessian(problem.f, w)[0]
     jacobian = ca.jacobian(problem.g, w)
-    H = _constant_csc(hessian, [w, theta], "Hessian")
-    J = _constant_csc(jacobian, [w, theta], "constraint Jacobian")
+    H = _constant_csc(hessian, [w, theta], "Hessian", solver)
+    J = _constant_csc(jacobian, [w, theta], "constraint Jacobian", solver)
     zero = ca.DM.zeros(w.shape)
     linear = ca.Function("affine", [theta], [ca.substitute(ca.gradient(problem.f, w), w, zero),
                                              ca.substitute(problem.g, w, zero)],
@@ -74,20 +81,33 @@ def piqp_settings(solver, options: Mapping[str, object]) -> None:
         setattr(settings, key, value)
 
 
-class NativePiqp:
-    """PIQP on one :class:`~mixedplatoon.mpc_problem.QpProblem`, with a bound solver's interface.
+@dataclasses.dataclass(frozen=True)
+class NativeResult:
+    """One solve of a native solver: the solution (None when it failed) in CasADi's sign
+    convention, ``y`` on the equality rows, ``z`` on the inequality rows."""
 
-    ``options`` are PIQP settings (:func:`piqp_settings`), and ``retry`` (optional; one mapping
-    or a list) the settings each further attempt changes, in turn, while the attempts before it
-    stop without a solution (an iteration limit, a numerical failure): where PIQP stalls near
-    its tolerances depends on its regularisation and tolerances, so an attempt with another
-    floor or gap tolerance often converges in a few dozen iterations.
-    ``args`` (``p, lbx, ubx, lbg, ubg``; ``x0, lam_x0, lam_g0`` are accepted and unused: PIQP is
-    an interior-point method and starts from its own point) are read at every call; ``res``
-    holds the solution and CasADi-convention multipliers (``lam_g = z_u - z_l`` on the
-    inequalities, ``y`` on the equalities; positive where an upper bound is active).
-    Which rows are equalities is fixed at construction, from ``lbg == ubg`` there.
+    success: bool
+    status: str
+    iterations: int
+    attempts: int = 1
+    x: np.ndarray | None = None
+    lam_x: np.ndarray | None = None
+    y: np.ndarray | None = None
+    z: np.ndarray | None = None
+
+
+class NativeQp:
+    """A :class:`~mixedplatoon.mpc_problem.QpProblem` for a solver set up once, with a bound
+    solver's interface. Subclasses set :attr:`name` and implement :meth:`_solve`.
+
+    ``args`` (``p, lbx, ubx, lbg, ubg``; ``x0, lam_x0, lam_g0`` are accepted and unused: both
+    solvers start from their own point) are read at every call; ``res`` holds the solution and
+    CasADi-convention multipliers (``lam_g`` positive where an upper bound is active), and
+    keeps the last solution when a solve fails. Which rows are equalities is fixed at
+    construction, from ``lbg == ubg`` there.
     """
+
+    name = ""
 
     def __init__(self, problem: QpProblem, options: Mapping[str, object],
                  args: Mapping[str, np.ndarray] | None = None,
@@ -97,11 +117,11 @@ class NativePiqp:
                  "lam_x0": problem.n_x, "lam_g0": problem.n_g, "x": problem.n_x,
                  "lam_x": problem.n_x, "lam_g": problem.n_g}
         args, res = args or {}, res or {}
-        self.args = {n: bindable_array(args.get(n), sizes[n], f"piqp_native {n!r}")
+        self.args = {n: bindable_array(args.get(n), sizes[n], f"{self.name} {n!r}")
                      for n in SOLVER_INPUTS}
-        self.res = {n: bindable_array(res.get(n), sizes[n], f"piqp_native {n!r}")
+        self.res = {n: bindable_array(res.get(n), sizes[n], f"{self.name} {n!r}")
                     for n in SOLVER_OUTPUTS}
-        H, J, linear = affine_parts(problem)
+        H, J, linear = affine_parts(problem, self.name)
         self._H = sp.triu(H, format="csc")
         equality = self.args["lbg"] == self.args["ubg"]
         self._eq_rows, self._ineq_rows = np.flatnonzero(equality), np.flatnonzero(~equality)
@@ -109,23 +129,61 @@ class NativePiqp:
         self._A = sp.csc_matrix(J[self._eq_rows])
         self._G = sp.csc_matrix(J[self._ineq_rows])
         self._affine = Bound.bind(linear, args={"p": self.args["p"]})
-        options = dict(options)
-        retries = options.pop("retry", [])
-        if isinstance(retries, Mapping):
-            retries = [retries]
-        # Each attempt: its settings and its PIQP solver (set up at its first use).
-        self._attempts = [[options, None]] + [[{**options, **dict(r)}, None] for r in retries]
         self._stats: dict = {}
 
     def _vectors(self) -> dict:
-        """PIQP's vectors at the current ``args`` (PIQP copies what it is given)."""
+        """The solver's vectors at the current ``args`` (the solvers copy what they read)."""
         self._affine()
         g0, eq, ineq = self._affine.res["g0"], self._eq_rows, self._ineq_rows
         lbg, ubg = self.args["lbg"], self.args["ubg"]
         return {"c": self._affine.res["c"], "b": lbg[eq] - g0[eq], "h_l": lbg[ineq] - g0[ineq],
                 "h_u": ubg[ineq] - g0[ineq], "x_l": self.args["lbx"], "x_u": self.args["ubx"]}
 
-    def _solve(self, attempt: list, v: Mapping[str, np.ndarray]):
+    def _solve(self, v: Mapping[str, np.ndarray]) -> NativeResult:
+        raise NotImplementedError
+
+    def __call__(self) -> None:
+        """Solve the problem of the current ``args`` into ``res``."""
+        started = time.perf_counter()
+        result = self._solve(self._vectors())
+        if result.x is not None:
+            self.res["x"][:] = result.x
+            self.res["lam_x"][:] = result.lam_x
+            self.res["lam_g"][self._eq_rows] = result.y
+            self.res["lam_g"][self._ineq_rows] = result.z
+        self._stats = {"success": result.success, "return_status": result.status,
+                       "attempts": result.attempts, "iter_count": result.iterations,
+                       "t_wall_total": time.perf_counter() - started}
+
+    def stats(self) -> dict:
+        return dict(self._stats)
+
+
+class NativePiqp(NativeQp):
+    """PIQP (solver ``piqp_native``).
+
+    ``options`` are PIQP settings (:func:`piqp_settings`), and ``retry`` (optional; one mapping
+    or a list) the settings each further attempt changes, in turn, while the attempts before it
+    stop without a solution (an iteration limit, a numerical failure): where PIQP stalls near
+    its tolerances depends on its regularisation and tolerances, so an attempt with another
+    floor or gap tolerance often converges in a few dozen iterations. ``stats()
+    ["return_status"]`` names every attempt made.
+    """
+
+    name = "piqp_native"
+
+    def __init__(self, problem: QpProblem, options: Mapping[str, object],
+                 args: Mapping[str, np.ndarray] | None = None,
+                 res: Mapping[str, np.ndarray] | None = None):
+        super().__init__(problem, options, args, res)
+        options = dict(options)
+        retries = options.pop("retry", [])
+        if isinstance(retries, Mapping):
+            retries = [retries]
+        # Each attempt: its settings and its PIQP solver (set up at its first use).
+        self._attempts = [[options, None]] + [[{**options, **dict(r)}, None] for r in retries]
+
+    def _attempt(self, attempt: list, v: Mapping[str, np.ndarray]):
         """One attempt on the vectors ``v``: set up at its first use, updated after."""
         settings, solver = attempt
         if solver is None:
@@ -138,27 +196,47 @@ class NativePiqp:
                           x_u=v["x_u"])
         return solver.solve(), solver.result
 
-    def __call__(self) -> None:
-        """Solve with each attempt's settings in turn until one solves the problem
-        (``stats()["return_status"]`` names every attempt made)."""
-        started = time.perf_counter()
-        v = self._vectors()
+    def _solve(self, v: Mapping[str, np.ndarray]) -> NativeResult:
+        """Each attempt's settings in turn until one solves the problem."""
         statuses, iterations = [], 0
         for attempt in self._attempts:
-            status, result = self._solve(attempt, v)
+            status, result = self._attempt(attempt, v)
             statuses.append(status.name)
             iterations += int(result.info.iter)
             if status == piqp.PIQP_SOLVED:
                 break
-        self.res["x"][:] = result.x
-        self.res["lam_x"][:] = result.z_bu - result.z_bl
-        self.res["lam_g"][self._eq_rows] = result.y
-        self.res["lam_g"][self._ineq_rows] = result.z_u - result.z_l
-        self._stats = {"success": status == piqp.PIQP_SOLVED,
-                       "return_status": "; retry: ".join(statuses),
-                       "attempts": len(statuses), "iter_count": iterations,
-                       "t_wall_total": time.perf_counter() - started}
+        return NativeResult(status == piqp.PIQP_SOLVED, "; retry: ".join(statuses), iterations,
+                            len(statuses), result.x, result.z_bu - result.z_bl, result.y,
+                            result.z_u - result.z_l)
 
-    def stats(self) -> dict:
-        return dict(self._stats)
 
+class NativeActiveSet(NativeQp):
+    """The dual active-set method of :mod:`mixedplatoon.qp_active_set` (solver
+    ``dual_active_set``). ``options``: ``tol`` (violation accepted, in the constraints' units)
+    and ``max_iter`` (steps per solve); others are refused by name."""
+
+    name = "dual_active_set"
+    OPTIONS = ("tol", "max_iter")
+
+    def __init__(self, problem: QpProblem, options: Mapping[str, object],
+                 args: Mapping[str, np.ndarray] | None = None,
+                 res: Mapping[str, np.ndarray] | None = None):
+        super().__init__(problem, options, args, res)
+        unknown = sorted(set(options) - set(self.OPTIONS))
+        if unknown:
+            raise ValueError(f"control parameter 'solver_options.{self.name}': unknown "
+                             f"option(s) {unknown}; expected some of {list(self.OPTIONS)}")
+        self._options = dict(options)
+        self._solver: DualActiveSet | None = None
+
+    def _solve(self, v: Mapping[str, np.ndarray]) -> NativeResult:
+        if self._solver is None:
+            self._solver = DualActiveSet(self._H, self._A, self._G, v["x_l"], v["x_u"],
+                                         v["h_u"], **self._options)
+        solution = self._solver.solve(v["c"], v["b"], v["h_l"], v["h_u"], v["x_l"], v["x_u"])
+        return NativeResult(solution.status == SOLVED, solution.status, solution.iterations,
+                            1, solution.x, solution.z_x, solution.y, solution.z)
+
+
+#: The native solvers by name.
+NATIVE_QP_SOLVERS = {cls.name: cls for cls in (NativePiqp, NativeActiveSet)}

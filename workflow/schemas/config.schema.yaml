@@ -81,7 +81,8 @@ properties:
   monte_carlo: {$ref: "#/$defs/monte_carlo"}
 $defs:
   solver_name:                      # mixedplatoon.mpc_problem.SOLVERS
-    enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt, piqp_native]
+    enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt, piqp_native,
+           dual_active_set]
   monte_carlo:
     description: Monte Carlo safety (mixedplatoon.monte_carlo; parse-time checks in monte_carlo.smk)
     type: object

@@ -1,0 +1,164 @@
+"""The dual active-set QP solver (mixedplatoon.qp_active_set) on small random QPs: the KKT
+conditions at its solution, the slacks it keeps out of the factorised matrix, its refusals and
+its failures. PIQP, an interior-point solver, is the independent reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import piqp
+import pytest
+import scipy.sparse as sp
+
+from mixedplatoon.qp_active_set import (
+    INFEASIBLE,
+    ITERATION_LIMIT,
+    SOLVED,
+    DualActiveSet,
+    soft_rows,
+)
+
+
+def random_qp(seed: int, n: int = 12, p: int = 3, m: int = 8, slacks: int = 0):
+    """A strictly convex QP with equalities, two-sided rows, bounds and, optionally, ``slacks``
+    rows ``G_i x + s_i >= h_l`` with slacks ``s_i >= 0`` costing ``l1 s + l2 s^2``: matrices
+    and vectors, feasible at a random point ``x_feasible`` (with zero slacks)."""
+    rng = np.random.default_rng(seed)
+    L = rng.normal(size=(n, n))
+    H = L @ L.T / n + np.eye(n)
+    A = rng.normal(size=(p, n))
+    G = rng.normal(size=(m, n))
+    x_feasible = rng.normal(size=n)
+    gx = G @ x_feasible
+    h_l = gx - rng.uniform(0.0, 1.0, m)
+    h_u = gx + rng.uniform(0.0, 1.0, m)
+    h_u[:slacks] = np.inf                      # the soft rows have a lower bound only
+    h_l[2 * m // 3:] = -np.inf                 # some rows bounded above only
+    x_l = x_feasible - rng.uniform(0.1, 1.0, n)
+    x_u = x_feasible + rng.uniform(0.1, 1.0, n)
+    x_u[::3] = np.inf
+    c = rng.normal(0.0, 5.0, n)
+    b = A @ x_feasible
+    if slacks:
+        H = sp.block_diag([H, 2.0 * np.eye(slacks)]).toarray()
+        A = np.hstack([A, np.zeros((p, slacks))])
+        G = np.hstack([G, np.vstack([np.eye(slacks), np.zeros((m - slacks, slacks))])])
+        c = np.concatenate([c, np.full(slacks, 3.0)])
+        x_l = np.concatenate([x_l, np.zeros(slacks)])
+        x_u = np.concatenate([x_u, np.full(slacks, np.inf)])
+    return {"H": H, "A": A, "G": G, "c": c, "b": b, "h_l": h_l, "h_u": h_u, "x_l": x_l,
+            "x_u": x_u}
+
+
+def solve(qp: dict, **options):
+    solver = DualActiveSet(sp.csc_matrix(qp["H"]), sp.csc_matrix(qp["A"]),
+                           sp.csc_matrix(qp["G"]), qp["x_l"], qp["x_u"], qp["h_u"], **options)
+    return solver, solver.solve(qp["c"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], qp["x_u"])
+
+
+def piqp_solution(qp: dict) -> np.ndarray:
+    solver = piqp.DenseSolver()
+    solver.settings.eps_abs, solver.settings.eps_rel = 1e-11, 1e-12
+    solver.setup(qp["H"], qp["c"], qp["A"], qp["b"], qp["G"], qp["h_l"], qp["h_u"], qp["x_l"],
+                 qp["x_u"])
+    assert solver.solve() == piqp.PIQP_SOLVED
+    return solver.result.x
+
+
+def assert_kkt(qp: dict, sol, tol: float = 1e-8) -> None:
+    """Stationarity in CasADi's convention, feasibility, and complementary slackness (a
+    multiplier's sign says which bound is active, and that bound holds with equality)."""
+    x, H, A, G = sol.x, qp["H"], qp["A"], qp["G"]
+    stationarity = H @ x + qp["c"] + A.T @ sol.y + G.T @ sol.z + sol.z_x
+    assert np.max(np.abs(stationarity)) < tol * max(1.0, np.max(np.abs(qp["c"])))
+    np.testing.assert_allclose(A @ x, qp["b"], atol=tol)
+    for value, low, high, lam in ((G @ x, qp["h_l"], qp["h_u"], sol.z),
+                                  (x, qp["x_l"], qp["x_u"], sol.z_x)):
+        assert np.all(value >= low - tol) and np.all(value <= high + tol)
+        assert np.all(np.abs(lam[lam < -tol] * (value - low)[lam < -tol]) < 1e-6)
+        assert np.all(np.abs(lam[lam > tol] * (high - value)[lam > tol]) < 1e-6)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_solution_meets_the_kkt_conditions_and_matches_piqp(seed):
+    qp = random_qp(seed)
+    _, sol = solve(qp)
+    assert sol.status == SOLVED and sol.active > 0
+    assert_kkt(qp, sol)
+    np.testing.assert_allclose(sol.x, piqp_solution(qp), atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_slacks_are_found_kept_out_and_released_where_a_row_cannot_hold(seed):
+    """Three soft rows, one of them pushed beyond what the bounds allow: its slack is released
+    (positive), the others stay at zero, and the solution is PIQP's on the same QP."""
+    qp = random_qp(seed, slacks=3)
+    solver = DualActiveSet(sp.csc_matrix(qp["H"]), sp.csc_matrix(qp["A"]),
+                           sp.csc_matrix(qp["G"]), qp["x_l"], qp["x_u"], qp["h_u"])
+    n = qp["H"].shape[0]
+    np.testing.assert_array_equal(solver.soft.variable, [n - 3, n - 2, n - 1])
+    np.testing.assert_array_equal(solver.soft.row, [0, 1, 2])
+    assert solver.n_base == n - 3
+    qp["h_l"][0] += 50.0                       # out of reach: only the slack can meet it
+    sol = solver.solve(qp["c"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], qp["x_u"])
+    assert sol.status == SOLVED
+    assert sol.x[n - 3] > 1.0
+    assert_kkt(qp, sol)
+    np.testing.assert_allclose(sol.x, piqp_solution(qp), atol=1e-7)
+
+
+def test_soft_rows_skips_variables_that_are_not_slacks():
+    qp = random_qp(0, slacks=3)
+    n = qp["H"].shape[0]
+    H = qp["H"].copy()
+    H[n - 1, 0] = H[0, n - 1] = 0.1            # coupled in the cost
+    x_u = qp["x_u"].copy()
+    x_u[n - 2] = 5.0                           # bounded above
+    found = soft_rows(sp.csc_matrix(H), sp.csc_matrix(qp["A"]), sp.csc_matrix(qp["G"]),
+                      qp["x_l"], x_u, qp["h_u"])
+    np.testing.assert_array_equal(found.variable, [n - 3])
+
+
+def test_a_solver_set_up_once_solves_each_new_vector():
+    """Responses cached by one solve serve the next with other vectors: each solution is a
+    fresh solver's."""
+    qp = random_qp(7, slacks=2)
+    solver, _ = solve(qp)
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        qp["c"] = qp["c"] + rng.normal(0.0, 2.0, len(qp["c"]))
+        qp["h_l"][:2] += rng.uniform(-0.5, 3.0, 2)
+        again = solver.solve(qp["c"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], qp["x_u"])
+        _, fresh = solve(qp)
+        assert again.status == fresh.status == SOLVED
+        np.testing.assert_allclose(again.x, fresh.x, atol=1e-10)
+
+
+def test_inconsistent_hard_constraints_are_reported_infeasible():
+    qp = random_qp(2)
+    qp["x_l"][0], qp["x_u"][0] = 1.0, np.inf
+    qp["x_u"][0] = 0.5                          # 1 <= x_0 <= 0.5
+    _, sol = solve(qp)
+    assert sol.status == INFEASIBLE and sol.x is None
+
+
+def test_the_iteration_limit_stops_a_solve():
+    qp = random_qp(3)
+    _, sol = solve(qp, max_iter=1)
+    assert sol.status == ITERATION_LIMIT and sol.x is None
+
+
+def test_a_singular_equality_system_is_refused():
+    qp = random_qp(4)
+    A = np.vstack([qp["A"], qp["A"][:1]])       # a repeated equality row
+    with pytest.raises(ValueError, match="equality-constrained KKT matrix is singular"):
+        DualActiveSet(sp.csc_matrix(qp["H"]), sp.csc_matrix(A), sp.csc_matrix(qp["G"]),
+                      qp["x_l"], qp["x_u"], qp["h_u"])
+
+
+def test_changed_slack_bounds_are_refused():
+    qp = random_qp(5, slacks=2)
+    solver, _ = solve(qp)
+    x_u = qp["x_u"].copy()
+    x_u[-1] = 1.0
+    with pytest.raises(ValueError, match="slack's bounds or its row's upper bound changed"):
+        solver.solve(qp["c"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], x_u)

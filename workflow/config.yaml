@@ -140,10 +140,9 @@ defaults:
     # n_av * horizon >= auto_sparse_min_accelerations, else condensed. The crossover is measured
     # by the scaling stage (tables/scaling.csv, consistent variant, GP-MPC on recorded closed-loop
     # problems, median step of condensed/DAQP against sparse/dual active set, 2 shared cores):
-    # condensed is 1.4-3.2x faster below 40 accelerations (2 AVs N = 6: 0.051 vs 0.165 ms;
-    # 5 AVs N = 6: 0.195 vs 0.409 ms), except 1 AV N = 30 (0.241 vs 0.197 ms); sparse is
-    # 1.8-52x faster from 40 up (2 AVs N = 20: 0.436 vs 0.238 ms; 5 AVs N = 10: 0.82 vs
-    # 0.43 ms; 10 AVs N = 20: 49 vs 0.94 ms).
+    # condensed is 1.05-3.4x faster below 40 accelerations (2 AVs N = 6: 0.052 vs 0.175 ms;
+    # 1 AV N = 30: 0.243 vs 0.255 ms), sparse 1.9-194x faster from 40 up (2 AVs N = 20: 0.437
+    # vs 0.231 ms; 5 AVs N = 10: 0.82 vs 0.43 ms; 10 AVs N = 20: 49 vs 0.93 ms).
     formulation: auto
     auto_sparse_min_accelerations: 40
     solver: daqp                    # the condensed QP's solver (a qpsol plugin or ipopt); see benchmark_mpc_solvers
@@ -187,8 +186,8 @@ defaults:
                             {eps_duality_gap_rel: 1.0e-10}]}
       # The dual active-set method (mixedplatoon.qp_active_set): the KKT matrix of the
       # equalities factorised once, a step adds the most violated constraint until none is
-      # violated by more than tol (metres, m/s, m/s^2). The scaling stage's steps take a median
-      # 3-13 iterations, at most a few hundred (50 AVs, braking).
+      # violated by more than tol (metres, m/s, m/s^2). The scaling stage's cells take a median
+      # of 0-25 iterations a step (tables/scaling.csv); max_iter only stops a runaway solve.
       dual_active_set: {tol: 1.0e-9, max_iter: 2000}
       ipopt: {print_time: false, ipopt: {print_level: 0, sb: "yes", tol: 1.0e-9}}
     benchmark:                      # rule benchmark_mpc_solvers: per-step time of each solver

@@ -162,3 +162,14 @@ def test_changed_slack_bounds_are_refused():
     x_u[-1] = 1.0
     with pytest.raises(ValueError, match="slack's bounds or its row's upper bound changed"):
         solver.solve(qp["c"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], x_u)
+
+
+def test_an_active_set_beyond_its_first_buffer_grows():
+    """A large linear cost pushes most variables to their bounds: more active constraints than
+    the active set's first buffers hold (16), and still the KKT conditions."""
+    qp = random_qp(8, n=40, p=4, m=12)
+    qp["c"] = 50.0 * qp["c"]
+    _, sol = solve(qp)
+    assert sol.status == SOLVED and sol.active > 16
+    assert_kkt(qp, sol)
+    np.testing.assert_allclose(sol.x, piqp_solution(qp), atol=1e-7)

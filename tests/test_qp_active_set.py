@@ -135,8 +135,7 @@ def test_a_solver_set_up_once_solves_each_new_vector():
 
 def test_inconsistent_hard_constraints_are_reported_infeasible():
     qp = random_qp(2)
-    qp["x_l"][0], qp["x_u"][0] = 1.0, np.inf
-    qp["x_u"][0] = 0.5                          # 1 <= x_0 <= 0.5
+    qp["x_l"][0], qp["x_u"][0] = 1.0, 0.5      # 1 <= x_0 <= 0.5
     _, sol = solve(qp)
     assert sol.status == INFEASIBLE and sol.x is None
 
@@ -173,3 +172,10 @@ def test_an_active_set_beyond_its_first_buffer_grows():
     assert sol.status == SOLVED and sol.active > 16
     assert_kkt(qp, sol)
     np.testing.assert_allclose(sol.x, piqp_solution(qp), atol=1e-7)
+
+
+def test_a_non_finite_cost_is_reported_not_called_infeasible():
+    qp = random_qp(9)
+    qp["c"][2] = np.nan
+    _, sol = solve(qp)
+    assert sol.status == "non-finite iterate" and sol.x is None

@@ -58,9 +58,10 @@ from mixedplatoon.qp_sparse import build_sparse_qp
 PROBLEM_BUILDERS = {"condensed": build_condensed_qp, "sparse": build_sparse_qp}
 
 #: Solvers that take no initial guess (DAQP's CasADi interface sets up and solves every QP from
-#: scratch; PIQP, an interior-point method, starts from its own point; the dual active-set
-#: method from the unconstrained optimum): the controller does not prepare a warm start for them.
-COLD_START_SOLVERS = ("daqp", "piqp_native", "dual_active_set")
+#: scratch; the native ones start from their own point: PIQP, an interior-point method, and the
+#: dual active-set method, from the unconstrained optimum): the controller does not prepare a
+#: warm start for them.
+COLD_START_SOLVERS = ("daqp", *NATIVE_SOLVERS)
 #: DAQP's exit flags (``stats()["return_status"]``), named in a failed step's solver status.
 DAQP_EXIT_FLAGS = {2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
                    -4: "iteration limit", -5: "nonconvex",

@@ -280,17 +280,17 @@ class _Solve:
         set's multipliers, plus ``extra = (lam, response, slack, coef)`` of one more
         constraint (the one being added)."""
         W, h = self.W, self.qp.soft.hessian
-        y = self.y0 + W.Y @ W.lam[:W.size]
+        lam, slack, coef = W.lam[:W.size], W.slack[:W.size], W.coef[:W.size]
+        y = self.y0 + W.Y @ lam
         s = np.where(self.released, -self.c_slack / h, 0.0)
-        members = [(W.lam[:W.size], W.slack[:W.size], W.coef[:W.size])]
+        holds = slack >= 0
+        holds[holds] = self.released[slack[holds]]
+        np.add.at(s, slack[holds], lam[holds] * coef[holds] / h[slack[holds]])
         if extra is not None:
-            lam, response, slack, coef = extra
-            y += lam * response
-            members.append((np.array([lam]), np.array([slack]), np.array([coef])))
-        for lam, slack, coef in members:
-            holds = slack >= 0
-            holds[holds] = self.released[slack[holds]]
-            np.add.at(s, slack[holds], lam[holds] * coef[holds] / h[slack[holds]])
+            lam_p, response, k, coef_p = extra
+            y += lam_p * response
+            if k >= 0 and self.released[k]:
+                s[k] += lam_p * coef_p / h[k]
         return y, s
 
     def values(self, x, s) -> np.ndarray:
@@ -329,8 +329,9 @@ class _Solve:
         while True:
             y, s = self.primal()
             violation = -self.values(y[:qp.n_base], s)
-            violation[np.isnan(violation)] = -np.inf       # inf - inf: an absent constraint
-            p = int(np.argmax(violation))
+            p = int(np.argmax(violation))                  # the first NaN, if there is one
+            if np.isnan(violation[p]):
+                return self.failure("non-finite iterate")
             if violation[p] <= qp.tol:
                 return self.solution(y, s)
             if p in self.W:

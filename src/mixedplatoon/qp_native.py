@@ -206,8 +206,8 @@ class NativePiqp(NativeQp):
             if status == piqp.PIQP_SOLVED:
                 break
         return NativeResult(status == piqp.PIQP_SOLVED, "; retry: ".join(statuses), iterations,
-                            len(statuses), result.x, result.z_bu - result.z_bl, result.y,
-                            result.z_u - result.z_l)
+                            attempts=len(statuses), x=result.x, lam_x=result.z_bu - result.z_bl,
+                            y=result.y, z=result.z_u - result.z_l)
 
 
 class NativeActiveSet(NativeQp):
@@ -235,7 +235,7 @@ class NativeActiveSet(NativeQp):
                                          v["h_u"], **self._options)
         solution = self._solver.solve(v["c"], v["b"], v["h_l"], v["h_u"], v["x_l"], v["x_u"])
         return NativeResult(solution.status == SOLVED, solution.status, solution.iterations,
-                            1, solution.x, solution.z_x, solution.y, solution.z)
+                            x=solution.x, lam_x=solution.z_x, y=solution.y, z=solution.z)
 
 
 #: The native solvers by name.

@@ -115,11 +115,13 @@ def results(tmp_path) -> Path:
     return tmp_path / "results"
 
 
-def run_checks(results: Path, tmp_path: Path, expected: dict | None = None) -> tuple[int, dict]:
+def run_checks(results: Path, tmp_path: Path, expected: dict | None = None,
+               strict: bool = True) -> tuple[int, dict]:
+    """The checks' exit code (the gate's, ``--strict``, unless told) and checks.json."""
     expected_path = tmp_path / "expected.yaml"
     expected_path.write_text(yaml.safe_dump(expected or small_expected()))
     out = tmp_path / "checks.json"
-    code = checks.run(results, small_config(), expected_path, out)
+    code = checks.run(results, small_config(), expected_path, out, strict=strict)
     return code, json.loads(out.read_text())
 
 
@@ -143,6 +145,29 @@ def test_complete_tree_passes(results, tmp_path, capsys):
     assert fast.startswith("warn  [v] fast: ") and fast.endswith("= 1e-05, band <= 1e-09")
     assert sum(line.startswith("ok    [v] ") for line in lines) == 7
     assert lines[-1] == "checks: 0 contract problem(s); 8 bands, 0 missed, 1 warning(s)"
+
+
+def test_a_miss_fails_only_the_strict_gate(results, tmp_path, capsys):
+    """In the pipeline (not strict) a missed band is written and reported, and the command
+    exits 0 so the summary is still written; the gate (``--strict``) exits 1 on the same."""
+    set_cell(results, "tables/closed_loop.csv", {"scenario": "brake", "controller": "gpmpc"},
+             "min_gap_hv", "19.0")
+    code, outcome = run_checks(results, tmp_path, strict=False)
+    assert code == 0 and not outcome["passed"]
+    assert not_met(outcome["bands"])["HV gap in brake"] == "MISS"
+    assert capsys.readouterr().out.splitlines()[-1].endswith("1 missed, 1 warning(s)")
+    assert run_checks(results, tmp_path, strict=True)[0] == 1
+
+
+def test_an_unreadable_artifact_is_a_problem_not_a_crash(results, tmp_path):
+    """A truncated predictor (not a zip file) is one contract problem naming the file; every
+    other check and band still runs."""
+    (results / "v/gp/sparse.npz").write_bytes(b"PK\x03\x04 truncated")
+    code, outcome = run_checks(results, tmp_path)
+    assert code == 1
+    (problem,) = outcome["contract_problems"]
+    assert problem.startswith(f"{results}/v/gp/sparse.npz: not a valid exported predictor")
+    assert len(outcome["bands"]) == 8 and not_met(outcome["bands"]) == {"fast": "warn"}
 
 
 def test_doctored_value_misses_its_band(results, tmp_path, capsys):

@@ -1,5 +1,6 @@
-"""The scaling stage (mixedplatoon.scaling): its table on tiny cells, the skipping by budget,
-the growth exponents and the CLI's outputs. Synthetic GPs; no timing is asserted."""
+"""The scaling stage (mixedplatoon.scaling): its table on tiny cells, the sampling fixed by the
+config (never by the clock), the growth exponents and the CLI's outputs. Synthetic GPs; no
+timing is asserted."""
 
 from __future__ import annotations
 
@@ -22,9 +23,10 @@ SCALING = {
     "cases": [{"formulation": "condensed", "solver": "daqp"},
               {"formulation": "sparse", "solver": "dual_active_set"},
               {"formulation": "sparse", "solver": "piqp_native"}],
-    "jit_plan_function": False, "max_case_s": 60.0, "budget_s": 600.0,
-    "reference_sample_steps": 2,
+    "jit_plan_function": False, "sample_steps": 2,
 }
+#: The speed-index kernel time the tests pass (any positive number: no timing is asserted).
+KERNEL_S = 0.05
 
 
 def params(**overrides) -> dict:
@@ -39,7 +41,7 @@ def gps():
 
 @pytest.fixture(scope="module")
 def table(gps):
-    return scaling.scaling_table(params(), ARX, *gps, log=lambda _: None)
+    return scaling.scaling_table(params(), ARX, *gps, KERNEL_S, log=lambda _: None)
 
 
 def test_every_cell_and_case_has_a_row_and_the_formulations_agree(table):
@@ -56,42 +58,43 @@ def test_every_cell_and_case_has_a_row_and_the_formulations_agree(table):
     assert (table["max_step_s"] >= table["median_step_s"]).all()
 
 
-def test_cells_over_budget_are_skipped_with_the_reason(gps):
-    """max_case_s far below any projected case: after the first cell of each case has been
-    measured, every later case is skipped, and the row says why."""
-    table = scaling.scaling_table(params(max_case_s=1e-6), ARX, *gps, log=lambda _: None)
-    first = table[(table["n_av"] == 1) & (table["horizon"] == 3)]
-    later = table.drop(first.index)
-    assert (first["status"] == "ran").all()
-    assert (later["status"] == "skipped").all() and (later["steps"] == 0).all()
-    assert later["skipped_reason"].str.contains(r"projected .* > max_case_s").all()
-    assert later["median_step_s"].isna().all()
+def test_a_case_samples_the_cells_its_config_names_and_is_compared_there(gps):
+    """condensed/daqp with sample_above_accelerations 6: the 2 x 4 cell (8 accelerations) is
+    timed on sample_steps = 2 evenly spaced problems, every smaller cell on all 6; the sparse
+    cases are compared with it on those 2."""
+    cases = [{**SCALING["cases"][0], "sample_above_accelerations": 6}, *SCALING["cases"][1:]]
+    table = scaling.scaling_table(params(cases=cases), ARX, *gps, KERNEL_S, log=lambda _: None)
+    in_big = (table["n_av"] == 2) & (table["horizon"] == 4)
+    big, small = table[in_big].set_index("solver"), table[~in_big]
+    assert (table["status"] == "ran").all()
+    assert big.loc["daqp", "steps"] == 2 and bool(big.loc["daqp", "sampled"])
+    assert (big.loc[["dual_active_set", "piqp_native"], "steps"] == 6).all()
+    assert (big.loc[["dual_active_set", "piqp_native"], "compared_steps"] == 2).all()
+    assert (big["max_accel_diff"] <= 1e-6).all()
+    assert (small["steps"] == 6).all() and not small["sampled"].astype(bool).any()
+    assert (table["median_step_kernels"] == table["median_step_s"] / KERNEL_S).all()
 
 
-def test_a_reference_too_slow_to_time_still_compares_a_sample(gps, monkeypatch):
-    """The reference case projected at 1 s a problem (6 s for a cell, over max_case_s 3 s):
-    skipped for timing, it still solves reference_sample_steps = 2 problems, and the sparse
-    case is compared on those two."""
+def test_sample_index_is_fixed_and_evenly_spaced():
+    assert scaling.sample_index(61, 3) == [0, 30, 60]
+    assert scaling.sample_index(4, 10) == [0, 1, 2, 3]
+    case = {"formulation": "condensed", "solver": "daqp", "sample_above_accelerations": 200}
+    assert scaling.timed_problems(case, 200, 61, 3) == list(range(61))
+    assert scaling.timed_problems(case, 201, 61, 3) == [0, 30, 60]
+    assert scaling.timed_problems({"formulation": "sparse"}, 10**6, 5, 3) == list(range(5))
 
-    class SlowReference(scaling.Projection):
-        def __call__(self, key, n_acc, steps):
-            if key == "condensed/daqp":
-                return float(steps), f"projected {steps} s"
-            return super().__call__(key, n_acc, steps)
 
-    monkeypatch.setattr(scaling, "Projection", SlowReference)
-    table = scaling.scaling_table(params(max_case_s=3.0, n_av=[2], horizons=[3]), ARX, *gps,
-                                  log=lambda _: None)
-    reference, sparse = table.iloc[0], table.iloc[1]
-    assert reference["status"] == "skipped" and "projected 6 s" in reference["skipped_reason"]
-    assert sparse["status"] == "ran" and sparse["steps"] == 6
-    assert sparse["compared_steps"] == 2 and sparse["reference"] == "condensed/daqp"
-    assert sparse["max_accel_diff"] <= 1e-6
-    # no sample at all when even the sample would take too long
-    none = scaling.scaling_table(params(max_case_s=1.5, n_av=[2], horizons=[3]), ARX, *gps,
-                                 log=lambda _: None).iloc[1]
-    assert none["compared_steps"] == 0 and none["reference"] == "none"
-    assert np.isnan(none["max_accel_diff"])
+def test_the_clock_decides_nothing(gps, monkeypatch):
+    """A machine 1000x slower (every perf_counter reading scaled) gives the same rows apart
+    from the timing columns."""
+    fast = scaling.scaling_table(params(n_av=[2], horizons=[3]), ARX, *gps, KERNEL_S,
+                                 log=lambda _: None)
+    clock = scaling.time.perf_counter
+    monkeypatch.setattr(scaling.time, "perf_counter", lambda: 1000.0 * clock())
+    slow = scaling.scaling_table(params(n_av=[2], horizons=[3]), ARX, *gps, KERNEL_S,
+                                 log=lambda _: None)
+    timing = ["median_step_s", "max_step_s", "build_s", "median_step_kernels"]
+    pd.testing.assert_frame_equal(fast.drop(columns=timing), slow.drop(columns=timing))
 
 
 def test_growth_exponents_are_log_log_slopes():
@@ -99,7 +102,7 @@ def test_growth_exponents_are_log_log_slopes():
              "status": "ran", "median_step_s": 1e-4 * n**1.5 * m**2}
             for m in (1, 2, 5, 10) for n in (6, 10, 20)]
     rows.append({"n_av": 50, "horizon": 6, "formulation": "sparse", "solver": "piqp_native",
-                 "status": "skipped", "median_step_s": np.nan})
+                 "status": "error", "median_step_s": np.nan})
     fits = scaling.growth_exponents(pd.DataFrame(rows)).iloc[0]
     assert fits["exponent_N"] == pytest.approx(1.5)
     assert fits["N_fit_at"] == "n_av = 10" and fits["N_range"] == "6..20"
@@ -126,10 +129,11 @@ def test_cli_writes_table_figure_and_manifest(gps, tmp_path):
         assert (tmp_path / f"figures/scaling_step_time.{suffix}").stat().st_size > 0
     manifest = json.loads((tmp_path / "scaling/manifest.json").read_text())
     assert manifest["params"]["control"]["scaling"]["n_av"] == [1]
+    assert manifest["speed_index"]["kernel_s"] > 0
 
 
 def test_missing_scaling_keys_are_named(gps):
     broken = params()
-    del broken["scaling"]["budget_s"]
-    with pytest.raises(ValueError, match="budget_s"):
-        scaling.scaling_table(broken, ARX, *gps)
+    del broken["scaling"]["sample_steps"]
+    with pytest.raises(ValueError, match="sample_steps"):
+        scaling.scaling_table(broken, ARX, *gps, KERNEL_S)

@@ -51,6 +51,46 @@ run_splits: null                    # null: every split of the dataset; or a lis
 
 run_variants: [reference, consistent]
 
+# --- run presets -----------------------------------------------------------------------------
+# A preset is a set of overrides of this file, selected with `--config preset=<name>`; the
+# command line's other --config values still win. Its results go to results/<name>/, beside
+# the full run's. `smoke` runs every rule of the DAG on reduced settings (one variant, two
+# splits, short timing, a few Monte Carlo runs) in a few minutes: for contributors and CI's
+# first step. Its numbers are not the paper's: its checks report misses, by design.
+preset: null
+presets:
+  smoke:
+    run_variants: [reference]
+    run_splits: [lodo_YN, only_YN]
+    defaults:
+      gp:
+        exact:
+          starts: [{lengthscale: 1.0, outputscale: 1.0, noise_variance: 0.1}]
+          max_iterations: 30
+        sparse: {restarts: 1, max_iterations: 40}
+      evaluate:
+        timing: {calls: 100, warmup_calls: 10, rounds: 1}
+      control:
+        timing_repeats: 1
+        benchmark:
+          rebuilt_steps: 4
+          cases: [{solver: daqp, rebuild: false}, {solver: ipopt, rebuild: true}]
+        sensitivity:
+          cases: [{label: as configured}, {label: ARX alone as the plant, plant: none}]
+        scaling:
+          n_av: [1, 2]
+          horizons: [6, 10]
+          scenario: {duration_s: 3.0}
+    scenarios:
+      twenty_av_braking: {timing_repeats: 1, duration_s: 10.0}
+      five_av_hard_braking: {duration_s: 10.0}
+    monte_carlo:
+      runs: smoke
+      run_presets:
+        smoke: {headline: 4, p_def_sweep: 2, humans: 2, scenarios: 2, batch_size: 4}
+      scenarios: [stress_braking]
+      p_def_sweep: [0.9, 0.95]
+
 # --- stage parameters ------------------------------------------------------------------------
 defaults:
   identify:
@@ -229,18 +269,20 @@ defaults:
         initial_gaps_m: 24.0
         initial_velocities_mps: 20.0
       record_with: {formulation: sparse, solver: dual_active_set}   # the closed loop whose problems are timed
-      cases:                        # formulation and solver; the first is the reference of max_accel_diff
-        - {formulation: condensed, solver: daqp}
+      # formulation and solver; the first is the reference of max_accel_diff. Every case runs
+      # in every cell, on every machine; a case with sample_above_accelerations times only
+      # sample_steps evenly spaced problems of a cell with more accelerations (n_av * N) than
+      # that (the dense condensed QP takes seconds a problem at 50 AVs, N = 30).
+      cases:
+        - {formulation: condensed, solver: daqp, sample_above_accelerations: 200}
         - {formulation: sparse, solver: dual_active_set}
         - {formulation: sparse, solver: piqp_native}
         - {formulation: sparse, solver: piqp}    # CasADi's bundled PIQP, for comparison
         # (sparse + hpipm: measured 5-10x slower than piqp from 5 AVs up; add it back to see)
+      sample_steps: 3
       # The plan function (rollout, checks, GP) is the same for every case; interpreted here so
       # the stage compiles nothing per cell (it adds the same few microseconds to each case).
       jit_plan_function: false
-      max_case_s: 12.0              # a case whose projected time in a cell exceeds this is skipped
-      budget_s: 120.0               # ... and so is one that would not fit in what is left of this
-      reference_sample_steps: 3     # where the reference case is skipped: problems it still solves (untimed) to compare plans
   published:                        # the authors' published runs: plant calibration, comparison
     enabled: false                  # run the calibration and the comparison for this variant
     scenario: emergency_braking     # the pipeline's run compared with the published runs

@@ -8,8 +8,13 @@
 # "{name}" placeholders are filled from `for_each` (a list, or @test_logs / @scenarios from the
 # config). Band kinds: max / min (a number), target + rel_tol or abs_tol (a number or @paper.x.y),
 # max_metric / min_metric (another metric, times `factor`), eq (a number).
-# severity: fail (default) stops CI; warn is reported only (for wall-clock numbers on a shared,
-# noisy machine).
+# severity: fail (default) fails the gate (python -m mixedplatoon.checks --strict, which CI runs);
+# warn is reported only. No band is an absolute time: a timing band is a ratio of two figures
+# measured in the same job (GP-MPC over nominal step, one solver over another on the same
+# problems, N = 30 over N = 6), or a figure in machine-speed kernels (mixedplatoon.speed_index:
+# the figure divided by a fixed Python + numpy kernel's time, measured in the same job; the
+# kernel takes 0.05 s on the machine the README's numbers come from, so 0.4 kernels is 20 ms
+# there). Timing bands are warnings: the shared 2-core machine's noise moves even ratios.
 
 paper:
   rmse:                              # m/s, Table "RMSE results"
@@ -91,10 +96,6 @@ bands:
   - name: GP+ARX mean RMSE below the ARX's
     metric: "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
     max_metric: "tables/rmse.csv[model=arx,dataset=mean]:rmse"
-  - name: sparse predictor one-point call at most 20 microseconds (median)
-    metric: "tables/gp_timing.csv[model=sparse,points=1,path=numpy]:seconds_per_call"
-    max: 0.000020
-    severity: warn
   # At the N + 1 = 7 points the controller evaluates per step: one point of the 20-point sparse
   # GP costs about as much numpy call overhead as arithmetic, so a one-point ratio measures
   # the interpreter, not the model (reported in the summary, not banded).
@@ -133,31 +134,6 @@ bands:
     for_each: {scenario: "@scenarios", controller: [nominal, gpmpc]}
     metric: "tables/closed_loop.csv[scenario={scenario},controller={controller}]:failed_steps"
     eq: 0
-  # Step times: the paper-sized platoons (2-5 AVs, the condensed QP) within 1 and 5 ms; the
-  # 20-AV platoon (the sparse QP) within 5 ms (median) and the 0.25-s loop (slowest step).
-  - name: GP-MPC median step at most 1 ms in {scenario}
-    for_each: {scenario: [emergency_braking, five_av_hard_braking, stress_braking]}
-    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:median_step_s"
-    max: 0.001
-    severity: warn
-  - name: GP-MPC max step at most 5 ms in {scenario}
-    for_each: {scenario: [emergency_braking, five_av_hard_braking, stress_braking]}
-    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:max_step_s"
-    max: 0.005
-    severity: warn
-  - name: GP-MPC slowest single step of any timing run at most 5 ms in {scenario}
-    for_each: {scenario: [emergency_braking, five_av_hard_braking, stress_braking]}
-    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:max_step_any_repeat_s"
-    max: 0.005
-    severity: warn
-  - name: GP-MPC median step at most 5 ms with 20 AVs
-    metric: "tables/closed_loop.csv[scenario=twenty_av_braking,controller=gpmpc]:median_step_s"
-    max: 0.005
-    severity: warn
-  - name: GP-MPC slowest single step of any timing run within the 0.25-s loop with 20 AVs
-    metric: "tables/closed_loop.csv[scenario=twenty_av_braking,controller=gpmpc]:max_step_any_repeat_s"
-    max: 0.25
-    severity: warn
   - name: GP-MPC mean step at most 1.10x the nominal MPC's in {scenario}
     for_each: {scenario: "@scenarios"}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:mean_step_s"
@@ -208,14 +184,20 @@ bands:
     metric: "tables/scaling.csv[status=ran,formulation=sparse,solver={solver}]:failed_steps"
     eq: 0
   # Issue 14's step-time targets for the sparse formulation's configured solver, the dual
-  # active-set method, in both variants. Wall clock on a shared machine: reported, not failed.
-  - name: sparse GP-MPC median step at most 20 ms with 20 AVs and N = 30
-    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=dual_active_set]:median_step_s"
-    max: 0.020
+  # active-set method, in both variants, in machine-speed kernels (20 ms and 5 ms on the
+  # reference machine), and as ratios to PIQP on the same problems and to N = 6.
+  - name: sparse GP-MPC median step at most 0.4 kernels (20 ms there) with 20 AVs and N = 30
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=dual_active_set]:median_step_kernels"
+    max: 0.4
     severity: warn
-  - name: sparse GP-MPC median step at most 5 ms with 10 AVs and N = 20
-    metric: "tables/scaling.csv[n_av=10,horizon=20,formulation=sparse,solver=dual_active_set]:median_step_s"
-    max: 0.005
+  - name: sparse GP-MPC median step at most 0.1 kernels (5 ms there) with 10 AVs and N = 20
+    metric: "tables/scaling.csv[n_av=10,horizon=20,formulation=sparse,solver=dual_active_set]:median_step_kernels"
+    max: 0.1
+    severity: warn
+  - name: the dual active set at most half PIQP's median step with 20 AVs and N = 30
+    metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=dual_active_set]:median_step_s"
+    max_metric: "tables/scaling.csv[n_av=20,horizon=30,formulation=sparse,solver=piqp_native]:median_step_s"
+    factor: 0.5
     severity: warn
   # N log N from N = 6 to 30 is a factor 5 ln 30 / ln 6 = 9.49.
   - name: sparse GP-MPC step grows no faster than N log N from N = 6 to 30 at 20 AVs
@@ -223,10 +205,11 @@ bands:
     max_metric: "tables/scaling.csv[n_av=20,horizon=6,formulation=sparse,solver=dual_active_set]:median_step_s"
     factor: 9.49
     severity: warn
-  - name: the paper's 2-AV GP-MPC step stays at most 45 microseconds (median) with auto
-    variants: [consistent]
-    metric: "tables/closed_loop.csv[scenario=emergency_braking,controller=gpmpc]:median_step_s"
-    max: 0.000045
+  # control.formulation auto picks the condensed QP below 40 accelerations: it must be the
+  # faster one there (the paper's 2 AVs, N = 6).
+  - name: the condensed QP is faster than the sparse one with 2 AVs and N = 6 (auto's choice)
+    metric: "tables/scaling.csv[n_av=2,horizon=6,formulation=condensed,solver=daqp]:median_step_s"
+    max_metric: "tables/scaling.csv[n_av=2,horizon=6,formulation=sparse,solver=dual_active_set]:median_step_s"
     severity: warn
 
   # --- Monte Carlo safety (issue 10) ---------------------------------------------------------
@@ -276,7 +259,8 @@ bands:
   - name: p_def sweep, p_def 0.99 no lower mean cost than p_def 0.95 (within its interval)
     metric: "tables/safety.csv[scenario=stress_braking,controller=gpmpc,human=gp_sample,p_def=0.99]:mean_control_cost"
     min_metric: "tables/safety.csv[scenario=stress_braking,controller=gpmpc,human=gp_sample,p_def=0.95]:mean_control_cost_ci_low"
-  - name: Monte Carlo closed-loop runs per second per core, 2 AVs x 240 steps, gp_sample, both controllers
-    metric: "safety/throughput.json:headline.min_runs_per_s"
-    min: 30
+  # Runs per kernel: runs/s times the job's speed-index kernel time (1.5 = 30 runs/s there).
+  - name: Monte Carlo closed-loop runs per kernel, 2 AVs x 240 steps, gp_sample, both controllers
+    metric: "safety/throughput.json:headline.min_runs_per_kernel"
+    min: 1.5
     severity: warn

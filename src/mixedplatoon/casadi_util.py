@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
+import tempfile
 from collections.abc import Mapping
 
 import casadi as ca
@@ -66,6 +69,18 @@ def bindable_array(array: np.ndarray | None, size: int, what: str) -> np.ndarray
 JIT_FLAG_SETS = (("-O3", "-march=native"), ("-O2",))
 
 
+@functools.cache
+def jit_work_dir() -> str:
+    """The folder of CasADi's JIT files (``jit_tmp*.c``, the compiler's objects and libraries,
+    each with a random suffix): ``mixedplatoon_jit`` in the system's temporary directory.
+    CasADi writes them into the working directory otherwise, the repository root, where a
+    killed job left them behind; it removes its own files when a function is freed."""
+    path = os.path.join(tempfile.gettempdir(), "mixedplatoon_jit")
+    os.makedirs(path, exist_ok=True)
+    ca.GlobalOptions.setTempWorkDir(path + os.sep)
+    return path
+
+
 def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
     """``function`` compiled to C by CasADi's JIT (the system C compiler), or, when that is not
     possible, ``function`` itself; with ``"jit"`` or ``"interpreted (<why>)"``.
@@ -76,6 +91,7 @@ def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
     but, run once per control step with the caches cold, measured about 3x slower than the
     compiled loop.
     """
+    jit_work_dir()
     inputs = [ca.MX.sym(function.name_in(i), function.sparsity_in(i))
               for i in range(function.n_in())]
     reason = "compilation failed"

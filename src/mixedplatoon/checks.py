@@ -6,8 +6,11 @@ Command line (Snakemake rule ``check_artifacts``)::
         --expected workflow/expected.yaml --out results/checks.json
 
 The contract is DESIGN.md section 3 (paths, columns, types, ranges); the bands are in
-``workflow/expected.yaml``. A miss prints the metric, the value and the band; the command exits
-non-zero when any contract problem or any band of severity ``fail`` is missed.
+``workflow/expected.yaml``. A miss prints the metric, the value and the band. In the pipeline
+the command always exits 0: a missed band never withholds the summary, which opens with the
+verdict. The gate is ``python -m mixedplatoon.checks --strict`` (run from the project root, on
+the artifacts present): it exits 1 when any contract problem or any band of severity ``fail``
+is missed.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import itertools
 import json
 import math
 import re
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -147,7 +151,7 @@ def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: li
             continue
         try:
             predictor = GPPredictor.from_npz(path)
-        except (ValueError, KeyError, OSError) as err:
+        except (ValueError, KeyError, OSError, zipfile.BadZipFile) as err:
             problems.append(f"{path}: not a valid exported predictor ({err})")
             continue
         if predictor.kind != kind:
@@ -205,25 +209,32 @@ def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: li
                                   "failed_steps"), problems)
 
 
-def check_scaling(vdir: Path, problems: list[str]) -> None:
-    """``tables/scaling.csv``: the columns, ``ran`` or ``skipped`` rows, a reason for each
-    skipped one and finite step times for each that ran."""
+def check_scaling(vdir: Path, scaling: Mapping[str, Any], problems: list[str]) -> None:
+    """``tables/scaling.csv``: the columns; exactly one row per configured (n_av, N, case), each
+    ``ran`` with finite step times (an ``error`` row, a solver that refused the problem, is a
+    problem too: no configured cell goes untimed); the manifest with its speed index."""
     path = vdir / "tables/scaling.csv"
     frame = _read_csv(path, problems)
     if frame is None or not _require_columns(path, frame, SCALING_COLUMNS, problems):
         return
-    bad = sorted(set(frame["status"]) - {"ran", "skipped"})
-    if bad:
-        problems.append(f"{path}: status {bad}; expected 'ran' or 'skipped'")
-    skipped = frame[frame["status"] == "skipped"]
-    if skipped["skipped_reason"].isna().any():
-        problems.append(f"{path}: a skipped row without a skipped_reason")
+    expected = {(int(m), int(n), c["formulation"], c["solver"]) for m in scaling["n_av"]
+                for n in scaling["horizons"] for c in scaling["cases"]}
+    found = list(zip(frame["n_av"].astype(int), frame["horizon"].astype(int),
+                     frame["formulation"], frame["solver"]))
+    for what, rows in (("missing", sorted(expected - set(found))),
+                       ("unexpected", sorted(set(found) - expected))):
+        if rows:
+            problems.append(f"{path}: {what} (n_av, horizon, formulation, solver) rows {rows}")
+    for row in frame[frame["status"] != "ran"].itertuples():
+        problems.append(f"{path}: n_av {row.n_av} N {row.horizon} {row.formulation}/"
+                        f"{row.solver}: status {row.status!r} ({row.error}); expected 'ran'")
     _require_finite(path, frame[frame["status"] == "ran"],
-                    ("median_step_s", "max_step_s", "build_s", "steps", "failed_steps"),
-                    problems, minimum=0.0)
+                    ("median_step_s", "max_step_s", "median_step_kernels", "build_s", "steps",
+                     "failed_steps"), problems, minimum=0.0)
     manifest = _read_json(vdir / "scaling/manifest.json", problems)
-    if manifest is not None and "params" not in manifest:
-        problems.append(f"{vdir}/scaling/manifest.json: missing key 'params'")
+    for key in ("params", "speed_index"):
+        if manifest is not None and key not in manifest:
+            problems.append(f"{vdir}/scaling/manifest.json: missing key {key!r}")
 
 
 def check_figures(vdir: Path, problems: list[str]) -> None:
@@ -381,32 +392,47 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
             problems.append(f"{vdir / 'safety' / name}: missing")
 
 
-def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
-    """Every contract problem of every variant's artifacts, one line each."""
-    problems: list[str] = []
+def variant_checks(vdir: Path, variant: str, config: Mapping[str, Any]) -> list[tuple]:
+    """The contract checks of one variant, as (name, function, arguments) in report order."""
     test_logs = list(config["dataset"]["test"])
     scenarios = config.get("scenarios", {})
+    control = ("control" in config["defaults"]
+               and stage_params(config, variant, "control")) or {}
+    horizon = int(control["horizon"]) if control else None
+    checks = [("identify", check_identify, (vdir, test_logs)),
+              ("gp", check_gp, (vdir, test_logs, horizon))]
+    if scenarios:
+        checks.append(("closed_loop", check_closed_loop, (vdir, scenarios)))
+    if "scaling" in control:
+        checks.append(("scaling", check_scaling, (vdir, control["scaling"])))
+    checks += [("figures", check_figures, (vdir,)),
+               ("manifests", check_manifests, (vdir, scenarios))]
+    if "splits" in config:  # the generalisation stage's config block (schema: required)
+        checks.append(("generalisation", check_generalisation, (vdir, config)))
+    if "published" in config["defaults"] and stage_params(config, variant,
+                                                          "published")["enabled"]:
+        checks.append(("published", check_published, (vdir,)))
+    if "monte_carlo" in config:
+        checks.append(("safety", check_safety, (vdir, config)))
+    return checks
+
+
+def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
+    """Every contract problem of every variant's artifacts, one line each.
+
+    A check that fails on an artifact it cannot parse (a truncated file, a wrong type) is one
+    problem naming the check and the error, and the other checks still run: the verdict is
+    always complete.
+    """
+    problems: list[str] = []
     for variant in config["run_variants"]:
         vdir = results / variant
-        horizon = None
-        if "control" in config["defaults"]:
-            horizon = int(stage_params(config, variant, "control")["horizon"])
-        check_identify(vdir, test_logs, problems)
-        check_gp(vdir, test_logs, horizon, problems)
-        if scenarios:
-            check_closed_loop(vdir, scenarios, problems)
-        if "control" in config["defaults"] and \
-                "scaling" in stage_params(config, variant, "control"):
-            check_scaling(vdir, problems)
-        check_figures(vdir, problems)
-        check_manifests(vdir, scenarios, problems)
-        if "splits" in config:  # the generalisation stage's config block (schema: required)
-            check_generalisation(vdir, config, problems)
-        if "published" in config["defaults"] and stage_params(config, variant,
-                                                              "published")["enabled"]:
-            check_published(vdir, problems)
-        if "monte_carlo" in config:
-            check_safety(vdir, config, problems)
+        for name, check, args in variant_checks(vdir, variant, config):
+            try:
+                check(*args, problems)
+            except Exception as err:  # noqa: BLE001 - any unreadable artifact is a problem
+                problems.append(f"{vdir}: the {name} check could not read its artifacts "
+                                f"({type(err).__name__}: {err})")
     return problems
 
 
@@ -477,14 +503,20 @@ def resolve_metric(vdir: Path, metric: str) -> list[float]:
         raise CheckError(f"{path}: missing")
     field = match["field"]
     if path.suffix == ".json":
-        node: Any = json.loads(path.read_text())
+        try:
+            node: Any = json.loads(path.read_text())
+        except ValueError as err:
+            raise CheckError(f"{path}: not valid JSON ({err})") from None
         for part in field.split("."):
             try:
                 node = node[int(part)] if isinstance(node, list) else node[part]
             except (KeyError, IndexError, ValueError, TypeError):
                 raise CheckError(f"{path}: no key {field!r}") from None
         return [_number(node, f"{path}: key {field!r}")]
-    frame = pd.read_csv(path, dtype=str)
+    try:
+        frame = pd.read_csv(path, dtype=str)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        raise CheckError(f"{path}: not a readable CSV ({err})") from None
     for condition in filter(None, (match["filters"] or "").split(",")):
         column, _, value = condition.partition("=")
         if column not in frame.columns:
@@ -708,8 +740,22 @@ def format_outcome(outcome: BandResult) -> str:
             f"{value}, band {outcome.band}")
 
 
-def run(results: Path, config: Mapping[str, Any], expected_path: Path, out: Path | None) -> int:
-    """Check the contract and every band, print one line each, write ``out``; the exit code."""
+def verdict_line(problems: list[str], outcomes: list[BandResult]) -> str:
+    """The checks' verdict in one line (the last line the command prints)."""
+    misses = sum(band_status(o) == "MISS" for o in outcomes)
+    warnings = sum(band_status(o) == "warn" for o in outcomes)
+    return (f"checks: {len(problems)} contract problem(s); {len(outcomes)} bands, "
+            f"{misses} missed, {warnings} warning(s)")
+
+
+def run(results: Path, config: Mapping[str, Any], expected_path: Path, out: Path | None,
+        strict: bool = False) -> int:
+    """Check the contract and every band, print one line each, write ``out``.
+
+    Returns the exit code: with ``strict`` (the gate) 1 when any contract problem or any band of
+    severity ``fail`` is missed, else 0; without it always 0, so the pipeline goes on to write
+    the summary, which opens with this verdict.
+    """
     expected = yaml.safe_load(expected_path.read_text())
     problems = check_contract(results, config)
     outcomes = check_bands(results, config, expected)
@@ -717,17 +763,15 @@ def run(results: Path, config: Mapping[str, Any], expected_path: Path, out: Path
         print(f"CONTRACT  {line}")
     for o in outcomes:
         print(format_outcome(o))
-    misses = [o for o in outcomes if band_status(o) == "MISS"]
-    warnings = [o for o in outcomes if band_status(o) == "warn"]
-    print(f"checks: {len(problems)} contract problem(s); {len(outcomes)} bands, "
-          f"{len(misses)} missed, {len(warnings)} warning(s)")
+    passed = not problems and not any(band_status(o) == "MISS" for o in outcomes)
+    print(verdict_line(problems, outcomes))
     if out is not None:
         write_json_atomic(out, {
             "contract_problems": problems,
             "bands": [dataclasses.asdict(o) | {"status": band_status(o)} for o in outcomes],
-            "passed": not problems and not misses,
+            "passed": passed,
         })
-    return 1 if problems or misses else 0
+    return 1 if strict and not passed else 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -740,9 +784,11 @@ def main(argv: list[str] | None = None) -> int:
                              "overrides --config")
     parser.add_argument("--expected", type=Path, default=Path("workflow/expected.yaml"))
     parser.add_argument("--out", type=Path, default=None, help="write the outcome as JSON here")
+    parser.add_argument("--strict", action="store_true",
+                        help="the gate: exit 1 on any contract problem or missed band")
     args = parser.parse_args(argv)
     config = json.loads(args.config_json) if args.config_json else load_config(args.config)
-    return run(args.results, config, args.expected, args.out)
+    return run(args.results, config, args.expected, args.out, strict=args.strict)
 
 
 if __name__ == "__main__":

@@ -37,10 +37,13 @@ SOLVER_BENCHMARK_COLUMNS = ("solver", "rebuilt_every_step", "options", "steps", 
 #: over the first, applied, accelerations) and ours: the solver's median iterations a step
 #: (NaN where it reports none), the same difference over the whole plan, the number of
 #: problems compared, the reference case they are taken against (``none`` where it solved
-#: none), whether the row ran (``ran`` or ``skipped``) and why not.
+#: none), the median step in machine-speed kernels (``mixedplatoon.speed_index``), whether the
+#: case timed a fixed sample of the cell's problems (``sampled``; ``steps`` says how many),
+#: and whether it ran (``ran``, or ``error`` with the solver's message).
 SCALING_COLUMNS = ("n_av", "horizon", "solver", "formulation", "median_step_s", "max_step_s",
                    "build_s", "steps", "failed_steps", "median_iterations", "max_accel_diff",
-                   "max_plan_diff", "compared_steps", "reference", "status", "skipped_reason")
+                   "max_plan_diff", "compared_steps", "reference", "median_step_kernels",
+                   "sampled", "status", "error")
 
 
 #: Trace columns that hold text, not numbers.

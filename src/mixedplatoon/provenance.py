@@ -112,11 +112,14 @@ def write_manifest(
     inputs: Iterable[str | os.PathLike],
     outputs: Iterable[str | os.PathLike],
     params: Mapping[str, object],
+    speed_index: Mapping[str, object] | None = None,
 ) -> Path:
     """Record the inputs, outputs, parameters and software of one stage run.
 
     One job writes one stage folder's manifest (a stage that runs as several jobs gets its
     manifest from the job that collects them), so manifests are never written concurrently.
+    A timed job also records the machine-speed index it measured
+    (:func:`mixedplatoon.speed_index.measure`), which the summary's timing section prints.
     """
     path = Path(stage_dir) / MANIFEST_NAME
     manifest = {
@@ -129,6 +132,8 @@ def write_manifest(
         "inputs": {str(p): sha256_of(p) for p in inputs},
         "outputs": {str(p): sha256_of(p) for p in outputs},
     }
+    if speed_index is not None:
+        manifest["speed_index"] = dict(speed_index)
     write_json_atomic(path, manifest)
     return path
 

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from mixedplatoon import speed_index
 from mixedplatoon.contract import CONTROLLERS
 from mixedplatoon.provenance import write_manifest, write_text_atomic
 
@@ -195,8 +196,9 @@ def solver_benchmark_section(vdir: Path) -> str:
 
 
 def scaling_section(vdir: Path) -> str:
-    """The scaling stage: median step per cell and case (skipped cells with their reason), the
-    agreement of the formulations, and the fitted growth exponents."""
+    """The scaling stage: median step per cell and case (``*``: timed on the config's fixed
+    sample of the cell's problems), the agreement of the formulations, and the fitted growth
+    exponents."""
     table = _read_csv(vdir / "tables/scaling.csv")
     if table is None:
         return _missing(vdir / "tables/scaling.csv")
@@ -207,31 +209,30 @@ def scaling_section(vdir: Path) -> str:
     for r in table.itertuples():
         key = f"{r.formulation}/{r.solver}"
         cells.setdefault((int(r.n_av), int(r.horizon)), {})[key] = (
-            f"{1e3 * r.median_step_s:.3g}" + (f" ({int(r.failed_steps)} failed)"
-                                               if r.failed_steps else "")
-            if r.status == "ran" else "skipped")
+            f"{1e3 * r.median_step_s:.3g}" + ("*" if str(r.sampled) == "True" else "")
+            + (f" ({int(r.failed_steps)} failed)" if r.failed_steps else "")
+            if r.status == "ran" else "error")
     rows = [(str(m), str(n), *(cells[(m, n)].get(c, "") for c in cases))
             for m, n in sorted(cells)]
     compared = table[(table["status"] == "ran") & (table["reference"] != "none")
                      & (table["formulation"] == "sparse")]
     parts = ["GP-MPC median step (ms) on the recorded closed-loop problems of a braking platoon "
              "of n_av AVs (`analyse_controller_scaling`; warm-started from each case's own "
-             "previous plan; skipped: projected beyond the stage's budget, the reason in "
-             "`tables/scaling.csv`):", "",
+             "previous plan; `*`: timed on the config's fixed sample of the cell's problems, "
+             "`sample_above_accelerations`; every configured cell runs on every machine):", "",
              markdown_table(["n_av", "N", *cases], rows), ""]
     if len(compared):
         worst = compared.loc[compared["max_accel_diff"].idxmax()]
-        sampled = compared[compared["compared_steps"] < compared["steps"]]
-        uncompared = table[(table["status"] == "ran") & (table["reference"] == "none")]
+        per_solver = "; ".join(
+            f"{solver} {fmt(float(group['max_accel_diff'].max()))}"
+            for solver, group in compared.groupby("solver", sort=False))
         parts += [f"Sparse vs condensed plans on the same problems: largest first-acceleration "
                   f"difference {fmt(float(worst['max_accel_diff']))} m/s^2 "
                   f"({worst['solver']}, {int(worst['n_av'])} AVs, N = {int(worst['horizon'])}; "
-                  f"whole plans: {fmt(float(compared['max_plan_diff'].max()))}) over "
-                  f"{int(compared['compared_steps'].sum())} problem solves; in "
-                  f"{len(sampled)} rows the condensed QP, too slow to time there, solved a "
-                  f"sample of the problems (`compared_steps`), and {len(uncompared)} rows that "
-                  f"ran have no comparison; {int(table['status'].eq('skipped').sum())} of "
-                  f"{len(table)} rows skipped.", ""]
+                  f"whole plans: {fmt(float(compared['max_plan_diff'].max()))}; per solver: "
+                  f"{per_solver}) over {int(compared['compared_steps'].sum())} problem "
+                  f"solves; {int(table['status'].eq('error').sum())} of {len(table)} rows "
+                  "ended in a solver error.", ""]
     fits = growth_exponents(table)
     parts += ["Growth exponents (log-log least squares slope of the median step):", "",
               markdown_table(["case", "in N", "at", "over N", "in n_av", "at", "over n_av"],
@@ -463,7 +464,9 @@ def safety_throughput_lines(vdir: Path, humans: Sequence[str]) -> list[str]:
                      f"{h['steps_per_run']} steps, `{h['human']}` human: {per} closed-loop runs "
                      f"per second per core; over every batch of the stage "
                      f"{speed['all']['runs_per_s']:.1f} ({speed['all']['runs']} runs in "
-                     f"{speed['all']['batches']} batches).")
+                     f"{speed['all']['batches']} batches); "
+                     f"{fmt(speed['all'].get('runs_per_kernel'))} runs per speed-index "
+                     f"kernel time (kernel {fmt(speed['all'].get('kernel_s'))} s here).")
     jobs = sorted((vdir / "benchmarks/safety").glob("*.tsv"))
     others = [vdir / f"benchmarks/{name}.tsv" for name in
               [f"prepare_safety_human_{h}" for h in humans] + ["tabulate_safety"]]
@@ -617,7 +620,32 @@ def differences_section(results: Path, config: Mapping[str, Any]) -> str:
     return "\n".join(parts)
 
 
+def speed_indices(results: Path, variants: Sequence[str]) -> list[tuple]:
+    """(job, variant, kernel s, speed) of every timed job: the speed index each recorded in its
+    manifest (``speed_index``) or, for a Monte Carlo batch, its ``run.json``; the batches of a
+    variant are one row, their median."""
+    rows, batches = [], {}
+    for variant in variants:
+        vdir = results / variant
+        for path in sorted(vdir.rglob("manifest.json")):
+            index = json.loads(path.read_text()).get("speed_index")
+            if index:
+                rows.append((path.parent.relative_to(vdir).as_posix(), variant,
+                             index["kernel_s"], index["speed"]))
+        for path in sorted(vdir.glob("safety/*/batches/*/batch*/run.json")):
+            index = json.loads(path.read_text()).get("timing", {}).get("speed_index")
+            if index:
+                batches.setdefault(variant, []).append(index["kernel_s"])
+    for variant, kernels in batches.items():
+        kernel_s = float(np.median(kernels))
+        rows.append((f"safety batches ({len(kernels)}, median)", variant, kernel_s,
+                     speed_index.REFERENCE_KERNEL_S / kernel_s))
+    return rows
+
+
 def timing_section(results: Path, variants: Sequence[str] | None = None) -> str:
+    """Every job's wall time, peak memory and CPU time (Snakemake benchmark files), their sums,
+    and the machine-speed index of every timed job."""
     rows = []
     for path in sorted(results.rglob("benchmarks/**/*.tsv")):
         folder = next(p for p in path.parents if p.name == "benchmarks")
@@ -633,20 +661,33 @@ def timing_section(results: Path, variants: Sequence[str] | None = None) -> str:
     cost = (f"{len(rows)} jobs; {sum(r[2] for r in rows) / 3600:.3f} job-hours of wall time and "
             f"{sum(r[4] for r in rows) / 3600:.3f} core-hours of CPU time in all (what the same "
             "DAG asks of a cluster, one job per row).")
-    return cost + "\n\n" + markdown_table(
+    speeds = speed_indices(results, variants or [])
+    index = ("" if not speeds else
+             "\n\nMachine-speed index of every timed job (`mixedplatoon.speed_index`: a fixed "
+             "Python + numpy kernel timed inside the job; speed 1.0 = the kernel's "
+             f"{speed_index.REFERENCE_KERNEL_S} s on the machine the README's numbers come from, "
+             "0.25 = four times slower). Divide a job's absolute times by its kernel time to "
+             "compare two machines.\n\n"
+             + markdown_table(["timed job", "variant", "kernel (s)", "speed"], speeds))
+    return cost + index + "\n\n" + markdown_table(
         ["stage", "variant", "wall time (s)", "peak memory (MB)", "CPU time (s)"], rows)
 
 
 def checks_section(checks: Mapping[str, Any] | None) -> str:
+    """The checks' verdict: one line of counts, then every missed and warned band with its
+    value and every contract problem. The gate on it is ``python -m mixedplatoon.checks
+    --strict``."""
     if checks is None:
         return "_Artifact checks have not run._"
     bands = checks["bands"]
     missed = [b for b in bands if not b["ok"] and b["severity"] == "fail"]
     warned = [b for b in bands if not b["ok"] and b["severity"] != "fail"]
-    lines = [f"{len(bands)} bands checked: {len(bands) - len(missed) - len(warned)} met, "
-             f"{len(missed)} missed, {len(warned)} warnings; "
-             f"{len(checks['contract_problems'])} contract problems "
-             "(bands and tolerances: `workflow/expected.yaml`)."]
+    verdict = "**passed**" if checks["passed"] else "**FAILED**"
+    lines = [f"Verdict: {verdict}. {len(bands)} bands checked: "
+             f"{len(bands) - len(missed) - len(warned)} met, {len(missed)} missed, "
+             f"{len(warned)} warnings; {len(checks['contract_problems'])} contract problems "
+             "(bands and tolerances: `workflow/expected.yaml`; the gate: "
+             "`python -m mixedplatoon.checks --strict`).", ""]
     for b in missed + warned:
         value = "n/a" if b["value"] is None else fmt(b["value"])
         lines.append(f"- {'MISSED' if b in missed else 'warning'} [{b['variant']}] {b['name']}: "
@@ -655,10 +696,39 @@ def checks_section(checks: Mapping[str, Any] | None) -> str:
     return "\n".join(lines)
 
 
+def rendered(section, *args) -> str:
+    """``section(*args)``, or a note naming the error where its artifacts cannot be read: one
+    broken artifact never withholds the rest of the summary."""
+    try:
+        return section(*args)
+    except Exception as err:  # noqa: BLE001 - any unreadable artifact; the checks name it too
+        return (f"_This section could not be rendered from the artifacts: "
+                f"{type(err).__name__}: {err}_")
+
+
+def variant_sections(vdir: Path, config: Mapping[str, Any], paper: Mapping[str, Any]
+                     ) -> list[tuple[str, Any, tuple]]:
+    """(heading, section function, arguments) of one variant's part of the summary."""
+    test_logs = list(config["dataset"]["test"])
+    return [
+        ("### Human-driver model: transfer function and ARX", identify_section,
+         (vdir, paper, test_logs)),
+        ("### GP correction: RMSE and prediction time", gp_section, (vdir, paper)),
+        ("### Closed loop", closed_loop_section, (vdir, paper)),
+        ("#### Sensitivity", sensitivity_section, (vdir, paper)),
+        ("#### MPC solvers", solver_benchmark_section, (vdir,)),
+        ("#### Controller scaling", scaling_section, (vdir,)),
+        ("### The authors' published runs", published_section, (vdir,)),
+        ("### Generalisation across drivers", generalisation_section, (vdir,)),
+        ("### Monte Carlo safety", safety_section, (vdir, config)),
+    ]
+
+
 def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping[str, Any],
                      checks: Mapping[str, Any] | None) -> str:
+    """The whole summary: the checks' verdict first, then each variant's sections, the
+    variants' differences and the pipeline's timing."""
     paper = expected["paper"]
-    test_logs = list(config["dataset"]["test"])
     parts = [
         "# Summary: the pipeline's results beside the paper's",
         "",
@@ -671,22 +741,14 @@ def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping
         checks_section(checks),
     ]
     for variant in config["run_variants"]:
-        vdir = results / variant
-        parts += ["", f"## Variant `{variant}`", "",
-                  "### Human-driver model: transfer function and ARX", "",
-                  identify_section(vdir, paper, test_logs), "",
-                  "### GP correction: RMSE and prediction time", "", gp_section(vdir, paper), "",
-                  "### Closed loop", "", closed_loop_section(vdir, paper), "",
-                  "#### Sensitivity", "", sensitivity_section(vdir, paper), "",
-                  "#### MPC solvers", "", solver_benchmark_section(vdir), "",
-                  "#### Controller scaling", "", scaling_section(vdir), "",
-                  "### The authors' published runs", "", published_section(vdir)]
-        parts += ["", "### Generalisation across drivers", "", generalisation_section(vdir)]
-        parts += ["", "### Monte Carlo safety", "", safety_section(vdir, config)]
-    parts += ["", "## Where the variants differ", "", differences_section(results, config)]
+        parts += ["", f"## Variant `{variant}`"]
+        for heading, section, args in variant_sections(results / variant, config, paper):
+            parts += ["", heading, "", rendered(section, *args)]
+    parts += ["", "## Where the variants differ", "",
+              rendered(differences_section, results, config)]
     parts += ["", "## Pipeline timing", "",
               "Wall time and peak resident memory of each job (Snakemake `benchmark:`).", "",
-              timing_section(results, list(config["run_variants"])), ""]
+              rendered(timing_section, results, list(config["run_variants"])), ""]
     return "\n".join(parts)
 
 

@@ -128,12 +128,21 @@ def collect_cell(safety_dir: Path, cell: Cell, batch_size: int, base_seed: int
 
 def throughput(records: Mapping[Cell, list[dict]], headline: Mapping[str, Any]) -> dict:
     """Closed-loop runs per second per core, from the batch jobs' own timing (their loops
-    only; each job one thread): per controller on the headline cells, and over every batch."""
+    only; each job one thread): per controller on the headline cells, and over every batch.
+
+    ``runs_per_kernel`` is the same rate times the batches' median machine-speed kernel time
+    (:mod:`mixedplatoon.speed_index`, measured in each batch job): runs per kernel time, a
+    figure two machines can compare; NaN when the batches recorded no speed index.
+    """
     def rate(recs):
         runs = sum(r["timing"]["runs"] for r in recs)
         seconds = sum(r["timing"]["run_s"] for r in recs)
         per_batch = [r["timing"]["runs_per_s"] for r in recs]
+        kernels = [r["timing"]["speed_index"]["kernel_s"] for r in recs
+                   if "speed_index" in r["timing"]]
+        kernel_s = float(np.median(kernels)) if kernels else math.nan
         return {"runs": runs, "run_s": seconds, "runs_per_s": runs / seconds,
+                "runs_per_kernel": runs / seconds * kernel_s, "kernel_s": kernel_s,
                 "slowest_batch_runs_per_s": min(per_batch), "batches": len(recs)}
 
     out: dict[str, Any] = {"what": "closed-loop runs per second per core (one thread per "
@@ -148,6 +157,8 @@ def throughput(records: Mapping[Cell, list[dict]], headline: Mapping[str, Any]) 
                            "steps_per_run": some["steps_per_run"],
                            **{c: rate(r) for c, r in head.items()}}
         out["headline"]["min_runs_per_s"] = min(out["headline"][c]["runs_per_s"] for c in head)
+        out["headline"]["min_runs_per_kernel"] = min(out["headline"][c]["runs_per_kernel"]
+                                                     for c in head)
     out["all"] = rate([r for recs in records.values() for r in recs])
     return out
 

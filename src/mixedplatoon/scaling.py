@@ -21,14 +21,18 @@ back is counted in ``failed_steps``, not compared), ``max_plan_diff`` the same o
 whole planned sequence (whose last inputs the cost pins down least, so solver tolerances show
 there first), ``compared_steps`` the number of problems compared, ``median_iterations`` the
 solver's iterations per step where it reports them (CasADi's PIQP plugin does not: NaN).
-Where the reference case is too slow to time, it still solves ``reference_sample_steps``
-evenly spaced problems of the cell (untimed; :func:`sample_reference`), so the comparison
-covers every cell it can. Cells are run in order of size; a case (or a
-cell's recording) whose projected time, extrapolated from the case's smaller cells by a log-log
-fit, exceeds ``max_case_s`` or what is left of ``budget_s`` is skipped, with the reason in the
-row's ``skipped_reason``. The growth exponents (:func:`growth_exponents`) are log-log least
-squares slopes of the median step in ``N`` (at the largest ``n_av`` where a case ran three
-horizons or more) and in ``n_av`` (at the largest ``N`` where it ran three sizes or more).
+
+Every configured cell and case runs, on every machine: what a row contains never depends on
+the clock. A case too slow to time on all of a large cell's problems (the dense condensed QP)
+says so in the config: above its ``sample_above_accelerations`` (``n_av * N``) it times
+``sample_steps`` evenly spaced recorded problems (``sampled`` is then true, ``steps`` says how
+many), and the other cases are compared with it on those. ``median_step_kernels`` is the
+median step divided by the job's machine-speed kernel (:mod:`mixedplatoon.speed_index`,
+measured once per job and recorded in its manifest): a figure two machines can compare, on
+which the step-time bands are set. The growth exponents (:func:`growth_exponents`) are log-log
+least squares slopes of the median step in ``N`` (at the largest ``n_av`` where a case ran
+three horizons or more) and in ``n_av`` (at the largest ``N`` where it ran three sizes or
+more).
 This is a benchmark, not a test: it reports numbers, it asserts nothing.
 """
 
@@ -54,13 +58,11 @@ from mixedplatoon.mpc import MpcController, MpcSettings, checked_gp_function
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_manifest
 from mixedplatoon.simulation import LoopSettings
+from mixedplatoon.speed_index import measure
 
 #: Keys of ``control.scaling``.
 SCALING_KEYS = ("n_av", "horizons", "scenario", "record_with", "cases", "jit_plan_function",
-                "max_case_s", "budget_s", "reference_sample_steps")
-#: The projection's growth exponent in n_av * N is capped here (a dense QP's cost is cubic; a
-#: noisy pair of nearby cells must not project a cell out of the budget).
-MAX_PROJECTION_EXPONENT = 3.0
+                "sample_steps")
 #: Growth exponents need at least this many cells on a line.
 MIN_FIT_POINTS = 3
 
@@ -112,41 +114,60 @@ def time_case(params: Mapping[str, object], arx: ArxModel, n_av: int, gp_functio
             "formulation": controller.settings.formulation}
 
 
-class Projection:
-    """Projected cost of a case at a cell from the cells it ran: per-step and build time as
-    log-log least squares in the number of accelerations ``n_av * N`` (the last four cells, the
-    slope capped at :data:`MAX_PROJECTION_EXPONENT`; with one cell, that exponent)."""
+def sample_index(count: int, steps: int) -> list[int]:
+    """``steps`` evenly spaced indices of ``count`` recorded problems (all when fewer)."""
+    if steps >= count:
+        return list(range(count))
+    return sorted({int(i) for i in np.linspace(0, count - 1, steps).round()})
 
-    def __init__(self):
-        self.points: dict[str, list[tuple[float, float, float]]] = {}
 
-    def add(self, key: str, n_acc: int, step_s: float, build_s: float) -> None:
-        self.points.setdefault(key, []).append((float(n_acc), step_s, build_s))
+def timed_problems(case: Mapping[str, object], n_acc: int, count: int,
+                   sample_steps: int) -> list[int]:
+    """The recorded problems a case times in a cell of ``n_acc`` accelerations: every one, or
+    ``sample_steps`` evenly spaced ones where the cell is larger than the case's
+    ``sample_above_accelerations`` (a dense QP too slow to time on all). Fixed by the config,
+    so every machine times the same problems."""
+    limit = case.get("sample_above_accelerations")
+    if limit is not None and n_acc > int(limit):
+        return sample_index(count, sample_steps)
+    return list(range(count))
 
-    def __call__(self, key: str, n_acc: int, steps: int) -> tuple[float, str]:
-        points = self.points.get(key, [])[-4:]
-        if not points:
-            return 0.0, ""
-        x = np.log([p[0] for p in points])
-        estimates = []
-        for column in (1, 2):
-            y = np.log([max(p[column], 1e-9) for p in points])
-            if len(points) >= 2 and np.ptp(x) > 0:
-                slope, intercept = np.polyfit(x, y, 1)
-                slope = min(max(slope, 0.0), MAX_PROJECTION_EXPONENT)
-                intercept = float(np.mean(y - slope * x))
-            else:
-                slope, intercept = 3.0, y[-1] - 3.0 * x[-1]
-            estimates.append(float(np.exp(intercept + slope * math.log(n_acc))))
-        step_s, build_s = estimates
-        total = build_s + steps * step_s
-        return total, (f"projected {total:.0f} s (build {build_s:.1f} s + {steps} steps x "
-                       f"{step_s * 1e3:.1f} ms)")
+
+def case_row(result: dict, index: list[int], reference: dict[int, tuple[np.ndarray, bool]],
+             kernel_s: float) -> dict:
+    """One case's row in one cell: its timing on the problems ``index``, and its plans against
+    the reference case's on the problems both solved (no fallback)."""
+    t = result["times"]
+    plans = dict(zip(index, zip(result["plans"], result["failed"])))
+    both = [(plans[i][0], plan) for i, (plan, failed) in reference.items()
+            if i in plans and not (failed or plans[i][1])]
+    return {"median_step_s": float(np.median(t)), "max_step_s": float(t.max()),
+            "median_step_kernels": float(np.median(t)) / kernel_s,
+            "build_s": result["build_s"], "steps": len(t),
+            "sampled": len(index) < result["recorded"],
+            "failed_steps": result["failed_steps"],
+            "median_iterations": result["median_iterations"],
+            "max_accel_diff": max((float(np.max(np.abs(a[:, 0] - b[:, 0]))) for a, b in both),
+                                  default=math.nan),
+            "max_plan_diff": max((float(np.max(np.abs(a - b))) for a, b in both),
+                                 default=math.nan),
+            "compared_steps": len(both)}
 
 
 def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_gp,
-                  log=print) -> pd.DataFrame:
-    """Every cell and case of ``params["scaling"]``: one row each, skipped ones with a reason."""
+                  kernel_s: float, log=print) -> pd.DataFrame:
+    """Every cell and case of ``params["scaling"]``: one timed row each.
+
+    Parameters
+    ----------
+    params : Mapping
+        The control parameters with their ``scaling`` block (:data:`SCALING_KEYS`).
+    arx, exact_gp, sparse_gp
+        The variant's ARX, the plant's exact GP and the GP-MPC's sparse GP.
+    kernel_s : float
+        The job's machine-speed kernel time (:func:`mixedplatoon.speed_index.measure`); the
+        rows' ``median_step_kernels`` is the median step in that unit.
+    """
     scaling = params["scaling"]
     missing = [k for k in SCALING_KEYS if k not in scaling]
     if missing:
@@ -158,105 +179,44 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
     arx = LoopSettings.from_params(params).loop_arx(arx)
     cells = sorted(((int(m), int(n)) for m in scaling["n_av"] for n in scaling["horizons"]),
                    key=lambda c: (c[0] * c[1], c[0]))
-    projection, rows, started = Projection(), [], time.perf_counter()
-    # The recording costs what its case costs (when it is one of the cases timed).
-    record_key = case_name(scaling["record_with"])
-    if record_key not in {case_name(c) for c in cases}:
-        record_key = "record:" + record_key
-
-    def skip_reason(key: str, n_acc: int, steps: int) -> str:
-        projected, text = projection(key, n_acc, steps)
-        left = float(scaling["budget_s"]) - (time.perf_counter() - started)
-        if projected > float(scaling["max_case_s"]):
-            return f"{text} > max_case_s {float(scaling['max_case_s']):g} s"
-        if projected > left:
-            return f"{text} > the {max(left, 0.0):.0f} s left of budget_s"
-        return ""
-
+    rows, started = [], time.perf_counter()
     for n_av, horizon in cells:
-        scenario = cell_scenario(scaling["scenario"], n_av)
-        steps = round(scenario.duration_s / float(params["dt_s"]))
         n_acc = n_av * horizon
-        base = {"n_av": n_av, "horizon": horizon, "reference": reference}
         record_params = case_params(params, scaling, horizon, scaling["record_with"])
         gp_function = checked_gp_function(sparse_gp, MpcSettings.from_params(record_params))
-        reason = skip_reason(record_key, n_acc, steps + 1)
-        problems = []
-        if not reason:
-            t0 = time.perf_counter()
-            problems = record_problems(record_params, arx, exact_gp, gp_function, True, scenario)
-            if record_key.startswith("record:"):
-                elapsed = time.perf_counter() - t0
-                projection.add(record_key, n_acc, elapsed / max(len(problems), 1), 0.0)
-        else:
-            reason = f"recording skipped: {reason}"
+        problems = record_problems(record_params, arx, exact_gp, gp_function, True,
+                                   cell_scenario(scaling["scenario"], n_av))
         reference_plans: dict[int, tuple[np.ndarray, bool]] = {}   # problem -> (plan, failed)
         for case in cases:
             key = case_name(case)
-            row = {**base, "solver": case["solver"], "formulation": case["formulation"]}
-
-            def run(subset, case=case):
-                return time_case(case_params(params, scaling, horizon, case), arx, n_av,
-                                 gp_function, subset)
-
-            why = reason or skip_reason(key, n_acc, len(problems))
-            if why:
-                rows.append({**row, "status": "skipped", "skipped_reason": why, "steps": 0})
-                log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} skipped: {why}")
-                if key == reference and problems:
-                    reference_plans = sample_reference(projection, key, n_acc, problems,
-                                                       scaling, run, log)
-                continue
+            row = {"n_av": n_av, "horizon": horizon, "solver": case["solver"],
+                   "formulation": case["formulation"]}
+            index = timed_problems(case, n_acc, len(problems), int(scaling["sample_steps"]))
             try:
-                result = run(problems)
+                result = time_case(case_params(params, scaling, horizon, case), arx, n_av,
+                                   gp_function, [problems[i] for i in index])
             except RuntimeError as err:        # a solver that refuses the problem
                 lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
-                why = f"error: {(lines[-1] if lines else type(err).__name__)[:160]}"
-                rows.append({**row, "status": "skipped", "skipped_reason": why, "steps": 0})
-                log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} {why}")
+                why = (lines[-1] if lines else type(err).__name__)[:160]
+                rows.append({**row, "steps": 0, "status": "error", "error": why,
+                             "reference": "none"})
+                log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} error: {why}")
                 continue
-            t = result["times"]
-            projection.add(key, n_acc, float(np.median(t)), result["build_s"])
+            result["recorded"] = len(problems)
             if key == reference:
-                reference_plans = dict(enumerate(zip(result["plans"], result["failed"])))
-            # on the problems both solved (no fallback)
-            both = [(result["plans"][i], plan) for i, (plan, failed) in reference_plans.items()
-                    if not (failed or result["failed"][i])]
-            diff = max((float(np.max(np.abs(a[:, 0] - b[:, 0]))) for a, b in both),
-                       default=math.nan)
-            plan_diff = max((float(np.max(np.abs(a - b))) for a, b in both), default=math.nan)
-            rows.append({**row, "median_step_s": float(np.median(t)), "max_step_s": float(t.max()),
-                         "build_s": result["build_s"], "steps": len(t),
-                         "failed_steps": result["failed_steps"],
-                         "median_iterations": result["median_iterations"], "max_accel_diff": diff,
-                         "max_plan_diff": plan_diff, "compared_steps": len(both),
+                reference_plans = {i: (plan, failed) for i, plan, failed
+                                   in zip(index, result["plans"], result["failed"])}
+            rows.append({**row, **case_row(result, index, reference_plans, kernel_s),
                          "reference": reference if reference_plans else "none",
-                         "status": "ran", "skipped_reason": ""})
+                         "status": "ran", "error": ""})
+            last = rows[-1]
             log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} median "
-                f"{np.median(t) * 1e3:9.3f} ms  max {t.max() * 1e3:9.2f} ms  build "
-                f"{result['build_s']:6.2f} s  failed {result['failed_steps']}  diff {diff:.1e} "
-                f"on {len(both)}")
+                f"{last['median_step_s'] * 1e3:9.3f} ms  max {last['max_step_s'] * 1e3:9.2f} ms"
+                f"  build {last['build_s']:6.2f} s  {last['steps']:3d} steps  failed "
+                f"{last['failed_steps']}  diff {last['max_accel_diff']:.1e} on "
+                f"{last['compared_steps']}")
     log(f"scaling: {time.perf_counter() - started:.1f} s in all")
     return pd.DataFrame(rows).reindex(columns=list(SCALING_COLUMNS))
-
-
-def sample_reference(projection: Projection, key: str, n_acc: int, problems: list[Recorded],
-                     scaling: Mapping[str, object], run, log=print
-                     ) -> dict[int, tuple[np.ndarray, bool]]:
-    """The reference case's plans on ``scaling["reference_sample_steps"]`` evenly spaced
-    recorded problems of a cell where it is too slow to time on all of them, so the other
-    cases' plans are still compared (``compared_steps`` says on how many); nothing when even
-    those would take more than ``max_case_s`` (projected). ``run(subset)`` solves a list of
-    problems (:func:`time_case`)."""
-    count = min(int(scaling["reference_sample_steps"]), len(problems))
-    projected, text = projection(key, n_acc, count)
-    if count < 1 or projected > float(scaling["max_case_s"]):
-        log(f"scaling: {key} compares no plan here ({text} for {count} problems)")
-        return {}
-    index = sorted({int(i) for i in np.linspace(0, len(problems) - 1, count).round()})
-    result = run([problems[i] for i in index])
-    return {i: (plan, failed) for i, plan, failed in zip(index, result["plans"],
-                                                          result["failed"])}
 
 
 def _slope(x, y) -> float:
@@ -287,33 +247,45 @@ def growth_exponents(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def plot_scaling(table: pd.DataFrame, stem: Path) -> list[Path]:
-    """Figure ``scaling_step_time``: median step against N (one line per case and n_av) and
-    against n_av (one line per case at the largest horizon)."""
+    """Figure ``scaling_step_time``: small multiples, one panel per case (formulation/solver),
+    the median step against the horizon N, one colour per platoon size; the dotted line is the
+    0.25-s loop, open markers the sampled rows."""
     from mixedplatoon.plotting import save_figure, subplots
 
     ran = table[table["status"] == "ran"]
-    fig, axes = subplots(1, 2, figsize=(12.0, 4.4))
-    markers = {"condensed": "o", "sparse": "s"}
-    for (formulation, solver), group in ran.groupby(["formulation", "solver"], sort=False):
-        style = {"marker": markers.get(formulation, "x"),
-                 "linestyle": "-" if formulation == "sparse" else "--"}
-        for ax, x, per, label in ((axes[0, 0], "horizon", "n_av", "{} AV"),
-                                  (axes[0, 1], "n_av", "horizon", "N = {}")):
-            for value, line in group.groupby(per):
-                line = line.sort_values(x)
-                ax.plot(line[x], line["median_step_s"] * 1e3, **style,
-                        label=f"{formulation}/{solver}, {label.format(value)}")
-    for ax, xlabel in zip(axes[0], ("horizon N (steps)", "AVs in the platoon")):
+    cases = list(dict.fromkeys(zip(ran["formulation"], ran["solver"])))
+    sizes = sorted(ran["n_av"].unique())
+    colours = dict(zip(sizes, plt_colours(len(sizes))))
+    fig, axes = subplots(1, max(len(cases), 1), figsize=(3.2 * max(len(cases), 1), 3.6),
+                         sharey=True)
+    for ax, (formulation, solver) in zip(axes[0], cases):
+        group = ran[(ran["formulation"] == formulation) & (ran["solver"] == solver)]
+        for n_av, line in group.groupby("n_av"):
+            line = line.sort_values("horizon")
+            ax.plot(line["horizon"], line["median_step_s"] * 1e3, "-", color=colours[n_av],
+                    label=f"{n_av} AV")
+            sampled = line["sampled"].astype(bool)
+            ax.plot(line["horizon"][~sampled], line["median_step_s"][~sampled] * 1e3, "o",
+                    color=colours[n_av], markersize=4)
+            ax.plot(line["horizon"][sampled], line["median_step_s"][sampled] * 1e3, "o",
+                    mfc="none", color=colours[n_av], markersize=4)
+        ax.set_title(f"{formulation}/{solver}", fontsize=9)
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("median step (ms)")
+        ax.set_xlabel("horizon N (steps)")
         ax.axhline(250.0, color="k", linewidth=0.8, linestyle=":")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=6, ncol=2)
-    axes[0, 0].set_title("GP-MPC step time against the horizon")
-    axes[0, 1].set_title("against the platoon size (dotted: the 0.25-s loop)")
+    axes[0, 0].set_ylabel("median GP-MPC step (ms)")
+    axes[0, -1].legend(fontsize=7, title="platoon", title_fontsize=7, loc="upper left",
+                       bbox_to_anchor=(1.02, 1.0))
     return save_figure(fig, stem)
+
+
+def plt_colours(count: int) -> list:
+    """``count`` colours of one sequential map, small platoons light, large ones dark."""
+    from matplotlib import colormaps
+
+    return [colormaps["viridis"](x) for x in np.linspace(0.85, 0.0, max(count, 1))]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -329,9 +301,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         params = json.loads(args.params)
+        speed = measure()
+        print(f"scaling: speed index {speed['speed']:.3f} (kernel {speed['kernel_s']:.4f} s)")
         table = scaling_table(params, ArxModel.read(args.arx),
                               GPPredictor.from_npz(args.gp_exact),
-                              GPPredictor.from_npz(args.gp_sparse))
+                              GPPredictor.from_npz(args.gp_sparse), speed["kernel_s"])
     except (ValueError, KeyError) as err:
         print(f"scaling: {err!r}", file=sys.stderr)
         return 2
@@ -342,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
         print(growth_exponents(table).to_string(index=False))
     if args.manifest_dir is not None:
         write_manifest(args.manifest_dir, "scaling", [args.arx, args.gp_exact, args.gp_sparse],
-                       [args.out, *figures], {"control": params})
+                       [args.out, *figures], {"control": params}, speed_index=speed)
     return 0
 
 

@@ -1,13 +1,23 @@
 # Helpers shared by the rules: config validation, per-variant parameters, target lists.
 
 import ast
+import copy
 import json
 from pathlib import Path
 
-from snakemake.utils import validate
+from snakemake.utils import update_config, validate
 
 from mixedplatoon.config import stage_params
 
+# A run preset (`--config preset=smoke`): its overrides, then the command line's again, so an
+# explicit --config value beats the preset's.
+PRESET = config.get("preset")
+if PRESET:
+    if PRESET not in config.get("presets", {}):
+        raise ValueError(f"config preset: {PRESET!r} is not defined under 'presets' "
+                         f"(defined: {sorted(config.get('presets', {}))})")
+    update_config(config, copy.deepcopy(config["presets"][PRESET]))
+    update_config(config, copy.deepcopy(workflow.config_settings.overwrite_config))
 validate(config, schema="../schemas/config.schema.yaml")
 
 PACKAGE = "src/mixedplatoon"
@@ -22,10 +32,13 @@ LOG_IDS = sorted(set(DATASET["train"]) | set(DATASET["test"]))
 # other, so two studies live side by side (README, "Your own data"). Every rule's paths start
 # with RESULTS; the checks and the report get it as --results.
 DEFAULT_DATASET = "g1"
-RESULTS = "results" if DATASET["name"] == DEFAULT_DATASET else f"results/{DATASET['name']}"
+# A preset's results go to results/<preset>/ (then the dataset's folder, as above).
+RESULTS = "/".join(["results", *([PRESET] if PRESET else []),
+                    *([DATASET["name"]] if DATASET["name"] != DEFAULT_DATASET else [])])
 # Top-level folders of results/ that a dataset's results/<name>/ must not land on.
-RESERVED_RESULT_DIRS = {*config["variants"], "logs", "benchmarks", "report", "generalisation"}
-if RESULTS != "results" and DATASET["name"] in RESERVED_RESULT_DIRS:
+RESERVED_RESULT_DIRS = {*config["variants"], *config.get("presets", {}), "logs", "benchmarks",
+                        "report", "generalisation"}
+if DATASET["name"] != DEFAULT_DATASET and DATASET["name"] in RESERVED_RESULT_DIRS:
     raise ValueError(
         f"config dataset.name: {DATASET['name']!r} would put its results in results/"
         f"{DATASET['name']}/, a folder of the default dataset's results; expected a name other "

@@ -1,6 +1,8 @@
 # Report: artifact checks against the contract and the bands of workflow/expected.yaml, then
 # results/summary.md beside the paper's numbers. Included last: it reads every other stage's
-# final targets. The HTML report: snakemake --report results/report.html
+# final targets. The checks never stop the run (the summary opens with their verdict, and the
+# run ends with it: onsuccess below); the gate is `python -m mixedplatoon.checks --strict`.
+# The HTML report: snakemake --report results/report.html
 
 STAGE_TARGETS = list(FINAL_TARGETS)
 
@@ -9,7 +11,8 @@ def checked_config_json(wildcards):
     """The configuration the checks and the summary read; where G1.mat and the published runs
     came from is left out (their checksums are pinned), so passing raw_mat or published_dir
     or not reruns nothing."""
-    return json.dumps({k: v for k, v in config.items() if k not in ("raw_mat", "published_dir")},
+    return json.dumps({k: v for k, v in config.items()
+                       if k not in ("raw_mat", "published_dir", "presets")},
                       sort_keys=True)
 
 
@@ -61,3 +64,31 @@ rule write_summary:
 
 
 FINAL_TARGETS += [RESULTS + "/checks.json", RESULTS + "/summary.md"]
+
+
+def print_checks_verdict(path):
+    """The checks' verdict as the run's last lines: every missed and warned band with its
+    value (results/summary.md opens with the same). The gate is a separate command."""
+    try:
+        checks = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        print(f"\nArtifact checks: {path} is missing or unreadable; run "
+              "python -m mixedplatoon.checks --strict")
+        return
+    bands = checks["bands"]
+    missed = [b for b in bands if b["status"] == "MISS"]
+    warned = [b for b in bands if b["status"] == "warn"]
+    print(f"\nArtifact checks ({path}): {'passed' if checks['passed'] else 'FAILED'}: "
+          f"{len(bands)} bands, {len(missed)} missed, {len(warned)} warnings, "
+          f"{len(checks['contract_problems'])} contract problems")
+    for b in missed + warned:
+        print(f"  {'MISSED' if b in missed else 'warning'} [{b['variant']}] {b['name']}: "
+              f"{b['metric']} = {b['value']}, band {b['band']}")
+    for problem in checks["contract_problems"]:
+        print(f"  contract: {problem}")
+    print(f"Summary: {Path(path).parent}/summary.md; the gate: python -m mixedplatoon.checks "
+          "--strict")
+
+
+onsuccess:
+    print_checks_verdict(RESULTS + "/checks.json")

@@ -79,6 +79,14 @@ properties:
     propertyNames: {pattern: "^[A-Za-z0-9_]+$"}
     additionalProperties: {$ref: "#/$defs/scenario"}
   monte_carlo: {$ref: "#/$defs/monte_carlo"}
+  preset:
+    description: a run preset of `presets` (e.g. smoke), merged into this config at start
+    type: [string, "null"]
+  presets:
+    description: named overrides of this config; results of a preset go to results/<preset>/
+    type: object
+    propertyNames: {pattern: "^[A-Za-z0-9_]+$"}
+    additionalProperties: {type: object}
 $defs:
   solver_name:                      # mixedplatoon.mpc_problem.SOLVERS
     enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt, piqp_native,
@@ -314,8 +322,8 @@ $defs:
       auto_sparse_min_accelerations: {type: integer, minimum: 1}
       scaling:
         type: object
-        required: [n_av, horizons, scenario, record_with, cases, jit_plan_function, max_case_s,
-                   budget_s, reference_sample_steps]
+        required: [n_av, horizons, scenario, record_with, cases, jit_plan_function,
+                   sample_steps]
         properties:
           n_av: {type: array, minItems: 1, items: {type: integer, minimum: 1}}
           horizons: {type: array, minItems: 1, items: {type: integer, minimum: 2}}
@@ -323,9 +331,7 @@ $defs:
           record_with: {$ref: "#/$defs/scaling_case"}
           cases: {type: array, minItems: 1, items: {$ref: "#/$defs/scaling_case"}}
           jit_plan_function: {type: boolean}
-          max_case_s: {type: number, exclusiveMinimum: 0}
-          budget_s: {type: number, exclusiveMinimum: 0}
-          reference_sample_steps: {type: integer, minimum: 0}
+          sample_steps: {type: integer, minimum: 1}
         additionalProperties: false
       solver_options:
         type: object
@@ -374,6 +380,7 @@ $defs:
     properties:
       formulation: {enum: [condensed, sparse]}
       solver: {$ref: "#/$defs/solver_name"}
+      sample_above_accelerations: {type: integer, minimum: 1}
     additionalProperties: false
   scenario:
     type: object

@@ -1,0 +1,47 @@
+"""A missed band never withholds results: the pipeline writes the summary and exits 0, the
+summary and the run's last lines show the miss, and only the gate
+(``python -m mixedplatoon.checks --strict``) exits non-zero.
+
+Runs the two report rules for real on a copy of the project whose other outputs are
+placeholders (``tests/test_workflow.py``'s completed copy): every artifact is unreadable, so
+this also shows that a broken artifact cannot stop the summary from being written.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from test_workflow import completed_copy, planned_jobs, project, snakemake  # noqa: F401
+
+pytestmark = pytest.mark.pipeline
+
+IMPOSSIBLE = {"name": "an impossible band", "metric": "identify/arx.json:dt", "max": -1.0}
+
+
+def test_an_impossible_band_is_reported_and_only_the_gate_fails(project):  # noqa: F811
+    path = project / "workflow/expected.yaml"
+    expected = yaml.safe_load(path.read_text())
+    expected["bands"] = [IMPOSSIBLE]
+    path.write_text(yaml.safe_dump(expected, sort_keys=False))
+    assert planned_jobs(project) == {"check_artifacts": 1, "write_summary": 1, "all": 1}
+
+    out = snakemake(project)          # raises unless the main command exits 0
+
+    summary = (project / "results/summary.md").read_text()
+    assert "Verdict: **FAILED**" in summary
+    assert "- MISSED [reference] an impossible band: `identify/arx.json:dt`" in summary
+    assert "- MISSED [consistent] an impossible band" in summary
+    assert "## Variant `consistent`" in summary and "## Pipeline timing" in summary
+    assert "Artifact checks (results/checks.json): FAILED" in out
+    assert "MISSED [reference] an impossible band: identify/arx.json:dt" in out
+
+    def gate(*args: str) -> int:
+        return subprocess.run([sys.executable, "-m", "mixedplatoon.checks", *args],
+                              cwd=project, capture_output=True, text=True).returncode
+
+    assert gate("--strict") == 1
+    assert gate() == 0

@@ -45,3 +45,26 @@ def test_an_impossible_band_is_reported_and_only_the_gate_fails(project):  # noq
 
     assert gate("--strict") == 1
     assert gate() == 0
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ({"variants": {"consistent": {"control": {"gp_sprad": "std"}}}},
+     "unknown key 'gp_sprad' (did you mean 'gp_spread'?)"),
+    ({"variants": {"consistent": {"control": {"p_def": 1.0}}}},
+     "variants.consistent.control.p_def: 1.0 is greater than or equal to the maximum of 1"),
+    ({"scenarios": {"stress_braking": {"reference_mps": [[0.0, 15.0], [5.0, 0.0], [3.0, 1.0]]}}},
+     "reference_mps times must start at 0 and increase"),
+])
+def test_a_config_mistake_stops_the_run_before_any_job_and_keeps_every_result(
+        project, override, message):  # noqa: F811
+    """The probes of issue 21: each used to pass start-up, fail inside its job and leave the
+    stage's earlier outputs deleted. Now the run is refused at parse time, nothing runs, and
+    every earlier output is still there."""
+    (project / "bad.yaml").write_text(yaml.safe_dump(override))
+    kept = sorted((project / "results/consistent/closed_loop").rglob("*"))
+    result = subprocess.run(["snakemake", "--cores", "1", "--configfile", "bad.yaml"],
+                            cwd=project, capture_output=True, text=True)
+    assert result.returncode != 0
+    assert message in result.stdout + result.stderr
+    assert "Select jobs to execute" not in result.stdout + result.stderr
+    assert kept and sorted((project / "results/consistent/closed_loop").rglob("*")) == kept

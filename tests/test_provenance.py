@@ -134,6 +134,22 @@ def test_verify_manifests_reports_a_missing_output(tmp_path):
     assert str(outs[0]) in problems[0] and "missing" in problems[0]
 
 
+def test_verify_manifests_reports_a_missing_input(tmp_path):
+    """A stage's input deleted after it ran (a Monte Carlo batch folder whose rows the
+    collection read) is a problem: the stage's outputs no longer follow from the disk."""
+    _, inp, _, manifest = _stage(tmp_path)
+    inp.unlink()
+    (problem,) = verify_manifests(tmp_path / "results")
+    assert problem == f"{manifest}: input {inp} is missing"
+
+
+def test_verify_manifests_reports_an_unreadable_manifest(tmp_path):
+    _, _, _, manifest = _stage(tmp_path)
+    manifest.write_text('{"outputs": ')
+    (problem,) = verify_manifests(tmp_path / "results")
+    assert problem.startswith(f"{manifest}: not valid JSON")
+
+
 def test_verify_manifests_without_any_manifest(tmp_path):
     problems = verify_manifests(tmp_path)
     assert problems == [f"no {MANIFEST_NAME} found under {tmp_path}"]

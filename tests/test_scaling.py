@@ -76,12 +76,14 @@ def test_a_case_samples_the_cells_its_config_names_and_is_compared_there(gps):
 
 
 def test_sample_index_is_fixed_and_evenly_spaced():
-    assert scaling.sample_index(61, 3) == [0, 30, 60]
+    assert scaling.sample_index(61, 3) == [10, 30, 50]
+    assert scaling.sample_index(61, 1) == [30]
     assert scaling.sample_index(4, 10) == [0, 1, 2, 3]
     case = {"formulation": "condensed", "solver": "daqp", "sample_above_accelerations": 200}
     assert scaling.timed_problems(case, 200, 61, 3) == list(range(61))
-    assert scaling.timed_problems(case, 201, 61, 3) == [0, 30, 60]
+    assert scaling.timed_problems(case, 201, 61, 3) == [10, 30, 50]
     assert scaling.timed_problems({"formulation": "sparse"}, 10**6, 5, 3) == list(range(5))
+    assert scaling.timed_problems({**case, "sample_steps": 1}, 201, 61, 3) == [30]
 
 
 def test_the_clock_decides_nothing(gps, monkeypatch):

@@ -271,10 +271,13 @@ defaults:
       record_with: {formulation: sparse, solver: dual_active_set}   # the closed loop whose problems are timed
       # formulation and solver; the first is the reference of max_accel_diff. Every case runs
       # in every cell, on every machine; a case with sample_above_accelerations times only
-      # sample_steps evenly spaced problems of a cell with more accelerations (n_av * N) than
-      # that (the dense condensed QP takes seconds a problem at 50 AVs, N = 30).
+      # sample_steps (its own, else the stage's) evenly spaced problems of a cell with more
+      # accelerations (n_av * N) than that. The dense condensed QP takes 0.16 s a problem at
+      # 200 accelerations, 2.7 s at 600 (20 AVs, N = 30) and 6 s at 500 (50 AVs, N = 10; DAQP's
+      # active set grows with the platoon): above 100 it solves one problem of the cell, timed,
+      # and the sparse cases' plans are compared with it there.
       cases:
-        - {formulation: condensed, solver: daqp, sample_above_accelerations: 200}
+        - {formulation: condensed, solver: daqp, sample_above_accelerations: 100, sample_steps: 1}
         - {formulation: sparse, solver: dual_active_set}
         - {formulation: sparse, solver: piqp_native}
         - {formulation: sparse, solver: piqp}    # CasADi's bundled PIQP, for comparison

@@ -172,13 +172,19 @@ bands:
     max: 1.2
 
   # --- controller scaling (issue 14) ---------------------------------------------------------
-  # Rows compared with the condensed reference (on every recorded problem, or on a sample where
-  # the condensed QP is too slow to time: compared_steps): each sparse solver's first
-  # accelerations equal the condensed QP's, and it fails no step. Both deterministic.
-  - name: sparse ({solver}) and condensed plans agree to 1e-6 on the recorded scaling problems
-    for_each: {solver: [dual_active_set, piqp_native]}
-    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver={solver}]:max_accel_diff"
+  # Rows compared with the condensed reference (on every recorded problem, or on the config's
+  # fixed sample where the condensed QP is too slow to time on all: compared_steps): each
+  # sparse solver's first accelerations equal the condensed QP's, and it fails no step. Both
+  # deterministic on one machine; the plans' last digits differ between machines (their
+  # floating-point kernels), so each band holds the solver's measured accuracy with margin:
+  # the dual active set 1.1e-8 (CI), PIQP at its tolerances 5.9e-7 here and 1.22e-6 on a
+  # machine 4x slower, so 1e-5.
+  - name: sparse (dual_active_set) and condensed plans agree to 1e-6 on the recorded scaling problems
+    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver=dual_active_set]:max_accel_diff"
     max: 1.0e-6
+  - name: sparse (piqp_native) and condensed plans agree to 1e-5 on the recorded scaling problems
+    metric: "tables/scaling.csv[status=ran,reference=condensed/daqp,formulation=sparse,solver=piqp_native]:max_accel_diff"
+    max: 1.0e-5
   - name: the sparse QP ({solver}) fails no step of the scaling stage
     for_each: {solver: [dual_active_set, piqp_native]}
     metric: "tables/scaling.csv[status=ran,formulation=sparse,solver={solver}]:failed_steps"

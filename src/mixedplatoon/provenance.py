@@ -139,21 +139,29 @@ def write_manifest(
 
 
 def verify_manifests(root: str | os.PathLike) -> list[str]:
-    """Check every output listed in the manifests under ``root``; return one line per mismatch."""
+    """Check every manifest under ``root``: each output and each input it lists must exist
+    with the sha256 it recorded. A missing input (a deleted Monte Carlo batch folder, say) or
+    an altered one means the stage's outputs no longer follow from what is on disk. Returns
+    one line per problem."""
     problems = []
     manifests = sorted(Path(root).rglob(MANIFEST_NAME))
     if not manifests:
         problems.append(f"no {MANIFEST_NAME} found under {root}")
     for manifest_path in manifests:
-        manifest = json.loads(manifest_path.read_text())
-        for out, expected in manifest.get("outputs", {}).items():
-            if not Path(out).exists():
-                problems.append(f"{manifest_path}: output {out} is missing")
-            elif (actual := sha256_of(out)) != expected:
-                problems.append(
-                    f"{manifest_path}: output {out} has sha256 {actual[:12]}..., "
-                    f"the manifest recorded {expected[:12]}... (file altered after the stage ran)"
-                )
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except ValueError as err:
+            problems.append(f"{manifest_path}: not valid JSON ({err})")
+            continue
+        for kind, what in (("outputs", "output"), ("inputs", "input")):
+            for path, expected in manifest.get(kind, {}).items():
+                if not Path(path).exists():
+                    problems.append(f"{manifest_path}: {what} {path} is missing")
+                elif (actual := sha256_of(path)) != expected:
+                    problems.append(
+                        f"{manifest_path}: {what} {path} has sha256 {actual[:12]}..., the "
+                        f"manifest recorded {expected[:12]}... (file altered after the stage "
+                        "ran)")
     return problems
 
 

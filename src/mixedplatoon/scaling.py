@@ -115,21 +115,22 @@ def time_case(params: Mapping[str, object], arx: ArxModel, n_av: int, gp_functio
 
 
 def sample_index(count: int, steps: int) -> list[int]:
-    """``steps`` evenly spaced indices of ``count`` recorded problems (all when fewer)."""
+    """``steps`` indices of ``count`` recorded problems, each the middle of one of ``steps``
+    equal parts of the run (all when fewer): one sample is the run's middle problem."""
     if steps >= count:
         return list(range(count))
-    return sorted({int(i) for i in np.linspace(0, count - 1, steps).round()})
+    return [int((i + 0.5) * count / steps) for i in range(steps)]
 
 
 def timed_problems(case: Mapping[str, object], n_acc: int, count: int,
                    sample_steps: int) -> list[int]:
     """The recorded problems a case times in a cell of ``n_acc`` accelerations: every one, or
-    ``sample_steps`` evenly spaced ones where the cell is larger than the case's
-    ``sample_above_accelerations`` (a dense QP too slow to time on all). Fixed by the config,
-    so every machine times the same problems."""
+    evenly spaced ones (the case's ``sample_steps``, else the stage's ``sample_steps``) where
+    the cell is larger than the case's ``sample_above_accelerations`` (a dense QP too slow to
+    time on all). Fixed by the config, so every machine times the same problems."""
     limit = case.get("sample_above_accelerations")
     if limit is not None and n_acc > int(limit):
-        return sample_index(count, sample_steps)
+        return sample_index(count, int(case.get("sample_steps", sample_steps)))
     return list(range(count))
 
 
@@ -250,6 +251,8 @@ def plot_scaling(table: pd.DataFrame, stem: Path) -> list[Path]:
     """Figure ``scaling_step_time``: small multiples, one panel per case (formulation/solver),
     the median step against the horizon N, one colour per platoon size; the dotted line is the
     0.25-s loop, open markers the sampled rows."""
+    from matplotlib.ticker import NullLocator
+
     from mixedplatoon.plotting import save_figure, subplots
 
     ran = table[table["status"] == "ran"]
@@ -272,6 +275,9 @@ def plot_scaling(table: pd.DataFrame, stem: Path) -> list[Path]:
         ax.set_title(f"{formulation}/{solver}", fontsize=9)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        horizons = sorted(int(n) for n in ran["horizon"].unique())
+        ax.set_xticks(horizons, [str(n) for n in horizons])
+        ax.xaxis.set_minor_locator(NullLocator())
         ax.set_xlabel("horizon N (steps)")
         ax.axhline(250.0, color="k", linewidth=0.8, linestyle=":")
         ax.grid(True, which="both", alpha=0.3)

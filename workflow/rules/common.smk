@@ -5,9 +5,9 @@ import copy
 import json
 from pathlib import Path
 
-from snakemake.utils import update_config, validate
+from snakemake.utils import update_config
 
-from mixedplatoon.config import stage_params
+from mixedplatoon.config import stage_params, validate_config
 
 # A run preset (`--config preset=smoke`): its overrides, then the command line's again, so an
 # explicit --config value beats the preset's.
@@ -18,7 +18,8 @@ if PRESET:
                          f"(defined: {sorted(config.get('presets', {}))})")
     update_config(config, copy.deepcopy(config["presets"][PRESET]))
     update_config(config, copy.deepcopy(workflow.config_settings.overwrite_config))
-validate(config, schema="../schemas/config.schema.yaml")
+validate_config(config, Path(workflow.basedir) / "workflow/schemas/config.schema.yaml",
+                dataset_dir=f"data/raw/{config['dataset']['name']}")
 
 PACKAGE = "src/mixedplatoon"
 # Timed jobs ask for this many threads so nothing runs beside them: Snakemake caps a job's

@@ -208,4 +208,7 @@ rule tabulate_safety:
         " --inputs {input.humans} 2>&1 | tee {log}"
 
 
+# The batches too: a deleted batch folder is planned again (`snakemake -n` shows it), so its
+# seeds can always be rerun.
 FINAL_TARGETS += expand(rules.tabulate_safety.output, variant=VARIANTS)
+FINAL_TARGETS += expand(mc_batch_files(), variant=VARIANTS)

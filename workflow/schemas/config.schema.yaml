@@ -26,7 +26,7 @@ properties:
     type: object
     required: [name, source, train, test]
     properties:
-      name: {type: string, pattern: "^[A-Za-z0-9_.-]+$"}
+      name: {type: string, pattern: "^[A-Za-z][A-Za-z0-9_]*$"}  # a plain identifier (a folder)
       source: {enum: [g1_mat, csv]}
       train: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
       test: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
@@ -87,6 +87,7 @@ properties:
     type: object
     propertyNames: {pattern: "^[A-Za-z0-9_]+$"}
     additionalProperties: {type: object}
+additionalProperties: false
 $defs:
   solver_name:                      # mixedplatoon.mpc_problem.SOLVERS
     enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt, piqp_native,
@@ -381,6 +382,7 @@ $defs:
       formulation: {enum: [condensed, sparse]}
       solver: {$ref: "#/$defs/solver_name"}
       sample_above_accelerations: {type: integer, minimum: 1}
+      sample_steps: {type: integer, minimum: 1}
     additionalProperties: false
   scenario:
     type: object

@@ -383,3 +383,47 @@ def test_resample_at_the_log_step_is_the_identity():
     sampled = resample(log, 0.1)
     assert len(sampled) == len(log)
     np.testing.assert_allclose(sampled["v_hv"], log["v_hv"], atol=1e-12)
+
+
+# --- plausibility: units, gaps, repeated and padded column names (issue 21) ---------------
+
+def test_time_in_milliseconds_is_refused(tmp_path):
+    frame = _frame(_good_log())
+    frame["t_s"] = 1000.0 * frame["t_s"].astype(float)
+    message = _refusal(_write_frame(frame, tmp_path / "1_RZ.csv"))
+    assert "median sample interval 100 s; expected at most 1 s" in message
+    assert "milliseconds" in message
+
+
+def test_a_pause_in_the_log_is_refused_with_its_row(tmp_path):
+    frame = _frame(_good_log())
+    t = frame["t_s"].astype(float).to_numpy().copy()
+    t[20:] += 60.0                                     # a 60-s pause before data row 21
+    frame["t_s"] = t
+    message = _refusal(_write_frame(frame, tmp_path / "1_RZ.csv"))
+    assert "row 21, column 't_s': a gap of 60.1 s" in message
+    assert "expected at most 5" in message
+
+
+def test_a_repeated_column_is_refused(tmp_path):
+    path = _write_frame(_frame(_good_log()), tmp_path / "1_RZ.csv")
+    lines = path.read_text().splitlines()
+    values = [line.split(",")[COLUMNS.index("v_hv")] for line in lines[1:]]
+    path.write_text("\n".join([lines[0] + ",v_hv"]
+                              + [f"{line},{v}" for line, v in zip(lines[1:], values)]) + "\n")
+    assert "column(s) ['v_hv'] appear more than once" in _refusal(path)
+
+
+def test_a_header_with_spaces_after_the_commas_is_read(tmp_path):
+    log = _good_log()
+    path = _write_frame(_frame(log), tmp_path / "1_RZ.csv")
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([", ".join(lines[0].split(",")), *lines[1:]]) + "\n")
+    read = read_log(path)
+    assert np.array_equal(read["v_hv"], log["v_hv"])
+
+
+def test_a_missing_column_message_shows_what_was_found(tmp_path):
+    frame = _frame(_good_log()).rename(columns={"v_hv": "v_human"})
+    message = _refusal(_write_frame(frame, tmp_path / "1_RZ.csv"))
+    assert "missing column(s) ['v_hv']" in message and "'v_human'" in message

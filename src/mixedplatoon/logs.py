@@ -12,6 +12,7 @@ human follows; ``v_hv, a_hv, p_hv`` the human-driven vehicle; ``aux`` the source
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 from pathlib import Path
@@ -26,6 +27,27 @@ VELOCITY_COLUMNS = ("v_av1", "v_av2", "v_hv")
 #: Plausible longitudinal velocities of a road vehicle (m/s); outside this a unit is wrong.
 VELOCITY_RANGE_MPS = (-1.0, 70.0)
 DESCRIPTION_NAME = "dataset.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleLimits:
+    """What a plausible log's sample interval looks like.
+
+    Attributes
+    ----------
+    max_median_s : float
+        The median interval between samples at most this (s): a log whose time is in
+        milliseconds has a median of about 100 "s".
+    max_gap_samples : float
+        No interval longer than this many median intervals: a pause in the recording would be
+        bridged by straight-line interpolation, inventing the samples in between.
+    """
+
+    max_median_s: float = 1.0
+    max_gap_samples: float = 5.0
+
+
+DEFAULT_LIMITS = SampleLimits()
 
 
 class LogValidationError(ValueError):
@@ -73,18 +95,30 @@ def scenario_of(log_id: str) -> str:
     return scenario
 
 
-def validate_frame(frame: pd.DataFrame, source: str) -> dict[str, np.ndarray]:
+def validate_frame(frame: pd.DataFrame, source: str,
+                   limits: SampleLimits = DEFAULT_LIMITS) -> dict[str, np.ndarray]:
     """Check a raw table against the schema and return its columns as float64 arrays.
+
+    Column names are compared without surrounding white space; a name given twice, a missing
+    column, a non-numeric or non-finite value, time that does not increase, an implausible
+    velocity and an implausible sample interval (``limits``) are refused.
 
     Raises
     ------
     LogValidationError
         naming ``source``, the column or the (1-based data) row, and what was expected.
     """
+    names = [str(c).strip() for c in frame.columns]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise LogValidationError(f"{source}: column(s) {twice} appear more than once; "
+                                 "expected each column once")
+    frame = frame.set_axis(names, axis=1)
     missing = [c for c in COLUMNS if c not in frame.columns]
     if missing:
         raise LogValidationError(
-            f"{source}: missing column(s) {missing}; expected columns {list(COLUMNS)}"
+            f"{source}: missing column(s) {missing}; expected columns {list(COLUMNS)}, "
+            f"found {names}"
         )
     columns = {}
     for name in COLUMNS:
@@ -114,6 +148,7 @@ def validate_frame(frame: pd.DataFrame, source: str) -> dict[str, np.ndarray]:
             f"increase (previous row {columns['t_s'][row - 2]} s); "
             "expected strictly increasing time"
         )
+    check_sample_interval(columns["t_s"], source, limits)
     low, high = VELOCITY_RANGE_MPS
     for name in VELOCITY_COLUMNS:
         outside = (columns[name] < low) | (columns[name] > high)
@@ -126,20 +161,48 @@ def validate_frame(frame: pd.DataFrame, source: str) -> dict[str, np.ndarray]:
     return columns
 
 
-def read_log(path: str | Path) -> DriverLog:
+def check_sample_interval(t_s: np.ndarray, source: str, limits: SampleLimits) -> None:
+    """Refuse a time column whose median sample interval or longest gap is implausible."""
+    steps = np.diff(t_s)
+    median = float(np.median(steps))
+    if median > limits.max_median_s:
+        raise LogValidationError(
+            f"{source}: column 't_s': median sample interval {median:g} s; expected at most "
+            f"{limits.max_median_s:g} s (is the time in milliseconds? t_s must be seconds)"
+        )
+    longest = int(np.argmax(steps))
+    if steps[longest] > limits.max_gap_samples * median:
+        raise LogValidationError(
+            f"{source}: row {longest + 2}, column 't_s': a gap of {steps[longest]:g} s after "
+            f"{t_s[longest]:g} s, {steps[longest] / median:.0f} median intervals; expected at "
+            f"most {limits.max_gap_samples:g} (a pause in the log would be interpolated over)"
+        )
+
+
+def read_header(path: Path) -> list[str]:
+    """The column names of a CSV as written (a UTF-8 byte-order mark removed)."""
+    with open(path, newline="", encoding="utf-8-sig") as handle:
+        return next(csv.reader(handle), [])
+
+
+def read_log(path: str | Path, limits: SampleLimits = DEFAULT_LIMITS) -> DriverLog:
     """Read and validate one CSV log; its id is the file stem."""
     path = Path(path)
     if not path.exists():
         raise LogValidationError(f"{path}: driver log not found")
     try:
-        frame = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        header = read_header(path)
+        frame = pd.read_csv(path, skipinitialspace=True)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,
+            StopIteration) as err:
         raise LogValidationError(f"{path}: not a readable CSV ({err})") from err
+    if len(header) == len(frame.columns):
+        frame = frame.set_axis(header, axis=1)   # pandas renames a repeated name to 'x.1'
     try:
         scenario_of(path.stem)
     except LogValidationError as err:
         raise LogValidationError(f"{path}: file name: {err}") from None
-    return DriverLog(path.stem, validate_frame(frame, str(path)))
+    return DriverLog(path.stem, validate_frame(frame, str(path), limits))
 
 
 def write_log(log: DriverLog, path: str | Path) -> None:

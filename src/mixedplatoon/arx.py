@@ -75,7 +75,13 @@ class ArxModel:
 
     @classmethod
     def read(cls, path: str | Path) -> ArxModel:
-        return cls.from_json(json.loads(Path(path).read_text()))
+        """The model of an ``arx.json``; an unreadable or incomplete file is a ValueError
+        naming it."""
+        try:
+            return cls.from_json(json.loads(Path(path).read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"{path}: not a readable ARX model (keys dt, c, b; "
+                             f"{type(err).__name__}: {err}); rerun the identify stage") from None
 
 
 def discretise(tf: TransferFunction, dt_s: float) -> ArxModel:

@@ -32,6 +32,7 @@ The GP's input at step k is ``a_{k-1} = (v_H[k-1], v_AV2[k-1])`` (eq. 4), built 
 from __future__ import annotations
 
 import dataclasses
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -164,7 +165,16 @@ class GPPredictor:
 
     @classmethod
     def from_npz(cls, path: str | Path) -> GPPredictor:
-        """Load and check an exported predictor."""
+        """Load and check an exported predictor; a file that is not one (truncated, not a
+        zip archive, a missing array) is a ValueError naming the file."""
+        try:
+            return cls._read_npz(path)
+        except (OSError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{path}: not a readable exported GP predictor (.npz) "
+                             f"({type(err).__name__}: {err}); rerun the gp stage") from None
+
+    @classmethod
+    def _read_npz(cls, path: str | Path) -> GPPredictor:
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in ("kind", *ARRAY_KEYS, *SCALAR_KEYS) if k not in data.files]
             if missing:

@@ -168,14 +168,14 @@ class GPPredictor:
         """Load and check an exported predictor; a file that is not one (truncated, not a
         zip archive, a missing array) is a ValueError naming the file."""
         try:
-            return cls._read_npz(path)
-        except (OSError, EOFError, zipfile.BadZipFile) as err:
+            data = np.load(path, allow_pickle=False)
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
             raise ValueError(f"{path}: not a readable exported GP predictor (.npz) "
                              f"({type(err).__name__}: {err}); rerun the gp stage") from None
-
-    @classmethod
-    def _read_npz(cls, path: str | Path) -> GPPredictor:
-        with np.load(path, allow_pickle=False) as data:
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: not a readable exported GP predictor (.npz): it holds "
+                             "one array, not an archive; rerun the gp stage")
+        with data:
             missing = [k for k in ("kind", *ARRAY_KEYS, *SCALAR_KEYS) if k not in data.files]
             if missing:
                 raise ValueError(f"{path}: exported GP predictor lacks arrays {missing} "

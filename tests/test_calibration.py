@@ -317,3 +317,38 @@ def test_export_with_a_mean_offset_equals_a_direct_gp_computation(tmp_path):
     assert export_calibrated(X, y, {**record, "beta": beta + 0.01}, ["b"]).mean_offset == \
         pytest.approx(beta, abs=1e-12)
 
+
+
+def test_calibrated_export_and_its_check_share_one_factorisation(monkeypatch):
+    """gp.calibrated_exact factorises K + r I once for the export and its check, and gives what
+    the export and the check give apart."""
+    from mixedplatoon import gp
+
+    X, y = _training_data(60, seed=5)
+    ls, ratio = 2.0, 0.2
+    record = {"lengthscale": ls, "noise_to_signal": ratio, "beta": 0.0, "training_logs": ["a"],
+              "outputscale": cal.profiled_outputscale(X, y, ls, ratio)}
+    points = gp.check_points(X, 30, 0)
+    alone = gp.export_calibrated(X, y, record, ["b"])
+    error = gp.calibrated_export_error(alone, X, y, record, points)
+    calls = []
+    weights = gp.constant_mean_gp_weights
+    monkeypatch.setattr(gp, "constant_mean_gp_weights", lambda *a: calls.append(a) or weights(*a))
+    monkeypatch.setattr(cal, "constant_mean_gp_weights", lambda *a: calls.append(a) or weights(*a))
+    predictor, summary = gp.calibrated_exact(X, y, record, ["b"], points)
+    assert len(calls) == 1
+    assert summary["export_error"] == error
+    for key in ("alpha", "var_minus", "points"):
+        assert np.array_equal(getattr(predictor, key), getattr(alone, key))
+    assert predictor.mean_offset == alone.mean_offset
+
+
+def test_the_calibration_stage_loads_no_torch():
+    """It builds the gp stage's training set (mixedplatoon.scoring.residual_data) without the
+    gp stage's torch, which takes seconds to load."""
+    import subprocess
+    import sys
+
+    code = ("import sys, mixedplatoon.calibrate_plant; "
+            "sys.exit('torch' in sys.modules or 'gpytorch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

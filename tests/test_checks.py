@@ -99,7 +99,7 @@ def write_results(root: Path) -> Path:
                           "max_step_s": 2e-4, "std_step_s": 1e-5, "control_cost": 5e4,
                           "failed_steps": 0, "slack_steps": 0, "max_slack_m": 0.0,
                           "max_tightening_m": 0.0, "steps": 4, "timing_repeats": 1,
-                          "max_step_any_repeat_s": 2e-4})
+                          "max_step_any_repeat_s": 2e-4, "retried_steps": 0})
     pd.DataFrame(table).to_csv(vdir / "tables/closed_loop.csv", index=False)
     for stem in ("a", "b"):
         (vdir / f"figures/{stem}.png").write_bytes(b"png")

@@ -16,12 +16,19 @@ from mixedplatoon import bench_mpc, closed_loop, closed_loop_tables, sensitivity
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import SOLVER_BENCHMARK_COLUMNS, trace_columns
 from mixedplatoon.gp_predict import exact_mean_predictor
-from mixedplatoon.human import ArxGpHuman
-from mixedplatoon.metrics import control_cost, summarise
-from mixedplatoon.mpc import FALLBACK_STATUSES, STATUS_SLACK, MpcController, MpcSettings
+from mixedplatoon.human import ArxGpHuman, start_lanes
+from mixedplatoon.metrics import control_cost, retried_steps, summarise
+from mixedplatoon.mpc import (
+    FALLBACK_STATUSES,
+    RETRY_SOLVER_OPTIONS,
+    STATUS_SLACK,
+    MpcController,
+    MpcSettings,
+)
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.simulation import (
     LoopSettings,
+    PlatoonLanes,
     closed_loop_steps,
     measurement,
     simulate,
@@ -100,6 +107,30 @@ def test_measurement_delays_the_hv_velocity_only():
     early = measurement(1, sc, s, LoopSettings(1, True, 0.0), t, zeros, v_av, np.zeros(n), v_hv)
     assert early.v_hv_mps == 300.0 and list(early.v_hv_hist_mps) == [0.0] * 4   # before t = 0
     assert list(early.v_ref_mps) == list(sc.reference(0.25 + 0.25 * np.arange(7)))
+
+
+@pytest.mark.parametrize(("delay", "preview"), [(0, False), (1, True), (2, False)])
+def test_loop_states_measure_what_measurement_defines(gps, delay, preview):
+    """The loops' views into their padded arrays (PlatoonLanes.measurement and .measured,
+    what closed_loop_steps and the Monte Carlo's lanes hand the controller) hold at every step
+    what measurement() defines from the run's samples, lane by lane, to the bit."""
+    s = MpcSettings.from_params(CONTROL)
+    sc = Scenario.from_config("m", {**SCENARIO, "initial_velocities_mps": [3.0, 4.0, 5.0]})
+    loop = LoopSettings(delay, preview, 0.0)
+    state = PlatoonLanes(sc, s, loop, 2)
+    state.start()
+    plants = start_lanes(ArxGpHuman(ARX, gps[0], 0.0), sc.v0_hv_mps, sc.v0_av_mps[-1], [None] * 2)
+    rng = np.random.default_rng(2)
+    for k in range(state.K):
+        state.advance(k, rng.uniform(-2.0, 2.0, (2, 2)), plants)
+    for lane in range(2):
+        samples = [state.lane(name, lane) for name in ("p_av", "v_av", "p_hv", "v_hv")]
+        for k in range(state.K):
+            want = measurement(k, sc, s, loop, state.t_s, *samples)
+            got, measured = state.measurement(k, lane), state.measured(k)
+            for field, a, b, c in zip(want._fields, want, got, measured):
+                row = np.broadcast_to(c, (2, *np.shape(c)[-1:]))[lane]
+                assert np.array_equal(a, b) and np.array_equal(np.ravel(a), row), (field, k)
 
 
 @pytest.mark.parametrize("n_av", [1, 3, 5])
@@ -353,9 +384,45 @@ def test_summary_counts_the_final_state(gps):
     frame = pd.DataFrame({"t": [0.0], "v_ref": [0.0], "p_av1": [10.0], "v_av1": [0.0],
                           "a_av1": [0.0], "p_hv": [-15.0], "v_hv": [0.0], "gap_hv": [25.0],
                           "tightening": [0.0], "step_s": [1e-4], "status": ["ok"],
-                          "slack_m": [0.0]})
+                          "slack_m": [0.0], "solver_status": [""]})
     row = summarise(frame, {"p_av": [30.0], "p_hv": 12.0}, "x", "nominal", 1, s)
     assert row["final_p_av1"] == 30.0 and row["min_gap_hv"] == 18.0
+
+
+def test_retried_steps_count_the_steps_the_retry_answered():
+    """A step counts when its solver status starts with the retry's prefix and it did not
+    fall back; a retry that failed too (a fallback) is a failed step only."""
+    retried = "piqp_native retry: dual_active_set: iteration limit"
+    frame = pd.DataFrame({
+        "status": ["ok", "ok", "slack", "fallback_brake", "fallback_shift"],
+        "solver_status": ["", retried, retried,
+                          "dual_active_set: iteration limit; piqp_native retry: "
+                          "PIQP_MAX_ITER_REACHED", retried]})
+    assert retried_steps(frame) == 2
+
+
+def test_a_closed_loop_answered_by_the_retry_has_no_failed_step(gps):
+    """The dual active-set method allowed no step (it solves only a problem whose
+    equality-constrained minimiser violates nothing; here the first seconds' are not: the
+    lead accelerates at its bound, the others close up to gaps of 20.5 m): PIQP answers every
+    other problem, and the closed-loop row counts those steps as retried, none as failed."""
+    exact, sparse = gps
+    options = {**CONTROL["solver_options"], "dual_active_set": {"max_iter": 0},
+               "piqp_native": RETRY_SOLVER_OPTIONS["piqp_native"]}
+    params = {**CONTROL, "formulation": "sparse", "sparse_solver": "dual_active_set",
+              "solver_options": options}
+    s = MpcSettings.from_params(params)
+    sc = Scenario.from_config("r", {**SCENARIO, "duration_s": 3.0, "reference_mps": [[0.0, 35.0]],
+                                    "initial_positions_m": [0.0, -20.5, -41.0],
+                                    "initial_velocities_mps": 10.0})
+    trace = simulate(sc, MpcController.for_predictor(s, ARX, 2, sparse),
+                     ArxGpHuman(ARX, exact, 0.0), LoopSettings.from_params(params))
+    frame = trace.to_frame()
+    row = summarise(frame, trace.final_state(), "r", "gpmpc", 2, s)
+    answered = [status.startswith("piqp_native retry: dual_active_set: iteration limit")
+                for status in frame["solver_status"]]
+    assert row["failed_steps"] == 0 and row["steps"] == 12
+    assert row["retried_steps"] == sum(answered) >= 4     # the start, at the bounds
 
 
 def test_solver_benchmark_reports_each_case(gps):
@@ -381,7 +448,9 @@ def test_loop_arx_rounding_reaches_mpc_and_plant(gps):
     loop = LoopSettings(0, False, 0.0, arx_round_decimals=4)
     assert loop.loop_arx(full) == ARX
     assert LoopSettings(0, False, 0.0).loop_arx(full) is full
-    sc = Scenario.from_config("r", {**SCENARIO, "duration_s": 3.0})
+    sc = Scenario.from_config("r", {**SCENARIO, "duration_s": 3.0, "reference_mps": [[0.0, 35.0]],
+                                    "initial_positions_m": [0.0, -20.5, -41.0],
+                                    "initial_velocities_mps": 10.0})
     runs = run_controllers(full, exact, sparse, {**CONTROL, "arx_round_decimals": 4}, sc)
     assert runs["gpmpc"][1]["arx"] == ARX.to_json()
 
@@ -406,6 +475,29 @@ def test_sensitivity_cases_change_the_plant_and_settings(gps):
     with pytest.raises(ValueError, match="plant 'gp'"):
         sensitivity.sensitivity_table(ARX, exact, sparse, None, CONTROL, sc,
                                       [{"label": "bad", "plant": "gp"}])
+
+
+def test_sensitivity_cases_share_controllers_and_run_untimed(gps, monkeypatch):
+    """Cases with the same control keys reuse one build of each controller, and a reused
+    controller takes the decisions of a fresh one; the cases run timing_repeats times."""
+    exact, sparse = gps
+    sc = Scenario.from_config("s", {**SCENARIO, "duration_s": 5.0})
+    cases = [{"label": "as configured"}, {"label": "no GP", "plant": "none"},
+             {"label": "delayed", "control": {"hv_velocity_delay_steps": 1}},
+             {"label": "sparse plant", "plant": "sparse"}]
+    builds = []
+    build = timing.build_controller
+    monkeypatch.setattr(timing, "build_controller", lambda *a: builds.append(a[1]) or build(*a))
+    shared = sensitivity.sensitivity_table(ARX, exact, sparse, None, CONTROL, sc, cases,
+                                           timing_repeats=1)
+    assert builds == ["nominal", "gpmpc"] * 2        # as configured, then delayed
+    assert (shared["timing_repeats"] == 1).all()
+    fresh = pd.concat([sensitivity.sensitivity_table(ARX, exact, sparse, None, CONTROL, sc,
+                                                     [case], timing_repeats=1)
+                       for case in cases], ignore_index=True)
+    assert len(builds) == 4 + 2 * len(cases)
+    outcome = [c for c in shared.columns if not c.endswith("_s")]
+    pd.testing.assert_frame_equal(shared[outcome], fresh[outcome])
 
 
 def _targets(exact):

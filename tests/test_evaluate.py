@@ -99,8 +99,8 @@ def test_arx_rows_equal_the_identification_stage(predictors):
 
 def test_timing_table_has_every_model_and_size(predictors):
     inputs = np.random.default_rng(0).uniform(0, 20, size=(50, 2))
-    timing = {"points": [1, 7], "calls": 150, "warmup_calls": 5, "max_seconds": 10.0,
-              "rounds": 3, "seed": 0}
+    timing = {"points": [1, 7], "calls": 150, "warmup_calls": 5, "rounds": 3, "seed": 0,
+              "paths": ["numpy", "controller"]}
     table = evaluate.timing_table(predictors, inputs, timing)
     assert list(table.columns) == ["model", "points", "seconds_per_call", "path"]
     assert list(zip(table["model"], table["points"], table["path"])) == [
@@ -120,13 +120,72 @@ def test_controller_path_computes_what_the_predictor_does(predictors):
     evaluate.controller_gp_call(sparse, 7)(x)          # runs on a (points, 2) query
 
 
-def test_timing_counts_calls_within_the_budget(predictors):
+def test_timing_makes_the_configured_number_of_calls_whatever_the_clock(predictors,
+                                                                         monkeypatch):
+    """The clock measures the calls but never decides how many run (no time budget), so the
+    table's rows are the same on every machine: here each call seems to take an hour."""
     pool = evaluate.query_pool(np.zeros((10, 2)), 7, 4, 0)
     assert [x.shape for x in pool] == [(7, 2)] * 4
-    times = evaluate.call_times(predictors["exact"].predict, pool, 300, 0, 100.0)
-    assert len(times) == 300 and (times > 0).all()
-    assert len(evaluate.call_times(predictors["exact"].predict, pool, 300, 0, 0.0,
-                                   min_calls=40)) == 40
+    clock = iter(np.arange(0.0, 1e7, 3600.0))
+    monkeypatch.setattr(evaluate.time, "perf_counter", lambda: float(next(clock)))
+    times = evaluate.call_times(predictors["exact"].predict, pool, 300, 2)
+    assert len(times) == 300 and (times == 3600.0).all()
+
+
+def test_numpy_path_alone_compiles_nothing(predictors, monkeypatch, capsys):
+    """A split's smoke timing (paths: numpy) builds no CasADi function; each case makes
+    ``calls`` calls, rounded up to whole rounds."""
+    def no_casadi(*args):
+        raise AssertionError("the controller path was built")
+
+    monkeypatch.setattr(evaluate, "controller_gp_call", no_casadi)
+    timing = {"points": [1, 7], "calls": 10, "warmup_calls": 0, "rounds": 3, "seed": 0,
+              "paths": ["numpy"]}
+    table = evaluate.timing_table(predictors, np.zeros((5, 2)), timing)
+    assert list(zip(table["model"], table["points"], table["path"])) == [
+        ("exact", 1, "numpy"), ("exact", 7, "numpy"), ("sparse", 1, "numpy"),
+        ("sparse", 7, "numpy")]
+    assert capsys.readouterr().out.count("over 12 calls in 3 round(s)") == 4
+    with pytest.raises(evaluate.EvaluationError, match=r"'timing\.paths'"):
+        evaluate.timing_cases(predictors, [1], ("numba",))
+
+
+def test_the_stage_loads_casadi_only_to_time_the_controller_path():
+    """A split's evaluation times the numpy path only: importing the stage loads no CasADi
+    (nor torch: only the exported predictors are used)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, mixedplatoon.evaluate; "
+            "sys.exit(any(m in sys.modules for m in ('casadi', 'torch')))")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+# --- figures ---------------------------------------------------------------------------------
+
+def test_figures_are_cropped_as_savefig_tight_crops_them(tmp_path, predictors, monkeypatch):
+    """save_figure finds the tight box once for both files; the PNG is byte for byte what
+    savefig(bbox_inches="tight") writes, and the PDF has the same page size to a point."""
+    import matplotlib.pyplot as plt
+
+    from mixedplatoon import plotting
+
+    p = evaluate.predict_log(MODEL, predictors, hv_log("1_BB", 0))
+    figures = []
+    with monkeypatch.context() as patched:
+        patched.setattr(plotting, "save_figure", lambda fig, stem: figures.append(fig) or [])
+        evaluate.plot_log(p, evaluate.rmse_table([p]), 2.0, tmp_path / "unused")
+    fig = figures[0]
+    for ext in ("png", "pdf"):
+        fig.savefig(tmp_path / f"tight.{ext}", dpi=plotting.PNG_DPI, bbox_inches="tight")
+    plotting.save_figure(fig, tmp_path / "ours")
+    assert (tmp_path / "ours.png").read_bytes() == (tmp_path / "tight.png").read_bytes()
+    assert not plt.fignum_exists(fig.number)
+    sizes = []
+    for name in ("tight.pdf", "ours.pdf"):
+        box = (tmp_path / name).read_bytes().split(b"/MediaBox [")[1].split(b"]")[0]
+        sizes.append([float(v) for v in box.split()])
+    np.testing.assert_allclose(sizes[0], sizes[1], atol=1.0)
 
 
 # --- command line ----------------------------------------------------------------------------
@@ -161,7 +220,7 @@ def run_cli(work: Path, params: dict) -> int:
 
 def quick(params: dict, **changes) -> dict:
     params = json.loads(json.dumps(params))
-    params["timing"].update(calls=120, warmup_calls=5, max_seconds=0.5, rounds=2)
+    params["timing"].update(calls=120, warmup_calls=5, rounds=2)
     params.update(changes)
     return params
 

@@ -15,14 +15,14 @@ import sys
 import pytest
 import yaml
 
-from test_workflow import completed_copy, planned_jobs, project, snakemake  # noqa: F401
+from test_workflow import planned_jobs, snakemake
 
 pytestmark = pytest.mark.pipeline
 
 IMPOSSIBLE = {"name": "an impossible band", "metric": "identify/arx.json:dt", "max": -1.0}
 
 
-def test_an_impossible_band_is_reported_and_only_the_gate_fails(project):  # noqa: F811
+def test_an_impossible_band_is_reported_and_only_the_gate_fails(project):
     path = project / "workflow/expected.yaml"
     expected = yaml.safe_load(path.read_text())
     expected["bands"] = [IMPOSSIBLE]
@@ -56,7 +56,7 @@ def test_an_impossible_band_is_reported_and_only_the_gate_fails(project):  # noq
      "reference_mps times must start at 0 and increase"),
 ])
 def test_a_config_mistake_stops_the_run_before_any_job_and_keeps_every_result(
-        project, override, message):  # noqa: F811
+        project, override, message):
     """The probes of issue 21: each used to pass start-up, fail inside its job and leave the
     stage's earlier outputs deleted. Now the run is refused at parse time, nothing runs, and
     every earlier output is still there."""

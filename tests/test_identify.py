@@ -95,6 +95,39 @@ def test_tf_response_delays_a_step_by_td():
     assert y[-1] == pytest.approx(5.0, abs=1e-3)
 
 
+@pytest.mark.parametrize("tf", [AUTHORS_TF, TransferFunction(1.0, 0.0, 1.0, 0.7, 1.0),
+                                TransferFunction(0.0, 3.0, 2.0, 0.5, 0.2),
+                                TransferFunction(1.3, 1e-300, 0.1, 2.0, 0.0)])
+def test_rational_coefficients_are_python_controls(tf):
+    """The response's coefficients without building the python-control object are exactly the
+    object's (leading zeros dropped, a zero numerator over 1), so the fit's numbers are the
+    same to the last bit."""
+    rational = tf.rational_part()
+    num, den = tf.rational_coefficients()
+    for ours, theirs in ((num, rational.num[0][0]), (den, rational.den[0][0])):
+        assert ours.dtype == theirs.dtype and np.array_equal(ours, theirs)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_free_run_is_lfilter_to_the_last_bit_without_loading_scipy_signal(seed):
+    """The ARX from a zero history is scipy.signal.lfilter's result, bit for bit (every stage
+    scores with it), and running it loads no scipy.signal (a second of start-up)."""
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(seed)
+    tf = TransferFunction(*rng.uniform([0.5, 0.0, 0.1, 0.05, 0.0], [1.5, 20.0, 20.0, 2.0, 2.0]))
+    model = discretise(tf, rng.choice([0.1, 0.25]))
+    u = 15.0 + 5.0 * rng.standard_normal(400)
+    expected = signal.lfilter(np.concatenate([[0.0], model.b]), np.concatenate([[1.0], model.c]),
+                              u)
+    assert free_run(model, u).tobytes() == expected.tobytes()
+    code = ("import sys, numpy as np; from mixedplatoon.arx import ArxModel, free_run; "
+            "free_run(ArxModel(0.25, (0.1, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)), np.ones(9)); "
+            "sys.exit('scipy.signal' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
 # --- driver-mean profiles ----------------------------------------------------------------------
 
 def test_mean_profiles_average_per_scenario_and_end_with_the_shortest_log():

@@ -5,6 +5,7 @@ the batching, and the config is refused where it cannot work."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import yaml
 from mixedplatoon import monte_carlo
 from mixedplatoon.human import (
     ArxGpHuman,
+    ArxLanes,
     GpMean,
     GpSampleHuman,
     PredictiveStdGrid,
@@ -29,7 +31,7 @@ from mixedplatoon.monte_carlo import (
     run_seeds,
     step_ranges,
 )
-from mixedplatoon.mpc import MpcController, MpcSettings
+from mixedplatoon.mpc import FALLBACK_STATUSES, MpcController, MpcSettings
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.simulation import LoopSettings, simulate
 from test_mpc import ARX, CONTROL, synthetic_gp
@@ -61,6 +63,20 @@ def test_gp_mean_is_mean_one_to_the_bit(gps):
     mean = GpMean(gps[0])
     points = np.random.default_rng(3).uniform(-5.0, 40.0, (500, 2))
     assert all(mean(a, b) == gps[0].mean_one(a, b) for a, b in points)
+
+
+def test_one_point_prediction_is_predict_to_the_bit():
+    """The std table's exact queries (GPPredictor.predict_one, the product with L^-1 by blocks
+    over its non-zero rows) give predict()'s mean and variance to the bit; for an exact GP
+    large enough to gain, the blocks are in use."""
+    exact = synthetic_gp("exact", n=600, seed=2)     # L^-1 as the GP stage exports it:
+    gp = dataclasses.replace(exact, var_minus=np.tril(exact.var_minus))   # zeros above
+    assert gp._one_point_product is not None and gp._one_point_product.saving > 0.3
+    points = np.random.default_rng(4).uniform(-10.0, 45.0, (100, 2))
+    for include_noise in (False, True):
+        for x in points:                  # predict() of one point: a matrix-vector product
+            mean, var = gp.predict(x, include_noise=include_noise)
+            assert gp.predict_one(x, include_noise) == (mean[0], var[0])
 
 
 def test_std_grid_interpolates_the_exact_std_and_answers_outside_exactly(gps, grid):
@@ -146,6 +162,64 @@ def test_lean_loop_runs_are_the_closed_loop_runs(gps, overrides):
         below = np.flatnonzero(gap < c.settings.gap_m)
         assert row["violation_steps"] == len(below) and row["any_violation"] == int(len(below) > 0)
         assert parse_step_ranges(row["violated_steps"]) == below.tolist()
+
+
+@pytest.mark.parametrize("overrides", [
+    {},
+    {"hv_velocity_delay_steps": 1, "reference_preview": True},
+    {"solver_options": {"daqp": {"daqp": {"iter_limit": 30}}}},    # some solves fail
+    {"feasibility_tol": -1.0},                 # every plan off its bounds: every step falls back
+])
+def test_runs_stepped_together_are_the_runs_alone(gps, grid, overrides):
+    """The Monte Carlo's lanes (one solver for the problems of every lane, the plans rolled out
+    in one mapped call, the plants' arithmetic on all lanes at once) give, lane by lane and to
+    the bit, the closed loop that simulate() runs alone (MpcController.solve per step, one
+    plant), also where solves fail or plans fall back (those lanes go to solve())."""
+    sc = Scenario.from_config("t", SCENARIO)
+    loop = LoopSettings.from_params({**CONTROL, **overrides})
+    seeds = [4, 11, 5]
+    humans = [GpSampleHuman(ARX, gps[0], grid, 0.0),
+              ResidualReplayHuman(ARX, (np.linspace(-1.0, 1.0, 30), np.full(12, 0.5)), 5, 0.0)]
+    failed = 0
+    for human in humans:
+        for c in controllers(gps, **overrides).values():
+            lean = LeanLoop(sc, c, loop, lanes=len(seeds))
+            rows = lean.run_lanes(human, seeds)
+            for lane, seed in enumerate(seeds):
+                alone, trace = simulate(sc, c, human, loop, seed=seed), lean.trace(lane)
+                for name, got, want in [("p_av", lean.last("p_av", lane), alone.p_av_m),
+                                        ("v_av", lean.last("v_av", lane), alone.v_av_mps),
+                                        ("a_av", lean.last("a_av", lane), alone.a_av_mps2[:-1]),
+                                        ("p_hv", trace["p_hv"], alone.p_hv_m),
+                                        ("v_hv", trace["v_hv"], alone.v_hv_mps)]:
+                    np.testing.assert_array_equal(got, want, err_msg=f"{name}, seed {seed}")
+                fallbacks = sum(s in FALLBACK_STATUSES for s in alone.status)
+                assert rows[lane]["failed_steps"] == fallbacks
+                failed += fallbacks
+    assert (failed > 0) == bool(overrides.get("solver_options") or "feasibility_tol" in overrides)
+
+
+@pytest.mark.parametrize("vecdot", [True, False])
+def test_lane_arithmetic_is_the_one_point_arithmetic(gps, monkeypatch, vecdot):
+    """The plant's vectorised parts against their one-point references, to the bit: the GP
+    mean at many points (GPPredictor.mean_one), the ARX step of many lanes (np.dot per lane);
+    with numpy's vecdot and without it (numpy < 2)."""
+    if not vecdot:
+        monkeypatch.delattr(np, "vecdot", raising=False)
+    mean = GpMean(gps[0])
+    points = np.random.default_rng(5).uniform(-5.0, 40.0, (170, 2))   # more than one chunk
+    at = mean.at(points[:, 0], points[:, 1])
+    assert mean.chunk < len(points)
+    assert all(a == gps[0].mean_one(x0, x1) for a, (x0, x1) in zip(at, points))
+    lanes = ArxLanes(ARX, 5, 12.0, 14.0)
+    rng = np.random.default_rng(6)
+    hist, last = np.full((5, 4), 12.0), np.full((5, 4), 14.0)
+    for _ in range(10):
+        v_last = rng.uniform(0.0, 30.0, 5)
+        last = np.column_stack([v_last, last[:, :-1]])
+        want = [-np.dot(ARX.c, h) + np.dot(ARX.b, u) for h, u in zip(hist, last)]
+        np.testing.assert_array_equal(lanes.arx_step(v_last), want)
+        hist = np.column_stack([want, hist[:, :-1]])
 
 
 def test_rows_do_not_depend_on_how_the_seeds_are_batched(gps, grid):

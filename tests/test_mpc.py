@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
+from mixedplatoon import mpc
 from mixedplatoon.arx import ArxModel
+from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function
 from mixedplatoon.mpc import (
     FALLBACK_STATUSES,
+    RETRY_SOLVER_OPTIONS,
     STATUS_FALLBACK_BRAKE,
     STATUS_FALLBACK_SHIFT,
     STATUS_OK,
@@ -337,6 +342,65 @@ def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
     no_plan = step(failing, meas, None)
     assert no_plan.status == STATUS_FALLBACK_BRAKE
     np.testing.assert_allclose(no_plan.a_av_mps2, braking_accelerations(meas.v_av_mps, s))
+
+
+def sparse_settings(**active_set) -> MpcSettings:
+    """The sparse QP with the dual active-set method (``active_set``: its options) and PIQP's
+    configured options."""
+    options = {**CONTROL["solver_options"], "dual_active_set": {"tol": 1e-9, **active_set},
+               "piqp_native": RETRY_SOLVER_OPTIONS["piqp_native"]}
+    return settings(formulation="sparse", sparse_solver="dual_active_set", solver_options=options)
+
+
+def test_a_failed_active_set_solve_is_answered_by_piqp(sparse_gp):
+    """The dual active-set method allowed one step (it cannot finish): PIQP, the retry, solves
+    the same problem; the step is not a failed one, its status names the retry and why, and
+    its plan is PIQP's own. The retry solver, set up at the first failure, serves the next."""
+    capped = controller(sparse_settings(max_iter=1), 3, sparse_gp)
+    reference = controller(dataclasses.replace(sparse_settings(), sparse_solver="piqp_native",
+                                               sparse_solver_options=RETRY_SOLVER_OPTIONS[
+                                                   "piqp_native"]), 3, sparse_gp)
+    assert capped.settings.solver == "dual_active_set"
+    assert reference.settings.solver == "piqp_native"
+    gp = GpTerms.of(np.full(7, 0.3), np.full(7, 0.4))
+    retry = None
+    for seed in (3, 4):
+        meas = measurement(3, v=12.0, gap=21.0, hv_gap=19.0, v_ref=30.0, seed=seed)
+        plan, expected = capped.solve(meas, gp, None), reference.solve(meas, gp, None)
+        assert not plan.failed and not expected.failed
+        assert plan.solver_status == "piqp_native retry: dual_active_set: iteration limit"
+        np.testing.assert_allclose(plan.a_av_mps2, expected.a_av_mps2, atol=1e-9)
+        np.testing.assert_allclose(plan.lam_g, expected.lam_g, atol=1e-9)
+        retry = retry or capped._retry_solver
+        assert capped._retry_solver is retry
+
+
+def test_a_failed_retry_falls_back_naming_both_failures(sparse_gp, monkeypatch):
+    monkeypatch.setitem(RETRY_SOLVER_OPTIONS, "piqp_native", {"max_iter": 1, "retry": []})
+    capped = controller(sparse_settings(max_iter=1), 3, sparse_gp)
+    plan = capped.solve(measurement(3, seed=3), None, None)
+    assert plan.status == STATUS_FALLBACK_BRAKE
+    assert plan.solver_status == ("dual_active_set: iteration limit; piqp_native retry: "
+                                  "PIQP_MAX_ITER_REACHED")
+
+
+def test_no_retry_for_a_solver_that_has_none(sparse_gp, monkeypatch):
+    """Only the solvers of RETRY_SOLVERS are retried with another: without an entry, a failed
+    dual active-set solve is repeated by a reset solver and falls back."""
+    monkeypatch.delitem(mpc.RETRY_SOLVERS, "dual_active_set")
+    plan = controller(sparse_settings(max_iter=1), 3, sparse_gp).solve(measurement(3, seed=3),
+                                                                       None, None)
+    assert plan.failed
+    assert plan.solver_status == "iteration limit; after reset: iteration limit"
+
+
+@pytest.mark.parametrize("variant", sorted(load_config()["variants"]))
+def test_the_retry_solver_options_are_the_configured_ones(variant):
+    """RETRY_SOLVER_OPTIONS repeats control.solver_options (MpcSettings keeps only the chosen
+    solver's options): they must not drift apart."""
+    configured = stage_params(load_config(), variant, "control")["solver_options"]
+    for solver, options in RETRY_SOLVER_OPTIONS.items():
+        assert options == configured[solver]
 
 
 def test_ipopt_hitting_its_iteration_limit_is_a_failure(sparse_gp):

@@ -179,3 +179,51 @@ def test_a_non_finite_cost_is_reported_not_called_infeasible():
     qp["c"][2] = np.nan
     _, sol = solve(qp)
     assert sol.status == "non-finite iterate" and sol.x is None
+
+
+def test_the_schur_inverse_follows_appends_removals_and_releases():
+    """The inverse of S kept by the active set (bordering on append, deletion on removal,
+    Sherman-Morrison on a released slack) stays the inverse, member by member."""
+    from mixedplatoon.qp_active_set import _ActiveSet
+
+    rng = np.random.default_rng(0)
+    L = rng.normal(size=(30, 30))
+    M = L @ L.T + 30 * np.eye(30)                 # the Schur complement of 30 candidates
+    W, members = _ActiveSet(rows=2, capacity=4), []
+
+    def check():
+        S = M[np.ix_(members, members)]
+        np.testing.assert_allclose(W.S, S, atol=1e-12)
+        np.testing.assert_allclose(W.S_inv @ S, np.eye(len(members)), atol=1e-9)
+
+    for i in range(30):
+        column = M[members, i]
+        r = W.S_inv @ column
+        W.append(i, 1.0, -1, 0.0, column, M[i, i], np.zeros(2), r, M[i, i] - column @ r)
+        members.append(i)
+        check()
+        if i % 4 == 3:                            # a removal in the middle
+            q = int(rng.integers(len(members)))
+            W.remove(q)
+            members[q] = members[-1]
+            members.pop()
+            check()
+    block = np.array([0.7, -0.2])
+    positions = np.array([1, 4])
+    W.add_to_schur(positions, block, 2.5)
+    M[np.ix_(np.array(members)[positions], np.array(members)[positions])] += \
+        np.outer(block, block) / 2.5
+    check()
+
+
+@pytest.mark.parametrize("ratio", [0.0, np.inf])
+def test_primal_steps_by_a_solve_or_by_the_responses_agree(ratio, monkeypatch):
+    """Y v from the cached responses and from one solve with the factor (whichever
+    SOLVE_COST_RATIO picks) give the same solutions."""
+    qp = random_qp(11, n=30, p=5, m=20, slacks=4)
+    expected = solve(qp)[1]
+    monkeypatch.setattr("mixedplatoon.qp_active_set.SOLVE_COST_RATIO", ratio)
+    _, sol = solve(qp)
+    assert sol.status == expected.status == SOLVED
+    np.testing.assert_allclose(sol.x, expected.x, atol=1e-9)
+    assert_kkt(qp, sol)

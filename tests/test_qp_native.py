@@ -8,6 +8,7 @@ import types
 
 import casadi as ca
 import numpy as np
+import piqp
 import pytest
 
 from mixedplatoon.mpc import GpTerms, MpcController
@@ -151,18 +152,37 @@ def test_unknown_active_set_option_is_refused_by_name(sparse_gp):
         NativeActiveSet(problem, {"tolerance": 1e-9})
 
 
-def test_active_set_failure_falls_back_and_keeps_the_last_solution(sparse_gp):
-    """A solve stopped by its iteration limit is a failed step (the controller's fallback),
-    named by its status; ``res`` keeps the previous solution."""
-    options = {**SOLVER_OPTIONS, "dual_active_set": {"tol": 1e-9, "max_iter": 1}}
-    capped = MpcController.for_predictor(
-        settings("sparse", sparse_solver="dual_active_set", solver_options=options), ARX, 3,
-        sparse_gp)
-    capped.solver.res["x"][:] = 7.0
-    plan = capped.solve(measurement(3, v=12.0, gap=21.0, hv_gap=19.0, v_ref=30.0, seed=3),
-                        GpTerms.of(np.full(7, 0.3), np.full(7, 0.4)), None)
-    assert plan.failed and "iteration limit" in plan.solver_status
-    assert np.all(capped.solver.res["x"] == 7.0)
+def test_active_set_failure_is_reported_and_keeps_the_last_solution(sparse_gp):
+    """A solve stopped by its iteration limit reports the failure by its status, and ``res``
+    keeps the previous solution (the controller then retries with PIQP: tests/test_mpc.py).
+    The capped solver is a sibling of the controller's: the same arrays and matrices."""
+    controller = controllers(sparse_gp, native="dual_active_set")[0]
+    controller.solve(measurement(3, v=12.0, gap=21.0, hv_gap=19.0, v_ref=30.0, seed=3),
+                     GpTerms.of(np.full(7, 0.3), np.full(7, 0.4)), None)
+    capped = controller.solver.sibling("dual_active_set", {"tol": 1e-9, "max_iter": 1})
+    assert capped._parts is controller.solver._parts
+    for arrays in ("args", "res"):
+        mine, theirs = getattr(capped, arrays), getattr(controller.solver, arrays)
+        assert all(np.shares_memory(mine[name], theirs[name]) for name in theirs)
+    capped.res["x"][:] = 7.0
+    capped()
+    stats = capped.stats()
+    assert not stats["success"] and stats["return_status"] == "iteration limit"
+    assert np.all(capped.res["x"] == 7.0)
+
+
+def test_qp_gives_the_solvers_problem(sparse_gp):
+    """The QP of the current arguments, solved by PIQP directly, is the controller's plan."""
+    controller = controllers(sparse_gp)[0]
+    plan = controller.solve(measurement(3, seed=4), GpTerms.of(np.full(7, 0.2),
+                                                               np.full(7, 0.3)), None)
+    qp = controller.solver.qp()
+    solver = piqp.SparseSolver()
+    solver.settings.eps_abs, solver.settings.eps_rel = 1e-10, 1e-11
+    solver.setup(qp["H"], qp["c"], qp["A"], qp["b"], qp["G"], qp["h_l"], qp["h_u"], qp["x_l"],
+                 qp["x_u"])
+    assert solver.solve() == piqp.PIQP_SOLVED
+    np.testing.assert_allclose(solver.result.x, plan.x, atol=1e-6)
 
 
 def test_wrong_array_is_refused(sparse_gp):

@@ -314,3 +314,58 @@ def test_held_out_labels_of_the_figure():
     assert generalisation.held_out_label("two", "YN ZH") == "drivers YN ZH"
     assert generalisation.held_out_label("loso_2", "2_RZ 2_YN 2_ZH") == "scenario 2"
     assert generalisation.held_out_label("mixed", "1_RZ 2_YN") == "1_RZ 2_YN"
+
+
+# --- one split's models: identify and gp in one process ------------------------------------------
+
+def test_split_fit_job_writes_what_the_two_stage_commands_write(tmp_path, config):
+    """The gp command with --identify-params (rule fit_split_models) runs the identify stage,
+    then the gp stage, in one process; each stage's tables, models and manifest are those of
+    its own command line, byte for byte where the content is the stage's."""
+    from mixedplatoon import gp, identify
+    from test_pipeline_identify import write_synthetic_dataset
+
+    dataset = write_synthetic_dataset(tmp_path / "data/synthetic")
+    split = make_split("lodo_B", ["1_A", "2_A", "3_A"], ["1_B", "2_B", "3_B"],
+                       ["1_A", "2_A", "3_A", "1_B", "2_B", "3_B"], "test")
+    params = {stage: split_stage_params(stage_params(config, "consistent", stage), stage, split)
+              for stage in ("identify", "gp")}
+    params["gp"]["exact"].update(starts=params["gp"]["exact"]["starts"][:1], max_iterations=20)
+    params["gp"]["sparse"].update(restarts=1, max_iterations=30, n_inducing=8)
+    params["gp"].update(stride=4, check_points=40)
+    description = tmp_path / "split/dataset.json"
+    assert main(["write", "--dataset", str(dataset), "--split", json.dumps(split.to_json()),
+                 "--out", str(description)]) == 0
+    common = ["--dataset", str(dataset), "--description", str(description)]
+    joint, apart = tmp_path / "joint", tmp_path / "apart"
+    assert gp.main([*common, "--identify-params", json.dumps(params["identify"]),
+                    "--fig-dir", str(joint / "figures"), "--arx", str(joint / "identify/arx.json"),
+                    "--params", json.dumps(params["gp"]), "--out-dir", str(joint / "gp")]) == 0
+    assert identify.main([*common, "--params", json.dumps(params["identify"]),
+                          "--out-dir", str(apart / "identify"),
+                          "--fig-dir", str(apart / "figures")]) == 0
+    assert gp.main([*common, "--arx", str(apart / "identify/arx.json"),
+                    "--params", json.dumps(params["gp"]), "--out-dir", str(apart / "gp")]) == 0
+    for name in ("identify/tf.json", "identify/arx.json", "identify/arx_rmse.csv",
+                 "gp/exact.npz", "gp/sparse.npz", "gp/residuals.npz"):
+        assert (joint / name).read_bytes() == (apart / name).read_bytes(), name
+    for stage in ("identify", "gp"):
+        manifest = json.loads((joint / stage / "manifest.json").read_text())
+        assert manifest["stage"] == stage and manifest["params"] == params[stage]
+        assert set(manifest["inputs"]) == {
+            p.replace(str(apart), str(joint))
+            for p in json.loads((apart / stage / "manifest.json").read_text())["inputs"]}
+    assert (joint / "figures/identify_profiles.pdf").is_file()
+
+
+def test_split_fit_job_needs_its_figure_folder_and_an_arx_json(tmp_path, capsys):
+    from mixedplatoon import gp
+
+    args = ["--dataset", str(tmp_path), "--params", "{}", "--out-dir", str(tmp_path / "gp")]
+    with pytest.raises(SystemExit):
+        gp.main([*args, "--arx", str(tmp_path / "arx.json"), "--identify-params", "{}"])
+    assert "--identify-params and --fig-dir go together" in capsys.readouterr().err
+    assert gp.main([*args, "--arx", str(tmp_path / "model.json"), "--identify-params", "{}",
+                    "--fig-dir", str(tmp_path / "figures")]) == 2
+    assert "expected the identify stage's arx.json" in capsys.readouterr().err
+    assert not (tmp_path / "gp").exists()

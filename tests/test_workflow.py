@@ -102,38 +102,55 @@ AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 8, "benchmark_mpc_solvers"
             "analyse_closed_loop_sensitivity": 2, "analyse_controller_scaling": 2,
             "tabulate_closed_loop": 2}
 REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
-#: The data splits' GP jobs (7 splits x 2 variants) and their collection.
-SPLIT_GP = {"train_split_gp_models": 14, "evaluate_split_models": 14,
-            "tabulate_generalisation": 2}
+#: The data splits' jobs (7 splits x 2 variants: the identification and the GP models in one
+#: job, the evaluation in another) and their collection.
+SPLIT_JOBS = {"fit_split_models": 14, "evaluate_split_models": 14,
+              "tabulate_generalisation": 2}
 #: Every Monte Carlo job (3 humans, 18 batches and the collection per variant) ...
 MC_ALL = {"prepare_safety_human": 6, "simulate_safety_batch": 36, "tabulate_safety": 2}
 #: ... and those that read a GP: not the residual_replay human's data, nor its nominal MPC's
 #: batches (2 per variant).
 MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 32, "tabulate_safety": 2}
-#: The reference variant's plant calibration (it reads the gp stage's training set) and the
-#: comparison with the published runs (it reads the closed loop).
+#: The reference variant's plant calibration (it reads the identified ARX and builds the gp
+#: stage's training set with mixedplatoon.scoring, not the gp module) and the comparison with
+#: the published runs (it reads the closed loop).
 PUBLISHED = {"calibrate_plant_gp": 1, "compare_published_runs": 1}
 
 
 def test_identify_module_change_replans_identify_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/identify.py")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     "identify_split": 14, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
-                                     **MC_ALL, **REPORT_JOBS}
+                                     **SPLIT_JOBS, **PUBLISHED, **AFTER_GP, **MC_ALL,
+                                     **REPORT_JOBS}
 
 
 def test_gp_module_change_replans_gp_and_downstream_only(project):
+    """Not the plant calibration: its training set is built without the gp module."""
     append_comment(project / "src/mixedplatoon/gp.py")
-    assert planned_jobs(project) == {"train_gp_models": 2, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
-                                     **MC_GP, **REPORT_JOBS}
+    assert planned_jobs(project) == {"train_gp_models": 2, **SPLIT_JOBS,
+                                     "compare_published_runs": 1, **AFTER_GP, **MC_GP,
+                                     **REPORT_JOBS}
+
+
+def test_evaluate_module_change_replans_the_evaluations_not_the_models(project):
+    """Every evaluation, and nothing that reads the models: no data split's models (the Monte
+    Carlo's other_driver human reads them), no closed loop."""
+    append_comment(project / "src/mixedplatoon/evaluate.py")
+    assert planned_jobs(project) == {"evaluate_models": 2, "evaluate_split_models": 14,
+                                     "tabulate_generalisation": 2, **REPORT_JOBS}
+
+
+def test_training_set_code_change_replans_the_plant_calibration(project):
+    append_comment(project / "src/mixedplatoon/scoring.py")
+    assert planned_jobs(project)["calibrate_plant_gp"] == 1
 
 
 def test_data_csv_change_replans_every_stage_after_ingest(project):
     path = project / "data/raw/g1/1_RZ.csv"
     path.write_text(path.read_text() + "\n")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     "identify_split": 14, **SPLIT_GP, **PUBLISHED, **AFTER_GP,
-                                     **MC_ALL, **REPORT_JOBS}
+                                     **SPLIT_JOBS, **PUBLISHED, **AFTER_GP, **MC_ALL,
+                                     **REPORT_JOBS}
 
 
 def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(project):
@@ -213,8 +230,7 @@ def test_control_module_change_replans_closed_loop_and_report_only(project):
 # --- data splits and datasets side by side ----------------------------------------------------
 
 #: Jobs of one data split, both variants (the description is shared by the variants).
-ONE_SPLIT = {"write_split_description": 1, "identify_split": 2, "train_split_gp_models": 2,
-             "evaluate_split_models": 2}
+ONE_SPLIT = {"write_split_description": 1, "fit_split_models": 2, "evaluate_split_models": 2}
 
 
 def test_adding_a_split_replans_only_that_split_and_the_collection(project):
@@ -278,7 +294,7 @@ def test_second_dataset_lives_beside_the_default_and_switching_back_plans_nothin
         p for p in outputs if not p.startswith("results/mystudy/")][:5]
     jobs = planned_jobs(project)
     assert jobs["identify_driver_model"] == 2 and jobs["tabulate_generalisation"] == 2
-    assert not set(jobs) & (INGEST | {"write_split_description", "identify_split"})
+    assert not set(jobs) & (INGEST | {"write_split_description", "fit_split_models"})
     mark_complete(project)
     assert (project / "results/mystudy/reference/tables/generalisation.csv").exists()
 

@@ -81,6 +81,8 @@ presets:
           n_av: [1, 2]
           horizons: [6, 10]
           scenario: {duration_s: 3.0}
+      published:
+        calibration: {starts: [[1.0, 0.1]]}
     scenarios:
       twenty_av_braking: {timing_repeats: 1, duration_s: 10.0}
       five_av_hard_braking: {duration_s: 10.0}
@@ -140,11 +142,11 @@ defaults:
   evaluate:                         # RMSE table, predictor timing, figures
     timing:
       points: [1, 7]                # 1 and N + 1 (control horizon N = 6)
-      calls: 2000                   # timed calls per model and size, after the warm-up ...
-      warmup_calls: 200
-      max_seconds: 2.0              # ... or fewer (at least 100) once this budget is spent
+      calls: 200                    # timed calls per model, size and path (a fixed number) ...
+      warmup_calls: 10              # ... after this many untimed ones, in each round
       rounds: 4                     # calls spread over rounds of all models and sizes
       seed: 0                       # the random query points
+      paths: [numpy, controller]    # numpy predict; the sparse GP as the GP-MPC runs it (JIT)
     band_sigma: 2.0                 # the figures' band: mean +- band_sigma * predictive std
     comparison_log: 3_YN            # test log of the sparse vs exact vs ARX figure
     scoring: pipeline               # RMSE samples: pipeline (resampled) | published (the authors')
@@ -174,7 +176,7 @@ defaults:
     feasibility_tol: 1.0e-6         # bound tolerance of an accepted plan; slack reported above it
     warm_start: true                # start from the previous plan, shifted (not DAQP: no guess)
     jit_plan_function: true         # compile the plan's rollout + GP to C (falls back if it cannot)
-    timing_repeats: 15              # runs of each closed loop; a step's time is its median over them
+    timing_repeats: 5               # runs of each closed loop; a step's time is its median over them
     # QP layout: condensed (accelerations + slacks, dense), sparse (stage-wise: states, inputs
     # and slacks per stage, the dynamics as equality constraints) or auto: sparse when
     # n_av * horizon >= auto_sparse_min_accelerations, else condensed. The crossover is measured
@@ -250,6 +252,7 @@ defaults:
         - {solver: ipopt, rebuild: true}
     sensitivity:                    # rule analyse_closed_loop_sensitivity: what moves the numbers
       scenario: emergency_braking
+      timing_repeats: 1             # runs of each case's loop (its step times are not read)
       cases:                        # plant: exact | sparse | none; control: overrides of this block
         - {label: as configured}
         - {label: ARX as identified (not rounded), control: {arx_round_decimals: null}}
@@ -349,7 +352,7 @@ scenarios:
     reference_mps: [[0.0, 20.0], [30.0, 10.0]]
     initial_gaps_m: 24.0
     initial_velocities_mps: 20.0
-    timing_repeats: 3               # about 4.5 s a timing run here: 3, not 15 (control.timing_repeats)
+    timing_repeats: 3               # about 4.5 s a timing run here: 3, not 5 (control.timing_repeats)
   # Issue 10's stress case: at 15 m/s the lead stops (reference 0 from t = 5 s) while the HV,
   # 23 m behind the last AV, drives 1 m/s faster. The HV does not stop (the plant's HV, ARX +
   # GP mean, keeps rolling), so the AVs are squeezed between the lead and the HV and the HV

@@ -16,8 +16,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-# python-control and scipy.signal are imported where they are used: loading them takes about a
-# second, which every job that only runs an ARX (the Monte Carlo's batches) would pay.
+# python-control is imported where it is used: loading it (and scipy.signal with it) takes
+# about a second, which every job that only runs an ARX (the Monte Carlo's batches, the
+# evaluations) would pay.
 if TYPE_CHECKING:
     import control
 
@@ -53,6 +54,16 @@ class TransferFunction:
         return control.tf(
             [self.K * self.Tz, self.K], [self.Tw**2, 2.0 * self.gamma * self.Tw, 1.0]
         )
+
+    def rational_coefficients(self) -> tuple[np.ndarray, np.ndarray]:
+        """Numerator and denominator of :meth:`rational_part`, highest power of s first, as
+        python-control holds them (leading zeros dropped; a zero numerator over 1), without
+        building the object: the fit evaluates the response hundreds of times."""
+        num = np.trim_zeros(np.array([self.K * self.Tz, self.K]), "f")
+        den = np.trim_zeros(np.array([self.Tw**2, 2.0 * self.gamma * self.Tw, 1.0]), "f")
+        if num.size == 0:
+            return np.zeros(1), np.ones(1)
+        return num, den
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,15 +128,32 @@ def free_run(model: ArxModel, u_mps: np.ndarray, held_outputs: int = 0) -> np.nd
     ``held_outputs = 4``); both agree when the inputs before that sample are zero.
     """
     if held_outputs == 0:
-        from scipy.signal import lfilter
-
-        return lfilter(np.concatenate([[0.0], model.b]), np.concatenate([[1.0], model.c]), u_mps)
+        return _zero_history_run(model, u_mps)
     if held_outputs < ARX_ORDER:
         raise ValueError(f"held_outputs = {held_outputs}: expected 0 or at least {ARX_ORDER}")
     u = np.asarray(u_mps, dtype=np.float64)
     v = np.zeros_like(u)
     for k in range(held_outputs, len(u)):
         v[k] = step(model, v[k - ARX_ORDER:k][::-1], u[k - ARX_ORDER:k][::-1])
+    return v
+
+
+def _zero_history_run(model: ArxModel, u_mps) -> np.ndarray:
+    """The ARX from a zero history: ``scipy.signal.lfilter([0, b1..b4], [1, c1..c4], u)``,
+    computed by the same direct-form-II-transposed recursion, operation for operation, so the
+    result is lfilter's to the last bit, without loading scipy.signal (about a second)."""
+    _, a1, a2, a3, a4 = (1.0, *model.c)
+    b0, b1, b2, b3, b4 = (0.0, *model.b)
+    z0 = z1 = z2 = z3 = 0.0
+    u = np.asarray(u_mps, dtype=np.float64)
+    v = np.empty(u.shape)
+    for k, x in enumerate(u.tolist()):
+        y = z0 + b0 * x
+        z0 = z1 + x * b1 - y * a1
+        z1 = z2 + x * b2 - y * a2
+        z2 = z3 + x * b3 - y * a3
+        z3 = x * b4 - y * a4
+        v[k] = y
     return v
 
 

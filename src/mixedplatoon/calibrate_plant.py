@@ -11,7 +11,7 @@ Every step of a published run with a positive HV velocity shows one value of the
 plant GP mean (:func:`mixedplatoon.calibration.implied_gp_means`). The plant is an isotropic SE
 GP with a constant mean on the residual data of ``GP_training.m``, which is the gp stage's own
 training set under its parameters (scoring ``published``: the logs at their own samples,
-stride 5; :func:`mixedplatoon.gp.residual_data`), so the calibration and the exported GP see
+stride 5; :func:`mixedplatoon.scoring.residual_data`), so the calibration and the exported GP see
 the same data. Its length scale and noise-to-signal ratio are fitted to the implied means
 (:func:`~mixedplatoon.calibration.fit_to_implied_means`); the maximum-likelihood fit of the same
 family (:func:`~mixedplatoon.calibration.fit_ml2`) is recorded beside it, with how far its mean
@@ -30,9 +30,9 @@ import numpy as np
 
 from mixedplatoon import calibration as cal
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.gp import GPTrainingError, residual_data
 from mixedplatoon.logs import LogValidationError, read_dataset
 from mixedplatoon.provenance import write_json_atomic, write_manifest
+from mixedplatoon.scoring import residual_data
 
 
 def training_set(dataset_dir: Path, arx_path: Path, gp_params: dict):
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         inputs, targets, description = training_set(args.dataset, args.arx,
                                                      json.loads(args.gp_params))
         record = calibrate(runs, inputs, targets, params)
-    except (ValueError, FileNotFoundError, LogValidationError, GPTrainingError) as err:
+    except (ValueError, FileNotFoundError, LogValidationError) as err:
         print(f"calibrate_plant: {err}", file=sys.stderr)
         return 2
     record["training_logs"] = list(description.train)

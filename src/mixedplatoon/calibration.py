@@ -6,7 +6,7 @@ of their plant GP's posterior mean ``mu`` at a known input (:func:`implied_gp_me
 
 Their plant GP is MATLAB ``fitrgp`` with an isotropic squared-exponential kernel and a constant
 mean ``beta`` (REFERENCE.md sec. 2 and 3), trained on the residual data of ``GP_training.m``
-(:func:`mixedplatoon.gp.residual_data` with scoring ``published``). Its
+(:func:`mixedplatoon.scoring.residual_data` with scoring ``published``). Its
 posterior mean, with ``beta`` by generalised least squares,
 
     mu(x) = beta + k(x, X) @ alpha,   alpha = (K + r I)^-1 (y - beta 1),
@@ -340,11 +340,18 @@ def constant_mean_gp_weights(X, y, lengthscale: float,
 
 
 def constant_mean_gp_mean(X, y, lengthscale: float, noise_to_signal: float,
-                          query_X) -> np.ndarray:
-    """The posterior mean (m/s) of the constant-mean GP on ``(X, y)`` at ``query_X`` (m, d)."""
+                          query_X, weights: tuple[float, np.ndarray] | None = None) -> np.ndarray:
+    """The posterior mean (m/s) of the constant-mean GP on ``(X, y)`` at ``query_X`` (m, d).
+
+    ``weights`` are ``(beta, alpha)`` of :func:`constant_mean_gp_weights` at the same data and
+    hyperparameters when the caller has them already (one factorisation of ``K + r I`` saved);
+    by default they are computed here.
+    """
     X, y = _check_data(X, y)
     query_X = _check_query(query_X, X.shape[1], "constant-mean GP mean")
-    beta, alpha = constant_mean_gp_weights(X, y, lengthscale, noise_to_signal)
+    if weights is None:
+        weights = constant_mean_gp_weights(X, y, lengthscale, noise_to_signal)
+    beta, alpha = weights
     return beta + se_kernel(query_X, X, lengthscale) @ alpha
 
 
@@ -406,7 +413,7 @@ def fit_to_implied_means(X, y, query_X, query_means,
     Parameters
     ----------
     X, y
-        training inputs (n, d) and targets (n,), m/s (:func:`mixedplatoon.gp.residual_data`).
+        training inputs (n, d) and targets (n,), m/s (:func:`mixedplatoon.scoring.residual_data`).
     query_X, query_means
         inputs (m, d) and the GP means seen there (m,), m/s (:func:`implied_gp_means`).
     starts

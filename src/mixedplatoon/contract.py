@@ -15,7 +15,7 @@ CLOSED_LOOP_HEAD = ("scenario", "controller", "n_av")
 CLOSED_LOOP_TAIL = ("final_p_hv", "min_gap_av", "min_gap_hv", "mean_step_s", "median_step_s",
                     "max_step_s", "std_step_s", "control_cost", "failed_steps", "slack_steps",
                     "max_slack_m", "max_tightening_m", "steps", "timing_repeats",
-                    "max_step_any_repeat_s")
+                    "max_step_any_repeat_s", "retried_steps")
 #: Columns of ``tables/gp_timing.csv``: the contract's, then how the GP was evaluated
 #: (``numpy``: ``GPPredictor.predict``; ``controller``: the GP-MPC's compiled CasADi batch).
 GP_TIMING_COLUMNS = ("model", "points", "seconds_per_call", "path")

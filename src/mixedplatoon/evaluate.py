@@ -16,12 +16,12 @@ Command line (Snakemake rule ``evaluate_models``)::
         --manifest-dir results/<v>/evaluate
 
 ``--params`` keys: ``timing`` with ``points`` (query sizes, 1 and N + 1), ``calls`` and
-``warmup_calls`` (per model and size), ``max_seconds`` (time budget per model and size),
-``rounds`` (the calls are spread over rounds of all models and sizes) and ``seed`` (query
-points): each exported predictor's numpy ``predict`` (``path`` = ``numpy``) and the sparse GP as
-the GP-MPC runs it (``controller``: the JIT-compiled CasADi batch of its plan function);
-``band_sigma`` (figure band, in predictive standard deviations); ``comparison_log`` (test log
-of the sparse vs exact figure).
+``warmup_calls`` (per model, size and path: a fixed number, so the table's rows never depend on
+the machine's speed), ``rounds`` (the calls are spread over rounds of all models and sizes),
+``seed`` (query points) and ``paths``: ``numpy`` times each exported predictor's ``predict``,
+``controller`` the sparse GP as the GP-MPC runs it (the JIT-compiled CasADi batch of its plan
+function; CasADi is loaded only for it); ``band_sigma`` (figure band, in predictive standard
+deviations); ``comparison_log`` (test log of the sparse vs exact figure).
 """
 
 from __future__ import annotations
@@ -38,7 +38,6 @@ import pandas as pd
 
 from mixedplatoon import arx as arx_model
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.casadi_util import Bound, jit_compiled
 from mixedplatoon.contract import GP_TIMING_COLUMNS
 from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
 from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset
@@ -50,8 +49,9 @@ MODELS = {"arx": None, "gp_arx": "exact", "sparse_gp_arx": "sparse"}
 KINDS = ("exact", "sparse")
 #: How far the ARX rows may differ from identify/arx_rmse.csv (written with 6 decimals).
 ARX_RMSE_TOL = 1e-6
-#: Fewest timed calls of one predictor and query size (over all rounds), whatever the budget.
-MIN_TIMED_CALLS = 100
+#: Timing paths (params key ``timing.paths``): every predictor's numpy ``predict``, and the
+#: sparse GP's compiled CasADi batch as the GP-MPC runs it.
+TIMING_PATHS = ("numpy", "controller")
 
 
 class EvaluationError(ValueError):
@@ -126,34 +126,30 @@ def query_pool(inputs: np.ndarray, points: int, n_arrays: int, seed: int) -> lis
             for _ in range(n_arrays)]
 
 
-def call_times(call, pool: list[np.ndarray], calls: int, warmup_calls: int,
-               max_seconds: float, min_calls: int = 100) -> np.ndarray:
-    """Wall times (s) of single calls ``call(x)`` for ``x`` drawn from ``pool`` in turn.
+def call_times(call, pool: list[np.ndarray], calls: int, warmup_calls: int) -> np.ndarray:
+    """Wall times (s) of ``calls`` single calls ``call(x)``, ``x`` drawn from ``pool`` in turn.
 
-    Each call is timed alone with ``time.perf_counter``, after ``warmup_calls`` untimed ones;
-    timing stops after ``calls`` calls, or earlier once ``max_seconds`` have passed and at least
-    ``min_calls`` calls were timed (a slow predictor needs fewer for a stable median).
+    Each call is timed alone with ``time.perf_counter``, after ``warmup_calls`` untimed ones.
+    The number of calls is fixed: the clock measures them but never decides how many run.
     """
     for i in range(warmup_calls):
         call(pool[i % len(pool)])
-    times = []
+    times = np.empty(calls)
     clock = time.perf_counter
-    deadline = clock() + max_seconds
     for i in range(calls):
         x = pool[i % len(pool)]
         started = clock()
         call(x)
-        stopped = clock()
-        times.append(stopped - started)
-        if stopped > deadline and len(times) >= min_calls:
-            break
-    return np.array(times)
+        times[i] = clock() - started
+    return times
 
 
 def controller_gp_call(predictor: GPPredictor, points: int):
     """The GP as the GP-MPC evaluates it at a plan's points: the batched CasADi function of
     ``points`` points, JIT-compiled and bound to arrays (:func:`gp_batch_function`); a callable
     of the ``(points, 2)`` query."""
+    from mixedplatoon.casadi_util import Bound, jit_compiled
+
     function, _ = jit_compiled(gp_batch_function(predictor, points))
     bound = Bound.bind(function)
     v_hv, v_last = bound.args["v_hv"], bound.args["v_last"]
@@ -166,14 +162,21 @@ def controller_gp_call(predictor: GPPredictor, points: int):
     return call
 
 
-def timing_cases(predictors: dict[str, GPPredictor], points: list[int]) -> dict:
-    """(model, points, path) -> callable: every predictor's numpy path (``predict``, mean and
-    variance) and the sparse GP's ``controller`` path (what the GP-MPC runs each step)."""
+def timing_cases(predictors: dict[str, GPPredictor], points: list[int],
+                 paths: tuple[str, ...] = TIMING_PATHS) -> dict:
+    """(model, points, path) -> callable, for the ``paths`` asked for: every predictor's
+    ``numpy`` path (``predict``, mean and variance) and the sparse GP's ``controller`` path
+    (what the GP-MPC runs each step)."""
+    unknown = sorted(set(paths) - set(TIMING_PATHS))
+    if unknown or not paths:
+        raise EvaluationError(f"params key 'timing.paths': {list(paths)}; expected one or more "
+                              f"of {list(TIMING_PATHS)}")
     cases = {}
     for kind, predictor in predictors.items():
         for n in points:
-            cases[kind, n, "numpy"] = predictor.predict
-            if kind == "sparse":
+            if "numpy" in paths:
+                cases[kind, n, "numpy"] = predictor.predict
+            if kind == "sparse" and "controller" in paths:
                 cases[kind, n, "controller"] = controller_gp_call(predictor, n)
     return cases
 
@@ -183,20 +186,21 @@ def timing_table(predictors: dict[str, GPPredictor], inputs: np.ndarray,
     """Columns ``model, points, seconds_per_call, path``: the median time of one call of every
     case of :func:`timing_cases`, all measured here, in this process.
 
-    The calls are spread over ``timing['rounds']`` rounds, each timing every case in turn
-    (after its own warm-up), so a change of the machine's load between blocks affects all of
-    them alike and their ratios stay meaningful.
+    Every case makes ``timing['calls']`` timed calls (rounded up to a multiple of the rounds),
+    spread over ``timing['rounds']`` rounds, each timing every case in turn (after
+    ``timing['warmup_calls']`` untimed calls of its own), so a change of the machine's load
+    between blocks affects all of them alike and their ratios stay meaningful.
     """
     rounds = int(timing["rounds"])
-    cases = timing_cases(predictors, [int(n) for n in timing["points"]])
+    per_round = -(-int(timing["calls"]) // rounds)
+    cases = timing_cases(predictors, [int(n) for n in timing["points"]],
+                         tuple(timing["paths"]))
     pools = {case: query_pool(inputs, case[1], 64, int(timing["seed"])) for case in cases}
     times: dict[tuple, list[np.ndarray]] = {case: [] for case in cases}
     for _ in range(rounds):
         for case, call in cases.items():
-            times[case].append(call_times(
-                call, pools[case], -(-int(timing["calls"]) // rounds),
-                int(timing["warmup_calls"]), float(timing["max_seconds"]) / rounds,
-                -(-MIN_TIMED_CALLS // rounds)))
+            times[case].append(call_times(call, pools[case], per_round,
+                                          int(timing["warmup_calls"])))
     rows = []
     for (kind, points, path) in cases:
         pooled = np.concatenate(times[kind, points, path])

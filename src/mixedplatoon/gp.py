@@ -20,6 +20,11 @@ Command line (Snakemake rule ``train_gp_models``)::
     python -m mixedplatoon.gp --dataset data/raw/g1 --arx results/<v>/identify/arx.json \\
         --params '<json>' --out-dir results/<v>/gp
 
+A data split's job (rule ``fit_split_models``) adds ``--identify-params '<identify json>'
+--fig-dir <dir>``: the identify stage runs first, in the same process, writing the folder of
+``--arx`` and its figures into ``--fig-dir`` as its own command line would
+(:func:`identify_then_run`), so the split pays Python's and the libraries' start-up once.
+
 ``--params`` keys: ``stride`` (every stride-th residual of the concatenated training logs),
 ``min_points``, ``seed``, ``threads`` (torch threads), ``check_points`` (random points of the
 export check), ``exact`` with ``starts`` (list of ``lengthscale``, ``outputscale``,
@@ -46,33 +51,15 @@ from scipy.optimize import minimize
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.calibration import constant_mean_gp_mean, constant_mean_gp_weights
 from mixedplatoon.gp_predict import INPUT_NAMES, GPPredictor
-from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset
+from mixedplatoon.logs import LogValidationError, read_dataset
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
-from mixedplatoon.scoring import scored_log
+from mixedplatoon.scoring import GPTrainingError, residual_data  # torch-free (calibration's too)
 
 SPARSE_METHODS = ("vfe", "fitc")
 HYPER_NAMES = ("lengthscale", "outputscale", "noise_variance")
 #: Relative tolerance of the export check against the GPyTorch posterior.
 EXPORT_RTOL = 1e-7
 _LOG_2PI = float(np.log(2.0 * np.pi))
-
-
-class GPTrainingError(ValueError):
-    """Training data or settings a GP cannot be trained on."""
-
-
-@dataclasses.dataclass(frozen=True)
-class ResidualData:
-    """Eq. (4): inputs ``a_{k-1}`` (n, 2) in m/s and targets ``v_H[k] - ARX[k]`` (n,) in m/s."""
-
-    inputs: np.ndarray
-    targets_mps: np.ndarray
-    log_ids: tuple[str, ...]
-    stride: int
-
-    @property
-    def n_points(self) -> int:
-        return len(self.targets_mps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,24 +107,7 @@ class SparseFit:
     n_evaluations: int
 
 
-# --- residual data -------------------------------------------------------------------------
-
-def residual_data(model: ArxModel, logs: list[DriverLog], stride: int,
-                  scoring: str = "pipeline") -> ResidualData:
-    """Every ``stride``-th residual of the logs' concatenated residual data (eq. 4): inputs
-    ``a_{k-1}`` and targets ``v_H[k] - ARX[k]`` on the samples ``scoring`` uses
-    (:mod:`mixedplatoon.scoring`), the logs in the given order. With ``published`` and the
-    paper's train logs in the authors' order this is the training set of ``GP_training.m``
-    (REFERENCE.md section 3: 2152 points on G1)."""
-    if int(stride) != stride or stride < 1:
-        raise GPTrainingError(f"params key 'stride': {stride!r}, expected an integer >= 1")
-    if not logs:
-        raise GPTrainingError("residual data: no training logs given")
-    parts = [scored_log(model, log, scoring).residuals() for log in logs]
-    inputs = np.concatenate([p[0] for p in parts])[::stride]
-    targets = np.concatenate([p[1] for p in parts])[::stride]
-    return ResidualData(inputs, targets, tuple(log.log_id for log in logs), int(stride))
-
+# --- training data ---------------------------------------------------------------------------
 
 def check_training_data(inputs, targets, min_points: int, source: str = "GP training data"):
     """Refuse a training set that is malformed, not finite or smaller than ``min_points``.
@@ -606,7 +576,15 @@ EXACT_HYPERPARAMETERS = ("ml2", "calibrated")
 CALIBRATION_BETA_TOL = 1e-9
 
 
-def export_calibrated(inputs, targets, record: dict, train_logs) -> GPPredictor:
+def calibrated_weights(inputs, targets, record: dict) -> tuple[float, np.ndarray]:
+    """``(beta, alpha)`` of the constant-mean GP at the calibration's length scale and
+    noise-to-signal ratio (:func:`mixedplatoon.calibration.constant_mean_gp_weights`)."""
+    return constant_mean_gp_weights(inputs, targets, float(record["lengthscale"]),
+                                    float(record["noise_to_signal"]))
+
+
+def export_calibrated(inputs, targets, record: dict, train_logs,
+                      weights: tuple[float, np.ndarray] | None = None) -> GPPredictor:
     """The published plant's GP (REFERENCE.md section 4) in closed form: isotropic SE kernel,
     constant mean ``beta`` by generalised least squares, the calibrated length scale and
     noise-to-signal ratio of ``record`` (``plant_calibration.json``), its ``outputscale``.
@@ -615,11 +593,11 @@ def export_calibrated(inputs, targets, record: dict, train_logs) -> GPPredictor:
     zero-mean export (:func:`export_exact`) of the targets less beta, with the mean offset.
     On the calibration's own training logs beta must come out as the calibration's (else the
     data differ: refused); on other logs (a data split) the hyperparameters are kept and beta
-    is that of the split's data.
+    is that of the split's data. ``weights``: :func:`calibrated_weights`, if already computed.
     """
     ls, ratio, sf2 = (float(record[k]) for k in ("lengthscale", "noise_to_signal",
                                                   "outputscale"))
-    beta, _ = constant_mean_gp_weights(inputs, targets, ls, ratio)
+    beta, _ = calibrated_weights(inputs, targets, record) if weights is None else weights
     same_logs = list(train_logs) == list(record["training_logs"])
     if same_logs and abs(beta - float(record["beta"])) > CALIBRATION_BETA_TOL:
         raise GPTrainingError(f"plant calibration: beta {record['beta']!r} m/s, but the GP "
@@ -631,11 +609,14 @@ def export_calibrated(inputs, targets, record: dict, train_logs) -> GPPredictor:
     return dataclasses.replace(base, mean_offset=beta)
 
 
-def calibrated_export_error(predictor: GPPredictor, inputs, targets, record: dict, x) -> dict:
+def calibrated_export_error(predictor: GPPredictor, inputs, targets, record: dict, x,
+                            weights: tuple[float, np.ndarray] | None = None) -> dict:
     """Largest relative difference of the export's mean from a direct dense computation of the
-    constant-mean GP (:func:`mixedplatoon.calibration.constant_mean_gp_mean`) at ``x``."""
+    constant-mean GP (:func:`mixedplatoon.calibration.constant_mean_gp_mean`, numpy/scipy; the
+    export's weights come from torch) at ``x``. ``weights``: :func:`calibrated_weights`, if
+    already computed."""
     direct = constant_mean_gp_mean(inputs, targets, float(record["lengthscale"]),
-                                   float(record["noise_to_signal"]), x)
+                                   float(record["noise_to_signal"]), x, weights)
     mean, _ = predictor.predict(x)
     return {"mean": float(np.max(np.abs(mean - direct)) / max(np.max(np.abs(direct)), 1e-300))}
 
@@ -727,10 +708,12 @@ def ml2_exact(inputs, targets, params: dict, points) -> tuple[GPPredictor, dict,
 def calibrated_exact(inputs, targets, record: dict, train_logs, points
                      ) -> tuple[GPPredictor, dict]:
     """The published plant's GP (:func:`export_calibrated`), checked against a direct dense
-    computation at ``points``; nothing is fitted (the hyperparameters are the calibration's)."""
-    predictor = export_calibrated(inputs, targets, record, train_logs)
+    computation at ``points``; nothing is fitted (the hyperparameters are the calibration's).
+    The export and the check share one dense factorisation (:func:`calibrated_weights`)."""
+    weights = calibrated_weights(inputs, targets, record)
+    predictor = export_calibrated(inputs, targets, record, train_logs, weights)
     error = _checked("calibrated exact", calibrated_export_error(predictor, inputs, targets,
-                                                                 record, points),
+                                                                 record, points, weights),
                      "the direct computation")
     return predictor, {
         "model": "isotropic SE, constant mean (published plant, calibrated)",
@@ -873,6 +856,29 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path,
     return outputs
 
 
+def identify_then_run(dataset_dir: Path, identify_params: dict, fig_dir: Path, arx_path: Path,
+                      params: dict, out_dir: Path, description_path: Path | None = None,
+                      calibration_path: Path | None = None) -> list[Path]:
+    """The identify stage, then this one, in this process: return the paths both wrote.
+
+    :func:`mixedplatoon.identify.run` writes ``arx_path``'s folder (``tf.json``, ``arx.json``,
+    ``arx_rmse.csv``, its manifest) and its figures into ``fig_dir``; :func:`run` then trains on
+    that ``arx.json``. Each stage reads and writes exactly what its own command line does, so
+    the artifacts are those of two jobs.
+    """
+    # Only a data split's job identifies here; the main run's gp job need not load the stage.
+    from mixedplatoon import identify
+
+    arx_path = Path(arx_path)
+    if arx_path.name != "arx.json":
+        raise GPTrainingError(f"--arx {arx_path}: expected the identify stage's arx.json, "
+                              "which it writes into that folder")
+    outputs = identify.run(dataset_dir, identify_params, arx_path.parent, Path(fig_dir),
+                           description_path)
+    return outputs + run(dataset_dir, arx_path, params, out_dir, description_path,
+                         calibration_path)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mixedplatoon.gp",
                                      description=__doc__.splitlines()[0])
@@ -884,10 +890,21 @@ def main(argv: list[str] | None = None) -> int:
                         help="a dataset.json naming train/test logs of --dataset (a data split)")
     parser.add_argument("--calibration", type=Path,
                         help="plant_calibration.json (exact.hyperparameters: calibrated)")
+    parser.add_argument("--identify-params",
+                        help="identify stage parameters as JSON: identify first, writing --arx")
+    parser.add_argument("--fig-dir", type=Path, help="the identify stage's figures (with "
+                                                     "--identify-params)")
     args = parser.parse_args(argv)
+    if (args.identify_params is None) != (args.fig_dir is None):
+        parser.error("--identify-params and --fig-dir go together")
     try:
-        run(args.dataset, args.arx, json.loads(args.params), args.out_dir, args.description,
-            args.calibration)
+        if args.identify_params is None:
+            run(args.dataset, args.arx, json.loads(args.params), args.out_dir,
+                args.description, args.calibration)
+        else:
+            identify_then_run(args.dataset, json.loads(args.identify_params), args.fig_dir,
+                              args.arx, json.loads(args.params), args.out_dir,
+                              args.description, args.calibration)
     except (LogValidationError, GPTrainingError) as err:
         print(f"gp: invalid input: {err}", file=sys.stderr)
         return 2

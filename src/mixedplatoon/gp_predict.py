@@ -32,6 +32,7 @@ The GP's input at step k is ``a_{k-1} = (v_H[k-1], v_AV2[k-1])`` (eq. 4), built 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import zipfile
 from pathlib import Path
 
@@ -139,11 +140,51 @@ class GPPredictor:
         if x.ndim != 2 or x.shape[1] != self.input_dim:
             raise ValueError(f"GP predictor: input of shape {x.shape}, expected (n, "
                              f"{self.input_dim}) or ({self.input_dim},)")
+        return self._moments(self._kernel_weights(x) @ self._weights, include_noise)
+
+    def predict_one(self, x: np.ndarray, include_noise: bool = False) -> tuple[float, float]:
+        """:meth:`predict` at the single input ``x`` (d,), to the bit: its mean and variance.
+
+        The product with the variance weights (for an exact GP an (m, m) matrix, ``L^-1``,
+        read from memory at every call) is taken by blocks of columns
+        (:class:`TriangularProduct`), each over the rows where its columns are not zero: about
+        half the matrix for a triangular ``L^-1``. The blocks are used only once they give the
+        full product's bits on probe points (a BLAS that sums in other blocks gets the full
+        product).
+        """
+        weights = self._kernel_weights(np.asarray(x, dtype=np.float64).reshape(1, -1))
+        product = self._one_point_product
+        projected = product(weights) if product is not None else weights @ self._weights
+        mean, var = self._moments(projected, include_noise)
+        return float(mean[0]), float(var[0])
+
+    @functools.cached_property
+    def _one_point_product(self) -> TriangularProduct | None:
+        """The blocked product of :meth:`predict_one`, or None where it saves little or does
+        not give the full product's bits on the probe points (the GP's first points and
+        random ones around them)."""
+        product = TriangularProduct(self._weights)
+        if product.saving < 0.25:
+            return None
+        rng = np.random.default_rng(0)
+        low, high = self.points.min(axis=0), self.points.max(axis=0)
+        probes = np.vstack([self.points[:8],
+                            low + (high - low) * rng.uniform(-0.3, 1.3, (24, len(low)))])
+        for weights in self._kernel_weights(probes):
+            if not np.array_equal(product(weights[None, :]), weights[None, :] @ self._weights):
+                return None
+        return product
+
+    def _kernel_weights(self, x: np.ndarray) -> np.ndarray:
+        """``k(x, points) / outputscale`` for ``x`` of shape (n, d): an (n, m) array."""
         # A few whole-array operations only: a small call is dominated by their overhead.
         diff = (x * self._inv_lengthscales)[:, None, :] - self._scaled_points
         diff *= diff
-        weights = np.exp(diff @ self._neg_half)  # (n, m): k / outputscale
-        projected = weights @ self._weights
+        return np.exp(diff @ self._neg_half)
+
+    def _moments(self, projected: np.ndarray, include_noise: bool
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance from ``_kernel_weights(x) @ _weights`` (n, 1 + r + q)."""
         mean = projected[:, 0]
         mean += self.mean_offset
         terms = projected[:, 1:]
@@ -183,6 +224,42 @@ class GPPredictor:
             arrays = {key: np.asarray(data[key], dtype=np.float64) for key in ARRAY_KEYS}
             scalars = {key: float(data[key]) for key in SCALAR_KEYS}
             return cls(kind=str(data["kind"]), **arrays, **scalars)
+
+
+class TriangularProduct:
+    """``w @ matrix`` for one row ``w`` (1, m), by blocks of :attr:`BLOCK` columns, each over
+    only its leading rows, past which its columns are zero (rounded up to a multiple of the
+    block): the same sums as numpy's full product where the BLAS adds the rows of its
+    matrix-vector product in blocks from the first row on (the dropped rows add exact zeros),
+    with half the memory read for a triangular matrix. The last block keeps every row and the
+    matrix's own layout, so the BLAS treats its last columns as in the full product.
+    :meth:`GPPredictor.predict_one` checks the bits before it uses one.
+    """
+
+    BLOCK = 64
+
+    def __init__(self, matrix: np.ndarray):
+        m, p = matrix.shape
+        nonzero = matrix != 0
+        last_row = np.where(nonzero.any(axis=0), m - 1 - np.argmax(nonzero[::-1], axis=0), 0)
+        B, self.blocks, read = self.BLOCK, [], 0
+        for first in range(0, p, B):
+            stop = min(p, first + B)
+            if stop == p:
+                rows, part = m, matrix[:, first:stop]
+            else:
+                rows = min(m, -(-(int(last_row[first:stop].max()) + 1) // B) * B)
+                part = np.ascontiguousarray(matrix[:rows, first:stop])
+            self.blocks.append((first, stop, rows, part))
+            read += rows * (stop - first)
+        self.p = p
+        self.saving = 1.0 - read / matrix.size        # the share of the matrix not read
+
+    def __call__(self, w: np.ndarray) -> np.ndarray:
+        out = np.empty((1, self.p))
+        for first, stop, rows, part in self.blocks:
+            np.matmul(w[:, :rows], part, out=out[:, first:stop])
+        return out
 
 
 def exact_mean_predictor(inputs: np.ndarray, targets: np.ndarray, lengthscales: np.ndarray,

@@ -3,7 +3,11 @@
 A :class:`HumanModel` makes the :class:`Plant` of one run: the plant owns its state (its
 velocity and the ARX's own history) and the random generator it is given, so a run is
 reproducible from its seed and the loop knows nothing of how the human works. The closed loop
-calls :meth:`Plant.advance` once per loop step with the last AV's velocity.
+calls :meth:`Plant.advance` once per loop step with the last AV's velocity. The Monte Carlo
+steps many runs together: :func:`start_lanes` makes their plants as one :class:`PlantLanes`
+(the humans of this module vectorise their lanes; any other human gets one plant per lane).
+Every plant of this module is its human's lanes, a single run being one lane
+(:class:`OneLane`), so a run's HV is the same to the bit however many run beside it.
 
 The deterministic human of the paper (REFERENCE.md section 2) is :class:`ArxGpHuman`: ARX plus
 the exact GP's mean, with the ARX part on its own ARX history::
@@ -18,6 +22,7 @@ last AV are taken to have held their initial velocities.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Protocol
 
 import numpy as np
@@ -36,12 +41,111 @@ class Plant(Protocol):
         (which becomes :attr:`v_mps`)."""
 
 
+class PlantLanes(Protocol):
+    """The simulated HVs of ``n`` independent runs stepped together (lanes)."""
+
+    v_mps: np.ndarray
+    """The HVs' velocities at the current step (m/s), one per lane."""
+
+    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+        """One loop step of every lane: given the last AVs' velocities at step k (one per
+        lane), write the HVs' velocities at k+1 into ``out`` (they become :attr:`v_mps`)."""
+
+
 class HumanModel(Protocol):
     """A simulated human driver: makes the plant of each run."""
 
     def start(self, v0_hv_mps: float, v0_last_mps: float, rng: np.random.Generator) -> Plant:
         """The plant of one run from the initial HV and last-AV velocities; random draws (if
         the human has any) come from ``rng`` only."""
+
+
+def start_lanes(human: HumanModel, v0_hv_mps: float, v0_last_mps: float,
+                rngs: list[np.random.Generator]) -> PlantLanes:
+    """The plants of ``len(rngs)`` runs as lanes, lane i drawing from ``rngs[i]`` only: the
+    human's own (``human.start_lanes``) where it has them, else :meth:`HumanModel.start`'s
+    plants advanced in turn (:class:`EachPlant`)."""
+    own = getattr(human, "start_lanes", None)
+    if own is not None:
+        return own(v0_hv_mps, v0_last_mps, rngs)
+    return EachPlant([human.start(v0_hv_mps, v0_last_mps, rng) for rng in rngs])
+
+
+class EachPlant:
+    """:class:`PlantLanes` of any human: one :class:`Plant` per lane, advanced in turn."""
+
+    def __init__(self, plants: list[Plant]):
+        self.plants = plants
+
+    @property
+    def v_mps(self) -> np.ndarray:
+        return np.array([plant.v_mps for plant in self.plants], dtype=np.float64)
+
+    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+        for lane, (plant, v_last) in enumerate(zip(self.plants, v_last_mps.tolist())):
+            out[lane] = plant.advance(v_last)
+
+
+class OneLane:
+    """The :class:`Plant` of one run: a single lane of its human's :class:`PlantLanes`."""
+
+    def __init__(self, lanes: PlantLanes):
+        self.lanes = lanes
+        self._v_last, self._out = np.zeros(1), np.zeros(1)
+
+    @property
+    def v_mps(self) -> float:
+        return float(self.lanes.v_mps[0])
+
+    def advance(self, v_last_mps: float) -> float:
+        self._v_last[0] = v_last_mps
+        self.lanes.advance(self._v_last, self._out)
+        return float(self._out[0])
+
+
+def row_dots(rows: np.ndarray, vector: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``rows[i] @ vector`` into ``out[i]``, each the one BLAS dot that ``np.dot`` of two vectors
+    makes (``np.vecdot`` makes it row by row in one call; a matrix-vector product would sum in
+    another order, and so give other bits)."""
+    if hasattr(np, "vecdot"):                          # numpy >= 2
+        return np.vecdot(rows, vector, out=out)
+    for i, row in enumerate(rows):
+        out[i] = row @ vector
+    return out
+
+
+class ArxLanes:
+    """What every plant of this module keeps, for ``n`` lanes: the HVs' velocities and the
+    ARX's own histories (its velocities and the last AV's, most recent first, one row per
+    lane), both vehicles having held their initial velocities before t = 0; and the ARX step
+    on them (:meth:`arx_step`), the one every plant of this module takes, so a stochastic human
+    with its randomness switched off is the deterministic one to the bit."""
+
+    def __init__(self, arx: ArxModel, n: int, v0_hv_mps: float, v0_last_mps: float):
+        self.c, self.b = np.array(arx.c, dtype=np.float64), np.array(arx.b, dtype=np.float64)
+        self.v_mps = np.full(n, float(v0_hv_mps))
+        self.v_arx_hist_mps = np.full((n, ARX_ORDER), float(v0_hv_mps))
+        self.v_last_hist_mps = np.full((n, ARX_ORDER), float(v0_last_mps))
+        self._v_arx, self._own, self._input = np.empty(n), np.empty(n), np.empty(n)
+
+    def arx_step(self, v_last_mps: np.ndarray) -> np.ndarray:
+        """One ARX step of every lane: the last AVs' velocities enter their histories; the new
+        ARX velocities (an array the next step overwrites) enter theirs."""
+        hist, last, v_arx = self.v_arx_hist_mps, self.v_last_hist_mps, self._v_arx
+        last[:, 1:] = last[:, :-1]
+        last[:, 0] = v_last_mps
+        own = np.negative(row_dots(hist, self.c, self._own), out=self._own)
+        np.add(own, row_dots(last, self.b, self._input), out=v_arx)   # -c.h + b.u
+        hist[:, 1:] = hist[:, :-1]
+        hist[:, 0] = v_arx
+        return v_arx
+
+    def floor(self, v_hv_mps: np.ndarray, v_min_mps: float | None) -> None:
+        """``v_hv_mps`` floored at ``v_min_mps`` in place (``max(v_min, v)`` lane by lane, a
+        NaN floored too), then the lanes' new velocities."""
+        if v_min_mps is not None:
+            np.copyto(v_hv_mps, v_min_mps, where=~(v_hv_mps > v_min_mps))
+        self.v_mps[:] = v_hv_mps
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -57,55 +161,30 @@ class ArxGpHuman:
     v_min_mps: float | None
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
-              rng: np.random.Generator | None = None) -> ArxGpPlant:
-        return ArxGpPlant(self, *initial_state(v0_hv_mps, v0_last_mps))
+              rng: np.random.Generator | None = None) -> OneLane:
+        return OneLane(self.start_lanes(v0_hv_mps, v0_last_mps, [rng]))
+
+    def start_lanes(self, v0_hv_mps: float, v0_last_mps: float,
+                    rngs: list) -> ArxGpLanes:
+        return ArxGpLanes(self, len(rngs), v0_hv_mps, v0_last_mps)
 
     def gp_mean(self, v_hv_mps: float, v_last_mps: float) -> float:
         return 0.0 if self.gp is None else self.gp.mean_one(v_hv_mps, v_last_mps)
 
 
-@dataclasses.dataclass(eq=False)
-class ArxGpPlant:
-    """The state of an :class:`ArxGpHuman` in one run: its velocity and the ARX's histories
-    (its own ARX velocities and the last AV's velocities, most recent first)."""
+class ArxGpLanes(ArxLanes):
+    """The lanes of an :class:`ArxGpHuman`."""
 
-    model: ArxGpHuman
-    v_mps: float
-    v_arx_hist_mps: np.ndarray
-    v_last_hist_mps: np.ndarray
+    def __init__(self, model: ArxGpHuman, n: int, v0_hv_mps: float, v0_last_mps: float):
+        super().__init__(model.arx, n, v0_hv_mps, v0_last_mps)
+        self.model, self._mean = model, np.empty(n)
 
-    def advance(self, v_last_mps: float) -> float:
-        v_arx = arx_next(self.model.arx, self.v_arx_hist_mps, self.v_last_hist_mps, v_last_mps)
-        v_hv = v_arx + self.model.gp_mean(self.v_mps, v_last_mps)
-        self.v_mps = v_hv = floored(v_hv, self.model.v_min_mps)
-        return v_hv
-
-
-def initial_state(v0_hv_mps: float, v0_last_mps: float
-                  ) -> tuple[float, np.ndarray, np.ndarray]:
-    """A plant's state at t = 0: its velocity and the ARX's histories (own velocities, the last
-    AV's), both vehicles having held their initial velocities before the start."""
-    return (float(v0_hv_mps), np.full(ARX_ORDER, float(v0_hv_mps)),
-            np.full(ARX_ORDER, float(v0_last_mps)))
-
-
-def arx_next(arx: ArxModel, v_arx_hist_mps: np.ndarray, v_last_hist_mps: np.ndarray,
-             v_last_mps: float) -> float:
-    """One step of the ARX on its own history: the last AV's velocity ``v_last_mps`` enters
-    ``v_last_hist_mps``, the new ARX velocity is returned and enters ``v_arx_hist_mps`` (both
-    most recent first, updated in place). Every plant of this module steps its ARX here, so a
-    stochastic human with its randomness switched off is the deterministic one to the bit."""
-    v_last_hist_mps[1:] = v_last_hist_mps[:-1]
-    v_last_hist_mps[0] = v_last_mps
-    v_arx = float(-np.dot(arx.c, v_arx_hist_mps) + np.dot(arx.b, v_last_hist_mps))
-    v_arx_hist_mps[1:] = v_arx_hist_mps[:-1]
-    v_arx_hist_mps[0] = v_arx
-    return v_arx
-
-
-def floored(v_mps: float, v_min_mps: float | None) -> float:
-    """``max(v_min_mps, v_mps)``, or ``v_mps`` without a floor."""
-    return v_mps if v_min_mps is None else max(v_min_mps, v_mps)
+    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+        v_arx = self.arx_step(v_last_mps)
+        for lane, (v, v_last) in enumerate(zip(self.v_mps.tolist(), v_last_mps.tolist())):
+            self._mean[lane] = self.model.gp_mean(v, v_last)
+        np.add(v_arx, self._mean, out=out)
+        self.floor(out, self.model.v_min_mps)
 
 
 # --- stochastic humans (the Monte Carlo's; :mod:`mixedplatoon.monte_carlo`) -------------------
@@ -116,10 +195,14 @@ def floored(v_mps: float, v_min_mps: float | None) -> float:
 
 
 class GpMean:
-    """The posterior mean of an exported GP of two inputs at one point, as
+    """The posterior mean of an exported GP of two inputs, as
     :meth:`~mixedplatoon.gp_predict.GPPredictor.mean_one` computes it (the same operations in
-    the same order, so the same bits), on arrays allocated once: about 3x faster for the exact
-    GP's 862-2152 training points, which makes it the plant's largest cost per step."""
+    the same order, so the same bits), at one point per lane (:meth:`at`): about 3x faster
+    than ``mean_one`` for the exact GP's 862-2152 training points, which makes it the plant's
+    largest cost per step. The points go through in chunks of about :attr:`CHUNK_ELEMENTS`
+    kernel values, on arrays allocated once, so a chunk's arrays stay in the core's cache."""
+
+    CHUNK_ELEMENTS = 8192
 
     def __init__(self, gp):
         if gp.input_dim != 2:
@@ -130,19 +213,35 @@ class GpMean:
         self.c0, self.c1 = np.ascontiguousarray(scaled[:, 0]), np.ascontiguousarray(scaled[:, 1])
         self.alpha = np.ascontiguousarray(gp.alpha)
         self.outputscale, self.mean_offset = gp.outputscale, gp.mean_offset
-        self._b0, self._b1 = np.empty_like(self.c0), np.empty_like(self.c0)
+        self.chunk = max(1, self.CHUNK_ELEMENTS // len(self.c0))
+        shape = (self.chunk, len(self.c0))
+        self._b0, self._b1 = np.empty(shape), np.empty(shape)
+        self._out: dict[int, np.ndarray] = {}
 
     def __call__(self, x0: float, x1: float) -> float:
-        b0, b1 = self._b0, self._b1
-        np.subtract(x0 * self.inv0, self.c0, out=b0)
-        np.multiply(b0, b0, out=b0)
-        np.subtract(x1 * self.inv1, self.c1, out=b1)
-        np.multiply(b1, b1, out=b1)
-        np.add(b0, b1, out=b0)
-        np.multiply(-0.5, b0, out=b0)
-        np.exp(b0, out=b0)
-        np.multiply(self.outputscale, b0, out=b0)
-        return self.mean_offset + float(b0 @ self.alpha)
+        return float(self.at(np.array([x0], dtype=np.float64),
+                             np.array([x1], dtype=np.float64))[0])
+
+    def at(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+        """The mean at the points ``(x0[i], x1[i])``: an array of ``len(x0)`` values that the
+        next call with as many points overwrites."""
+        n = len(x0)
+        out = self._out.setdefault(n, np.empty(n))
+        s0, s1 = np.multiply(x0, self.inv0), np.multiply(x1, self.inv1)
+        for first in range(0, n, self.chunk):
+            part = slice(first, min(n, first + self.chunk))
+            b0, b1 = self._b0[:part.stop - first], self._b1[:part.stop - first]
+            np.subtract(s0[part, None], self.c0, out=b0)
+            np.multiply(b0, b0, out=b0)
+            np.subtract(s1[part, None], self.c1, out=b1)
+            np.multiply(b1, b1, out=b1)
+            np.add(b0, b1, out=b0)
+            np.multiply(-0.5, b0, out=b0)
+            np.exp(b0, out=b0)
+            np.multiply(self.outputscale, b0, out=b0)
+            row_dots(b0, self.alpha, out[part])   # one BLAS dot per point, as mean_one's
+        out += self.mean_offset
+        return out
 
 
 class PredictiveStdGrid:
@@ -214,7 +313,8 @@ class PredictiveStdGrid:
             raise ValueError(f"std grid: ({x0:.3f}, {x1:.3f}) m/s is outside the grid "
                              f"{self.low} .. {self.high} and no GP was given to answer it")
         self.exact_queries += 1
-        return float(exact_std(self.gp, np.array([[x0, x1]]), self.include_noise)[0])
+        _, var = self.gp.predict_one(np.array([x0, x1]), self.include_noise)   # = exact_std's
+        return math.sqrt(var)
 
     def interpolation_error(self, gp, n_points: int, seed: int = 0) -> dict:
         """The table against ``gp``'s exact std on ``n_points`` uniform random points of the
@@ -278,29 +378,36 @@ class GpSampleHuman:
         object.__setattr__(self, "_mean", GpMean(self.gp))
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
-              rng: np.random.Generator) -> GpSamplePlant:
-        return GpSamplePlant(self, rng, *initial_state(v0_hv_mps, v0_last_mps))
+              rng: np.random.Generator) -> OneLane:
+        return OneLane(self.start_lanes(v0_hv_mps, v0_last_mps, [rng]))
+
+    def start_lanes(self, v0_hv_mps: float, v0_last_mps: float,
+                    rngs: list[np.random.Generator]) -> GpSampleLanes:
+        return GpSampleLanes(self, rngs, v0_hv_mps, v0_last_mps)
 
 
-@dataclasses.dataclass(eq=False)
-class GpSamplePlant:
-    """The state of a :class:`GpSampleHuman` in one run."""
+class GpSampleLanes(ArxLanes):
+    """The lanes of a :class:`GpSampleHuman`, lane i drawing from ``rngs[i]``."""
 
-    model: GpSampleHuman
-    rng: np.random.Generator
-    v_mps: float
-    v_arx_hist_mps: np.ndarray
-    v_last_hist_mps: np.ndarray
+    def __init__(self, model: GpSampleHuman, rngs: list[np.random.Generator],
+                 v0_hv_mps: float, v0_last_mps: float):
+        super().__init__(model.arx, len(rngs), v0_hv_mps, v0_last_mps)
+        self.model, self.rngs = model, rngs
+        self._z, self._std = np.empty(len(rngs)), np.empty(len(rngs))
 
-    def advance(self, v_last_mps: float) -> float:
-        m = self.model
-        z = self.rng.standard_normal()
-        v_arx = arx_next(m.arx, self.v_arx_hist_mps, self.v_last_hist_mps, v_last_mps)
+    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+        m, z, std = self.model, self._z, self._std
+        for lane, rng in enumerate(self.rngs):
+            z[lane] = rng.standard_normal()
+        v_arx = self.arx_step(v_last_mps)
         v_prev = self.v_mps
-        v_hv = v_arx + m._mean(v_prev, v_last_mps)
-        v_hv = v_hv + m.std_scale * m.std(v_prev, v_last_mps) * z
-        self.v_mps = v_hv = floored(v_hv, m.v_min_mps)
-        return v_hv
+        np.add(v_arx, m._mean.at(v_prev, v_last_mps), out=out)
+        for lane, (v, v_last) in enumerate(zip(v_prev.tolist(), v_last_mps.tolist())):
+            std[lane] = m.std(v, v_last)          # a table look-up: cheaper point by point
+        np.multiply(m.std_scale, std, out=std)
+        np.multiply(std, z, out=std)
+        np.add(out, std, out=out)                 # v + (std_scale * s) * z
+        self.floor(out, m.v_min_mps)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -337,30 +444,34 @@ class ResidualReplayHuman:
         return log, u - int(self._offsets[log])
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
-              rng: np.random.Generator) -> ResidualReplayPlant:
-        return ResidualReplayPlant(self, rng, *initial_state(v0_hv_mps, v0_last_mps))
+              rng: np.random.Generator) -> OneLane:
+        return OneLane(self.start_lanes(v0_hv_mps, v0_last_mps, [rng]))
+
+    def start_lanes(self, v0_hv_mps: float, v0_last_mps: float,
+                    rngs: list[np.random.Generator]) -> ResidualReplayLanes:
+        return ResidualReplayLanes(self, rngs, v0_hv_mps, v0_last_mps)
 
 
-@dataclasses.dataclass(eq=False)
-class ResidualReplayPlant:
-    """The state of a :class:`ResidualReplayHuman` in one run (the block in use)."""
+class ResidualReplayLanes(ArxLanes):
+    """The lanes of a :class:`ResidualReplayHuman`, lane i drawing its blocks from
+    ``rngs[i]``: each lane's block in use and its position in it."""
 
-    model: ResidualReplayHuman
-    rng: np.random.Generator
-    v_mps: float
-    v_arx_hist_mps: np.ndarray
-    v_last_hist_mps: np.ndarray
-    block: list = dataclasses.field(default_factory=list)
-    position: int = 0
+    def __init__(self, model: ResidualReplayHuman, rngs: list[np.random.Generator],
+                 v0_hv_mps: float, v0_last_mps: float):
+        super().__init__(model.arx, len(rngs), v0_hv_mps, v0_last_mps)
+        self.model, self.rngs = model, rngs
+        self.blocks: list[list[float]] = [[] for _ in rngs]
+        self.positions = [0] * len(rngs)
+        self._residual = np.empty(len(rngs))
 
-    def advance(self, v_last_mps: float) -> float:
-        m = self.model
-        if self.position == len(self.block):
-            log, first = m.draw_block(self.rng)
-            self.block = m._lists[log][first:first + m.block_steps]
-            self.position = 0
-        r = self.block[self.position]
-        self.position += 1
-        v_arx = arx_next(m.arx, self.v_arx_hist_mps, self.v_last_hist_mps, v_last_mps)
-        self.v_mps = v_hv = floored(v_arx + r, m.v_min_mps)
-        return v_hv
+    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+        m, blocks, positions = self.model, self.blocks, self.positions
+        for lane, rng in enumerate(self.rngs):
+            if positions[lane] == len(blocks[lane]):
+                log, first = m.draw_block(rng)
+                blocks[lane] = m._lists[log][first:first + m.block_steps]
+                positions[lane] = 0
+            self._residual[lane] = blocks[lane][positions[lane]]
+            positions[lane] += 1
+        np.add(self.arx_step(v_last_mps), self._residual, out=out)
+        self.floor(out, m.v_min_mps)

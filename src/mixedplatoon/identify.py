@@ -85,11 +85,7 @@ def tf_response(tf: TransferFunction, t_s: np.ndarray, u_mps: np.ndarray) -> np.
     """
     dt_s = float(t_s[1] - t_s[0])
     u0 = float(u_mps[0])
-    rational = tf.rational_part()
-    num_d, den_d, _ = cont2discrete(
-        (np.asarray(rational.num[0][0], float), np.asarray(rational.den[0][0], float)),
-        dt_s, method="foh",
-    )
+    num_d, den_d, _ = cont2discrete(tf.rational_coefficients(), dt_s, method="foh")
     undelayed = lfilter(np.ravel(num_d), np.ravel(den_d), u_mps - u0)
     shifted = t_s - t_s[0] - tf.Td
     delayed = np.where(shifted > 0.0,

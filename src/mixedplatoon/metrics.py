@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.contract import closed_loop_columns
-from mixedplatoon.mpc import FALLBACK_STATUSES, MpcSettings
+from mixedplatoon.mpc import FALLBACK_STATUSES, RETRY_PREFIXES, MpcSettings
 
 
 def control_cost(frame: pd.DataFrame, n_av: int, settings: MpcSettings) -> float:
@@ -56,10 +56,18 @@ def summarise(frame: pd.DataFrame, final: Mapping[str, object], scenario: str,
         timing_repeats=int(timing["timing_repeats"]) if timing else 1,
         max_step_any_repeat_s=float(timing["max_step_any_repeat_s"]) if timing else
         float(np.max(t)),
+        retried_steps=retried_steps(frame),
     )
     return row
 
 
+
+
+def retried_steps(frame: pd.DataFrame) -> int:
+    """Steps of a trace that the retry solver answered (:data:`~mixedplatoon.mpc.RETRY_SOLVERS`:
+    a solver status starting with its prefix, and no fallback)."""
+    answered = frame["solver_status"].astype(str).str.startswith(RETRY_PREFIXES)
+    return int((answered & ~frame["status"].isin(FALLBACK_STATUSES)).sum())
 
 
 def closed_loop_table(rows: list[dict]) -> pd.DataFrame:

@@ -20,15 +20,19 @@ Humans (config ``monte_carlo.humans``, one entry each; :data:`HUMANS`):
   (``drivers.<dataset>``), a dataset without one does not run it.
 
 Seeds: a cell's runs are the seeds ``base_seed + 0 .. runs - 1``; run ``seed`` draws from
-``numpy.random.default_rng(seed)`` and nothing else, and every run starts from a freshly reset
-solver, so a row depends on its seed only: rerun it alone (``rerun``), or batch the seeds in any
-way, and the row is the same. The nominal MPC and the GP-MPC face the same draws for a seed
-(common random numbers), and so do the cells of the p_def sweep.
+``numpy.random.default_rng(seed)`` and nothing else, and no solve of a run depends on another
+run (a solver that keeps state is reset before each run; DAQP, the 2-AV platoon's, has none), so
+a row depends on its seed only: rerun it alone (``rerun``), or batch the seeds in any way, and
+the row is the same. The nominal MPC and the GP-MPC face the same draws for a seed (common
+random numbers), and so do the cells of the p_def sweep.
 
 The loop (:class:`LeanLoop`) is :func:`mixedplatoon.simulation.closed_loop_steps` without the
-trace: the same measurement, the same controller calls, the same plant, on arrays allocated
-once per job, the run's metrics taken from them at the end. Its runs are those of
-:func:`~mixedplatoon.simulation.simulate` to the bit (``tests/test_monte_carlo.py``).
+trace, for :data:`LANES` runs stepped together: the same measurements, the same plans (each
+lane's problem solved by the controller's solver, the plans rolled out together,
+:class:`~mixedplatoon.mpc.MpcLanes`), the same plant (its lanes,
+:func:`~mixedplatoon.human.start_lanes`), on arrays allocated once per job, the runs' metrics
+taken from them at the end. Its runs are those of :func:`~mixedplatoon.simulation.simulate` to
+the bit, however many lanes (``tests/test_monte_carlo.py``).
 
 Command line::
 
@@ -38,7 +42,8 @@ Command line::
     python -m mixedplatoon.monte_carlo rerun --batch <batch dir> --seed 17 [--trace run.csv]
 
 ``batch`` writes ``rows.csv`` (one row per seed, :data:`~mixedplatoon.contract.SAFETY_RUN_COLUMNS`),
-``run.json`` (its arguments, timing and the human's diagnostics) and ``manifest.json``;
+``run.json`` (its arguments, timing with the machine-speed index measured before the runs,
+:func:`mixedplatoon.speed_index.measure`, and the human's diagnostics) and ``manifest.json``;
 ``rerun`` reruns one seed of a batch from its ``run.json`` and compares the row with the batch's.
 """
 
@@ -46,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import gc
 import json
 import math
@@ -58,17 +64,19 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mixedplatoon.arx import ARX_ORDER, ArxModel
+from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.human import (
     GpSampleHuman,
     PredictiveStdGrid,
     ResidualReplayHuman,
+    start_lanes,
 )
-from mixedplatoon.mpc import Measurement, MpcController
+from mixedplatoon.mpc import STATELESS_SOLVERS, MpcController, MpcLanes
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
-from mixedplatoon.simulation import LoopSettings
+from mixedplatoon.simulation import LoopSettings, PlatoonLanes
+from mixedplatoon.speed_index import measure as measure_speed_index
 
 #: The Monte Carlo's humans (config ``monte_carlo.humans``).
 HUMANS = ("gp_sample", "residual_replay", "other_driver")
@@ -306,105 +314,138 @@ def parse_step_ranges(text: str) -> list[int]:
     return steps
 
 
+#: Runs a Monte Carlo job steps together (:class:`LeanLoop`): enough to spread each step's
+#: array operations and plan-function call over many runs (8 to 64 measured alike).
+LANES = 32
+
+
 class LeanLoop:
     """One scenario's closed loop under one controller, prepared once for many runs.
 
-    :func:`~mixedplatoon.simulation.closed_loop_steps` without the trace and its per-step
-    allocations: the measured histories are views into padded arrays, the reference rows are
-    made once, and the run's metrics are taken from the arrays at the end. Each run resets the
-    controller's solver, so no run depends on the one before it.
+    :func:`~mixedplatoon.simulation.closed_loop_steps` without the trace, ``lanes`` runs at a
+    time: the same states (:class:`~mixedplatoon.simulation.PlatoonLanes`, one lane per run,
+    allocated once per number of lanes), the same plans (the controller steps the lanes,
+    :class:`~mixedplatoon.mpc.MpcLanes`), the same plants (the human's lanes). Every operation
+    on a lane's numbers is the one its run alone makes, so a row does not depend on the lanes
+    beside it. With a solver that keeps state between solves
+    (:data:`~mixedplatoon.mpc.STATELESS_SOLVERS` names those that do not) runs go one at a
+    time, each after a solver reset. The states of the last runs stay (:meth:`last`,
+    :meth:`trace`).
     """
 
-    def __init__(self, scenario: Scenario, controller: MpcController, loop: LoopSettings):
+    def __init__(self, scenario: Scenario, controller: MpcController, loop: LoopSettings,
+                 lanes: int = LANES):
         settings = controller.settings
         if controller.n_av != scenario.n_av:
             raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the "
                              f"controller was built for {controller.n_av}")
         self.scenario, self.controller, self.loop = scenario, controller, loop
-        T, N, M = settings.dt_s, settings.horizon_steps, scenario.n_av
-        self.T, self.M, self.K = T, M, round(scenario.duration_s / T)
-        self.delay = loop.hv_velocity_delay_steps
-        self.pad = ARX_ORDER + 2 + self.delay       # history views never reach index -1
-        K, pad = self.K, self.pad
-        self.t_s = T * np.arange(K + 1)
-        # The reference rows the measurement gives, made the way it makes them.
-        self.v_ref_rows = np.stack([
-            scenario.reference(self.t_s[k] + T * np.arange(N + 1) if loop.reference_preview
-                               else np.full(N + 1, self.t_s[k])) for k in range(K)])
-        self.v_ref_trace = scenario.reference(self.t_s)[:K]
-        self.p_av, self.v_av = np.empty((K + 1, M)), np.empty((K + 1, M))
-        self.a_av, self.p_hv = np.empty((K, M)), np.empty(K + 1)
-        self.v_hv_pad, self.v_last_pad = np.empty(K + 1 + pad), np.empty(K + 1 + pad)
+        self.lanes = lanes if settings.solver in STATELESS_SOLVERS else 1
+        self._groups: dict[int, tuple[PlatoonLanes, MpcLanes]] = {}
+        one = self._group(1)[0]
+        self.K, self.M, self.pad, self.t_s = one.K, one.M, one.pad, one.t_s
+        self.v_ref_trace = scenario.reference(self.t_s)[:self.K]
+        self._last: PlatoonLanes | None = None
+
+    def _group(self, n: int) -> tuple[PlatoonLanes, MpcLanes]:
+        """The states and the controller's lanes of ``n`` runs stepped together."""
+        if n not in self._groups:
+            self._groups[n] = (PlatoonLanes(self.scenario, self.controller.settings, self.loop,
+                                            n), MpcLanes(self.controller, n))
+        return self._groups[n]
 
     def run(self, human, seed: int) -> dict[str, Any]:
         """One run with the human's draws from ``default_rng(seed)``: its row."""
-        sc, c, T, K, pad, d = self.scenario, self.controller, self.T, self.K, self.pad, \
-            self.delay
-        p_av, v_av, a_av, p_hv = self.p_av, self.v_av, self.a_av, self.p_hv
-        hv, last, rows = self.v_hv_pad, self.v_last_pad, self.v_ref_rows
-        c.reset_solver()
-        plant = human.start(sc.v0_hv_mps, sc.v0_av_mps[-1], np.random.default_rng(seed))
-        p_av[0], v_av[0], p_hv[0] = sc.p0_av_m, sc.v0_av_mps, sc.p0_hv_m
-        hv[:pad + 1] = sc.v0_hv_mps
-        last[:pad] = sc.v0_av_mps[-1]
-        solve, previous, failed = c.solve, None, 0
-        for k in range(K):
-            i = k - d + pad
-            h = hv[i:i - ARX_ORDER - 1:-1]
-            meas = Measurement(p_av[k], v_av[k], p_hv[k], float(h[0]), h[1:],
-                               last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1], rows[k])
-            plan = solve(meas, None if previous is None else previous.gp_next, previous)
-            previous = plan
-            failed += plan.failed
-            a = plan.a_av_mps2[:, 0]
-            a_av[k] = a
-            v_av[k + 1] = v_av[k] + T * a
-            p_av[k + 1] = p_av[k] + T * v_av[k]
-            p_hv[k + 1] = p_hv[k] + T * hv[k + pad]
-            v_last = v_av[k, -1]
-            last[k + pad] = v_last
-            hv[k + 1 + pad] = plant.advance(v_last)
-        return self.row(seed, failed)
+        return self.run_lanes(human, [seed])[0]
 
-    def row(self, seed: int, failed: int) -> dict[str, Any]:
-        """The run's metrics from the arrays (:data:`~mixedplatoon.contract.SAFETY_RUN_COLUMNS`):
+    def run_many(self, human, seeds: Sequence[int]) -> list[dict[str, Any]]:
+        """The rows of ``seeds`` (in order), :attr:`lanes` runs at a time."""
+        seeds = [int(seed) for seed in seeds]
+        return [row for first in range(0, len(seeds), self.lanes)
+                for row in self.run_lanes(human, seeds[first:first + self.lanes])]
+
+    def run_lanes(self, human, seeds: Sequence[int]) -> list[dict[str, Any]]:
+        """The runs of ``seeds`` stepped together (one lane each, at most :attr:`lanes`), each
+        with the human's draws from ``default_rng(seed)``: their rows."""
+        if not 1 <= len(seeds) <= self.lanes:
+            raise ValueError(f"{len(seeds)} runs together: expected 1 .. {self.lanes}")
+        state, lanes = self._group(len(seeds))
+        if not lanes.fast:
+            self.controller.reset_solver()
+        sc = self.scenario
+        plants = start_lanes(human, sc.v0_hv_mps, sc.v0_av_mps[-1],
+                             [np.random.default_rng(seed) for seed in seeds])
+        state.start()
+        lanes.start()
+        failed = np.zeros(len(seeds), dtype=int)
+        for k in range(state.K):
+            lanes.step(state.measured(k), functools.partial(state.measurement, k))
+            failed += lanes.failed
+            state.advance(k, lanes.first_acceleration, plants)
+        self._last = state
+        return [self.row(seed, int(failed[lane]), state, lane) for lane, seed in enumerate(seeds)]
+
+    def row(self, seed: int, failed: int, state: PlatoonLanes, lane: int) -> dict[str, Any]:
+        """Lane ``lane``'s run's metrics (:data:`~mixedplatoon.contract.SAFETY_RUN_COLUMNS`):
         gaps over every sample ``0 .. K`` (the final state included, as the closed-loop table
         takes them), the control cost of eq. (18) over the K steps (as
         :func:`mixedplatoon.metrics.control_cost`)."""
         s = self.controller.settings
-        gap_hv = self.p_av[:, -1] - self.p_hv
+        p_av, p_hv = state.lane("p_av", lane), state.lane("p_hv", lane)
+        gap_hv = p_av[:, -1] - p_hv
         below = np.flatnonzero(gap_hv < s.gap_m)
-        v, a = self.v_av[:self.K], self.a_av
+        v, a = state.lane("v_av", lane)[:self.K], state.lane("a_av", lane)
         cost = s.q_ref * np.sum((v[:, 0] - self.v_ref_trace) ** 2)
         cost += s.q_follow * np.sum(np.diff(v, axis=1) ** 2)
         cost += s.r_acc * np.sum(a**2)
         return {"seed": int(seed), "min_gap_hv": float(gap_hv.min()),
                 "violation_steps": int(below.size), "any_violation": int(below.size > 0),
-                "final_p_hv": float(self.p_hv[-1]), "control_cost": float(cost),
+                "final_p_hv": float(p_hv[-1]), "control_cost": float(cost),
                 "failed_steps": int(failed),
-                "min_gap_av": (float(np.min(self.p_av[:, :-1] - self.p_av[:, 1:]))
+                "min_gap_av": (float(np.min(p_av[:, :-1] - p_av[:, 1:]))
                                if self.M > 1 else math.nan),
                 "violated_steps": step_ranges(below)}
 
-    def trace(self) -> pd.DataFrame:
-        """The last run's states per sample (0 .. K) and the accelerations applied."""
+    def last(self, name: str, lane: int = -1) -> np.ndarray:
+        """Array ``name`` (:meth:`~mixedplatoon.simulation.PlatoonLanes.lane`) of lane ``lane``
+        of the last runs stepped together (by default the last run), samples first."""
+        if self._last is None:
+            raise ValueError("LeanLoop: no run yet")
+        return self._last.lane(name, range(self._last.n)[lane])
+
+    @property
+    def p_av(self) -> np.ndarray:
+        """The last run's AV positions (sample, AV)."""
+        return self.last("p_av")
+
+    @property
+    def p_hv(self) -> np.ndarray:
+        """The last run's HV positions."""
+        return self.last("p_hv")
+
+    @property
+    def v_hv_pad(self) -> np.ndarray:
+        """The last run's HV velocities, after :attr:`pad` values before t = 0."""
+        return self.last("v_hv_pad")
+
+    def trace(self, lane: int = -1) -> pd.DataFrame:
+        """The states per sample (0 .. K) and the accelerations applied of lane ``lane`` of the
+        last runs stepped together (by default the last run)."""
+        p_av, v_av, a_av = (self.last(name, lane) for name in ("p_av", "v_av", "a_av"))
+        p_hv, v_hv = self.last("p_hv", lane), self.last("v_hv", lane)
         cols = {"t": self.t_s}
         for m in range(self.M):
-            cols.update({f"p_av{m + 1}": self.p_av[:, m], f"v_av{m + 1}": self.v_av[:, m],
-                         f"a_av{m + 1}": np.append(self.a_av[:, m], np.nan)})
-        cols.update(p_hv=self.p_hv, v_hv=self.v_hv_pad[self.pad:],
-                    gap_hv=self.p_av[:, -1] - self.p_hv)
+            cols.update({f"p_av{m + 1}": p_av[:, m], f"v_av{m + 1}": v_av[:, m],
+                         f"a_av{m + 1}": np.append(a_av[:, m], np.nan)})
+        cols.update(p_hv=p_hv, v_hv=v_hv, gap_hv=p_av[:, -1] - p_hv)
         return pd.DataFrame(cols)
 
 
 def run_seeds(loop: LeanLoop, human, seeds: Sequence[int]) -> tuple[pd.DataFrame, float]:
     """Rows of ``seeds`` (in order) and the seconds the runs took (their loops only)."""
-    rows, seconds = [], 0.0
-    for seed in seeds:
-        started = time.perf_counter()
-        rows.append(loop.run(human, int(seed)))
-        seconds += time.perf_counter() - started
-    return pd.DataFrame(rows, columns=list(SAFETY_RUN_COLUMNS)), seconds
+    started = time.perf_counter()
+    rows = loop.run_many(human, seeds)
+    return pd.DataFrame(rows, columns=list(SAFETY_RUN_COLUMNS)), time.perf_counter() - started
 
 
 def write_rows(frame: pd.DataFrame, path: Path) -> None:
@@ -537,6 +578,7 @@ def batch(args) -> int:
         raise ValueError(f"batch: --count {args.count}, expected at least 1 seed")
     job = build_job(args)
     seeds = list(range(args.first_seed, args.first_seed + args.count))
+    speed = measure_speed_index()   # the machine's speed, to set the runs/s of jobs side by side
     gc.collect()
     gc.freeze()          # the objects of the build are never collected; runs make little cycles
     frame, seconds = run_seeds(job.loop, job.human, seeds)
@@ -550,7 +592,8 @@ def batch(args) -> int:
         "seeds": [seeds[0], seeds[-1]],
         "timing": {"runs": len(seeds), "run_s": seconds, "build_s": job.build_s,
                    "runs_per_s": len(seeds) / seconds, "threads": 1,
-                   "steps_per_run": job.loop.K, "n_av": job.loop.M},
+                   "steps_per_run": job.loop.K, "n_av": job.loop.M, "lanes": job.loop.lanes,
+                   "speed_index": speed},
         "controller": {"name": job.loop.controller.name, "build_s": job.loop.controller.build_s,
                        "plan_function": job.loop.controller.plan_function_kind},
         "human": {"exact_std_queries": getattr(grid, "exact_queries", None)},

@@ -19,8 +19,10 @@ published code.
 Every solution is checked before it is returned: solver success (``stats()["success"]``),
 bounds within ``feasibility_tol``, the states rolled out from the accelerations (so the dynamics
 hold exactly), and the gap shortfall, reported as the plan's slack. A failed solve is retried
-once with a freshly built solver (a failed qpOASES hot start otherwise breaks every later
-solve); if that fails too, or the check fails, the step gets the fallback plan
+once: the dual active-set method's with PIQP (:data:`RETRY_SOLVERS`; the step's solver status
+then starts ``piqp_native retry:``), another solver's with a freshly built one (a failed
+qpOASES hot start otherwise breaks every later solve); if that fails too, or the check fails,
+the step gets the fallback plan
 (:func:`fallback_plan`): the previous plan shifted by one step, or full braking when none is
 left. The solver and the plan Function are evaluated in place on preallocated
 arrays (:class:`~mixedplatoon.casadi_util.Bound`), so a step converts nothing between numpy and
@@ -33,6 +35,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -62,6 +65,12 @@ PROBLEM_BUILDERS = {"condensed": build_condensed_qp, "sparse": build_sparse_qp}
 #: dual active-set method, from the unconstrained optimum): the controller does not prepare a
 #: warm start for them.
 COLD_START_SOLVERS = ("daqp", *NATIVE_SOLVERS)
+#: Solvers whose every call sets up, solves and frees its QP from scratch (DAQP's CasADi
+#: interface: ``setup_daqp``, ``daqp_solve``, ``free_daqp_workspace``; the output arrays are
+#: only written): a solve depends on its parameters alone, never on an earlier solve, so a
+#: reset changes nothing and one solver can take the problems of independent loops in turn
+#: (:class:`MpcLanes`).
+STATELESS_SOLVERS = ("daqp",)
 #: DAQP's exit flags (``stats()["return_status"]``), named in a failed step's solver status.
 DAQP_EXIT_FLAGS = {2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
                    -4: "iteration limit", -5: "nonconvex",
@@ -75,12 +84,13 @@ STATUS_FALLBACK_BRAKE = "fallback_brake"
 FALLBACK_STATUSES = (STATUS_FALLBACK_SHIFT, STATUS_FALLBACK_BRAKE)
 
 
-@dataclasses.dataclass(frozen=True)
-class Measurement:
+class Measurement(NamedTuple):
     """What the controller knows at one step (arrays float64).
 
     ``v_hv_hist_mps`` and ``v_last_hist_mps`` are the 4 previous HV and last-AV velocities,
-    most recent first; ``v_ref_mps`` the lead reference at horizon points ``0..N``.
+    most recent first; ``v_ref_mps`` the lead reference at horizon points ``0..N``. A named
+    tuple, immutable like a frozen dataclass but made in a fifth of the time: the closed loop
+    makes one per step.
     """
 
     p_av_m: np.ndarray
@@ -90,6 +100,11 @@ class Measurement:
     v_hv_hist_mps: np.ndarray
     v_last_hist_mps: np.ndarray
     v_ref_mps: np.ndarray
+
+
+#: The parameter blocks (:class:`~mixedplatoon.mpc_problem.ParameterLayout`) that hold the
+#: fields of a :class:`Measurement`, in the order of its fields.
+MEASURED_PARAMETERS = ("p_av", "v_av", "p_hv", "v_hv", "v_hv_hist", "v_last_hist", "v_ref")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -117,9 +132,11 @@ class GpTerms:
         return self.values[self.values.size // 2:]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Plan:
-    """One step's plan: inputs, the states rolled out from them, and how it came about."""
+class Plan(NamedTuple):
+    """One step's plan: inputs, the states rolled out from them, and how it came about.
+
+    A named tuple (immutable; made once per step, as cheaply as Python makes an object).
+    """
 
     a_av_mps2: np.ndarray        # (M, N)
     v_av_mps: np.ndarray         # (M, N+1)
@@ -150,6 +167,33 @@ class Plan:
     def gp_inputs(self) -> np.ndarray:
         """``(N+1, 2)`` GP inputs of this plan: (GP-corrected HV velocity, last-AV velocity)."""
         return np.column_stack([self.v_hv_gp_mps, self.v_av_mps[-1]])
+
+
+#: The solver a failed solve is retried with, by failed solver, before the fallback: PIQP (an
+#: interior-point method) where the dual active-set method stops. A step it answers has a
+#: solver status that starts with :func:`retry_prefix` of it.
+RETRY_SOLVERS = {"dual_active_set": "piqp_native"}
+#: The retry solvers' options: ``control.solver_options`` of the configuration, written here
+#: because :class:`MpcSettings` keeps only its own solver's options (tests/test_mpc.py checks
+#: them against every variant of workflow/config.yaml).
+RETRY_SOLVER_OPTIONS = {
+    "piqp_native": {
+        "preconditioner_scale_cost": True, "eps_abs": 1.0e-10, "eps_rel": 1.0e-11,
+        "eps_duality_gap_abs": 1.0e-10, "eps_duality_gap_rel": 1.0e-11, "max_iter": 200,
+        "kkt_solver": "sparse_ldlt",
+        "retry": [{"reg_finetune_lower_limit": 1.0e-10, "eps_abs": 1.0e-9, "eps_rel": 1.0e-10,
+                   "eps_duality_gap_abs": 1.0e-9, "eps_duality_gap_rel": 1.0e-10},
+                  {"eps_duality_gap_rel": 1.0e-10}]},
+}
+
+
+def retry_prefix(solver: str) -> str:
+    """The start of the solver status of a step that the retry solver ``solver`` answered."""
+    return f"{solver} retry: "
+
+
+#: The solver statuses' starts of steps answered by a retry (:data:`RETRY_SOLVERS`).
+RETRY_PREFIXES = tuple(sorted({retry_prefix(s) for s in RETRY_SOLVERS.values()}))
 
 
 def make_solver(problem: QpProblem, solver: str, options: Mapping[str, object],
@@ -220,17 +264,30 @@ class MpcController:
         self.problem: QpProblem = PROBLEM_BUILDERS[settings.formulation](
             settings, arx, n_av, self.use_gp)
         self.theta = np.zeros(self.problem.layout.size)
+        # The solution and its multipliers in one block [x; lam_x; lam_g] (a reset solver
+        # keeps the arrays), so one copy takes a solve's result (MpcLanes).
+        n_x = self.problem.n_x
+        self.solution = np.zeros(2 * n_x + self.problem.n_g)
         self.solver = self._make_solver(args={
             "p": self.theta, "lbx": self.problem.lbx.copy(), "ubx": self.problem.ubx.copy(),
-            "lbg": self.problem.lbg.copy(), "ubg": self.problem.ubg.copy()})
+            "lbg": self.problem.lbg.copy(), "ubg": self.problem.ubg.copy()}, res={
+            "x": self.solution[:n_x], "lam_x": self.solution[n_x:2 * n_x],
+            "lam_g": self.solution[2 * n_x:]})
         function, self.plan_function_kind = plan_function(self.problem, gp_function), \
             "interpreted"
         if settings.jit_plan_function:
             function, self.plan_function_kind = jit_compiled(function)
-        self.plan_fn = Bound.bind(function, args={"theta": self.theta})
+        # The AVs' states bound as (M, N+1) arrays (CasADi's column-major (N+1, M) matrices
+        # hold them AV-major), so a plan copies them out without reshaping.
+        shape = (n_av, settings.horizon_steps + 1)
+        self.plan_fn = Bound.bind(function, args={"theta": self.theta},
+                                  res={"v_av": np.zeros(shape), "p_av": np.zeros(shape)})
         slices = self.problem.layout.slices
+        # Views of theta, one per field of a Measurement (in its order), written in place.
+        self._measured_views = tuple(self.theta[slices[name]] for name in MEASURED_PARAMETERS)
         self._gp_view = (self.theta[slices["gp_mean"].start: slices["gp_spread"].stop]
                          if self.use_gp else None)
+        self._cold_start = settings.solver in COLD_START_SOLVERS
         self.build_s = time.perf_counter() - started
 
     @classmethod
@@ -258,14 +315,8 @@ class MpcController:
         if len(meas.p_av_m) != self.n_av:
             raise ValueError(f"measurement of {len(meas.p_av_m)} AVs for a controller of "
                              f"{self.n_av}")
-        sl, theta = self.problem.layout.slices, self.theta
-        theta[sl["p_av"]] = meas.p_av_m
-        theta[sl["v_av"]] = meas.v_av_mps
-        theta[sl["p_hv"]] = meas.p_hv_m
-        theta[sl["v_hv"]] = meas.v_hv_mps
-        theta[sl["v_hv_hist"]] = meas.v_hv_hist_mps
-        theta[sl["v_last_hist"]] = meas.v_last_hist_mps
-        theta[sl["v_ref"]] = meas.v_ref_mps
+        for view, value in zip(self._measured_views, meas):
+            view[...] = value
         if self.use_gp:
             self._gp_view[:] = 0.0 if gp is None else gp.values
 
@@ -277,7 +328,7 @@ class MpcController:
 
     def _set_warm_start(self, previous: Plan | None) -> None:
         """Initial guess: the previous solution shifted by one step, its multipliers."""
-        if self.settings.solver in COLD_START_SOLVERS:
+        if self._cold_start:
             return
         args = self.solver.args
         if (previous is None or not self.settings.warm_start
@@ -297,13 +348,7 @@ class MpcController:
         self._set_warm_start(previous)
         success, solver_status = self._run_solver()
         if not success:
-            # A failed solve can leave the solver's state broken (a qpOASES hot start then
-            # fails on every later problem): reset it and retry this problem once, cold.
-            first = solver_status
-            self.reset_solver()
-            self._set_warm_start(None)
-            success, solver_status = self._run_solver()
-            solver_status = f"{first}; after reset: {solver_status or 'solved'}"
+            success, solver_status = self._recover(solver_status)
         if not success:
             return fallback_plan(self, meas, previous, solver_status)
         res = self.solver.res
@@ -321,18 +366,43 @@ class MpcController:
         self._set_parameters(meas, gp)
         return self._rollout(a, status, solver_status, valid_steps)
 
-    def _run_solver(self) -> tuple[bool, str]:
+    def _run_solver(self, solver: Bound | NativeQp | None = None, name: str | None = None
+                    ) -> tuple[bool, str]:
+        """Run ``solver`` (named ``name``; the controller's own by default) on the current
+        arrays: whether it succeeded, and what failed (empty on success)."""
+        solver = self.solver if solver is None else solver
+        name = self.settings.solver if name is None else name
         try:
-            self.solver()
-            stats = self.solver.stats()
+            solver()
+            stats = solver.stats()
             success = bool(stats.get("success", False))
-            status = "" if success else _status_text(self.settings.solver,
-                                                     stats.get("return_status", "failed"))
+            status = "" if success else _status_text(name, stats.get("return_status", "failed"))
         except RuntimeError as err:   # a plugin that raises despite error_on_fail=False
             success, status = False, _solver_message(err)
-        if success and not np.all(np.isfinite(self.solver.res["x"])):
+        if success and not np.all(np.isfinite(solver.res["x"])):
             success, status = False, "non-finite solution"
         return success, status
+
+    def _recover(self, failed: str) -> tuple[bool, str]:
+        """After a failed solve (``failed``: its status), this problem once more: with the
+        retry solver of :data:`RETRY_SOLVERS` where there is one (set up at the first failure
+        on the same arrays; the native solvers keep no state between solves, so a reset would
+        repeat the failure), else with the solver reset, cold (a failed qpOASES hot start
+        breaks every later solve otherwise). Whether it succeeded, and the step's solver
+        status: a retry's answer starts with :func:`retry_prefix`."""
+        retry = RETRY_SOLVERS.get(self.settings.solver)
+        if retry is None:
+            self.reset_solver()
+            self._set_warm_start(None)
+            success, status = self._run_solver()
+            return success, f"{failed}; after reset: {status or 'solved'}"
+        solver = getattr(self, "_retry_solver", None)      # made at the first failure
+        if solver is None:
+            solver = self._retry_solver = self.solver.sibling(retry, RETRY_SOLVER_OPTIONS[retry])
+        success, status = self._run_solver(solver, retry)
+        if success:
+            return True, f"{retry_prefix(retry)}{self.settings.solver}: {failed}"
+        return False, f"{self.settings.solver}: {failed}; {retry_prefix(retry)}{status}"
 
     def _rollout(self, a: np.ndarray, status: str, solver_status: str,
                  valid_steps: int | None = None) -> Plan:
@@ -344,21 +414,166 @@ class MpcController:
     def _plan(self, x: np.ndarray, status: str, solver_status: str, valid_steps: int,
               lam_x: np.ndarray, lam_g: np.ndarray) -> Plan:
         """Roll out the accelerations in ``x`` with the current parameters; check; copy out."""
-        M = self.n_av
-        a = self.problem.accelerations(x)
-        self.plan_fn.args["a"][:] = a.ravel()
+        self.plan_fn.args["a"][:] = self.problem.accelerations(x).ravel()
         self.plan_fn()
-        r = self.plan_fn.res
+        return self._assemble(self.plan_fn.res, x, status, solver_status, valid_steps, lam_x,
+                              lam_g)
+
+    def _assemble(self, r: Mapping[str, np.ndarray], x: np.ndarray, status: str,
+                  solver_status: str, valid_steps: int, lam_x: np.ndarray,
+                  lam_g: np.ndarray) -> Plan:
+        """The plan of decision vector ``x`` from the plan function's outputs ``r`` (the
+        rollout of ``x``'s accelerations, :data:`ROLLOUT_OUTPUTS`, and the GP there), copied."""
         slack, violation = float(r["shortfall"][0]), float(r["violation"][0])
         if status == STATUS_OK and slack > self.settings.feasibility_tol:
             status = STATUS_SLACK
         gp_next = None                       # no usable GP terms: the next step goes without
         if self.use_gp and math.isfinite(r["gp_sum"][0]):
             gp_next = GpTerms(r["gp"].copy())
-        return Plan(a, r["v_av"].reshape(M, -1).copy(),
-                    r["p_av"].reshape(M, -1).copy(), r["v_hv_arx"].copy(), r["v_hv_gp"].copy(),
-                    r["p_hv"].copy(), r["var_p_hv"].copy(), r["tightening"].copy(), gp_next,
+        return Plan(self.problem.accelerations(x), r["v_av"].copy(), r["p_av"].copy(),
+                    r["v_hv_arx"].copy(), r["v_hv_gp"].copy(), r["p_hv"].copy(),
+                    r["var_p_hv"].copy(), r["tightening"].copy(), gp_next,
                     slack, violation, status, solver_status, valid_steps, x, lam_x, lam_g)
+
+
+class _LaneStep:
+    """One step of every lane as arrays (lane first): the solutions (blocks of
+    :attr:`MpcController.solution`), the plan function's outputs (bound to the function mapped
+    over the lanes, which reads the lanes' parameters ``theta``), and the plans of the lanes
+    that :meth:`MpcController.solve` made."""
+
+    def __init__(self, controller: MpcController, mapped: ca.Function, theta: np.ndarray):
+        n, problem = theta.shape[0], controller.problem
+        n_x = problem.n_x
+        self.solution = np.zeros((n, controller.solution.size))
+        self.x, self.lam_x = self.solution[:, :n_x], self.solution[:, n_x:2 * n_x]
+        self.lam_g = self.solution[:, 2 * n_x:]
+        self.solver_status = [""] * n
+        self.rollout = Bound.bind(
+            mapped, args={"a": np.zeros((n, problem.n_acc)), "theta": theta},
+            res={name: np.zeros((n, *values.shape))
+                 for name, values in controller.plan_fn.res.items()})
+        self.solved: dict[int, Plan] = {}
+
+
+class MpcLanes:
+    """One controller's steps for ``n`` independent closed loops at once (lanes).
+
+    Each step, every lane's problem goes to the controller's solver in turn (its parameters
+    copied into :attr:`MpcController.theta`), and the plans of all lanes are rolled out and
+    checked in one call of the plan function mapped over the lanes (a map evaluates the same
+    function once per lane, so a lane's rollout is the one :meth:`MpcController.solve` makes).
+    A lane whose solve fails, or whose plan fails the bound check, is solved again by
+    :meth:`MpcController.solve`, which makes the recovery and fallback decisions: the solver
+    being stateless (:data:`STATELESS_SOLVERS`), its first attempt repeats the failed one
+    exactly. Every lane thus gets the plan that :meth:`~MpcController.solve` gives its loop.
+    With a solver that keeps state there is a single lane and every step is
+    :meth:`~MpcController.solve` (the caller resets the solver before each run).
+
+    State: the lanes' parameters :attr:`theta` (lane, parameter), written by each
+    :meth:`step` (the measurements it is given, the GP terms of each lane's previous plan);
+    this step's and the previous step's plans, as arrays (:meth:`plan` makes one lane's
+    :class:`Plan`). After a step, :attr:`first_acceleration` (lane, AV) holds the accelerations
+    to apply and :attr:`failed` whether the lane's step fell back.
+    """
+
+    def __init__(self, controller: MpcController, n: int):
+        self.controller, self.n = controller, n
+        self.fast = controller.settings.solver in STATELESS_SOLVERS
+        if n < 1 or not (self.fast or n == 1):
+            raise ValueError(f"{n} lanes for solver {controller.settings.solver!r}: expected 1 "
+                             f"lane, or any number >= 1 for one of {STATELESS_SOLVERS} (a "
+                             "solver without state between solves)")
+        problem = controller.problem
+        slices = problem.layout.slices
+        self.theta = np.zeros((n, problem.layout.size))
+        self._measured = tuple(self.theta[:, slices[name]] for name in MEASURED_PARAMETERS)
+        self._gp = (self.theta[:, slices["gp_mean"].start: slices["gp_spread"].stop]
+                    if controller.use_gp else None)
+        mapped = controller.plan_fn.function.map(n, "serial")
+        self._steps = (_LaneStep(controller, mapped, self.theta),
+                       _LaneStep(controller, mapped, self.theta))
+        # Where the accelerations (AV-major, as the plan function takes them) sit in x.
+        self._a_index = problem.accelerations(np.arange(problem.n_x, dtype=np.float64)
+                                              ).ravel().astype(np.intp)
+        self.first_acceleration = np.zeros((n, controller.n_av))
+        self.failed = np.zeros(n, dtype=bool)
+        self._k = 0
+
+    def start(self) -> None:
+        """New runs in every lane: the next step has no previous plans (zero GP terms)."""
+        self._k = 0
+
+    def plan(self, lane: int, previous: bool = False) -> Plan | None:
+        """Lane ``lane``'s plan of the last step (of the step before it with ``previous``),
+        as :meth:`MpcController.solve` returned it; None before the first step."""
+        k = self._k - 1 - previous
+        if k < 0:
+            return None
+        step = self._steps[k % 2]
+        if lane in step.solved:
+            return step.solved[lane]
+        c = self.controller
+        return c._assemble({name: values[lane] for name, values in step.rollout.res.items()},
+                           step.x[lane].copy(), STATUS_OK, step.solver_status[lane],
+                           c.settings.horizon_steps, step.lam_x[lane].copy(),
+                           step.lam_g[lane].copy())
+
+    def step(self, measured: tuple[np.ndarray, ...], measurement) -> None:
+        """One step of every lane: ``measured`` holds the fields of every lane's
+        :class:`Measurement` as arrays (lane first, in the order of the fields; broadcast over
+        the lanes where the same), and ``measurement(lane)`` gives one lane's, asked for only
+        when the lane goes to :meth:`MpcController.solve`."""
+        for view, values in zip(self._measured, measured):
+            view[...] = values
+        step, previous = self._steps[self._k % 2], self._steps[(self._k + 1) % 2]
+        if self._gp is not None:
+            self._set_gp_terms(previous if self._k > 0 else None)
+        step.solved = {}
+        alone = self._solve_lanes(step) if self.fast else range(self.n)
+        self._k += 1
+        for lane in alone:
+            before = self.plan(lane, previous=True)
+            step.solved[lane] = self.controller.solve(
+                measurement(lane), None if before is None else before.gp_next, before)
+        N = self.controller.settings.horizon_steps
+        self.first_acceleration[:] = step.rollout.args["a"].reshape(self.n, -1, N)[:, :, 0]
+        self.failed[:] = False
+        for lane, plan in step.solved.items():
+            self.first_acceleration[lane] = plan.a_av_mps2[:, 0]
+            self.failed[lane] = plan.failed
+
+    def _set_gp_terms(self, previous: _LaneStep | None) -> None:
+        """Each lane's GP terms: its previous plan's ``gp_next`` (zero where there is none)."""
+        gp = self._gp
+        if previous is None:
+            gp[:] = 0.0
+            return
+        r = previous.rollout.res
+        gp[:] = r["gp"]
+        gp[~np.isfinite(r["gp_sum"][:, 0])] = 0.0
+        for lane, plan in previous.solved.items():
+            gp[lane] = 0.0 if plan.gp_next is None else plan.gp_next.values
+
+    def _solve_lanes(self, step: _LaneStep) -> list[int]:
+        """Every lane's problem solved and its plan rolled out; the lanes left to
+        :meth:`MpcController.solve` (a failed solve, or a plan off its bounds)."""
+        c = self.controller
+        theta, solution, statuses = c.theta, c.solution, step.solver_status
+        alone = []
+        for lane, (theta_lane, solution_lane) in enumerate(zip(self.theta, step.solution)):
+            theta[:] = theta_lane
+            success, statuses[lane] = c._run_solver()
+            if success:
+                solution_lane[:] = solution
+            else:
+                alone.append(lane)
+        np.take(step.x, self._a_index, axis=1, out=step.rollout.args["a"])
+        step.rollout()
+        off = step.rollout.res["violation"][:, 0] > c.settings.feasibility_tol
+        if off.any():
+            alone = sorted(set(alone).union(np.flatnonzero(off).tolist()))
+        return alone
 
 
 def checked_gp_function(sparse_gp, settings: MpcSettings) -> ca.Function:

@@ -16,38 +16,121 @@ a Schur complement on the *equality-constrained* KKT matrix::
 
 For an active set ``W`` the responses ``y_a = K0^-1 [n_a; 0]`` of the constraint normals
 ``n_a`` are cached for the run (the matrices do not change), and the Schur complement
-``S = [n_a' y_b]`` is a small dense matrix of ``|W|`` rows. So a step costs one sparse solve
-plus work in ``|W|``, not a factorisation of the whole KKT system: on the MPC's AV x time
-grid a sparse factorisation grows like ``n_av * N^2`` while ``N < n_av``, a solve only like
-the factor's size.
+``S = [n_a' y_b]`` is a small dense matrix of ``|W|`` rows, kept with its inverse (updated in
+``|W|^2`` per change). So a step costs at most one sparse solve (the primal step, where ``W``
+is large enough for that to beat combining the cached responses) plus work in ``|W|^2``, not a
+factorisation of the whole KKT system: on the MPC's AV x time grid a sparse factorisation
+grows like ``n_av * N^2`` while ``N < n_av``, a solve only like the factor's size.
+
+The method needs ``H`` positive definite on the null space of ``A`` and ``A`` of full row rank
+(``K0`` nonsingular); a problem without them is refused at set-up, naming the dependent
+equality rows or the variable without curvature where it can.
 
 **Soft rows.** A variable ``s`` that appears in one inequality row only, with coefficient
 ``kappa > 0``, a lower bound on that row and none above, a diagonal Hessian entry ``h > 0``, no
 other Hessian or equality entry, and bounds ``[0, inf)`` is a slack of that row (the MPC's gap
-slacks, with the L1 + L2 penalty ``l1 s + l2 s^2``). Slacks are kept out of ``K0`` (their
-bound ``s >= 0`` is active from the start, with multiplier ``c_s - kappa lam_row >= 0``); a slack
-is *released* into the problem when its row's multiplier reaches ``c_s / kappa``, after which
-its row and bound see it through the diagonal ``1/h``. Without this, each of the many slacks
-would be a constraint to add at every step.
+slacks, with the L1 + L2 penalty ``l1 s + l2 s^2``). Slacks are kept out of ``K0``. A slack
+with a cost ``c_s >= 0`` starts at its bound ``s = 0``, active with multiplier
+``c_s - kappa lam_row >= 0``, and is *released* into the problem when its row's multiplier
+reaches ``c_s / kappa``; one with ``c_s < 0`` starts released, at ``s = -c_s / h``, with its
+bound ``s >= 0`` an ordinary constraint. A released slack's row and bound see it through the
+diagonal ``1/h``. Without this, each of the many slacks would be a constraint to add at every
+step.
+
+**Numerics.** Rounding must not decide what the method does, so every test is relative to the
+problem's scale:
+
+- Rows are normalised (``G``'s rows, slack coefficient included, to unit 2-norm; bounds have
+  unit normals): violations are distances in ``x``, and the multipliers of all constraints are
+  comparable. ``tol`` is the distance accepted, raised to :data:`ROUNDING_FLOOR` times
+  ``|n_a|' |x| + |beta_a|`` where ``x`` is so large that rounding alone exceeds it.
+- The iterate ``x`` is kept and moved by each step (not rebuilt from the multipliers as the
+  equality-constrained minimiser plus corrections, which cancels when that minimiser is far
+  away), and refined against the active set's KKT system (iterative refinement: residuals of
+  stationarity, equalities, slacks and active constraints; a correction from one solve with
+  ``K0`` and one with ``S``, or, where ``S`` is too ill-conditioned for that to converge, from
+  a factorisation of the active set's KKT matrix) whenever an active constraint has drifted
+  off its bound and before a solution is returned, until the residuals are at rounding level.
+- A constraint counts as dependent on the active set when its curvature ``n_p' z`` is at
+  rounding level (:data:`NOISE`) of the terms it is computed from, or when ``W`` already has
+  as many members as the space has dimensions; a dependent constraint's step moves the
+  multipliers only. A multiplier's rate counts as positive above :data:`RATE_RATIO` of its
+  natural scale ``sqrt(n_p'K0^-1 n_p / S_ii)``; the step to a dropped constraint is a
+  two-pass (Harris) ratio test: of the members within :data:`MULTIPLIER_RATIO` of the
+  smallest ratio, the one with the largest rate is dropped.
+- A claimed infeasibility (no step can satisfy the added constraint) is checked with a
+  phase-one problem (the smallest largest violation, a linear programme solved by HiGHS)
+  before it is reported: ``infeasible`` only when that violation exceeds
+  :data:`PHASE_ONE_MARGIN` times ``tol``. Otherwise the step is retried without the
+  thresholds, and the solve ends as a numerical failure if it still finds none.
+- A solution is returned only when no constraint is violated by more than its tolerance,
+  the residuals are at rounding level and no multiplier has the wrong sign (by more than
+  :data:`DUAL_RATIO` of the multipliers' scale); a multiplier that rounding left with the
+  wrong sign is repaired by dropping its constraint (or releasing its slack) and refining.
 
 Multipliers follow CasADi's convention (``grad f + A' y + G' z + z_x = 0``; a multiplier is
-positive where an upper bound is active, negative at a lower bound).
+positive where an upper bound is active, negative at a lower bound), for the rows as given.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
+import scipy.linalg as la
+import scipy.optimize as opt
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
-#: Statuses of :meth:`DualActiveSet.solve`.
+#: Statuses of :meth:`DualActiveSet.solve` (a numerical failure's status starts with its own).
 SOLVED = "solved"
 INFEASIBLE = "infeasible"
 ITERATION_LIMIT = "iteration limit"
+NON_FINITE = "non-finite iterate"
+NUMERICAL_FAILURE = "numerical failure"
+#: The least default iteration limit (``max_iter=None``).
+DEFAULT_MIN_ITERATIONS = 2000
 #: A factor's smallest pivot at most this fraction of its largest: the matrix is singular.
 SINGULAR_PIVOT_RATIO = 1e-13
+#: The feasibility tolerance's floor, relative to ``|n|' |x| + |beta|`` (1000 roundings).
+ROUNDING_FLOOR = 1e3 * np.finfo(float).eps
+#: Rounding's relative size (100 unit roundoffs): a curvature ``n_p' z`` at most this fraction
+#: of the terms it is computed from (``n_p' K0^-1 n_p``, ``|s_wp|' |r|``, ``|K0^-1 n_p|``) is
+#: zero, and ``n_p`` depends on ``W`` and the equalities.
+NOISE = 100.0 * np.finfo(float).eps
+#: A multiplier's rate at most this fraction of its natural scale counts as zero.
+RATE_RATIO = 1e-10
+#: Multipliers within this fraction of the multipliers' scale are ties of the ratio test.
+MULTIPLIER_RATIO = 1e-12
+#: Residuals at most this fraction of their terms' scale (and active constraints within this
+#: fraction of their tolerance) need no refinement.
+RESIDUAL_RATIO = 1e-12
+ACTIVE_RESIDUAL_RATIO = 1e-2
+#: A solve with ``S``'s inverse whose residual exceeds this fraction of its terms recomputes it.
+SCHUR_RESIDUAL_RATIO = 1e-11
+#: A refinement with ``S`` that left more than this fraction of the residual it started from
+#: is followed by one with a factorisation of the active set's KKT matrix.
+SCHUR_CONTRACTION = 1e-3
+#: ``Y v`` is one solve with ``K0``'s factor, not a product with the cached responses, where
+#: ``Y`` has more than this many times the factor's entries (the two cost alike per entry).
+SOLVE_COST_RATIO = 1.5
+#: The active set's KKT matrix is factorised densely up to this dimension where at least this
+#: fraction of its entries is nonzero.
+DENSE_KKT_MAX_DIMENSION = 3000
+DENSE_KKT_DENSITY = 0.05
+#: Refinements in a row (without a constraint added) before an active violation is a failure.
+MAX_REFINEMENTS = 5
+#: A multiplier of the wrong sign by more than this fraction of the multipliers' scale, at the
+#: end, is repaired (:meth:`_Solve.repair`).
+DUAL_RATIO = 1e-8
+#: Repairs of a wrong-signed multiplier (:meth:`_Solve.repair`) before a solve fails.
+MAX_REPAIRS = 10
+#: A claimed infeasibility is reported when the phase-one violation exceeds this times ``tol``.
+PHASE_ONE_MARGIN = 100.0
+#: Equality systems up to this many entries are checked densely for dependent rows when the
+#: KKT matrix is singular (the check names them); larger ones get the general message.
+RANK_CHECK_MAX_ENTRIES = 4_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +167,51 @@ def soft_rows(H: sp.spmatrix, A: sp.spmatrix, G: sp.spmatrix, x_l: np.ndarray,
     return SoftRows(variable.astype(np.intp), row.astype(np.intp), kappa, hessian)
 
 
+def _symmetric(H: sp.spmatrix) -> sp.csc_matrix:
+    """The full Hessian from its upper triangle or from both; refused when not symmetric."""
+    H = sp.csc_matrix(H)
+    if sp.tril(H, -1).nnz == 0:
+        return (H + sp.triu(H, 1).T).tocsc()
+    asymmetry = sp.triu(abs(H - H.T), 1).tocoo()
+    limit = 1e-12 * max(abs(H).max(), np.finfo(float).tiny)
+    if asymmetry.nnz and asymmetry.data.max() > limit:
+        k = int(np.argmax(asymmetry.data))
+        i, j = asymmetry.row[k], asymmetry.col[k]
+        raise ValueError(f"dual_active_set: the Hessian is not symmetric: H[{i}, {j}] = "
+                         f"{H[i, j]:.6g} but H[{j}, {i}] = {H[j, i]:.6g}; give a symmetric "
+                         "matrix or its upper triangle")
+    return H
+
+
+def singular_kkt_reason(H: sp.spmatrix, A: sp.spmatrix, variables: np.ndarray) -> str:
+    """Why ``[H A'; A 0]`` is singular, naming what it can: dependent rows of ``A`` (a zero
+    row, or rows a rank-revealing QR leaves out, for systems up to
+    :data:`RANK_CHECK_MAX_ENTRIES` entries), else variables without curvature that no equality
+    involves (``variables`` maps columns to the QP's variable numbers)."""
+    A = sp.csr_matrix(A)
+    zero = np.flatnonzero(np.diff(A.indptr) == 0)
+    if len(zero):
+        return (f"equality row(s) {zero[:5].tolist()} are zero; expected linearly "
+                "independent equality rows")
+    p, n = A.shape
+    if p and p * n <= RANK_CHECK_MAX_ENTRIES:
+        R, order = la.qr(A.T.toarray(), mode="r", pivoting=True)
+        magnitude = np.abs(np.diag(R))
+        rank = int(np.sum(magnitude > 1e-10 * magnitude.max(initial=0.0)))
+        if rank < p:
+            dependent = np.sort(order[rank:])
+            return (f"equality row(s) {dependent[:5].tolist()} are linear combinations of the "
+                    f"others (rank {rank} of {p} rows); expected linearly independent rows")
+    H = sp.csc_matrix(H)
+    free = np.flatnonzero((abs(H).sum(axis=0).A1 == 0) & (np.diff(sp.csc_matrix(A).indptr)
+                                                             == 0))
+    if len(free):
+        return (f"variable(s) {variables[free[:5]].tolist()} have no Hessian entry and no "
+                "equality; expected a Hessian positive definite on the equalities' null space")
+    return ("expected a Hessian positive definite on the equalities' null space and linearly "
+            "independent equality rows")
+
+
 @dataclasses.dataclass(frozen=True)
 class Solution:
     """What :meth:`DualActiveSet.solve` returns."""
@@ -102,50 +230,88 @@ class DualActiveSet:
 
     Parameters
     ----------
-    H : (n, n) sparse, the Hessian (full, or its upper triangle).
-    A : (p, n) sparse, equality rows; G : (m, n) sparse, inequality rows.
+    H : (n, n) sparse, the Hessian (full and symmetric, or its upper triangle).
+    A : (p, n) sparse, equality rows (linearly independent); G : (m, n) sparse, inequality rows.
     x_l, x_u, h_u : the bounds, for the slack pattern (:func:`soft_rows`); later solves must
         keep the slacks' bounds at ``[0, inf)`` and their rows' upper bounds infinite.
-    tol : violation (in the constraints' units) accepted at the solution.
-    max_iter : primal-dual steps per solve before it stops with ``ITERATION_LIMIT``.
+    tol : violation accepted at the solution, as a distance in ``x`` (rows normalised; raised
+        where rounding alone exceeds it, module doc *Numerics*).
+    max_iter : primal-dual steps per solve before it stops with ``ITERATION_LIMIT`` (None:
+        ten per variable and inequality row, at least :data:`DEFAULT_MIN_ITERATIONS`).
+
+    Raises
+    ------
+    ValueError
+        When ``H`` is not symmetric, or the equality-constrained KKT matrix is singular (the
+        message names dependent equality rows or a variable without curvature where it can).
     """
 
     def __init__(self, H: sp.spmatrix, A: sp.spmatrix, G: sp.spmatrix, x_l: np.ndarray,
-                 x_u: np.ndarray, h_u: np.ndarray, tol: float = 1e-9, max_iter: int = 2000):
-        H = sp.csc_matrix(H)
-        if sp.tril(H, -1).nnz == 0:
-            H = (H + sp.triu(H, 1).T).tocsc()
+                 x_u: np.ndarray, h_u: np.ndarray, tol: float = 1e-9,
+                 max_iter: int | None = None):
+        H = _symmetric(H)
         A, G = sp.csc_matrix(A), sp.csc_matrix(G)
         self.n, self.p, self.m = H.shape[0], A.shape[0], G.shape[0]
-        self.tol, self.max_iter = float(tol), int(max_iter)
+        self.tol = float(tol)
+        self.max_iter = (max(DEFAULT_MIN_ITERATIONS, 10 * (self.n + self.m)) if max_iter is None
+                         else int(max_iter))
         self.soft = soft_rows(H, A, G, x_l, x_u, h_u)
         self.base = np.setdiff1d(np.arange(self.n), self.soft.variable)
         self.n_base = len(self.base)
         self.row_slack = np.full(self.m, -1, dtype=np.intp)     # row -> slack, or -1
         self.row_slack[self.soft.row] = np.arange(len(self.soft.row))
-        self.G_base = sp.csr_matrix(G[:, self.base])
-        k0 = sp.bmat([[H[self.base][:, self.base], A[:, self.base].T], [A[:, self.base], None]],
-                     format="csc")
-        singular = ("dual_active_set: the equality-constrained KKT matrix is singular (the "
-                    "Hessian must be positive definite on the equalities' null space and the "
-                    "equality rows independent)")
-        try:
-            self._k0 = spl.splu(k0, permc_spec="MMD_AT_PLUS_A")
-        except RuntimeError as error:
-            raise ValueError(f"{singular}: {error}") from error
-        pivots = np.abs(self._k0.U.diagonal())
-        if pivots.min(initial=np.inf) <= SINGULAR_PIVOT_RATIO * pivots.max(initial=0.0):
-            raise ValueError(f"{singular}: pivot ratio {pivots.min() / pivots.max():.1e}")
-        # Constraint ids, each a ">=" row n_a' x >= beta_a:
+        self.row_norm = _row_norms(G)
+        self.G_base = sp.csr_matrix(sp.diags(1.0 / self.row_norm, shape=(self.m, self.m))
+                                    @ G[:, self.base])
+        self.kappa = self.soft.kappa / self.row_norm[self.soft.row]     # normalised rows
+        self.H_base = sp.csr_matrix(H[self.base][:, self.base])
+        self.A_base = sp.csr_matrix(A[:, self.base])
+        self._k0 = self._factorise()
+        self.solve_cost = self._k0.L.nnz + self._k0.U.nnz      # entries a solve reads
+        # Constraint ids, each a ">=" row n_a' x >= beta_a (rows normalised):
         #   [0, m) G rows' lower side, [m, 2m) upper side, then x's lower, x's upper bounds
         #   (base variables), then the released slacks' bounds s >= 0.
         self.x_lower_id, self.x_upper_id = 2 * self.m, 2 * self.m + self.n_base
         self.slack_bound_id = 2 * self.m + 2 * self.n_base
+        self.n_ids = self.slack_bound_id + len(self.soft.variable)
+        self.G_abs = abs(self.G_base)
+        # matrix inf-norms, for the residuals' scale
+        self.norm_H = _inf_norm(self.H_base)
+        self.norm_A, self.norm_At = _inf_norm(self.A_base), _inf_norm(self.A_base.T)
+        self.norm_Gt = _inf_norm(self.G_base.T)
         self._normals: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._responses: dict[int, np.ndarray] = {}
 
+    def _factorise(self):
+        """The LU factor of ``K0``; a singular ``K0`` is refused with its reason."""
+        k0 = sp.bmat([[self.H_base, self.A_base.T], [self.A_base, None]], format="csc")
+        factor, problem = None, ""
+        try:
+            factor = spl.splu(k0, permc_spec="COLAMD")
+            pivots = np.abs(factor.U.diagonal())
+            if pivots.min(initial=np.inf) <= SINGULAR_PIVOT_RATIO * pivots.max(initial=0.0):
+                problem = f"pivot ratio {pivots.min() / pivots.max():.1e}"
+        except RuntimeError as error:
+            problem = str(error)
+        if problem:
+            raise ValueError("dual_active_set: the equality-constrained KKT matrix is singular "
+                             f"({problem}): "
+                             f"{singular_kkt_reason(self.H_base, self.A_base, self.base)}")
+        return factor
+
+    def describe(self, cid: int) -> str:
+        """Constraint ``cid`` in the QP's terms (row or variable, which side)."""
+        if cid < 2 * self.m:
+            return f"row {cid % self.m} {'lower' if cid < self.m else 'upper'} bound"
+        if cid < self.slack_bound_id:
+            j = (cid - self.x_lower_id) % self.n_base
+            side = "lower" if cid < self.x_upper_id else "upper"
+            return f"variable {self.base[j]} {side} bound"
+        return f"slack variable {self.soft.variable[cid - self.slack_bound_id]} bound s >= 0"
+
     def normal(self, cid: int) -> tuple[np.ndarray, np.ndarray]:
-        """Indices and values of constraint ``cid``'s normal over the base variables."""
+        """Indices and values of constraint ``cid``'s (normalised) normal over the base
+        variables."""
         found = self._normals.get(cid)
         if found is None:
             if cid < 2 * self.m:
@@ -174,13 +340,23 @@ class DualActiveSet:
         return found
 
     def slack_of(self, cid: int) -> tuple[int, float]:
-        """The slack whose value enters constraint ``cid`` and its coefficient, or (-1, 0)."""
+        """The slack whose value enters constraint ``cid`` and its (normalised) coefficient,
+        or (-1, 0)."""
         if cid < self.m and self.row_slack[cid] >= 0:
             k = self.row_slack[cid]
-            return int(k), float(self.soft.kappa[k])
+            return int(k), float(self.kappa[k])
         if cid >= self.slack_bound_id:
             return cid - self.slack_bound_id, 1.0
         return -1, 0.0
+
+    def products(self, x: np.ndarray, absolute: bool = False) -> np.ndarray:
+        """``n_a' x`` of every constraint id over the base variables (slacks left out); with
+        ``absolute``, ``|n_a|' x``."""
+        if absolute:
+            gx = self.G_abs @ x
+            return np.concatenate([gx, gx, x, x, np.zeros(len(self.soft.variable))])
+        gx = self.G_base @ x
+        return np.concatenate([gx, -gx, x, -x, np.zeros(len(self.soft.variable))])
 
     def unconstrained(self, c: np.ndarray, b: np.ndarray) -> np.ndarray:
         """The equality-constrained minimiser (slacks at zero): base variables, then the
@@ -193,11 +369,40 @@ class DualActiveSet:
         return _Solve(self, c, b, h_l, h_u, x_l, x_u).run()
 
 
+def _solve_kkt(kkt: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
+    """``kkt^-1 rhs`` by LU: dense where the matrix is small and dense enough for that to be
+    the faster (:data:`DENSE_KKT_DENSITY`), else sparse; None where it is singular."""
+    dim = kkt.shape[0]
+    if dim <= DENSE_KKT_MAX_DIMENSION and kkt.nnz >= DENSE_KKT_DENSITY * dim * dim:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", la.LinAlgWarning)
+            step = la.lu_solve(la.lu_factor(kkt.toarray(), check_finite=False), rhs,
+                               check_finite=False)
+        return step if np.all(np.isfinite(step)) else None
+    try:
+        return spl.splu(kkt, permc_spec="COLAMD").solve(rhs)
+    except RuntimeError:
+        return None
+
+
+def _row_norms(G: sp.spmatrix) -> np.ndarray:
+    """2-norms of ``G``'s rows (1 for a zero row)."""
+    norms = np.sqrt(np.asarray(sp.csr_matrix(G).multiply(G).sum(axis=1)).ravel())
+    return np.where(norms > 0, norms, 1.0)
+
+
+def _inf_norm(M: sp.spmatrix) -> float:
+    return float(abs(M).sum(axis=1).A1.max()) if M.shape[0] and M.shape[1] else 0.0
+
+
 class _ActiveSet:
     """The active set ``W``: per member its id, multiplier, the slack that enters it (``-1`` if
     none) and that slack's coefficient, its response (a column of ``Y``) and its row and
-    column of the Schur complement ``S``. Stored in buffers that grow by doubling; a member
-    leaves by swapping the last one into its place (the order carries no meaning)."""
+    column of the Schur complement ``S``, and ``S``'s inverse, updated with each change
+    (bordering, deletion, Sherman-Morrison: work in ``|W|^2``) and recomputed where a solve
+    with it leaves a residual above rounding level (:meth:`solve`). Stored in buffers that
+    grow by doubling; a member leaves by swapping the last one into its place (the order
+    carries no meaning)."""
 
     def __init__(self, rows: int, capacity: int = 16):
         self.size = 0
@@ -206,6 +411,7 @@ class _ActiveSet:
         self.slack = np.zeros(capacity, dtype=np.intp)
         self.coef = np.zeros(capacity)
         self._S = np.zeros((capacity, capacity))
+        self._S_inv = np.zeros((capacity, capacity))
         self._Y = np.zeros((rows, capacity), order="F")
 
     @property
@@ -213,34 +419,73 @@ class _ActiveSet:
         return self._S[:self.size, :self.size]
 
     @property
+    def S_inv(self) -> np.ndarray:
+        return self._S_inv[:self.size, :self.size]
+
+    @property
     def Y(self) -> np.ndarray:
         return self._Y[:, :self.size]
+
+    @property
+    def multipliers(self) -> np.ndarray:
+        return self.lam[:self.size]
 
     def __contains__(self, cid: int) -> bool:
         return bool(np.any(self.ids[:self.size] == cid))
 
-    def append(self, cid, lam, slack, coef, schur_column, schur_diagonal, response) -> None:
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """``S^-1 rhs`` with the inverse and one step of refinement; the inverse is computed
+        afresh where the residual is above :data:`SCHUR_RESIDUAL_RATIO` of its terms."""
+        if not self.size:
+            return np.zeros(0)
+        S, S_inv = self.S, self.S_inv
+        with np.errstate(over="ignore", invalid="ignore"):    # a spoilt inverse: recomputed
+            r = S_inv @ rhs
+            r += S_inv @ (rhs - S @ r)
+            size = np.abs(S).sum(axis=1).max() * np.abs(r).max() + np.abs(rhs).max()
+            accurate = np.abs(rhs - S @ r).max() <= SCHUR_RESIDUAL_RATIO * size
+        if not accurate:
+            self._S_inv[:self.size, :self.size] = np.linalg.inv(S)
+            r = np.linalg.solve(S, rhs)
+        return r
+
+    def append(self, cid, lam, slack, coef, schur_column, schur_diagonal, response,
+               r: np.ndarray, curvature: float) -> None:
+        """A new member; ``r = S^-1 schur_column`` and ``curvature = schur_diagonal -
+        schur_column' r`` update the inverse."""
         k = self.size
         if k == len(self.ids):
             self._grow()
         self.ids[k], self.lam[k], self.slack[k], self.coef[k] = cid, lam, slack, coef
         self._S[k, :k] = self._S[:k, k] = schur_column
         self._S[k, k] = schur_diagonal
+        S_inv = self._S_inv
+        S_inv[:k, :k] += np.outer(r, r / curvature)
+        S_inv[k, :k] = S_inv[:k, k] = -r / curvature
+        S_inv[k, k] = 1.0 / curvature
         self._Y[:, k] = response
         self.size = k + 1
 
-    def add_to_schur(self, members: np.ndarray, block: np.ndarray) -> None:
-        """``S[members, members] += block``."""
-        self._S[np.ix_(members, members)] += block
+    def add_to_schur(self, members: np.ndarray, coef: np.ndarray, hessian: float) -> None:
+        """``S[members, members] += coef coef' / hessian`` (a slack released)."""
+        self._S[np.ix_(members, members)] += np.outer(coef, coef) / hessian
+        u = np.zeros(self.size)
+        u[members] = coef / np.sqrt(hessian)
+        v = self.S_inv @ u
+        self._S_inv[:self.size, :self.size] -= np.outer(v, v / (1.0 + u @ v))
 
     def remove(self, q: int) -> None:
         last = self.size - 1
+        S_inv = self.S_inv
+        column = S_inv[:, q].copy()
+        S_inv -= np.outer(column, column / column[q])
         if q != last:
             for array in (self.ids, self.lam, self.slack, self.coef):
                 array[q] = array[last]
-            self._S[q, :] = self._S[last, :]
-            self._S[:, q] = self._S[:, last]
-            self._S[q, q] = self._S[last, last]
+            for M in (self._S, self._S_inv):
+                M[q, :] = M[last, :]
+                M[:, q] = M[:, last]
+                M[q, q] = M[last, last]
             self._Y[:, q] = self._Y[:, last]
         self.size = last
 
@@ -249,15 +494,42 @@ class _ActiveSet:
         for name in ("ids", "lam", "slack", "coef"):
             old = getattr(self, name)
             setattr(self, name, np.concatenate([old, np.zeros_like(old)]))
-        S = np.zeros((capacity, capacity))
-        S[:self.size, :self.size] = self.S
+        for name in ("_S", "_S_inv"):
+            M = np.zeros((capacity, capacity))
+            M[:self.size, :self.size] = getattr(self, name)[:self.size, :self.size]
+            setattr(self, name, M)
         Y = np.zeros((self._Y.shape[0], capacity), order="F")
         Y[:, :self.size] = self.Y
-        self._S, self._Y = S, Y
+        self._Y = Y
+
+
+@dataclasses.dataclass
+class _Direction:
+    """The step of adding constraint ``p``: dual direction ``r`` (``W``'s multipliers change
+    by ``-r``, ``p``'s by ``+1`` per unit step), ``S``'s column ``s_wp`` and diagonal
+    ``s_pp`` for ``p``, the curvature ``n_p' z`` and the rates' natural scale."""
+
+    r: np.ndarray
+    s_wp: np.ndarray
+    s_pp: float
+    curvature: float
+    rate_scale: np.ndarray
+
+
+@dataclasses.dataclass
+class _Residuals:
+    """The active set's KKT residuals at the iterate (module doc, *Numerics*)."""
+
+    stationarity: np.ndarray     # (n_base,)  N lam - c - H x - A' y
+    equality: np.ndarray         # (p,)       b - A x
+    slack: np.ndarray            # (k,)       kappa lam_row + lam_bound - h s - c_s (released)
+    active: np.ndarray           # (|W|,)     beta_a - n_a' x - coef s
+    size: float                  # the largest residual as a multiple of its threshold
 
 
 class _Solve:
-    """One solve: the vectors, the released slacks and the active set."""
+    """One solve: the vectors, the iterate (base variables with equality multipliers, and
+    slacks), the released slacks and the active set."""
 
     def __init__(self, qp: DualActiveSet, c, b, h_l, h_u, x_l, x_u):
         soft = qp.soft
@@ -266,47 +538,46 @@ class _Solve:
             raise ValueError("dual_active_set: a slack's bounds or its row's upper bound "
                              "changed since set-up; expected [0, inf) and no upper bound")
         self.qp = qp
+        self.c_base, self.b = np.asarray(c[qp.base], float), np.asarray(b, float)
         self.c_slack = c[soft.variable]
-        self.bounds = np.concatenate([h_l, -h_u, x_l[qp.base], -x_u[qp.base],
+        nu = qp.row_norm
+        self.bounds = np.concatenate([h_l / nu, -h_u / nu, x_l[qp.base], -x_u[qp.base],
                                       np.zeros(len(soft.variable))])   # beta of each id
-        self.y0 = qp.unconstrained(c, b)
-        self.released = np.zeros(len(soft.variable), dtype=bool)
+        self.bound_size = np.abs(self.bounds)
+        # A slack paid to grow (c_s < 0) starts off its bound (module doc, *Soft rows*).
+        self.released = self.c_slack < 0
+        self.y = qp.unconstrained(c, b)
+        self.s = np.where(self.released, -self.c_slack / soft.hessian, 0.0)
         self.W = _ActiveSet(qp.n_base + qp.p)
         self.iterations = 0
+        self.prefer_direct = False      # refine with the KKT matrix's factor first
 
-    # --- the primal point and the constraints at it ------------------------------------------
-    def primal(self, extra=None):
-        """``(y, s)``: base variables with equality multipliers, and slacks, at the active
-        set's multipliers, plus ``extra = (lam, response, slack, coef)`` of one more
-        constraint (the one being added)."""
-        W, h = self.W, self.qp.soft.hessian
-        lam, slack, coef = W.lam[:W.size], W.slack[:W.size], W.coef[:W.size]
-        y = self.y0 + W.Y @ lam
-        s = np.where(self.released, -self.c_slack / h, 0.0)
-        holds = slack >= 0
-        holds[holds] = self.released[slack[holds]]
-        np.add.at(s, slack[holds], lam[holds] * coef[holds] / h[slack[holds]])
-        if extra is not None:
-            lam_p, response, k, coef_p = extra
-            y += lam_p * response
-            if k >= 0 and self.released[k]:
-                s[k] += lam_p * coef_p / h[k]
-        return y, s
-
-    def values(self, x, s) -> np.ndarray:
+    # --- the constraints at the iterate ------------------------------------------------------
+    def values(self) -> np.ndarray:
         """``n_a' x - beta_a`` of every constraint id (released slacks included)."""
-        qp = self.qp
-        gx = qp.G_base @ x
+        qp, s = self.qp, self.s
+        v = qp.products(self.y[:qp.n_base])
         released = np.flatnonzero(self.released)
-        gx[qp.soft.row[released]] += qp.soft.kappa[released] * s[released]
-        slack_bounds = np.where(self.released, s, np.inf)
-        return np.concatenate([gx, -gx, x, -x, slack_bounds]) - self.bounds
+        rows = qp.soft.row[released]
+        v[rows] += qp.kappa[released] * s[released]
+        v[qp.m + rows] -= qp.kappa[released] * s[released]
+        v[qp.slack_bound_id:] = np.where(self.released, s, np.inf)
+        return v - self.bounds
 
-    def value(self, cid, x, s) -> float:
+    def tolerances(self) -> np.ndarray:
+        """The violation accepted of every constraint id (module doc, *Numerics*)."""
+        qp, s = self.qp, np.abs(self.s)
+        size = qp.products(np.abs(self.y[:qp.n_base]), absolute=True)
+        size[qp.soft.row] += qp.kappa * s
+        size[qp.m + qp.soft.row] += qp.kappa * s
+        size[qp.slack_bound_id:] = s
+        return np.maximum(qp.tol, ROUNDING_FLOOR * (size + self.bound_size))
+
+    def value(self, cid: int) -> float:
         index, coef = self.qp.normal(cid)
-        v = coef @ x[index] - self.bounds[cid]
+        v = coef @ self.y[index] - self.bounds[cid]
         k, kappa = self.qp.slack_of(cid)
-        return v + kappa * s[k] if k >= 0 and self.released[k] else v
+        return v + kappa * self.s[k] if k >= 0 and self.released[k] else v
 
     def schur_column(self, p: int) -> tuple[np.ndarray, float]:
         """``n_a' K^-1 n_p`` for the members ``a`` of ``W``, and for ``p`` itself, in the space
@@ -325,64 +596,164 @@ class _Solve:
 
     # --- the iteration -----------------------------------------------------------------------
     def run(self) -> Solution:
-        qp = self.qp
+        try:
+            return self.iterate()
+        except np.linalg.LinAlgError as error:       # S singular: dependent members
+            return self.failure(f"{NUMERICAL_FAILURE}: {error} (Schur complement of "
+                                f"{self.W.size} active constraints)")
+
+    def iterate(self) -> Solution:
+        W, refinements, repairs = self.W, 0, 0
         while True:
-            y, s = self.primal()
-            violation = -self.values(y[:qp.n_base], s)
-            p = int(np.argmax(violation))                  # the first NaN, if there is one
-            if np.isnan(violation[p]):
-                return self.failure("non-finite iterate")
-            if violation[p] <= qp.tol:
-                return self.solution(y, s)
-            if p in self.W:
-                # Rounding: an active constraint reads as violated; nothing can be added.
-                return self.failure(f"active constraint {p} violated by {violation[p]:.2e}")
-            status = self.add(p, y, s)
+            violation = -self.values()
+            if np.isnan(violation).any() or not np.isfinite(self.y).all():
+                return self.failure(NON_FINITE)
+            tolerance = self.tolerances()
+            excess = violation - tolerance
+            p = int(np.argmax(np.where(excess > 0, violation, -np.inf)))
+            members = W.ids[:W.size]
+            drifted = np.any(np.abs(violation[members])
+                             > ACTIVE_RESIDUAL_RATIO * tolerance[members])
+            if (excess[p] <= 0 or p in W or drifted) and refinements < MAX_REFINEMENTS \
+                    and self.refine():
+                # Done, or an active constraint drifted off its bound: refine first.
+                refinements += 1
+                continue
+            if excess[p] <= 0:
+                wrong, worst = self.wrong_sign()
+                if wrong is None:
+                    return self.solution()
+                if repairs == MAX_REPAIRS:
+                    return self.failure(f"{NUMERICAL_FAILURE}: a multiplier of {worst:.2e} "
+                                        f"has the wrong sign after {repairs} repairs")
+                repairs += 1
+                refinements, self.prefer_direct = 0, False
+                self.repair(*wrong)
+                continue
+            if p in W:
+                return self.failure(f"{NUMERICAL_FAILURE}: active constraint "
+                                    f"{self.qp.describe(p)} violated by {violation[p]:.2e} "
+                                    f"after {refinements} refinements")
+            refinements, self.prefer_direct = 0, False
+            status = self.add(p)
             if status != SOLVED:
                 return self.failure(status)
 
-    def add(self, p: int, y, s) -> str:
+    def wrong_sign(self) -> tuple[tuple[str, int] | None, float]:
+        """The multiplier furthest below zero (by more than :data:`DUAL_RATIO` of the
+        multipliers' scale): ``("member", position in W)`` or ``("slack", k)`` for a slack
+        held at its bound, else None; and its value."""
+        qp, W = self.qp, self.W
+        z, _, _ = self.forces()
+        held = np.where(self.released, np.inf, self.c_slack - qp.kappa * z[qp.soft.row])
+        scale = max(np.abs(W.multipliers).max(initial=0.0), np.abs(self.c_slack).max(initial=0.0),
+                    np.abs(self.c_base).max(initial=0.0), np.finfo(float).tiny)
+        member = int(np.argmin(W.multipliers)) if W.size else -1
+        slack = int(np.argmin(held)) if len(held) else -1
+        worst_member = W.lam[member] if W.size else 0.0
+        worst_slack = held[slack] if len(held) else 0.0
+        worst = min(worst_member, worst_slack)
+        if worst >= -DUAL_RATIO * scale:
+            return None, worst
+        return (("member", member) if worst_member <= worst_slack else ("slack", slack)), worst
+
+    def repair(self, kind: str, which: int) -> None:
+        """Restore dual feasibility that rounding lost (module doc, *Numerics*): drop the
+        member, or release the slack, whose multiplier has the wrong sign; the refinements
+        that follow move the iterate to the reduced active set's minimiser."""
+        if kind == "member":
+            self.W.remove(which)
+        else:
+            self.release(which)
+
+    def add(self, p: int) -> str:
         """Steps until constraint ``p`` holds (then it joins ``W``), dropping a member whose
         multiplier reaches zero or releasing a slack on the way (Goldfarb and Idnani's inner
         loop)."""
         qp, W, lam_p = self.qp, self.W, 0.0
         p_slack, p_coef = qp.slack_of(p)
         y_p = qp.response(p)
+        y_p_size = float(np.abs(y_p).max(initial=0.0))
         while True:
             self.iterations += 1
             if self.iterations > qp.max_iter:
                 return ITERATION_LIMIT
-            s_wp, s_pp = self.schur_column(p)
-            r = np.linalg.solve(W.S, s_wp) if W.size else np.zeros(0)    # dual direction
-            curvature = s_pp - s_wp @ r                                   # n_p' z
-            full = (-self.value(p, y[:qp.n_base], s) / curvature
-                    if curvature > 1e-12 * max(s_pp, 1.0) else np.inf)
-            drop, blocking = self.drop_step(r)
-            release, slack = self.release_step(r, p, lam_p)
-            t = min(full, drop, release)
-            if not np.isfinite(t):
-                return INFEASIBLE
-            W.lam[:W.size] -= t * r
+            d = self.direction(p)
+            if d.s_pp < -NOISE * y_p_size:
+                return (f"{NUMERICAL_FAILURE}: negative curvature along {qp.describe(p)} "
+                        "(the Hessian is not positive definite on the equalities' null space)")
+            step = self.step(p, lam_p, d, y_p_size, strict=True)
+            if not np.isfinite(step[0]):
+                status, step = self.unbounded_step(p, lam_p, d, y_p_size)
+                if status:
+                    return status
+            t, kind, which, independent = step
+            self.move(t, d.r, y_p, p_slack, p_coef, independent)
             lam_p += t
-            if t == full:
-                W.append(p, lam_p, p_slack, p_coef, s_wp, s_pp, y_p)
+            if kind == "full":
+                W.append(p, lam_p, p_slack, p_coef, d.s_wp, d.s_pp, y_p, d.r, d.curvature)
                 return SOLVED
-            if t == release:
-                self.release(slack)
+            if kind == "release":
+                self.release(which)
             else:
-                W.remove(blocking)
-            y, s = self.primal((lam_p, y_p, p_slack, p_coef))
+                W.remove(which)
 
-    def drop_step(self, r) -> tuple[float, int]:
-        """The step at which an active multiplier reaches zero, and its position in ``W``."""
-        positive = np.flatnonzero(r > 1e-12 * max(1.0, np.abs(r).max(initial=0.0)))
-        if not len(positive):
+    def direction(self, p: int) -> _Direction:
+        W = self.W
+        s_wp, s_pp = self.schur_column(p)
+        r = W.solve(s_wp)
+        rate_scale = np.sqrt(max(s_pp, 0.0) / W.S.diagonal()) if W.size else np.zeros(0)
+        return _Direction(r, s_wp, s_pp, s_pp - s_wp @ r, rate_scale)
+
+    def step(self, p: int, lam_p: float, d: _Direction, y_p_size: float, strict: bool
+             ) -> tuple[float, str, int, bool]:
+        """The step length, what ends it: ``full`` (``p`` holds), ``drop`` (member ``which``
+        leaves) or ``release`` (slack ``which``), and whether ``n_p`` is independent of ``W``
+        and the equalities (else the step moves the multipliers only); ``inf`` when nothing
+        ends it. ``strict`` applies the thresholds of the module doc, else any positive
+        curvature or rate counts. With as many members as the space has dimensions (base
+        variables and released slacks, less the equalities) ``n_p`` depends on them."""
+        qp, W = self.qp, self.W
+        room = qp.n_base + int(np.count_nonzero(self.released)) - qp.p - W.size
+        floor = (NOISE * (abs(d.s_pp) + np.abs(d.s_wp) @ np.abs(d.r) + y_p_size)
+                 if strict else 0.0)
+        independent = room > 0 and d.curvature > floor
+        full = max(-self.value(p), 0.0) / d.curvature if independent else np.inf
+        rate_floor = RATE_RATIO * d.rate_scale if strict else np.zeros(W.size)
+        drop, member = self.drop_step(d.r, rate_floor, lam_p)
+        release, slack = self.release_step(d.r, rate_floor, p, lam_p)
+        t, kind, which = min((full, "full", -1), (drop, "drop", member),
+                             (release, "release", slack), key=lambda option: option[0])
+        return t, kind, which, independent
+
+    def unbounded_step(self, p, lam_p, d, y_p_size) -> tuple[str, tuple[float, str, int]]:
+        """No step satisfies ``p``: infeasible if the phase-one problem confirms it, else the
+        step without thresholds, else a numerical failure (status, or "" and the step)."""
+        violation = self.phase_one()
+        if violation > PHASE_ONE_MARGIN * self.qp.tol:
+            return INFEASIBLE, (np.inf, "", -1, False)
+        step = self.step(p, lam_p, d, y_p_size, strict=False)
+        if np.isfinite(step[0]):
+            return "", step
+        return (f"{NUMERICAL_FAILURE}: no step satisfies {self.qp.describe(p)}, yet the "
+                f"phase-one problem is feasible (largest violation {violation:.1e})"), step
+
+    def drop_step(self, r, rate_floor, lam_p) -> tuple[float, int]:
+        """The step at which an active multiplier reaches zero, and its position in ``W``: a
+        two-pass ratio test (module doc, *Numerics*)."""
+        W = self.W
+        candidate = np.flatnonzero(r > rate_floor)
+        if not len(candidate):
             return np.inf, -1
-        ratios = self.W.lam[positive] / r[positive]
-        q = int(np.argmin(ratios))
-        return float(ratios[q]), int(positive[q])
+        lam = np.maximum(W.lam[candidate], 0.0)
+        rate = r[candidate]
+        ties = MULTIPLIER_RATIO * max(np.abs(W.multipliers).max(initial=0.0), lam_p)
+        limit = np.min((lam + ties) / rate)
+        within = np.flatnonzero(lam <= limit * rate)
+        q = within[np.argmax(rate[within] * np.sqrt(W.S.diagonal()[candidate[within]]))]
+        return float(lam[q] / rate[q]), int(candidate[q])
 
-    def release_step(self, r, p, lam_p) -> tuple[float, int]:
+    def release_step(self, r, rate_floor, p, lam_p) -> tuple[float, int]:
         """The step at which a slack's bound multiplier ``c_s - kappa lam`` reaches zero (its
         row's multiplier grows to ``c_s / kappa``), and that slack. Along the step ``W``'s
         multipliers change by ``-r``, the added constraint ``p``'s by ``+1``."""
@@ -390,39 +761,229 @@ class _Solve:
         k_p, coef_p = qp.slack_of(p) if p < qp.m else (-1, 0.0)
         slack = np.append(np.where(W.ids[:W.size] < qp.m, W.slack[:W.size], -1), k_p)
         rate = np.append(-r, 1.0)
-        candidate = np.flatnonzero((slack >= 0) & (rate > 0))
+        candidate = np.flatnonzero((slack >= 0) & (rate > np.append(rate_floor, 0.0)))
         candidate = candidate[~self.released[slack[candidate]]]
         if not len(candidate):
             return np.inf, -1
-        lam = np.append(W.lam[:W.size], lam_p)[candidate]
+        lam = np.append(W.multipliers, lam_p)[candidate]
         coef = np.append(W.coef[:W.size], coef_p)[candidate]
         steps = np.maximum(self.c_slack[slack[candidate]] / coef - lam, 0.0) / rate[candidate]
         q = int(np.argmin(steps))
         return float(steps[q]), int(slack[candidate[q]])
 
+    def move(self, t: float, r: np.ndarray, y_p: np.ndarray, p_slack: int, p_coef: float,
+             primal: bool) -> None:
+        """The step of length ``t``: ``W``'s multipliers by ``-t r`` (those within the ratio
+        test's ties of zero end at zero), the added constraint's by ``t`` (by the caller),
+        the equality multipliers and, with ``primal``, the iterate along ``K^-1 n_p`` (where
+        ``n_p`` depends on ``W`` that direction is zero but for rounding)."""
+        W, nb = self.W, self.qp.n_base
+        step = t * y_p - self.responses_times(t * r) if W.size else t * y_p
+        if not primal:
+            self.y[nb:] += step[nb:]
+        else:
+            self.y += step
+            held = W.slack[:W.size]
+            moved = np.flatnonzero(held >= 0)
+            moved = moved[self.released[held[moved]]]
+            np.add.at(self.s, held[moved], -t * r[moved] * W.coef[moved]
+                      / self.qp.soft.hessian[held[moved]])
+            if p_slack >= 0 and self.released[p_slack]:
+                self.s[p_slack] += t * p_coef / self.qp.soft.hessian[p_slack]
+        if W.size:
+            W.lam[:W.size] = np.maximum(W.multipliers - t * r, 0.0)
+
     def release(self, k: int) -> None:
         """Slack ``k`` leaves its bound: the members it enters see it through ``1/h``."""
         self.released[k] = True
+        self.s[k] = 0.0
         W = self.W
         holds = np.flatnonzero(W.slack[:W.size] == k)
-        coef = W.coef[holds]
-        W.add_to_schur(holds, np.outer(coef, coef) / self.qp.soft.hessian[k])
+        W.add_to_schur(holds, W.coef[holds], self.qp.soft.hessian[k])
+
+    # --- accuracy ----------------------------------------------------------------------------
+    def member_force(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``values`` of ``W``'s members by constraint id, their force ``N_W values`` on the
+        base variables, and its sum per row of ``G`` (``z_lower - z_upper``)."""
+        qp, W = self.qp, self.W
+        z = np.zeros(qp.n_ids)
+        z[W.ids[:W.size]] = values
+        row_force = z[:qp.m] - z[qp.m:2 * qp.m]
+        force = qp.G_base.T @ row_force + z[qp.x_lower_id:qp.x_upper_id] \
+            - z[qp.x_upper_id:qp.slack_bound_id]
+        return z, force, row_force
+
+    def forces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`member_force` of the active multipliers."""
+        return self.member_force(self.W.multipliers)
+
+    def responses_times(self, values: np.ndarray) -> np.ndarray:
+        """``Y values = K0^-1 [N_W values; 0]``: from the cached responses, or with one solve
+        where ``W`` is so large that reading them costs more (:data:`SOLVE_COST_RATIO`)."""
+        qp, W = self.qp, self.W
+        if W.size * (qp.n_base + qp.p) <= SOLVE_COST_RATIO * qp.solve_cost:
+            return W.Y @ values
+        _, force, _ = self.member_force(values)
+        return qp._k0.solve(np.concatenate([force, np.zeros(qp.p)]))
+
+    def residuals(self) -> _Residuals:
+        """The KKT residuals of the active set at the iterate, and the largest as a multiple
+        of its threshold (module doc, *Numerics*)."""
+        qp, W, soft = self.qp, self.W, self.qp.soft
+        x, mu = self.y[:qp.n_base], self.y[qp.n_base:]
+        z, force, row_force = self.forces()
+        stationarity = force - self.c_base - qp.H_base @ x - qp.A_base.T @ mu
+        equality = self.b - qp.A_base @ x
+        lam_row, lam_bound = z[soft.row], z[qp.slack_bound_id:]
+        slack = np.where(self.released, qp.kappa * lam_row + lam_bound
+                         - soft.hessian * self.s - self.c_slack, 0.0)
+        active = -self.values()[W.ids[:W.size]]
+        x_size = np.abs(x).max(initial=0.0)
+        size = (np.abs(self.c_base).max(initial=0.0) + qp.norm_H * x_size
+                + qp.norm_At * np.abs(mu).max(initial=0.0)
+                + qp.norm_Gt * np.abs(row_force).max(initial=0.0)
+                + np.abs(z[qp.x_lower_id:qp.slack_bound_id]).max(initial=0.0))
+        slack_size = (np.abs(qp.kappa * lam_row) + np.abs(lam_bound)
+                      + np.abs(soft.hessian * self.s) + np.abs(self.c_slack))
+        equality_size = qp.norm_A * x_size + np.abs(self.b).max(initial=0.0)
+        tiny = np.finfo(float).tiny
+        ratios = [np.abs(stationarity).max(initial=0.0) / max(RESIDUAL_RATIO * size, tiny),
+                  np.abs(equality).max(initial=0.0) / max(RESIDUAL_RATIO * equality_size, tiny),
+                  (np.abs(slack) / np.maximum(RESIDUAL_RATIO * slack_size, tiny)).max(initial=0.0),
+                  (np.abs(active) / (ACTIVE_RESIDUAL_RATIO * self.tolerances()[W.ids[:W.size]])
+                   ).max(initial=0.0)]
+        return _Residuals(stationarity, equality, slack, active, float(max(ratios)))
+
+    def refine(self) -> bool:
+        """One step of iterative refinement of the iterate and ``W``'s multipliers on the
+        active set's KKT system (module doc, *Numerics*): with the factor of ``K0`` and ``S``,
+        or, after such a step that left more than :data:`SCHUR_CONTRACTION` of the residual
+        (``S`` is too ill-conditioned for its rounding), with a factorisation of the active
+        set's KKT matrix; a correction that does not reduce the residual is undone and the
+        other kind tried. Whether the iterate changed (False: the residuals are at rounding
+        level, or neither kind reduces them)."""
+        res = self.residuals()
+        if res.size <= 1.0:
+            return False
+        W = self.W
+        kinds = [self.schur_correction, self.direct_correction]
+        if self.prefer_direct:
+            kinds.reverse()
+        for correction in kinds:
+            saved = self.y.copy(), self.s.copy(), W.multipliers.copy()
+            dy, ds, dlam = correction(res)
+            self.y += dy
+            self.s += ds
+            W.lam[:W.size] += dlam
+            size = self.residuals().size
+            if size < res.size:
+                self.prefer_direct = (correction == self.direct_correction
+                                      or size > SCHUR_CONTRACTION * res.size)
+                return True
+            self.y, self.s = saved[0], saved[1]
+            W.lam[:W.size] = saved[2]
+        return False
+
+    def held_released(self) -> np.ndarray:
+        """Positions in ``W`` of the members that a released slack enters."""
+        held = self.W.slack[:self.W.size]
+        members = np.flatnonzero(held >= 0)
+        return members[self.released[held[members]]]
+
+    def schur_correction(self, res: _Residuals):
+        """The correction ``(dy, ds, dlam)`` from the factor of ``K0`` and from ``S``."""
+        qp, W, h = self.qp, self.W, self.qp.soft.hessian
+        d = qp._k0.solve(np.concatenate([res.stationarity, res.equality]))
+        held, members = W.slack[:W.size], self.held_released()
+        slack_term = np.zeros(W.size)
+        slack_term[members] = W.coef[members] * res.slack[held[members]] / h[held[members]]
+        rhs = res.active - qp.products(d[:qp.n_base])[W.ids[:W.size]] - slack_term
+        dlam = W.solve(rhs)
+        ds = res.slack.copy()
+        np.add.at(ds, held[members], W.coef[members] * dlam[members])
+        return d + self.responses_times(dlam), np.where(self.released, ds / h, 0.0), dlam
+
+    def direct_correction(self, res: _Residuals):
+        """The correction ``(dy, ds, dlam)`` from a sparse LU of the active set's KKT matrix
+        in the base variables, the released slacks, the equality and ``W``'s multipliers."""
+        qp, W = self.qp, self.W
+        k, released = W.size, np.flatnonzero(self.released)
+        N = self.member_normals()                                   # (n_base, k)
+        slack_column = {int(s): i for i, s in enumerate(released)}
+        members = self.held_released()
+        N_s = sp.csr_matrix((W.coef[members],
+                             ([slack_column[int(s)] for s in W.slack[members]], members)),
+                            shape=(len(released), k))
+        D = sp.diags(qp.soft.hessian[released])
+        kkt = sp.bmat([[qp.H_base, None, qp.A_base.T, -N],
+                       [None, D, None, -N_s],
+                       [qp.A_base, None, None, None],
+                       [-N.T, -N_s.T, None, None]], format="csc")
+        rhs = np.concatenate([res.stationarity, res.slack[released], res.equality, -res.active])
+        step = _solve_kkt(kkt, rhs)
+        if step is None:                      # singular: keep the Schur complement's answer
+            return self.schur_correction(res)
+        nb, nr = qp.n_base, len(released)
+        dx, ds_r = step[:nb], step[nb:nb + nr]
+        dmu, dlam = step[nb + nr:nb + nr + qp.p], step[nb + nr + qp.p:]
+        ds = np.zeros(len(self.s))
+        ds[released] = ds_r
+        return np.concatenate([dx, dmu]), ds, dlam
+
+    def member_normals(self) -> sp.csc_matrix:
+        """The normals of ``W``'s members over the base variables, one column each."""
+        qp, ids = self.qp, self.W.ids[:self.W.size]
+        rows, cols, vals = [np.zeros(0, np.intp)], [np.zeros(0, np.intp)], [np.zeros(0)]
+        for column, cid in enumerate(ids):
+            index, coef = qp.normal(int(cid))
+            rows.append(index)
+            cols.append(np.full(len(index), column))
+            vals.append(coef)
+        return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(qp.n_base, len(ids)))
+
+    def phase_one(self) -> float:
+        """The smallest largest violation of the constraints (rows normalised) subject to the
+        equalities and the slacks' bounds: a linear programme in ``(x_base, s, e)``, solved by
+        HiGHS; ``inf`` when HiGHS finds no solution."""
+        qp = self.qp
+        k = len(qp.soft.variable)
+        slacks = sp.csr_matrix((qp.kappa, (qp.soft.row, np.arange(k))), shape=(qp.m, k))
+        rows = sp.vstack([sp.hstack([qp.G_base, slacks]), -sp.hstack([qp.G_base, slacks]),
+                          sp.hstack([sp.identity(qp.n_base), sp.csr_matrix((qp.n_base, k))]),
+                          -sp.hstack([sp.identity(qp.n_base), sp.csr_matrix((qp.n_base, k))])])
+        finite = np.isfinite(self.bounds[:qp.slack_bound_id])
+        if not finite.any():
+            return 0.0
+        # n_a' (x, s) + e >= beta_a, as -n_a'(x, s) - e <= -beta_a
+        a_ub = sp.hstack([-rows.tocsr()[finite], -sp.csr_matrix(np.ones((finite.sum(), 1)))])
+        a_eq = sp.hstack([qp.A_base, sp.csr_matrix((qp.p, k + 1))])
+        cost = np.zeros(qp.n_base + k + 1)
+        cost[-1] = 1.0
+        result = opt.linprog(
+            cost, A_ub=a_ub.tocsr(), b_ub=-self.bounds[:qp.slack_bound_id][finite],
+            A_eq=a_eq.tocsr() if qp.p else None, b_eq=self.b if qp.p else None,
+            bounds=[(None, None)] * qp.n_base + [(0.0, None)] * (k + 1), method="highs",
+            options={"primal_feasibility_tolerance": 1e-10,
+                     "dual_feasibility_tolerance": 1e-10})
+        return float(result.fun) if result.status == 0 else np.inf
 
     # --- results -----------------------------------------------------------------------------
-    def solution(self, y, s) -> Solution:
+    def solution(self) -> Solution:
+        """The solution in the QP's terms."""
         qp, W = self.qp, self.W
-        z = np.zeros(2 * qp.m + 2 * qp.n_base + len(s))
-        z[W.ids[:W.size]] = W.lam[:W.size]
+        z, _, _ = self.forces()
+        held = np.where(self.released, z[qp.slack_bound_id:],
+                        self.c_slack - qp.kappa * z[qp.soft.row])
         x = np.zeros(qp.n)
-        x[qp.base], x[qp.soft.variable] = y[:qp.n_base], s
+        x[qp.base], x[qp.soft.variable] = self.y[:qp.n_base], self.s
         z_x = np.zeros(qp.n)
         z_x[qp.base] = z[qp.x_upper_id: qp.slack_bound_id] - z[qp.x_lower_id: qp.x_upper_id]
         # a slack's bound multiplier: c_s - kappa lam_row while held at zero, else its own
-        held = np.where(self.released, z[qp.slack_bound_id:],
-                        self.c_slack - qp.soft.kappa * z[qp.soft.row])
         z_x[qp.soft.variable] = -held
-        return Solution(SOLVED, x, y[qp.n_base:].copy(), z[qp.m: 2 * qp.m] - z[:qp.m], z_x,
-                        self.iterations, W.size)
+        z_rows = (z[qp.m: 2 * qp.m] - z[:qp.m]) / qp.row_norm
+        return Solution(SOLVED, x, self.y[qp.n_base:].copy(), z_rows, z_x, self.iterations,
+                        W.size)
 
     def failure(self, status: str) -> Solution:
         return Solution(status, None, None, None, None, self.iterations, self.W.size)

@@ -32,8 +32,8 @@ import piqp
 import scipy.sparse as sp
 
 from mixedplatoon.casadi_util import Bound, bindable_array
-from mixedplatoon.qp_active_set import SOLVED, DualActiveSet
 from mixedplatoon.mpc_problem import QpProblem
+from mixedplatoon.qp_active_set import SOLVED, DualActiveSet
 
 #: Inputs and outputs, named as CasADi's qpsol names them.
 SOLVER_INPUTS = ("p", "lbx", "ubx", "lbg", "ubg", "x0", "lam_x0", "lam_g0")
@@ -104,14 +104,16 @@ class NativeQp:
     solvers start from their own point) are read at every call; ``res`` holds the solution and
     CasADi-convention multipliers (``lam_g`` positive where an upper bound is active), and
     keeps the last solution when a solve fails. Which rows are equalities is fixed at
-    construction, from ``lbg == ubg`` there.
+    construction, from ``lbg == ubg`` there. ``parts`` are the problem's
+    :func:`affine_parts` where another solver has them already (:meth:`sibling`).
     """
 
     name = ""
 
     def __init__(self, problem: QpProblem, options: Mapping[str, object],
                  args: Mapping[str, np.ndarray] | None = None,
-                 res: Mapping[str, np.ndarray] | None = None):
+                 res: Mapping[str, np.ndarray] | None = None,
+                 parts: tuple[sp.csc_matrix, sp.csc_matrix, ca.Function] | None = None):
         sizes = {"p": problem.layout.size, "lbx": problem.n_x, "ubx": problem.n_x,
                  "lbg": problem.n_g, "ubg": problem.n_g, "x0": problem.n_x,
                  "lam_x0": problem.n_x, "lam_g0": problem.n_g, "x": problem.n_x,
@@ -121,7 +123,9 @@ class NativeQp:
                      for n in SOLVER_INPUTS}
         self.res = {n: bindable_array(res.get(n), sizes[n], f"{self.name} {n!r}")
                     for n in SOLVER_OUTPUTS}
-        H, J, linear = affine_parts(problem, self.name)
+        self.problem = problem
+        self._parts = parts or affine_parts(problem, self.name)
+        H, J, linear = self._parts
         self._H = sp.triu(H, format="csc")
         equality = self.args["lbg"] == self.args["ubg"]
         self._eq_rows, self._ineq_rows = np.flatnonzero(equality), np.flatnonzero(~equality)
@@ -141,6 +145,19 @@ class NativeQp:
 
     def _solve(self, v: Mapping[str, np.ndarray]) -> NativeResult:
         raise NotImplementedError
+
+    def sibling(self, name: str, options: Mapping[str, object]) -> NativeQp:
+        """The native solver ``name`` with ``options`` on this solver's problem and arrays
+        (``args``, ``res``), set up from its constant matrices (not evaluated again)."""
+        return NATIVE_QP_SOLVERS[name](self.problem, options, self.args, self.res, self._parts)
+
+    def qp(self) -> dict[str, np.ndarray | sp.csc_matrix]:
+        """The QP of the current ``args`` as the solvers take it: ``H`` (upper triangle),
+        ``A`` (the equality rows), ``G`` (the others), and the vectors ``c, b, h_l, h_u,
+        x_l, x_u`` (copies)."""
+        vectors = {name: np.array(value, dtype=np.float64)
+                   for name, value in self._vectors().items()}
+        return {"H": self._H, "A": self._A, "G": self._G, **vectors}
 
     def __call__(self) -> None:
         """Solve the problem of the current ``args`` into ``res``."""
@@ -174,8 +191,9 @@ class NativePiqp(NativeQp):
 
     def __init__(self, problem: QpProblem, options: Mapping[str, object],
                  args: Mapping[str, np.ndarray] | None = None,
-                 res: Mapping[str, np.ndarray] | None = None):
-        super().__init__(problem, options, args, res)
+                 res: Mapping[str, np.ndarray] | None = None,
+                 parts: tuple[sp.csc_matrix, sp.csc_matrix, ca.Function] | None = None):
+        super().__init__(problem, options, args, res, parts)
         options = dict(options)
         retries = options.pop("retry", [])
         if isinstance(retries, Mapping):
@@ -220,8 +238,9 @@ class NativeActiveSet(NativeQp):
 
     def __init__(self, problem: QpProblem, options: Mapping[str, object],
                  args: Mapping[str, np.ndarray] | None = None,
-                 res: Mapping[str, np.ndarray] | None = None):
-        super().__init__(problem, options, args, res)
+                 res: Mapping[str, np.ndarray] | None = None,
+                 parts: tuple[sp.csc_matrix, sp.csc_matrix, ca.Function] | None = None):
+        super().__init__(problem, options, args, res, parts)
         unknown = sorted(set(options) - set(self.OPTIONS))
         if unknown:
             raise ValueError(f"control parameter 'solver_options.{self.name}': unknown "

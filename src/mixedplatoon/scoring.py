@@ -11,7 +11,8 @@ Two conventions (``scoring``, a key of the identify, gp and evaluate stages):
 
 The GP's input at sample k is ``a_{k-1} = (v_H[k-1], v_AV2[k-1])`` (eq. 4) in both; its
 residual target is ``v_H[k] - ARX[k]``. Residual (training) data never include sample 0,
-whose GP input is the zero history.
+whose GP input is the zero history. :func:`residual_data` is the GP's training set built from
+them (the gp stage's, and the plant calibration's), here so that building it needs no torch.
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ from mixedplatoon.gp_predict import lagged_inputs
 from mixedplatoon.logs import DriverLog, resample
 
 SCORINGS = ("pipeline", "published")
+
+
+class GPTrainingError(ValueError):
+    """Training data or settings a GP cannot be trained on."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,3 +70,40 @@ def scored_log(model: ArxModel, log: DriverLog, scoring: str) -> ScoredLog:
     inputs = lagged_inputs(sampled["v_hv"], sampled["v_av2"])
     return ScoredLog(log.log_id, k, sampled["t_s"][k], sampled["v_hv"][k], prediction[k],
                      inputs[k])
+
+
+@dataclasses.dataclass(frozen=True)
+class ResidualData:
+    """Eq. (4): inputs ``a_{k-1}`` (n, 2) in m/s and targets ``v_H[k] - ARX[k]`` (n,) in m/s."""
+
+    inputs: np.ndarray
+    targets_mps: np.ndarray
+    log_ids: tuple[str, ...]
+    stride: int
+
+    @property
+    def n_points(self) -> int:
+        return len(self.targets_mps)
+
+
+def residual_data(model: ArxModel, logs: list[DriverLog], stride: int,
+                  scoring: str = "pipeline") -> ResidualData:
+    """Every ``stride``-th residual of the logs' concatenated residual data (eq. 4): inputs
+    ``a_{k-1}`` and targets ``v_H[k] - ARX[k]`` on the samples ``scoring`` uses
+    (:func:`scored_log`), the logs in the given order. With ``published`` and the paper's train
+    logs in the authors' order this is the training set of ``GP_training.m`` (REFERENCE.md
+    section 3: 2152 points on G1).
+
+    Raises
+    ------
+    GPTrainingError
+        for a ``stride`` that is not an integer >= 1, or no logs.
+    """
+    if int(stride) != stride or stride < 1:
+        raise GPTrainingError(f"params key 'stride': {stride!r}, expected an integer >= 1")
+    if not logs:
+        raise GPTrainingError("residual data: no training logs given")
+    parts = [scored_log(model, log, scoring).residuals() for log in logs]
+    inputs = np.concatenate([p[0] for p in parts])[::stride]
+    targets = np.concatenate([p[1] for p in parts])[::stride]
+    return ResidualData(inputs, targets, tuple(log.log_id for log in logs), int(stride))

@@ -12,7 +12,10 @@ Command line (Snakemake rule ``analyse_closed_loop_sensitivity``)::
 One scenario is rerun under both controllers with the plant or the settings changed case by
 case (``control.sensitivity.cases``): the plant's GP replaced, its length scales scaled, or
 control keys overridden. The table has one row per case and controller with the closed-loop
-table's columns.
+table's columns. What it is read for is the closed loop's outcome (positions, gaps, cost,
+failed steps), not its step times: each case's loop runs ``control.sensitivity.timing_repeats``
+times (1: untimed in all but name), and cases with the same control keys share their
+controllers, built once (:class:`mixedplatoon.timing.ControllerCache`).
 """
 
 from __future__ import annotations
@@ -31,21 +34,27 @@ from mixedplatoon.gp_predict import GPPredictor, exact_mean_predictor
 from mixedplatoon.metrics import closed_loop_table
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_manifest
-from mixedplatoon.timing import run_controllers
+from mixedplatoon.timing import ControllerCache, run_controllers
 
 SENSITIVITY_PLANTS = ("exact", "sparse", "none")
 
 
 def sensitivity_table(arx: ArxModel, exact_gp, sparse_gp, residuals: tuple | None,
                       params: Mapping[str, object], scenario: Scenario,
-                      cases: list[Mapping[str, object]]) -> pd.DataFrame:
+                      cases: list[Mapping[str, object]], timing_repeats: int | None = None
+                      ) -> pd.DataFrame:
     """The scenario under both controllers for each case of ``control.sensitivity.cases``.
 
     A case may replace the plant's GP (``plant``: ``exact``, ``sparse`` or ``none``), scale the
     exact GP's length scales (``plant_lengthscale_factor``, refit on ``residuals`` =
-    (inputs, targets) of the GP stage) and override control keys (``control``). Rows: case,
-    controller and the closed-loop table's columns.
+    (inputs, targets) of the GP stage) and override control keys (``control``). Each case's
+    loop runs ``timing_repeats`` times (default: ``params['timing_repeats']``); the controllers
+    are built once per distinct set of control keys. Rows: case, controller and the closed-loop
+    table's columns.
     """
+    if timing_repeats is not None:
+        params = {**params, "timing_repeats": int(timing_repeats)}
+    cache = ControllerCache()
     rows = []
     for case in cases:
         label = str(case["label"])
@@ -63,7 +72,7 @@ def sensitivity_table(arx: ArxModel, exact_gp, sparse_gp, residuals: tuple | Non
                                          exact_gp.lengthscales * factor, exact_gp.outputscale,
                                          exact_gp.noise_variance)
         case_params = {**params, **(case.get("control") or {})}
-        runs = run_controllers(arx, plant, sparse_gp, case_params, scenario)
+        runs = run_controllers(arx, plant, sparse_gp, case_params, scenario, cache=cache)
         for _, meta in runs.values():
             rows.append({"case": label, **meta["summary"]})
     columns = list(closed_loop_table(rows).columns)
@@ -98,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         residuals = None if args.residuals is None else read_residuals(args.residuals)
         table = sensitivity_table(ArxModel.read(args.arx), GPPredictor.from_npz(args.gp_exact),
                                   GPPredictor.from_npz(args.gp_sparse), residuals, params,
-                                  scenario, spec["cases"])
+                                  scenario, spec["cases"], spec.get("timing_repeats"))
     except ValueError as err:
         print(f"sensitivity: {err}", file=sys.stderr)
         return 2

@@ -11,6 +11,11 @@ step measured with ``time.perf_counter``: the solve, then the plan's rollout, ch
 (GP-MPC) the sparse GP at the plan's points, whose mean and spread are the next step's GP
 parameters.
 
+The loop's states, the measurement (:func:`measurement` defines it; the loop reads it as
+views) and the step's dynamics are :class:`PlatoonLanes`, for one run or for many stepped
+together: the Monte Carlo's loop (:class:`mixedplatoon.monte_carlo.LeanLoop`) is the same
+states under the controller's lanes.
+
 The trace has one row per step (the state at the step and the acceleration applied in it); the
 state after the last step (the final positions at t = duration) is :meth:`Trace.final_state`.
 """
@@ -26,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.arx import ARX_ORDER, ArxModel
-from mixedplatoon.human import HumanModel
+from mixedplatoon.human import HumanModel, PlantLanes, start_lanes
 from mixedplatoon.mpc import Measurement, MpcController, MpcSettings
 from mixedplatoon.platoon import Scenario
 
@@ -120,7 +125,8 @@ def _history(values: np.ndarray, k: int, n: int, before_start: float) -> np.ndar
 def measurement(k: int, scenario: Scenario, settings: MpcSettings, loop: LoopSettings,
                 t_s: np.ndarray, p_av: np.ndarray, v_av: np.ndarray, p_hv: np.ndarray,
                 v_hv: np.ndarray) -> Measurement:
-    """What the controller knows at step k (the arrays hold samples 0..k)."""
+    """What the controller knows at step k (the arrays hold samples 0..k): the definition, which
+    :meth:`PlatoonLanes.measurement` follows with views."""
     d, N, T = loop.hv_velocity_delay_steps, settings.horizon_steps, settings.dt_s
     hv = _history(v_hv, k - d, ARX_ORDER + 1, scenario.v0_hv_mps)
     last = _history(v_av[:, -1], k - 1, ARX_ORDER, scenario.v0_av_mps[-1])
@@ -130,6 +136,75 @@ def measurement(k: int, scenario: Scenario, settings: MpcSettings, loop: LoopSet
                        v_hv_mps=float(hv[0]), v_hv_hist_mps=hv[1:], v_last_hist_mps=last,
                        v_ref_mps=scenario.reference(horizon_t))
 
+
+class PlatoonLanes:
+    """The states of ``n`` closed-loop runs of one scenario stepped together (lanes), on arrays
+    (sample, lane, ...) allocated once: the AVs' positions and velocities (samples 0..K), their
+    accelerations (steps), the HV's position, and the HV's and the last AV's velocities after
+    :attr:`pad` samples of the values before t = 0, so that every history the controller
+    measures is a view (:meth:`measurement`, :meth:`measured`). :meth:`advance` applies a
+    step: the AVs are double integrators (eq. 9), the human plant advances on the last AV's
+    velocity. A single run is one lane (:func:`closed_loop_steps`).
+    """
+
+    def __init__(self, scenario: Scenario, settings: MpcSettings, loop: LoopSettings, n: int):
+        T, N, M = settings.dt_s, settings.horizon_steps, scenario.n_av
+        self.scenario, self.T, self.M, self.n = scenario, T, M, n
+        self.K = K = round(scenario.duration_s / T)
+        self.delay = loop.hv_velocity_delay_steps
+        self.pad = pad = ARX_ORDER + 2 + self.delay       # history views never reach index -1
+        self.t_s = T * np.arange(K + 1)
+        # Each step's reference row, made as measurement() makes it.
+        self.v_ref_rows = np.stack([
+            scenario.reference(self.t_s[k] + T * np.arange(N + 1) if loop.reference_preview
+                               else np.full(N + 1, self.t_s[k])) for k in range(K)])
+        self.p_av, self.v_av = np.empty((K + 1, n, M)), np.empty((K + 1, n, M))
+        self.a_av, self.p_hv = np.empty((K, n, M)), np.empty((K + 1, n))
+        self.v_hv_pad, self.v_last_pad = np.empty((K + 1 + pad, n)), np.empty((K + 1 + pad, n))
+        self._scratch = np.empty((n, M))
+
+    def start(self) -> None:
+        """Every lane at the scenario's initial state, having held it before t = 0."""
+        sc, pad = self.scenario, self.pad
+        self.p_av[0], self.v_av[0], self.p_hv[0] = sc.p0_av_m, sc.v0_av_mps, sc.p0_hv_m
+        self.v_hv_pad[:pad + 1] = sc.v0_hv_mps
+        self.v_last_pad[:pad] = sc.v0_av_mps[-1]
+
+    def measurement(self, k: int, lane: int) -> Measurement:
+        """Lane ``lane``'s :class:`~mixedplatoon.mpc.Measurement` at step k (views)."""
+        i, pad = k - self.delay + self.pad, self.pad
+        hv, last = self.v_hv_pad[:, lane], self.v_last_pad[:, lane]
+        return Measurement(self.p_av[k, lane], self.v_av[k, lane], float(self.p_hv[k, lane]),
+                           float(hv[i]), hv[i - 1:i - ARX_ORDER - 1:-1],
+                           last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1], self.v_ref_rows[k])
+
+    def measured(self, k: int) -> tuple[np.ndarray, ...]:
+        """Every lane's measurement at step k as arrays, lane first (the reference row is the
+        same for every lane), in the order of the fields of a Measurement."""
+        i, pad = k - self.delay + self.pad, self.pad
+        hv, last = self.v_hv_pad, self.v_last_pad
+        return (self.p_av[k], self.v_av[k], self.p_hv[k, :, None], hv[i, :, None],
+                hv[i - 1:i - ARX_ORDER - 1:-1].T, last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1].T,
+                self.v_ref_rows[k])
+
+    def advance(self, k: int, a_mps2: np.ndarray, plants: PlantLanes) -> None:
+        """Step k of every lane: the accelerations ``a_mps2`` (lane, AV) applied, the HVs
+        advanced by ``plants`` (one lane each) on the last AVs' velocities."""
+        T, pad, tmp = self.T, self.pad, self._scratch
+        p_av, v_av, hv = self.p_av, self.v_av, self.v_hv_pad
+        self.a_av[k] = a_mps2
+        np.add(v_av[k], np.multiply(T, self.a_av[k], out=tmp), out=v_av[k + 1])
+        np.add(p_av[k], np.multiply(T, v_av[k], out=tmp), out=p_av[k + 1])
+        np.add(self.p_hv[k], np.multiply(T, hv[k + pad], out=tmp[:, 0]), out=self.p_hv[k + 1])
+        self.v_last_pad[k + pad] = v_av[k, :, -1]
+        plants.advance(self.v_last_pad[k + pad], hv[k + 1 + pad])
+
+    def lane(self, name: str, lane: int) -> np.ndarray:
+        """Lane ``lane``'s samples of array ``name`` (``p_av``, ``v_av``, ``a_av``, ``p_hv``,
+        ``v_hv`` without the samples before t = 0, ``v_hv_pad``), a contiguous copy."""
+        if name == "v_hv":
+            return np.ascontiguousarray(self.v_hv_pad[self.pad:, lane])
+        return np.ascontiguousarray(getattr(self, name)[:, lane])
 
 
 def closed_loop_steps(scenario: Scenario, controller: MpcController, human: HumanModel,
@@ -143,41 +218,33 @@ def closed_loop_steps(scenario: Scenario, controller: MpcController, human: Huma
     if controller.n_av != scenario.n_av:
         raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the controller "
                          f"was built for {controller.n_av}")
-    T, M = settings.dt_s, scenario.n_av
-    K = round(scenario.duration_s / T)
-    t_s = T * np.arange(K + 1)
-    p_av, v_av = np.zeros((K + 1, M)), np.zeros((K + 1, M))
-    a_av = np.full((K + 1, M), np.nan)
-    p_hv, v_hv = np.zeros(K + 1), np.zeros(K + 1)
-    p_av[0], v_av[0] = scenario.p0_av_m, scenario.v0_av_mps
-    p_hv[0], v_hv[0] = scenario.p0_hv_m, scenario.v0_hv_mps
-    plant = human.start(scenario.v0_hv_mps, scenario.v0_av_mps[-1], rng)
+    state = PlatoonLanes(scenario, settings, loop, 1)
+    K = state.K
+    state.start()
+    plant = start_lanes(human, scenario.v0_hv_mps, scenario.v0_av_mps[-1], [rng])
     tightening, slack = np.full(K + 1, np.nan), np.full(K + 1, np.nan)
     step_s = np.full(K + 1, np.nan)
     status, solver_status = [], []
     # Warm-up solve on the initial state (first-call allocations; part of building).
-    controller.solve(measurement(0, scenario, settings, loop, t_s, p_av, v_av, p_hv, v_hv),
-                     None, None)
+    controller.solve(state.measurement(0, 0), None, None)
     previous = None
     for k in range(K):
-        meas = measurement(k, scenario, settings, loop, t_s, p_av, v_av, p_hv, v_hv)
+        meas = state.measurement(k, 0)
         started = time.perf_counter()
         plan = controller.solve(meas, None if previous is None else previous.gp_next, previous)
         step_s[k] = time.perf_counter() - started
         previous = plan
-        a = plan.first_acceleration
-        a_av[k] = a
         tightening[k] = plan.tightening_m[-1]
         slack[k] = plan.slack_m
         status.append(plan.status)
         solver_status.append(plan.solver_status)
-        v_av[k + 1] = v_av[k] + T * a
-        p_av[k + 1] = p_av[k] + T * v_av[k]
-        p_hv[k + 1] = p_hv[k] + T * v_hv[k]
-        v_hv[k + 1] = plant.advance(v_av[k, -1])
+        state.advance(k, plan.first_acceleration[None, :], plant)
         yield k
-    return Trace(t_s, scenario.reference(t_s), p_av, v_av, a_av, p_hv, v_hv, tightening, slack,
-                 step_s, tuple(status), tuple(solver_status))
+    a_av = np.full((K + 1, state.M), np.nan)
+    a_av[:K] = state.lane("a_av", 0)
+    return Trace(state.t_s, scenario.reference(state.t_s), state.lane("p_av", 0),
+                 state.lane("v_av", 0), a_av, state.lane("p_hv", 0), state.lane("v_hv", 0),
+                 tightening, slack, step_s, tuple(status), tuple(solver_status))
 
 
 def simulate_lockstep(loops: Mapping[str, Iterator[int]]) -> dict[str, Trace]:

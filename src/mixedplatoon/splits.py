@@ -35,12 +35,12 @@ PAPER = "paper"
 #: Parameter overrides of a split's jobs (beside the variant's stage parameters). The
 #: identification fits the transfer function on the training logs' profiles only, or the test
 #: logs would leak into the model; the predictor timing of the evaluate stage is cut to a
-#: smoke run (its table is not read: the generalisation table is RMSE, the timing the main
-#: run's), so split jobs stay light and need not run alone.
+#: smoke run of the numpy path (its table is not read: the generalisation table is RMSE, the
+#: timing the main run's), so split jobs stay light, need not run alone and compile nothing.
 SPLIT_OVERRIDES: dict[str, dict[str, Any]] = {
     "identify": {"profiles_from": "train"},
-    "evaluate": {"timing": {"points": [1], "calls": 100, "warmup_calls": 5,
-                            "max_seconds": 0.01, "rounds": 1}},
+    "evaluate": {"timing": {"points": [1], "calls": 100, "warmup_calls": 5, "rounds": 1,
+                            "paths": ["numpy"]}},
 }
 
 

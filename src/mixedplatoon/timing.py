@@ -4,13 +4,15 @@ Both controllers advance one step at a time, alternating which goes first
 (:func:`~mixedplatoon.simulation.simulate_lockstep`), so their step times are measured under
 the same machine conditions; the whole loop runs ``timing_repeats`` times and each step's time
 is its median over the runs (:func:`simulate_timed`). :func:`run_controllers` builds the
-controllers of a scenario from the config and returns each one's trace, summary and metadata:
-what the closed-loop stage and the sensitivity stage both run.
+controllers of a scenario from the config (or reuses them, :class:`ControllerCache`) and returns
+each one's trace, summary and metadata: what the closed-loop stage and the sensitivity stage
+both run.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Mapping
 
 import numpy as np
@@ -76,10 +78,37 @@ def build_controller(params: Mapping[str, object], controller: str, n_av: int, a
                                        sparse_gp if use_gp else None)
 
 
+class ControllerCache:
+    """Controllers built once and reused by later runs with the same ingredients.
+
+    A controller is a function of its control parameters, the loop's ARX, the platoon size and
+    the sparse GP; building one compiles its plan function, which can take longer than the
+    run. Every timed run starts from freshly reset solvers (:func:`simulate_timed`), and its
+    decisions are those of a fresh controller (the timing runs check it), so a stage that runs
+    several plants under the same controllers (the sensitivity cases) builds each only once.
+    """
+
+    def __init__(self):
+        self._built: dict[tuple, MpcController] = {}
+
+    def get(self, params: Mapping[str, object], controller: str, n_av: int, arx: ArxModel,
+            sparse_gp=None) -> MpcController:
+        """The controller :func:`build_controller` builds from these arguments, built on the
+        first request only. The key holds every control parameter, so a changed one builds
+        anew."""
+        key = (controller, n_av, json.dumps(params, sort_keys=True), arx.dt_s, arx.c, arx.b,
+               id(sparse_gp))
+        if key not in self._built:
+            self._built[key] = build_controller(params, controller, n_av, arx, sparse_gp)
+        return self._built[key]
+
+
 def run_controllers(arx: ArxModel, plant_gp, sparse_gp, params: Mapping[str, object],
-                    scenario: Scenario, controllers: tuple[str, ...] = CONTROLLERS
+                    scenario: Scenario, controllers: tuple[str, ...] = CONTROLLERS,
+                    cache: ControllerCache | None = None
                     ) -> dict[str, tuple[pd.DataFrame, dict]]:
-    """Build the controllers and run the scenario with all of them in lockstep, timed.
+    """Build the controllers (or take them from ``cache``) and run the scenario with all of
+    them in lockstep, timed.
 
     The human is ARX + ``plant_gp``'s mean (``None``: ARX alone). Returns controller name ->
     (trace frame, run metadata with its summary row).
@@ -87,7 +116,8 @@ def run_controllers(arx: ArxModel, plant_gp, sparse_gp, params: Mapping[str, obj
     loop = LoopSettings.from_params(params)
     arx = loop.loop_arx(arx)
     human = ArxGpHuman(arx, plant_gp, loop.plant_v_hv_min_mps)
-    built = {name: build_controller(params, name, scenario.n_av, arx, sparse_gp)
+    cache = ControllerCache() if cache is None else cache
+    built = {name: cache.get(params, name, scenario.n_av, arx, sparse_gp)
              for name in controllers}
     traces, timing = simulate_timed(scenario, built, human, loop)
     out = {}

@@ -37,9 +37,10 @@ def split_params_json(stage):
     return params
 
 
-def gp_stage_options(wildcards, input):
-    """The gp stage's inputs (`gp_stage_inputs`) as its command-line options, `--<key> <path>`."""
-    return " ".join(f"--{key.replace('_', '-')} {input[key]}" for key in gp_stage_inputs(wildcards))
+def split_gp_options(wildcards, input):
+    """The gp stage's inputs beside its ARX (`gp_extra_inputs`) as command-line options,
+    `--<key> <path>`."""
+    return " ".join(f"--{key.replace('_', '-')} {input[key]}" for key in gp_extra_inputs(wildcards))
 
 
 def split_log(stage):
@@ -71,66 +72,52 @@ rule write_split_description:
         " --out {output.description} 2>&1 | tee {log}"
 
 
-rule identify_split:
+# One job per variant and split identifies its ARX and trains its GP models in one process
+# (`python -m mixedplatoon.gp --identify-params ...`): a split's work is seconds, and two
+# processes would each pay the start-up of Python and its libraries. Each stage still writes its
+# own folder and manifest, as the main run's stages do.
+rule fit_split_models:
     output:
         tf=SPLIT_DIR + "/identify/tf.json",
         arx=SPLIT_DIR + "/identify/arx.json",
         rmse=SPLIT_DIR + "/identify/arx_rmse.csv",
-        manifest=SPLIT_DIR + "/identify/manifest.json",
+        identify_manifest=SPLIT_DIR + "/identify/manifest.json",
         figures=expand(SPLIT_DIR + "/figures/{name}.{ext}", ext=("png", "pdf"),
                        name=("identify_profiles", "identify_arx_test_logs"), allow_missing=True),
-    input:
-        description=SPLIT_DESCRIPTION,
-        data=dataset_files(),
-        code=module_files("identify"),
-    params:
-        json=split_params_json("identify"),
-    resources:
-        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=10,  # minutes
-    log:
-        split_log("identify"),
-    benchmark:
-        split_benchmark("identify")
-    shell:
-        "python -m mixedplatoon.identify --dataset " + DATASET_DIR
-        + " --description {input.description} --params {params.json:q}"
-        " --out-dir " + SPLIT_DIR_SHELL + "/identify"
-        " --fig-dir " + SPLIT_DIR_SHELL + "/figures 2>&1 | tee {log}"
-
-
-rule train_split_gp_models:
-    output:
         exact=SPLIT_DIR + "/gp/exact.npz",
         sparse=SPLIT_DIR + "/gp/sparse.npz",
         residuals=SPLIT_DIR + "/gp/residuals.npz",
         training=SPLIT_DIR + "/gp/training.json",
-        manifest=SPLIT_DIR + "/gp/manifest.json",
+        gp_manifest=SPLIT_DIR + "/gp/manifest.json",
     input:
-        unpack(gp_stage_inputs),
+        unpack(gp_extra_inputs),
         description=SPLIT_DESCRIPTION,
         data=dataset_files(),
         code=module_files("gp"),
     params:
-        json=stage_params_json("gp"),
-        stage_inputs=gp_stage_options,
+        identify=split_params_json("identify"),
+        gp=split_params_json("gp"),
+        gp_inputs=split_gp_options,
     resources:
         mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
         runtime=20,  # minutes
     log:
-        split_log("gp"),
+        split_log("fit"),
     benchmark:
-        split_benchmark("gp")
+        split_benchmark("fit")
     shell:
         "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --description {input.description}"
-        " {params.stage_inputs} --params {params.json:q}"
+        " --identify-params {params.identify:q} --fig-dir " + SPLIT_DIR_SHELL + "/figures"
+        " --arx {output.arx} --params {params.gp:q} {params.gp_inputs}"
         " --out-dir " + SPLIT_DIR_SHELL + "/gp 2>&1 | tee {log}"
 
 
-# The predictor timing is cut to a smoke run (split_stage_params), so this job need not take
-# every core. Its figures go to a folder of their own, emptied first: the comparison figure is
-# an output; the one per test log (gp_arx_<log>) is named by the split's logs, which a static
-# DAG cannot name per split, so it is recorded (with its sha256) in the stage manifest only.
+# The evaluation is a job of its own, so a change of it reruns no model that other stages read
+# (the Monte Carlo's other_driver human reads split models); it loads neither torch nor, timing
+# the numpy path only (split_stage_params), CasADi, so it need not take every core. Its figures
+# go to a folder of their own, emptied first: the comparison figure is an output; the one per
+# test log (gp_arx_<log>) is named by the split's logs, which a static DAG cannot name per
+# split, so it is recorded (with its sha256) in the stage manifest only.
 rule evaluate_split_models:
     output:
         rmse=SPLIT_DIR + "/tables/rmse.csv",

@@ -2,16 +2,23 @@
 # sparse (inducing-point) GP, exported as closed-form predictors and checked against GPyTorch.
 
 
-def gp_stage_inputs(wildcards):
-    """The gp stage's inputs beside the data and the code, for `train_gp_models` and the data
-    splits' `train_split_gp_models` alike (each rule unpacks it; a new input of the stage is
-    added here, once): today the ARX the residuals are taken from, the identify stage's of the
-    same run (`run_dir`: the main run's, or the split's)."""
-    inputs = {"arx": f"{run_dir(wildcards)}/identify/arx.json"}
+def gp_extra_inputs(wildcards):
+    """The gp stage's inputs beside the data, the code and the ARX, for `train_gp_models` and
+    the data splits' `fit_split_models` alike (each rule unpacks it; a new input of the stage
+    is added here, once): today the plant calibration, when the exact GP is the published
+    plant's."""
+    inputs = {}
     if stage_params(config, wildcards.variant, "gp")["exact"]["hyperparameters"] == "calibrated":
         # The published plant's hyperparameters, recovered from the authors' runs (published.smk)
         inputs["calibration"] = f"{RESULTS}/{wildcards.variant}/published/plant_calibration.json"
     return inputs
+
+
+def gp_stage_inputs(wildcards):
+    """The main run's gp stage inputs beside the data and the code: the ARX the residuals are
+    taken from (the identify stage's of the same run, `run_dir`) and `gp_extra_inputs`. A data
+    split's job identifies its own ARX (generalisation.smk)."""
+    return {"arx": f"{run_dir(wildcards)}/identify/arx.json", **gp_extra_inputs(wildcards)}
 
 
 def gp_calibration_option(wildcards, input):

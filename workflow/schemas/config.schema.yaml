@@ -270,14 +270,18 @@ $defs:
       scoring: {$ref: "#/$defs/scoring"}
       timing:
         type: object
-        required: [points, calls, warmup_calls, max_seconds, rounds, seed]
+        required: [points, calls, warmup_calls, rounds, seed, paths]
         properties:
           points: {type: array, minItems: 1, items: {type: integer, minimum: 1}}
           calls: {type: integer, minimum: 1}
           warmup_calls: {type: integer, minimum: 0}
-          max_seconds: {type: number, exclusiveMinimum: 0}
           rounds: {type: integer, minimum: 1}
           seed: {type: integer, minimum: 0}
+          paths:                    # mixedplatoon.evaluate.TIMING_PATHS
+            type: array
+            minItems: 1
+            uniqueItems: true
+            items: {enum: [numpy, controller]}
         additionalProperties: false
       band_sigma: {type: number, exclusiveMinimum: 0}
       comparison_log: {type: string}
@@ -358,9 +362,10 @@ $defs:
         additionalProperties: false
       sensitivity:
         type: object
-        required: [scenario, cases]
+        required: [scenario, timing_repeats, cases]
         properties:
           scenario: {type: string}
+          timing_repeats: {type: integer, minimum: 1}
           cases:
             type: array
             minItems: 1

@@ -84,7 +84,7 @@ def test_a_dataset_json_that_disagrees_with_the_config_is_refused(config, tmp_pa
         validate_config(config, SCHEMA, dataset_dir=tmp_path)
     (tmp_path / "dataset.json").write_text(json.dumps(
         {"name": "mystudy", "train": ["2_B"], "test": ["1_A", "2_A", "1_B"]}))   # swapped
-    with pytest.raises(ConfigError, match="dataset.test"):
+    with pytest.raises(ConfigError, match=r"dataset\.test"):
         validate_config(config, SCHEMA, dataset_dir=tmp_path)
     (tmp_path / "dataset.json").write_text(json.dumps(
         {"name": "mystudy", "train": ["1_B", "1_A", "2_A"], "test": ["2_B"]}))

@@ -143,7 +143,7 @@ defaults:
     timing:
       points: [1, 7]                # 1 and N + 1 (control horizon N = 6)
       calls: 200                    # timed calls per model, size and path (a fixed number) ...
-      warmup_calls: 10              # ... after this many untimed ones, in each round
+      warmup_calls: 5               # ... after this many untimed ones, in each round
       rounds: 4                     # calls spread over rounds of all models and sizes
       seed: 0                       # the random query points
       paths: [numpy, controller]    # numpy predict; the sparse GP as the GP-MPC runs it (JIT)

@@ -50,6 +50,7 @@ from mixedplatoon.mpc import (
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_manifest
 from mixedplatoon.simulation import LoopSettings, simulate
+from mixedplatoon.speed_index import measure
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.manifest_dir is not None:
         write_manifest(args.manifest_dir, "solver_benchmark",
                        [args.arx, args.gp_exact, args.gp_sparse], [args.out],
-                       {"control": params, "scenario": scenario.name})
+                       {"control": params, "scenario": scenario.name}, speed_index=measure())
     return 0
 
 

@@ -430,7 +430,7 @@ def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
         for name, check, args in variant_checks(vdir, variant, config):
             try:
                 check(*args, problems)
-            except Exception as err:  # noqa: BLE001 - any unreadable artifact is a problem
+            except Exception as err:  # any unreadable artifact is a problem, never a crash
                 problems.append(f"{vdir}: the {name} check could not read its artifacts "
                                 f"({type(err).__name__}: {err})")
     return problems

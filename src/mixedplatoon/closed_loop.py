@@ -28,6 +28,7 @@ from mixedplatoon.arx import ArxModel
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
+from mixedplatoon.speed_index import measure
 from mixedplatoon.timing import run_controllers
 
 
@@ -52,7 +53,8 @@ def simulate_scenario(args) -> int:
     summary = pd.DataFrame([meta["summary"] for _, meta in runs.values()])
     print(summary.T.to_string(header=False))
     write_manifest(out_dir, "closed_loop", [args.arx, args.gp_exact, args.gp_sparse], outputs,
-                   {"control": params, "scenario": {"name": scenario.name, **entry}})
+                   {"control": params, "scenario": {"name": scenario.name, **entry}},
+                   speed_index=measure())
     return 0
 
 

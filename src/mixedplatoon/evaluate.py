@@ -43,6 +43,7 @@ from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
 from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset
 from mixedplatoon.provenance import atomic_outputs, write_manifest
 from mixedplatoon.scoring import scored_log
+from mixedplatoon.speed_index import measure
 
 #: rmse.csv model names and the GP predictor each adds to the ARX (None: the ARX alone).
 MODELS = {"arx": None, "gp_arx": "exact", "sparse_gp_arx": "sparse"}
@@ -339,7 +340,7 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     inputs = [Path(arx_path), Path(arx_rmse_path), *(Path(gp_paths[k]) for k in KINDS),
               description_path or Path(dataset_dir) / "dataset.json"]
     inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.test]
-    write_manifest(manifest_dir, "evaluate", inputs, outputs, params)
+    write_manifest(manifest_dir, "evaluate", inputs, outputs, params, speed_index=measure())
     return outputs
 
 

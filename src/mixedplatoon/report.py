@@ -701,7 +701,7 @@ def rendered(section, *args) -> str:
     broken artifact never withholds the rest of the summary."""
     try:
         return section(*args)
-    except Exception as err:  # noqa: BLE001 - any unreadable artifact; the checks name it too
+    except Exception as err:  # any unreadable artifact; the checks name it too
         return (f"_This section could not be rendered from the artifacts: "
                 f"{type(err).__name__}: {err}_")
 

@@ -34,6 +34,7 @@ from mixedplatoon.gp_predict import GPPredictor, exact_mean_predictor
 from mixedplatoon.metrics import closed_loop_table
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_manifest
+from mixedplatoon.speed_index import measure
 from mixedplatoon.timing import ControllerCache, run_controllers
 
 SENSITIVITY_PLANTS = ("exact", "sparse", "none")
@@ -119,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.manifest_dir is not None:
         inputs = [p for p in (args.arx, args.gp_exact, args.gp_sparse, args.residuals) if p]
         write_manifest(args.manifest_dir, "sensitivity", inputs, [args.out],
-                       {"control": params, "sensitivity": spec, "scenario": scenario.name})
+                       {"control": params, "sensitivity": spec, "scenario": scenario.name},
+                       speed_index=measure())
     return 0
 
 

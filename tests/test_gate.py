@@ -9,6 +9,7 @@ this also shows that a broken artifact cannot stop the summary from being writte
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 
@@ -68,3 +69,15 @@ def test_a_config_mistake_stops_the_run_before_any_job_and_keeps_every_result(
     assert message in result.stdout + result.stderr
     assert "Select jobs to execute" not in result.stdout + result.stderr
     assert kept and sorted((project / "results/consistent/closed_loop").rglob("*")) == kept
+
+
+def test_a_deleted_monte_carlo_batch_folder_is_planned_again(project):
+    """Issue 21: a batch folder removed after a complete run went unnoticed, so its seeds could
+    no longer be rerun. Every batch is a final target: ``snakemake -n`` plans it again, and
+    the collection after it."""
+    cells = project / "results/consistent/safety/stress_braking/batches"
+    batches = sorted(cells.glob("*/batch0"))
+    assert batches
+    shutil.rmtree(batches[0])
+    jobs = planned_jobs(project)
+    assert jobs["simulate_safety_batch"] == 1 and jobs["tabulate_safety"] == 1

@@ -139,3 +139,21 @@ def test_missing_scaling_keys_are_named(gps):
     del broken["scaling"]["sample_steps"]
     with pytest.raises(ValueError, match="sample_steps"):
         scaling.scaling_table(broken, ARX, *gps, KERNEL_S)
+
+
+def test_a_reference_that_solves_nothing_compares_nothing(gps, monkeypatch):
+    """Where the reference case fell back on every problem it timed (DAQP at 50 AVs, N = 30),
+    the other cases' rows name no reference and carry no difference to band."""
+    real = scaling.time_case
+
+    def failing_reference(params, *args):
+        result = real(params, *args)
+        if params["formulation"] == "condensed":
+            result["failed"] = np.ones_like(result["failed"])
+        return result
+
+    monkeypatch.setattr(scaling, "time_case", failing_reference)
+    table = scaling.scaling_table(params(n_av=[2], horizons=[3]), ARX, *gps, KERNEL_S,
+                                  log=lambda _: None)
+    assert (table["reference"] == "none").all() and (table["compared_steps"] == 0).all()
+    assert table["max_accel_diff"].isna().all()

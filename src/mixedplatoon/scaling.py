@@ -207,8 +207,11 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
             if key == reference:
                 reference_plans = {i: (plan, failed) for i, plan, failed
                                    in zip(index, result["plans"], result["failed"])}
-            rows.append({**row, **case_row(result, index, reference_plans, kernel_s),
-                         "reference": reference if reference_plans else "none",
+            timed = case_row(result, index, reference_plans, kernel_s)
+            # "none" where no problem could be compared (the reference solved none of this
+            # cell's problems, e.g. DAQP at its iteration limit): no agreement to band
+            rows.append({**row, **timed,
+                         "reference": reference if timed["compared_steps"] else "none",
                          "status": "ran", "error": ""})
             last = rows[-1]
             log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} median "

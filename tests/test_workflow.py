@@ -8,12 +8,13 @@ has recorded as up to date (``--touch``), so the planning is tested without runn
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 import yaml
+
+from conftest import snakemake_in
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.pipeline
@@ -29,12 +30,7 @@ MONTE_CARLO = {"prepare_safety_human", "simulate_safety_batch", "tabulate_safety
 
 
 def snakemake(workdir: Path, *args: str) -> str:
-    result = subprocess.run(["snakemake", "--cores", "1", *args], cwd=workdir,
-                            capture_output=True, text=True, check=False)
-    if result.returncode != 0:
-        raise AssertionError(
-            f"snakemake {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
-    return result.stdout + result.stderr
+    return snakemake_in(workdir, *args)
 
 
 def planned_jobs(workdir: Path) -> dict[str, int]:
@@ -45,36 +41,6 @@ def planned_jobs(workdir: Path) -> dict[str, int]:
     stats = out.split("Job stats:")[1].split("total")[0]
     return {m[1]: int(m[2]) for m in re.finditer(r"^(\w+)\s+(\d+)\s*$", stats, re.MULTILINE)
             if m[1] != "job"}
-
-
-@pytest.fixture(scope="module")
-def completed_copy(tmp_path_factory) -> Path:
-    """A copy of the project's files with every output placed and marked up to date."""
-    listing = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
-                             capture_output=True, text=True, check=True).stdout.split()
-    if not listing:
-        pytest.skip("not a git checkout")
-    work = tmp_path_factory.mktemp("project")
-    for name in listing:
-        if (ROOT / name).is_file():
-            (work / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / name, work / name)
-    summary = snakemake(work, "--summary")
-    for line in summary.splitlines()[1:]:
-        path = work / line.split("\t")[0]
-        if line.strip() and not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.touch()
-    snakemake(work, "--touch")
-    return work
-
-
-@pytest.fixture
-def project(completed_copy, tmp_path) -> Path:
-    """A fresh copy of the completed project per test, so edits do not leak between tests."""
-    work = tmp_path / "project"
-    shutil.copytree(completed_copy, work, symlinks=True)
-    return work
 
 
 def edit_config(work: Path, edit) -> None:

@@ -514,3 +514,37 @@ def test_sensitivity_section_measures_each_case_against_the_configured_run():
     (line,) = report.paper_distance(table, paper)
     assert line == ("- nominal: the configured run's final positions are at most 5.3 % from "
                     "the paper's.")
+
+
+def test_check_scaling_expects_a_row_per_cell_within_each_case_s_max_accelerations(tmp_path):
+    """A case with ``max_accelerations`` has no row beyond it: a missing row within it and a
+    row beyond it are each a problem."""
+    from mixedplatoon.contract import SCALING_COLUMNS
+
+    cases = [{"formulation": "condensed", "solver": "daqp", "max_accelerations": 10},
+             {"formulation": "sparse", "solver": "dual_active_set"}]
+    scaling = {"n_av": [1, 5], "horizons": [2, 6], "cases": cases}
+    rows = [{"n_av": m, "horizon": n, "formulation": c["formulation"], "solver": c["solver"],
+             "status": "ran", "error": "", "median_step_s": 1e-3, "max_step_s": 2e-3,
+             "median_step_kernels": 0.02, "build_s": 0.1, "steps": 6, "failed_steps": 0}
+            for m in (1, 5) for n in (2, 6) for c in cases if c["solver"] != "daqp" or m * n <= 10]
+    (tmp_path / "tables").mkdir()
+    (tmp_path / "scaling").mkdir()
+    (tmp_path / "scaling/manifest.json").write_text('{"params": {}, "speed_index": {}}')
+
+    def problems_of(frame_rows):
+        pd.DataFrame(frame_rows).reindex(columns=list(SCALING_COLUMNS)).to_csv(
+            tmp_path / "tables/scaling.csv", index=False)
+        found = []
+        checks.check_scaling(tmp_path, scaling, found)
+        return found
+
+    assert len(rows) == 4 + 3 and problems_of(rows) == []
+    beyond = {**rows[0], "n_av": 5, "horizon": 6, "solver": "daqp", "formulation": "condensed"}
+    (problem,) = problems_of(rows + [beyond])
+    assert "unexpected (n_av, horizon, formulation, solver) rows [(5, 6, 'condensed', 'daqp')]" \
+        in problem
+    within = [r for r in rows if not (r["solver"] == "daqp" and r["n_av"] == 5)]
+    (problem,) = problems_of(within)
+    assert "missing (n_av, horizon, formulation, solver) rows [(5, 2, 'condensed', 'daqp')]" \
+        in problem

@@ -91,6 +91,26 @@ def test_a_dataset_json_that_disagrees_with_the_config_is_refused(config, tmp_pa
     validate_config(config, SCHEMA, dataset_dir=tmp_path)
 
 
+def test_sample_limits_of_a_dataset_json_and_the_config_must_agree(config, tmp_path):
+    config["dataset"] = {"name": "mystudy", "source": "csv", "train": ["1_A"], "test": ["2_B"],
+                         "sample_limits": {"max_gap_samples": 20}}
+    config["defaults"]["evaluate"]["comparison_log"] = "2_B"
+    description = {"name": "mystudy", "train": ["1_A"], "test": ["2_B"]}
+    (tmp_path / "dataset.json").write_text(json.dumps(description))
+    with pytest.raises(ConfigError, match=r"config dataset.sample_limits .*'max_gap_samples': "
+                                          r"20.* differs from .*dataset.json's sample_limits"):
+        validate_config(config, SCHEMA, dataset_dir=tmp_path)
+    description["sample_limits"] = {"max_gap_samples": 20.0, "max_median_s": 1.0}
+    (tmp_path / "dataset.json").write_text(json.dumps(description))
+    validate_config(config, SCHEMA, dataset_dir=tmp_path)
+
+
+def test_a_misspelt_sample_limit_is_refused(config, schema):
+    config["dataset"]["sample_limits"] = {"max_gap_sample": 20}
+    (problem,) = config_problems(config, schema)
+    assert "max_gap_sample" in problem and "max_gap_samples" in problem
+
+
 @pytest.mark.parametrize("name", [".", "..", "a/b", "my-study", "1st"])
 def test_a_dataset_name_must_be_a_plain_identifier(config, schema, name):
     config["dataset"]["name"] = name

@@ -16,6 +16,7 @@ import sys
 import pytest
 import yaml
 
+from mixedplatoon.provenance import verify_expected_outputs
 from test_workflow import planned_jobs, snakemake
 
 pytestmark = pytest.mark.pipeline
@@ -55,6 +56,9 @@ def test_an_impossible_band_is_reported_and_only_the_gate_fails(project):
      "variants.consistent.control.p_def: 1.0 is greater than or equal to the maximum of 1"),
     ({"scenarios": {"stress_braking": {"reference_mps": [[0.0, 15.0], [5.0, 0.0], [3.0, 1.0]]}}},
      "reference_mps times must start at 0 and increase"),
+    ({"run_variantz": ["reference"]}, "unknown key 'run_variantz' (did you mean 'run_variants'?)"),
+    ({"defaults": {"evaluate": {"comparison_log": "1_ZH"}}},
+     "evaluate.comparison_log (variant 'reference'): '1_ZH' is not a test log of dataset 'g1'"),
 ])
 def test_a_config_mistake_stops_the_run_before_any_job_and_keeps_every_result(
         project, override, message):
@@ -71,13 +75,22 @@ def test_a_config_mistake_stops_the_run_before_any_job_and_keeps_every_result(
     assert kept and sorted((project / "results/consistent/closed_loop").rglob("*")) == kept
 
 
-def test_a_deleted_monte_carlo_batch_folder_is_planned_again(project):
+def test_a_deleted_monte_carlo_batch_folder_is_planned_again_and_verify_names_it(
+        project, monkeypatch):
     """Issue 21: a batch folder removed after a complete run went unnoticed, so its seeds could
     no longer be rerun. Every batch is a final target: ``snakemake -n`` plans it again, and
-    the collection after it."""
+    the collection after it; ``provenance verify`` names its files from the DAG's list of
+    expected outputs (no remaining manifest needs to mention them)."""
+    snakemake(project, "--force", "results/outputs.json")   # the list itself, not a placeholder
     cells = project / "results/consistent/safety/stress_braking/batches"
     batches = sorted(cells.glob("*/batch0"))
     assert batches
+    deleted = sorted(str(path.relative_to(project)) for path in batches[0].iterdir())
     shutil.rmtree(batches[0])
     jobs = planned_jobs(project)
     assert jobs["simulate_safety_batch"] == 1 and jobs["tabulate_safety"] == 1
+    monkeypatch.chdir(project)
+    missing = [line for line in verify_expected_outputs(["results"])
+               if line.endswith("is missing (snakemake rebuilds it)")]
+    assert missing == [f"results/outputs.json: expected output {path} is missing (snakemake "
+                       "rebuilds it)" for path in deleted]

@@ -190,7 +190,8 @@ def test_convert_real_g1(g1_mat, tmp_path):
     assert csvs == [f"{i}.csv" for i in G1_IDS]
     assert (out_dir / "dataset.json") in paths
     assert json.loads((out_dir / "dataset.json").read_text()) == {
-        "name": "g1", "train": TRAIN, "test": TEST}
+        "name": "g1", "train": TRAIN, "test": TEST,
+        "sample_limits": {"max_median_s": 1.0, "max_gap_samples": 5.0}}
     assert not [p for p in out_dir.iterdir() if p.name.startswith(".")]  # no temp files
 
     raw = scipy.io.loadmat(g1_mat)

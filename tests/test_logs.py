@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 
@@ -15,6 +16,7 @@ from mixedplatoon.logs import (
     DESCRIPTION_NAME,
     DatasetDescription,
     LogValidationError,
+    SampleLimits,
     read_dataset,
     read_description,
     read_log,
@@ -403,6 +405,40 @@ def test_a_pause_in_the_log_is_refused_with_its_row(tmp_path):
     message = _refusal(_write_frame(frame, tmp_path / "1_RZ.csv"))
     assert "row 21, column 't_s': a gap of 60.1 s" in message
     assert "expected at most 5" in message
+
+
+def test_the_dataset_json_sample_limits_decide_what_a_reader_accepts(tmp_path):
+    frame = _frame(_good_log())
+    t = frame["t_s"].astype(float).to_numpy().copy()
+    t[20:] += 1.0                                      # an 11-median pause before data row 21
+    frame["t_s"] = t
+    _write_frame(frame, tmp_path / "1_RZ.csv")
+    write_log(_good_log("2_RZ", seed=1), tmp_path / "2_RZ.csv")
+    description = DatasetDescription("mine", ("1_RZ",), ("2_RZ",))
+    write_description(description, tmp_path)
+    with pytest.raises(LogValidationError, match=r"1_RZ.csv: row 21, column 't_s'.*at most 5"):
+        read_dataset(tmp_path)
+    wider = dataclasses.replace(description, sample_limits=SampleLimits(max_gap_samples=12))
+    write_description(wider, tmp_path)
+    assert read_description(tmp_path) == wider
+    _, logs = read_dataset(tmp_path)
+    assert np.array_equal(logs["1_RZ"]["t_s"], t)
+
+
+@pytest.mark.parametrize("limits, refusal", [
+    ({"max_gap_samples": 0.5}, "'sample_limits.max_gap_samples' is 0.5; expected a number of "
+                               "at least 1"),
+    ({"max_median_ms": 1.0}, "'sample_limits' has unknown key 'max_median_ms'; expected "
+                             "['max_gap_samples', 'max_median_s']"),
+    ({"max_median_s": "1"}, "'sample_limits.max_median_s' is '1'; expected a number above 0"),
+])
+def test_a_bad_sample_limit_in_dataset_json_is_refused_by_name(tmp_path, limits, refusal):
+    write_log(_good_log(), tmp_path / "1_RZ.csv")
+    (tmp_path / DESCRIPTION_NAME).write_text(json.dumps(
+        {"name": "mine", "train": ["1_RZ"], "test": ["1_RZ"], "sample_limits": limits}))
+    with pytest.raises(LogValidationError) as refused:
+        read_description(tmp_path)
+    assert str(refused.value) == f"{tmp_path / DESCRIPTION_NAME}: {refusal}"
 
 
 def test_a_repeated_column_is_refused(tmp_path):

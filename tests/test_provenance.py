@@ -11,10 +11,13 @@ import pytest
 
 from mixedplatoon import __version__, provenance
 from mixedplatoon.provenance import (
+    EXPECTED_OUTPUTS_NAME,
     MANIFEST_NAME,
     atomic_outputs,
     sha256_of,
+    verify_expected_outputs,
     verify_manifests,
+    write_expected_outputs,
     write_json_atomic,
     write_manifest,
 )
@@ -155,9 +158,32 @@ def test_verify_manifests_without_any_manifest(tmp_path):
     assert problems == [f"no {MANIFEST_NAME} found under {tmp_path}"]
 
 
+def test_verify_expected_outputs_names_missing_and_unmanifested_outputs(tmp_path):
+    stage, _, outs, manifest = _stage(tmp_path)
+    listing = tmp_path / "results" / EXPECTED_OUTPUTS_NAME
+    log = tmp_path / "results" / "logs" / "identify.log"
+    log.parent.mkdir()
+    log.write_text("ran\n")
+    stray = stage / "rmse.csv"
+    stray.write_text("log,rmse\n")
+    write_expected_outputs(listing, [str(outs[0]), str(outs[1]), str(log), str(listing)])
+    assert verify_expected_outputs([tmp_path / "results"]) == []
+    write_expected_outputs(listing, [str(outs[0]), str(stray), str(listing)])
+    outs[0].unlink()
+    assert verify_expected_outputs([tmp_path / "results"]) == [
+        f"{listing}: expected output {stray} is in no manifest (its stage's manifest.json is "
+        "missing or does not list it)",
+        f"{listing}: expected output {outs[0]} is missing (snakemake rebuilds it)"]
+    manifest.unlink()
+    assert len(verify_expected_outputs([tmp_path / "results"])) == 2
+
+
 def test_verify_command_exit_codes(tmp_path, capsys):
     _, _, outs, _ = _stage(tmp_path)
     root = str(tmp_path / "results")
+    assert provenance.main(["verify", root]) == 1
+    assert f"no {EXPECTED_OUTPUTS_NAME} under {root}" in capsys.readouterr().err
+    write_expected_outputs(tmp_path / "results" / EXPECTED_OUTPUTS_NAME, map(str, outs))
     assert provenance.main(["verify", root]) == 0
     assert "verified 1 manifests" in capsys.readouterr().out
     outs[0].write_text("tampered")

@@ -75,6 +75,19 @@ def test_a_case_samples_the_cells_its_config_names_and_is_compared_there(gps):
     assert (table["median_step_kernels"] == table["median_step_s"] / KERNEL_S).all()
 
 
+def test_a_case_beyond_its_max_accelerations_has_no_row_and_no_reference_there(gps):
+    """condensed/daqp with max_accelerations 6: no row in the 2 x 4 cell (8 accelerations), and
+    the sparse cases there are compared with nothing (``reference`` none); elsewhere as usual."""
+    cases = [{**SCALING["cases"][0], "max_accelerations": 6}, *SCALING["cases"][1:]]
+    table = scaling.scaling_table(params(cases=cases), ARX, *gps, KERNEL_S, log=lambda _: None)
+    in_big = (table["n_av"] == 2) & (table["horizon"] == 4)
+    assert sorted(table.loc[in_big, "solver"]) == ["dual_active_set", "piqp_native"]
+    assert (table.loc[in_big, "reference"] == "none").all()
+    assert (table.loc[in_big, "compared_steps"] == 0).all()
+    assert len(table[~in_big]) == 3 * 3 and (table["status"] == "ran").all()
+    assert (table.loc[~in_big, "reference"] == "condensed/daqp").all()
+
+
 def test_sample_index_is_fixed_and_evenly_spaced():
     assert scaling.sample_index(61, 3) == [10, 30, 50]
     assert scaling.sample_index(61, 1) == [30]

@@ -30,6 +30,10 @@ dataset:
   source: g1_mat
   train: [1_YN, 1_ZH, 2_ZH, 2_RZ, 3_ZH, 3_RZ]
   test: [1_RZ, 2_YN, 3_YN]          # the paper's Dataset 1, 2, 3
+  # A plausible log (every reader refuses others, naming the row): the median interval between
+  # samples at most max_median_s (a log in milliseconds is refused), no interval longer than
+  # max_gap_samples medians (a pause would be interpolated over). Recorded in dataset.json.
+  sample_limits: {max_median_s: 1.0, max_gap_samples: 5}
 
 # Data splits (README, "Generalisation across drivers"), per dataset name: split -> the logs
 # that train (TF fit on their profiles, GP on their residuals) and the logs that test. Only the
@@ -273,14 +277,17 @@ defaults:
         initial_velocities_mps: 20.0
       record_with: {formulation: sparse, solver: dual_active_set}   # the closed loop whose problems are timed
       # formulation and solver; the first is the reference of max_accel_diff. Every case runs
-      # in every cell, on every machine; a case with sample_above_accelerations times only
-      # sample_steps (its own, else the stage's) evenly spaced problems of a cell with more
-      # accelerations (n_av * N) than that. The dense condensed QP takes 0.16 s a problem at
-      # 200 accelerations, 2.7 s at 600 (20 AVs, N = 30) and 6 s at 500 (50 AVs, N = 10; DAQP's
-      # active set grows with the platoon): above 100 it solves one problem of the cell, timed,
-      # and the sparse cases' plans are compared with it there.
+      # in every cell up to its max_accelerations (n_av * N), on every machine; a case with
+      # sample_above_accelerations times only sample_steps (its own, else the stage's) evenly
+      # spaced problems of a cell with more accelerations than that. The dense condensed QP
+      # takes 0.16 s a problem at 200 accelerations, 2 s at 600 (20 AVs, N = 30) and 1.1 s at
+      # 500 (50 AVs, N = 10; DAQP's active set grows with the platoon): above 100 it solves one
+      # problem of the cell, timed, and the sparse cases' plans are compared with it there.
+      # Above 600 DAQP reaches its iteration limit (50 AVs: N = 20 failed after 29 s, N = 30
+      # after 140 s), so it has no row there and those cells have no reference.
       cases:
-        - {formulation: condensed, solver: daqp, sample_above_accelerations: 100, sample_steps: 1}
+        - {formulation: condensed, solver: daqp, max_accelerations: 600,
+           sample_above_accelerations: 100, sample_steps: 1}
         - {formulation: sparse, solver: dual_active_set}
         - {formulation: sparse, solver: piqp_native}
         - {formulation: sparse, solver: piqp}    # CasADi's bundled PIQP, for comparison

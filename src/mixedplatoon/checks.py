@@ -39,6 +39,7 @@ from mixedplatoon.contract import (
     SCALING_COLUMNS,
     TRACE_TEXT_COLUMNS,
     closed_loop_columns,
+    scaling_case_covers,
     trace_columns,
 )
 from mixedplatoon.provenance import write_json_atomic
@@ -210,7 +211,8 @@ def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: li
 
 
 def check_scaling(vdir: Path, scaling: Mapping[str, Any], problems: list[str]) -> None:
-    """``tables/scaling.csv``: the columns; exactly one row per configured (n_av, N, case), each
+    """``tables/scaling.csv``: the columns; exactly one row per configured (n_av, N, case)
+    (:func:`~mixedplatoon.contract.scaling_case_covers`), each
     ``ran`` with finite step times (an ``error`` row, a solver that refused the problem, is a
     problem too: no configured cell goes untimed); the manifest with its speed index."""
     path = vdir / "tables/scaling.csv"
@@ -218,7 +220,8 @@ def check_scaling(vdir: Path, scaling: Mapping[str, Any], problems: list[str]) -
     if frame is None or not _require_columns(path, frame, SCALING_COLUMNS, problems):
         return
     expected = {(int(m), int(n), c["formulation"], c["solver"]) for m in scaling["n_av"]
-                for n in scaling["horizons"] for c in scaling["cases"]}
+                for n in scaling["horizons"] for c in scaling["cases"]
+                if scaling_case_covers(c, m, n)}
     found = list(zip(frame["n_av"].astype(int), frame["horizon"].astype(int),
                      frame["formulation"], frame["solver"]))
     for what, rows in (("missing", sorted(expected - set(found))),

@@ -11,6 +11,7 @@ typo or an out-of-range value is refused before any job runs.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 from collections.abc import Mapping
 from pathlib import Path
@@ -117,8 +118,11 @@ def validate_config(config: Mapping[str, Any], schema_path: str | Path = DEFAULT
 
 def dataset_problems(config: Mapping[str, Any], dataset_dir: str | Path) -> list[str]:
     """A dataset of your own (``source: csv``): its ``dataset.json`` must name the same train
-    and test logs as the config's ``dataset`` block, so the GP, the splits and the Monte Carlo
-    all see one split of the logs. (A ``g1_mat`` dataset's file is written from the config.)"""
+    and test logs, and the same ``sample_limits``, as the config's ``dataset`` block, so the
+    GP, the splits and the Monte Carlo all see one split of the logs, checked one way. (A
+    ``g1_mat`` dataset's file is written from the config.)"""
+    from mixedplatoon.logs import SampleLimits
+
     dataset = config["dataset"]
     path = Path(dataset_dir) / "dataset.json"
     if dataset["source"] != "csv" or not path.is_file():
@@ -134,6 +138,14 @@ def dataset_problems(config: Mapping[str, Any], dataset_dir: str | Path) -> list
             problems.append(f"config dataset.{key} {sorted(dataset[key])} differs from {path}'s "
                             f"{key} {sorted(theirs or [])}; the two must name the same logs "
                             "(edit one of them)")
+    defaults = dataclasses.asdict(SampleLimits())
+    ours = {**defaults, **dataset.get("sample_limits", {})}
+    raw = described.get("sample_limits", {}) if isinstance(described, Mapping) else {}
+    theirs = {**defaults, **raw} if isinstance(raw, Mapping) else raw
+    if theirs != ours:
+        problems.append(f"config dataset.sample_limits {ours} differs from {path}'s "
+                        f"sample_limits {theirs} (an absent key is its default); the two must "
+                        "agree (edit one of them)")
     return problems
 
 

@@ -6,6 +6,8 @@ all read the controller names and the column lists here, so they cannot drift ap
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 #: Closed-loop controllers, in table order: the nominal MPC and the chance-constrained GP-MPC.
 CONTROLLERS = ("nominal", "gpmpc")
 #: Models of the RMSE table.
@@ -44,6 +46,17 @@ SCALING_COLUMNS = ("n_av", "horizon", "solver", "formulation", "median_step_s", 
                    "build_s", "steps", "failed_steps", "median_iterations", "max_accel_diff",
                    "max_plan_diff", "compared_steps", "reference", "median_step_kernels",
                    "sampled", "status", "error")
+
+
+
+
+def scaling_case_covers(case: Mapping[str, object], n_av: int, horizon: int) -> bool:
+    """Whether a ``control.scaling.cases`` entry is configured for the cell (``n_av``, ``N``):
+    every cell up to its ``max_accelerations`` (``n_av * N``; no limit without one). The
+    scaling stage runs it there, and ``tables/scaling.csv`` has its row there, on every
+    machine; a case has no row in a cell beyond its limit."""
+    limit = case.get("max_accelerations")
+    return limit is None or int(n_av) * int(horizon) <= int(limit)
 
 
 #: Trace columns that hold text, not numbers.

@@ -11,6 +11,8 @@ Command lines (Snakemake rules ``fetch_raw_data`` and ``convert_raw_data``)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import re
 import shutil
 import sys
@@ -23,9 +25,11 @@ import scipy.io
 
 from mixedplatoon.logs import (
     COLUMNS,
+    DEFAULT_LIMITS,
     DatasetDescription,
     DriverLog,
     LogValidationError,
+    SampleLimits,
     validate_frame,
     write_description,
     write_log,
@@ -78,8 +82,9 @@ def fetch(out: Path, expected_sha256: str, source: Path | None, url: str | None)
     return out
 
 
-def logs_from_mat(mat_path: Path) -> list[DriverLog]:
-    """Every ``logdata<S>_<driver>`` array of the MATLAB file as a validated log.
+def logs_from_mat(mat_path: Path, limits: SampleLimits = DEFAULT_LIMITS) -> list[DriverLog]:
+    """Every ``logdata<S>_<driver>`` array of the MATLAB file as a log validated against
+    ``limits``.
 
     Other arrays (the file's stray ``ans``) are ignored.
     """
@@ -101,17 +106,19 @@ def logs_from_mat(mat_path: Path) -> list[DriverLog]:
 
         frame = pd.DataFrame(array, columns=list(COLUMNS))
         log_id = f"{match['scenario']}_{match['driver']}"
-        logs.append(DriverLog(log_id, validate_frame(frame, f"{mat_path}:{name}")))
+        logs.append(DriverLog(log_id, validate_frame(frame, f"{mat_path}:{name}", limits)))
     if not logs:
         raise IngestError(f"{mat_path}: no arrays named logdata<S>_<driver> found")
     return logs
 
 
 def convert(
-    mat_path: Path, out_dir: Path, name: str, train: list[str], test: list[str]
+    mat_path: Path, out_dir: Path, name: str, train: list[str], test: list[str],
+    limits: SampleLimits = DEFAULT_LIMITS,
 ) -> list[Path]:
-    """Write one CSV per log plus ``dataset.json``; every train/test id must be in the file."""
-    logs = logs_from_mat(mat_path)
+    """Write one CSV per log plus ``dataset.json`` (which records ``limits``, the check every
+    reader of the folder's logs applies); every train/test id must be in the file."""
+    logs = logs_from_mat(mat_path, limits)
     available = {log.log_id for log in logs}
     unknown = sorted(set(train + test) - available)
     if unknown:
@@ -123,9 +130,11 @@ def convert(
     with atomic_outputs(*paths) as temps:
         for log, tmp in zip(logs, temps):
             write_log(log, tmp)
-    paths.append(write_description(DatasetDescription(name, tuple(train), tuple(test)), out_dir))
+    paths.append(write_description(
+        DatasetDescription(name, tuple(train), tuple(test), limits), out_dir))
     write_manifest(out_dir, "ingest", [mat_path], paths,
-                   {"name": name, "train": train, "test": test})
+                   {"name": name, "train": train, "test": test,
+                    "sample_limits": dataclasses.asdict(limits)})
     print(f"ingest: wrote {len(logs)} logs ({', '.join(sorted(available))}) to {out_dir}")
     return paths
 
@@ -145,12 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     p_conv.add_argument("--name", required=True)
     p_conv.add_argument("--train", nargs="+", required=True)
     p_conv.add_argument("--test", nargs="+", required=True)
+    p_conv.add_argument("--sample-limits", type=json.loads, default={},
+                        help="the config's dataset.sample_limits as JSON")
     args = parser.parse_args(argv)
     try:
         if args.command == "fetch":
             fetch(args.out, args.sha256, args.source, args.url)
         else:
-            convert(args.mat, args.out_dir, args.name, args.train, args.test)
+            limits = SampleLimits.from_mapping(args.sample_limits, "--sample-limits")
+            convert(args.mat, args.out_dir, args.name, args.train, args.test, limits)
     except (IngestError, LogValidationError) as err:
         print(f"ingest: {err}", file=sys.stderr)
         return 2

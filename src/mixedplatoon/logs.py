@@ -29,6 +29,10 @@ VELOCITY_RANGE_MPS = (-1.0, 70.0)
 DESCRIPTION_NAME = "dataset.json"
 
 
+class LogValidationError(ValueError):
+    """A driver log or dataset description that does not meet the schema."""
+
+
 @dataclasses.dataclass(frozen=True)
 class SampleLimits:
     """What a plausible log's sample interval looks like.
@@ -46,12 +50,34 @@ class SampleLimits:
     max_median_s: float = 1.0
     max_gap_samples: float = 5.0
 
+    @classmethod
+    def from_mapping(cls, raw: object, source: str) -> SampleLimits:
+        """The limits of a ``sample_limits`` entry (absent keys keep their defaults).
+
+        Raises
+        ------
+        LogValidationError
+            naming ``source`` and the key, for an unknown key or a value that is not a
+            positive number (``max_gap_samples`` at least 1).
+        """
+        if not isinstance(raw, dict):
+            raise LogValidationError(f"{source}: 'sample_limits' must be an object, got {raw!r}")
+        known = {field.name for field in dataclasses.fields(cls)}
+        for key, value in raw.items():
+            if key not in known:
+                raise LogValidationError(
+                    f"{source}: 'sample_limits' has unknown key {key!r}; expected {sorted(known)}")
+            number = not isinstance(value, bool) and isinstance(value, (int, float)) \
+                and bool(np.isfinite(value))
+            gap = key == "max_gap_samples"
+            if not number or (value < 1.0 if gap else value <= 0.0):
+                raise LogValidationError(
+                    f"{source}: 'sample_limits.{key}' is {value!r}; expected a number "
+                    + ("of at least 1" if gap else "above 0"))
+        return cls(**{key: float(value) for key, value in raw.items()})
+
 
 DEFAULT_LIMITS = SampleLimits()
-
-
-class LogValidationError(ValueError):
-    """A driver log or dataset description that does not meet the schema."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,11 +100,13 @@ class DriverLog:
 
 @dataclasses.dataclass(frozen=True)
 class DatasetDescription:
-    """Which logs of a dataset folder train the GP and which test the models."""
+    """Which logs of a dataset folder train the GP and which test the models, and what a
+    plausible log of the folder looks like (``sample_limits``)."""
 
     name: str
     train: tuple[str, ...]
     test: tuple[str, ...]
+    sample_limits: SampleLimits = DEFAULT_LIMITS
 
     @property
     def logs(self) -> tuple[str, ...]:
@@ -241,7 +269,8 @@ def read_description(folder: str | Path, path: str | Path | None = None) -> Data
                 raise LogValidationError(f"{path}: key {key!r}: {err}") from None
             if not (folder / f"{log_id}.csv").exists():
                 raise LogValidationError(f"{path}: {key} log {log_id!r} has no file {log_id}.csv")
-    return DatasetDescription(str(raw["name"]), tuple(raw["train"]), tuple(raw["test"]))
+    limits = SampleLimits.from_mapping(raw.get("sample_limits", {}), str(path))
+    return DatasetDescription(str(raw["name"]), tuple(raw["train"]), tuple(raw["test"]), limits)
 
 
 def write_description(description: DatasetDescription, folder: str | Path) -> Path:
@@ -258,9 +287,12 @@ def write_description(description: DatasetDescription, folder: str | Path) -> Pa
 def read_dataset(folder: str | Path, description_path: str | Path | None = None
                  ) -> tuple[DatasetDescription, dict[str, DriverLog]]:
     """The description (the folder's ``dataset.json``, or ``description_path``) and every
-    validated log it names."""
+    validated log it names, checked against the folder's ``sample_limits``."""
     description = read_description(folder, description_path)
-    logs = {log_id: read_log(Path(folder) / f"{log_id}.csv") for log_id in description.logs}
+    limits = (description if description_path is None
+              else read_description(folder)).sample_limits
+    logs = {log_id: read_log(Path(folder) / f"{log_id}.csv", limits)
+            for log_id in description.logs}
     return description, logs
 
 

@@ -285,10 +285,11 @@ def replay_residuals(arx: ArxModel, dataset_dir: str | Path, log_ids: Sequence[s
                      scoring: str) -> dict[str, np.ndarray]:
     """Per log, the residuals ``v_H[k] - ARX[k]`` (k >= 1) of the ARX driven by the log's AV 2
     velocity, scored as ``scoring`` says (the GP stage's training targets, every sample)."""
-    from mixedplatoon.logs import read_log
+    from mixedplatoon.logs import read_description, read_log
     from mixedplatoon.scoring import scored_log
 
-    return {log_id: scored_log(arx, read_log(Path(dataset_dir) / f"{log_id}.csv"),
+    limits = read_description(dataset_dir).sample_limits
+    return {log_id: scored_log(arx, read_log(Path(dataset_dir) / f"{log_id}.csv", limits),
                                scoring).residuals()[1]
             for log_id in log_ids}
 

@@ -4,7 +4,8 @@ Every stage writes its outputs through :func:`atomic_outputs`, so a stage that f
 nothing half-written, and finishes with :func:`write_manifest`, which records the sha256 of each
 input and output, the parameters, the package version, the git commit and the versions of the
 numerical libraries. ``python -m mixedplatoon.provenance verify results`` checks that every file
-still matches its manifest.
+still matches its manifest, and that every output the DAG expects (``results/outputs.json``,
+written by the workflow's ``list_expected_outputs`` rule) exists and is recorded by a manifest.
 """
 
 from __future__ import annotations
@@ -26,6 +27,12 @@ from mixedplatoon import __version__
 
 TRACKED_LIBRARIES = ("numpy", "scipy", "torch", "gpytorch", "casadi", "control", "pandas")
 MANIFEST_NAME = "manifest.json"
+#: The DAG's expected outputs, one list per results folder (rule ``list_expected_outputs``).
+EXPECTED_OUTPUTS_NAME = "outputs.json"
+#: Expected outputs no stage manifest records: the manifests, Snakemake's logs and benchmarks, the
+#: checks and the summary (both rebuilt from the manifested results), the list itself.
+UNMANIFESTED = (MANIFEST_NAME, "logs", "benchmarks", "checks.json", "summary.md",
+                EXPECTED_OUTPUTS_NAME)
 
 
 def _umask() -> int:
@@ -165,6 +172,42 @@ def verify_manifests(root: str | os.PathLike) -> list[str]:
     return problems
 
 
+def write_expected_outputs(path: str | os.PathLike, outputs: Iterable[str]) -> None:
+    """Record the DAG's expected outputs (what ``snakemake`` would build) at ``path``."""
+    write_json_atomic(path, {"outputs": sorted({str(output) for output in outputs})})
+
+
+def verify_expected_outputs(roots: Iterable[str | os.PathLike]) -> list[str]:
+    """Check every expected-outputs list under ``roots``: each listed file must exist and,
+    outside :data:`UNMANIFESTED`, be an output of some manifest under ``roots``, so a deleted
+    result (a Monte Carlo batch folder, say) or a stage without its manifest is found even
+    though no remaining manifest mentions it. Returns one line per problem."""
+    roots = [Path(root) for root in roots]
+    lists = sorted(path for root in roots for path in root.rglob(EXPECTED_OUTPUTS_NAME))
+    if not lists:
+        return [f"no {EXPECTED_OUTPUTS_NAME} under {', '.join(map(str, roots))}: the DAG's "
+                "expected outputs are unknown (run snakemake)"]
+    recorded = set()
+    for manifest_path in (path for root in roots for path in root.rglob(MANIFEST_NAME)):
+        with contextlib.suppress(ValueError, OSError):
+            recorded.update(json.loads(manifest_path.read_text()).get("outputs", {}))
+    problems = []
+    for list_path in lists:
+        try:
+            outputs = json.loads(list_path.read_text())["outputs"]
+        except (ValueError, KeyError, TypeError) as err:
+            problems.append(f"{list_path}: expected a JSON object with a list 'outputs' ({err})")
+            continue
+        for output in outputs:
+            if not Path(output).exists():
+                problems.append(f"{list_path}: expected output {output} is missing "
+                                "(snakemake rebuilds it)")
+            elif output not in recorded and not set(Path(output).parts) & set(UNMANIFESTED):
+                problems.append(f"{list_path}: expected output {output} is in no manifest "
+                                "(its stage's manifest.json is missing or does not list it)")
+    return problems
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mixedplatoon.provenance", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -173,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="folders searched for manifests (default: results data/raw)")
     args = parser.parse_args(argv)
     problems = [line for root in args.roots for line in verify_manifests(root)]
+    problems += verify_expected_outputs(args.roots)
     for line in problems:
         print(line, file=sys.stderr)
     n = sum(len(list(Path(root).rglob(MANIFEST_NAME))) for root in args.roots)

@@ -23,10 +23,13 @@ there first), ``compared_steps`` the number of problems compared, ``median_itera
 solver's iterations per step where it reports them (CasADi's PIQP plugin does not: NaN).
 
 Every configured cell and case runs, on every machine: what a row contains never depends on
-the clock. A case too slow to time on all of a large cell's problems (the dense condensed QP)
-says so in the config: above its ``sample_above_accelerations`` (``n_av * N``) it times
-``sample_steps`` evenly spaced recorded problems (``sampled`` is then true, ``steps`` says how
-many), and the other cases are compared with it on those. ``median_step_kernels`` is the
+the clock. A case beyond its range (the dense condensed QP, whose DAQP solve reaches its
+iteration limit with 50 AVs) has a ``max_accelerations`` in the config, and no row in a larger
+cell: there the sparse cases have no reference (``reference`` is ``none``). A case too slow to
+time on all of a large cell's problems says so in the config too: above its
+``sample_above_accelerations`` (``n_av * N``) it times ``sample_steps`` evenly spaced
+recorded problems (``sampled`` is then true, ``steps`` says how many), and the other cases are
+compared with it on those. ``median_step_kernels`` is the
 median step divided by the job's machine-speed kernel (:mod:`mixedplatoon.speed_index`,
 measured once per job and recorded in its manifest): a figure two machines can compare, on
 which the step-time bands are set. The growth exponents (:func:`growth_exponents`) are log-log
@@ -52,7 +55,7 @@ import pandas as pd
 
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.bench_mpc import Recorded, record_problems
-from mixedplatoon.contract import SCALING_COLUMNS
+from mixedplatoon.contract import SCALING_COLUMNS, scaling_case_covers
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.mpc import MpcController, MpcSettings, checked_gp_function
 from mixedplatoon.platoon import Scenario
@@ -157,7 +160,8 @@ def case_row(result: dict, index: list[int], reference: dict[int, tuple[np.ndarr
 
 def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_gp,
                   kernel_s: float, log=print) -> pd.DataFrame:
-    """Every cell and case of ``params["scaling"]``: one timed row each.
+    """Every cell of ``params["scaling"]`` and every case configured there
+    (:func:`~mixedplatoon.contract.scaling_case_covers`): one timed row each.
 
     Parameters
     ----------
@@ -188,7 +192,7 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
         problems = record_problems(record_params, arx, exact_gp, gp_function, True,
                                    cell_scenario(scaling["scenario"], n_av))
         reference_plans: dict[int, tuple[np.ndarray, bool]] = {}   # problem -> (plan, failed)
-        for case in cases:
+        for case in (c for c in cases if scaling_case_covers(c, n_av, horizon)):
             key = case_name(case)
             row = {"n_av": n_av, "horizon": horizon, "solver": case["solver"],
                    "formulation": case["formulation"]}

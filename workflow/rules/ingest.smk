@@ -37,6 +37,7 @@ if DATASET["source"] == "g1_mat":
             name=DATASET["name"],
             train=" ".join(DATASET["train"]),
             test=" ".join(DATASET["test"]),
+            sample_limits=json.dumps(DATASET.get("sample_limits", {}), sort_keys=True),
         resources:
             mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
             runtime=5,  # minutes
@@ -46,4 +47,5 @@ if DATASET["source"] == "g1_mat":
             RESULTS + "/benchmarks/convert_raw_data.tsv"
         shell:
             "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir " + DATASET_DIR
-            + " --name {params.name} --train {params.train} --test {params.test} 2>&1 | tee {log}"
+            + " --name {params.name} --train {params.train} --test {params.test}"
+            " --sample-limits {params.sample_limits:q} 2>&1 | tee {log}"

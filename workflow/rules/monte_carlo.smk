@@ -171,13 +171,13 @@ rule simulate_safety_batch:
 
 
 def mc_batch_files():
-    """Every batch's rows.csv and run.json of the configured cells (`{variant}` left open)."""
-    files = []
-    for cell in MC_CELLS:
-        for index, _, _ in cell.batches(MC_BATCH_SIZE, MC["base_seed"]):
-            stem = f"{SAFETY}/{cell.scenario}/batches/{cell.name}/batch{index}"
-            files += [f"{stem}/rows.csv", f"{stem}/run.json"]
-    return files
+    """Every output of every batch of the configured cells (`{variant}` left open)."""
+    return [path.format(variant="{variant}", scenario=cell.scenario,
+                        mc_controller=cell.controller, mc_human=cell.human,
+                        mc_p_def=cell.p_def, mc_batch=index)
+            for cell in MC_CELLS
+            for index, _, _ in cell.batches(MC_BATCH_SIZE, MC["base_seed"])
+            for path in rules.simulate_safety_batch.output]
 
 
 rule tabulate_safety:

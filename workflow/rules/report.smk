@@ -63,7 +63,29 @@ rule write_summary:
         " --expected {input.expected} --checks {input.checks} --out {output} 2>&1 | tee {log}"
 
 
-FINAL_TARGETS += [RESULTS + "/checks.json", RESULTS + "/summary.md"]
+SUMMARY_TARGETS = [RESULTS + "/checks.json", RESULTS + "/summary.md"]
+
+
+# What the DAG builds, for `python -m mixedplatoon.provenance verify`: a deleted result that no
+# remaining manifest mentions (a whole Monte Carlo batch folder, say) is then still found.
+rule list_expected_outputs:
+    output:
+        RESULTS + "/outputs.json",
+    params:
+        outputs=lambda wildcards: sorted(map(str, STAGE_TARGETS + SUMMARY_TARGETS)),
+    resources:
+        mem_mb=200,  # MB
+        runtime=1,  # minutes
+    log:
+        RESULTS + "/logs/list_expected_outputs.log",
+    run:
+        from mixedplatoon.provenance import write_expected_outputs
+
+        write_expected_outputs(output[0], params.outputs + [output[0]])
+        Path(log[0]).write_text(f"{len(params.outputs) + 1} expected outputs\n")
+
+
+FINAL_TARGETS += SUMMARY_TARGETS + [RESULTS + "/outputs.json"]
 
 
 def print_checks_verdict(path):

@@ -30,6 +30,12 @@ properties:
       source: {enum: [g1_mat, csv]}
       train: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
       test: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
+      sample_limits:                # mixedplatoon.logs.SampleLimits: what a plausible log is
+        type: object
+        properties:
+          max_median_s: {type: number, exclusiveMinimum: 0}
+          max_gap_samples: {type: number, minimum: 1}
+        additionalProperties: false
     additionalProperties: false
   splits:
     description: per dataset name, split name -> train and test log ids (mixedplatoon.splits)
@@ -386,6 +392,7 @@ $defs:
     properties:
       formulation: {enum: [condensed, sparse]}
       solver: {$ref: "#/$defs/solver_name"}
+      max_accelerations: {type: integer, minimum: 1}   # no row in a larger cell (n_av * N)
       sample_above_accelerations: {type: integer, minimum: 1}
       sample_steps: {type: integer, minimum: 1}
     additionalProperties: false

@@ -103,7 +103,7 @@ defaults:
     model_dt_s: 0.25                # sample time of the ARX and the GP data (s)
     tf_source: fitted               # fitted: least squares on the mean profiles; reference: authors'
     profiles_from: all              # which logs make the driver-mean profiles: all | train
-    scoring: pipeline               # ARX RMSE samples: pipeline (resampled) | published (see README)
+    scoring: pipeline               # ARX RMSE samples: pipeline (resampled) | published (see docs/models.md)
     reference_tf: {K: 1.0, Tz: 6.96, Tw: 4.76, gamma: 0.65, Td: 0.512}
     fit:
       bounds:

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from mixedplatoon import checks, report
+from mixedplatoon import bands, checks, report
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.provenance import verify_manifests, write_manifest
 
@@ -127,7 +127,7 @@ def run_checks(results: Path, tmp_path: Path, expected: dict | None = None,
 
 def not_met(bands) -> dict[str, str]:
     """{band name: status} of the bands (checks.json dicts or BandResults) that were not met."""
-    rows = [b if isinstance(b, dict) else {**dataclasses.asdict(b), "status": checks.band_status(b)}
+    rows = [b if isinstance(b, dict) else {**dataclasses.asdict(b), "status": bands.band_status(b)}
             for b in bands]
     return {b["name"]: b["status"] for b in rows if b["status"] != "ok"}
 
@@ -218,9 +218,10 @@ def test_unreadable_metric_is_a_miss(results, tmp_path):
 
 # --- band evaluation, one band kind at a time ----------------------------------------------
 
-def judge(band: dict, results: Path, paper: dict | None = None) -> checks.BandResult:
+def judge(band: dict, results: Path, paper: dict | None = None) -> bands.BandResult:
     """``band`` (already expanded) evaluated in variant ``v`` of ``results``."""
-    return checks.evaluate_band(band, "v", results, paper or {})
+    (outcome,) = bands.judge_spec(band, ["v"], results, paper or {})
+    return outcome
 
 
 def set_cell(results: Path, table: str, where: dict, column: str, value) -> None:
@@ -242,8 +243,8 @@ def test_min_metric_factor_scales_the_reference(results):
             "min_metric": TIMING.format(model="sparse")}
     met = judge(band | {"factor": 18}, results)
     missed = judge(band | {"factor": 200}, results)
-    assert (met.name, checks.band_status(met)) == ("ratio", "ok")
-    assert (missed.name, checks.band_status(missed), missed.severity) == ("ratio", "MISS", "fail")
+    assert (met.name, bands.band_status(met)) == ("ratio", "ok")
+    assert (missed.name, bands.band_status(missed), missed.severity) == ("ratio", "MISS", "fail")
     assert missed.value == 1e-3
     assert missed.band == f">= 200 x {TIMING.format(model='sparse')} = 0.002"
 
@@ -253,9 +254,9 @@ def test_max_metric_factor_scales_the_reference(results):
     band = {"name": "sparse near exact", "severity": "warn",
             "metric": "tables/rmse.csv[model=sparse_gp_arx,dataset=mean]:rmse",
             "max_metric": "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"}
-    assert checks.band_status(judge(band | {"factor": 1.2}, results)) == "ok"
+    assert bands.band_status(judge(band | {"factor": 1.2}, results)) == "ok"
     missed = judge(band | {"factor": 1.1}, results)
-    assert (missed.name, checks.band_status(missed), missed.severity) == (
+    assert (missed.name, bands.band_status(missed), missed.severity) == (
         "sparse near exact", "warn", "warn")
     assert missed.band.endswith("= 1.353")
 
@@ -265,7 +266,7 @@ def test_factor_outside_a_metric_band_is_an_invalid_band(results):
     fail even though the band says warn."""
     outcome = judge({"name": "scaled max", "metric": "identify/arx.json:dt", "max": 0.2,
                      "factor": 2, "severity": "warn"}, results)
-    assert (outcome.name, checks.band_status(outcome), outcome.severity) == (
+    assert (outcome.name, bands.band_status(outcome), outcome.severity) == (
         "scaled max", "MISS", "fail")
     assert outcome.band == ("invalid band: band 'scaled max': factor applies only to "
                             "max_metric / min_metric, not to max")
@@ -276,11 +277,11 @@ def test_min_metric_compares_against_the_other_metric(results):
     band = {"name": "gpmpc gap above nominal",
             "metric": "tables/closed_loop.csv[scenario=brake,controller=gpmpc]:min_gap_hv",
             "min_metric": "tables/closed_loop.csv[scenario=brake,controller=nominal]:min_gap_hv"}
-    assert checks.band_status(judge(band, results)) == "ok"  # equal meets ">="
+    assert bands.band_status(judge(band, results)) == "ok"  # equal meets ">="
     set_cell(results, "tables/closed_loop.csv", {"scenario": "brake", "controller": "gpmpc"},
              "min_gap_hv", 21.5)
     missed = judge(band, results)
-    assert (missed.name, checks.band_status(missed), missed.value) == (
+    assert (missed.name, bands.band_status(missed), missed.value) == (
         "gpmpc gap above nominal", "MISS", 21.5)
     assert missed.band.startswith(">= 1 x tables/closed_loop.csv[scenario=brake,")
 
@@ -288,7 +289,7 @@ def test_min_metric_compares_against_the_other_metric(results):
 def test_min_metric_needs_one_reference_value(results):
     outcome = judge({"name": "vs all arx", "metric": "identify/arx.json:dt",
                      "min_metric": "tables/rmse.csv[model=arx]:rmse"}, results)
-    assert (outcome.name, checks.band_status(outcome)) == ("vs all arx", "MISS")
+    assert (outcome.name, bands.band_status(outcome)) == ("vs all arx", "MISS")
     assert "max_metric" not in outcome.band and "names 4 values, expected one" in outcome.band
 
 
@@ -298,19 +299,19 @@ def test_abs_tol_is_absolute(results):
     band = {"name": "dt near 0.2", "metric": "identify/arx.json:dt", "target": 0.2}
     met = judge(band | {"abs_tol": 0.06}, results)
     missed = judge(band | {"abs_tol": 0.04}, results)
-    assert (met.name, checks.band_status(met), met.band) == ("dt near 0.2", "ok", "0.2 +- 0.06")
-    assert (missed.name, checks.band_status(missed), missed.value) == ("dt near 0.2", "MISS", 0.25)
+    assert (met.name, bands.band_status(met), met.band) == ("dt near 0.2", "ok", "0.2 +- 0.06")
+    assert (missed.name, bands.band_status(missed), missed.value) == ("dt near 0.2", "MISS", 0.25)
 
 
 def test_abs_tol_against_a_paper_value(results):
     paper = {"arx": {"c": [-2.2379, 1.5795]}}
     band = {"name": "c1", "metric": "identify/arx.json:c.1", "target": "@paper.arx.c.1"}
-    assert checks.band_status(judge(band | {"abs_tol": 0.08}, results, paper)) == "ok"
+    assert bands.band_status(judge(band | {"abs_tol": 0.08}, results, paper)) == "ok"
     missed = judge(band | {"abs_tol": 0.07}, results, paper)  # 1.5 is 0.0795 off
-    assert (missed.name, checks.band_status(missed), missed.band) == ("c1", "MISS",
+    assert (missed.name, bands.band_status(missed), missed.band) == ("c1", "MISS",
                                                                       "1.5795 +- 0.07")
     typo = judge(band | {"target": "@paper.arx.b.1", "abs_tol": 1}, results, paper)
-    assert checks.band_status(typo) == "MISS"
+    assert bands.band_status(typo) == "MISS"
     assert typo.band == "unreadable: @paper.arx.b.1: no such value in expected.yaml's paper section"
 
 
@@ -323,11 +324,13 @@ def test_abs_tol_against_a_paper_value(results):
      "target needs exactly one of rel_tol, abs_tol; has ['rel_tol', 'abs_tol']"),
     ({"max": 1, "abs_tol": 0.1}, "abs_tol applies only to a target band, not to max"),
     ({"max": 1, "severity": "error"}, "severity 'error', expected one of fail, warn"),
+    ({"max": "1.2 m"}, "max: '1.2 m' is not a number"),
+    ({"target": 0.2, "rel_tol": "5 %"}, "rel_tol: '5 %' is not a number"),
 ])
 def test_malformed_band_is_a_fail_miss_naming_the_band(results, extra, message):
     """A band whose keys do not make one band never passes on the part that was read."""
     outcome = judge({"name": "odd", "metric": "identify/arx.json:dt"} | extra, results)
-    assert (outcome.name, checks.band_status(outcome), outcome.severity) == ("odd", "MISS", "fail")
+    assert (outcome.name, bands.band_status(outcome), outcome.severity) == ("odd", "MISS", "fail")
     assert outcome.band == f"invalid band: band 'odd': {message}"
 
 
@@ -342,7 +345,7 @@ GP_MEAN = "tables/rmse.csv[model=gp_arx,dataset=mean]:rmse"
 def test_nan_metric_is_a_miss_saying_nan(results, band):
     set_cell(results, "tables/rmse.csv", {"model": "gp_arx", "dataset": "mean"}, "rmse", "")
     outcome = judge({"name": "gp mean", "metric": GP_MEAN} | band, results)
-    assert (outcome.name, checks.band_status(outcome)) == ("gp mean", "MISS")
+    assert (outcome.name, bands.band_status(outcome)) == ("gp mean", "MISS")
     assert math.isnan(outcome.value)
     assert outcome.band.endswith(f"; {GP_MEAN} is NaN")
 
@@ -352,7 +355,7 @@ def test_nan_in_one_row_is_reported_not_hidden_behind_the_others(results):
     set_cell(results, "tables/rmse.csv", {"model": "gp_arx", "dataset": "2_YN"}, "rmse", "nan")
     metric = "tables/rmse.csv[model=gp_arx]:rmse"
     outcome = judge({"name": "every gp row", "metric": metric, "max": 5}, results)
-    assert (outcome.name, checks.band_status(outcome)) == ("every gp row", "MISS")
+    assert (outcome.name, bands.band_status(outcome)) == ("every gp row", "MISS")
     assert math.isnan(outcome.value)
     assert outcome.band == f"<= 5; {metric} is NaN in 1 of 4 rows"
 
@@ -362,7 +365,7 @@ def test_nan_reference_metric_is_a_miss_naming_it(results):
     reference = "tables/rmse.csv[model=arx,dataset=mean]:rmse"
     outcome = judge({"name": "gp beats arx", "metric": GP_MEAN, "max_metric": reference},
                     results)
-    assert (outcome.name, checks.band_status(outcome), outcome.value) == ("gp beats arx", "MISS",
+    assert (outcome.name, bands.band_status(outcome), outcome.value) == ("gp beats arx", "MISS",
                                                                           1.23)
     assert outcome.band.endswith(f"= nan; the limit ({reference}) is NaN")
 
@@ -372,11 +375,11 @@ def test_nan_in_json_is_a_miss_and_null_is_unreadable(results):
     tf = json.loads(path.read_text())
     path.write_text(json.dumps(tf | {"fit_rmse": math.nan, "reference_fit_rmse": None}))
     nan = judge({"name": "fit", "metric": "identify/tf.json:fit_rmse", "max": 5}, results)
-    assert (nan.name, checks.band_status(nan)) == ("fit", "MISS")
+    assert (nan.name, bands.band_status(nan)) == ("fit", "MISS")
     assert nan.band == "<= 5; identify/tf.json:fit_rmse is NaN"
     null = judge({"name": "ref fit", "metric": "identify/tf.json:reference_fit_rmse", "max": 5},
                  results)
-    assert (null.name, checks.band_status(null), null.value) == ("ref fit", "MISS", None)
+    assert (null.name, bands.band_status(null), null.value) == ("ref fit", "MISS", None)
     assert null.band.endswith("identify/tf.json: key 'reference_fit_rmse': None is not a number")
 
 
@@ -384,7 +387,7 @@ def test_text_in_a_csv_metric_is_unreadable(results):
     set_cell(results, "identify/arx_rmse.csv", {"dataset": "1_RZ"}, "rmse", "oops")
     outcome = judge({"name": "arx 1_RZ", "metric": "identify/arx_rmse.csv[dataset=1_RZ]:rmse",
                      "max": 5}, results)
-    assert (outcome.name, checks.band_status(outcome)) == ("arx 1_RZ", "MISS")
+    assert (outcome.name, bands.band_status(outcome)) == ("arx 1_RZ", "MISS")
     assert outcome.band.endswith("arx_rmse.csv: column 'rmse': 'oops' is not a number")
 
 
@@ -393,7 +396,7 @@ def test_infinite_metric_does_not_meet_a_min_band(results):
              "min_gap_av", "inf")
     metric = "tables/closed_loop.csv[scenario=brake,controller=gpmpc]:min_gap_av"
     outcome = judge({"name": "AV gap", "metric": metric, "min": 19.95}, results)
-    assert (outcome.name, checks.band_status(outcome), outcome.value) == ("AV gap", "MISS",
+    assert (outcome.name, bands.band_status(outcome), outcome.value) == ("AV gap", "MISS",
                                                                           math.inf)
     assert outcome.band == f">= 19.95; {metric} is inf, not finite"
 
@@ -453,8 +456,8 @@ def test_variants_filter_picks_the_run_variants_a_band_names(results):
         {"name": "one name, not its letters", "variants": "vw"} | dt,
         {"name": "v and a typo", "variants": ["v", "typo"]} | dt,
     ]}
-    outcomes = checks.check_bands(results, config, expected)
-    assert [(o.name, o.variant, checks.band_status(o)) for o in outcomes] == [
+    outcomes = bands.check_bands(results, config, expected)
+    assert [(o.name, o.variant, bands.band_status(o)) for o in outcomes] == [
         ("every variant", "v", "ok"), ("only v", "v", "ok"), ("w or v", "v", "ok"),
         ("v and a typo", "typo", "MISS"), ("v and a typo", "v", "ok")]
     (typo,) = [o for o in outcomes if o.variant == "typo"]
@@ -468,7 +471,7 @@ def test_variants_filter_applies_to_every_expanded_band(results):
     raw = {"name": "HV gap in {scenario}", "for_each": {"scenario": "@scenarios"},
            "metric": "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv",
            "min": 19.95}
-    assert [o.name for o in checks.check_bands(results, config, {
+    assert [o.name for o in bands.check_bands(results, config, {
         "paper": {}, "bands": [raw | {"variants": ["w"]}, raw | {"variants": ["v"]}]})] == [
         "HV gap in brake", "HV gap in solo"]
 
@@ -478,12 +481,12 @@ def test_repository_bands_are_well_formed():
     expected = yaml.safe_load((ROOT / "workflow/expected.yaml").read_text())
     config = yaml.safe_load((ROOT / "workflow/config.yaml").read_text())
     for raw in expected["bands"]:
-        for band in checks.expand_band(raw, config):
-            assert checks.validate_band(band) in checks.BAND_KINDS, band["name"]
-            assert checks.band_variants(band, config)[1] == [], band["name"]
+        for band in bands.expand_band(raw, config):
+            assert bands.parse_band(band).kind in bands.BAND_KINDS, band["name"]
+            assert bands.band_variants(band, config)[1] == [], band["name"]
             assert "{" not in band["metric"], band["metric"]
             if str(band.get("target", "")).startswith("@paper."):
-                checks.paper_value(expected["paper"], band["target"])
+                bands.paper_value(expected["paper"], band["target"])
 
 
 def test_summary_shows_pipeline_beside_paper(results, tmp_path):

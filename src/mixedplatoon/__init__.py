@@ -13,7 +13,8 @@ that Snakemake calls:
 - :mod:`mixedplatoon.mpc`        nominal MPC and GP-MPC (CasADi QP, built once)
 - :mod:`mixedplatoon.closed_loop` the simulated platoon with the ARX+GP human
 - :mod:`mixedplatoon.report`     summary.md beside the paper's numbers
-- :mod:`mixedplatoon.checks`     artifact contract and expected-band checks
+- :mod:`mixedplatoon.checks`     artifact contract checks; the command that runs them and the bands
+- :mod:`mixedplatoon.bands`      the metric bands of ``workflow/expected.yaml``
 - :mod:`mixedplatoon.provenance` atomic writes, per-stage manifests and their verification
 """
 

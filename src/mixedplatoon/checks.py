@@ -1,5 +1,8 @@
 """Artifact checks: every artifact against the contract, every metric against its band.
 
+This module holds the contract checks (every variant's artifacts: paths, columns, types,
+ranges) and the command that runs them with the bands (:mod:`mixedplatoon.bands`).
+
 Command line (Snakemake rule ``check_artifacts``)::
 
     python -m mixedplatoon.checks --results results --config workflow/config.yaml \
@@ -20,7 +23,6 @@ import dataclasses
 import itertools
 import json
 import math
-import re
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -30,6 +32,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from mixedplatoon.bands import BandResult, band_status, check_bands, format_outcome
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.contract import (
     CONTROLLERS,
@@ -45,27 +48,7 @@ from mixedplatoon.contract import (
 from mixedplatoon.provenance import write_json_atomic
 
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
-METRIC = re.compile(r"^(?P<path>[^\[:]+)(\[(?P<filters>[^\]]*)\])?:(?P<field>.+)$")
 
-
-class CheckError(ValueError):
-    """A metric that cannot be read (missing file, key or row)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class BandResult:
-    """One band in one variant: ``value`` is the reported (worst) value, ``band`` the text."""
-
-    name: str
-    variant: str
-    metric: str
-    value: float | None
-    band: str
-    ok: bool
-    severity: str
-
-
-# --- contract ------------------------------------------------------------------------------
 
 def _require_columns(path: Path, frame: pd.DataFrame, columns, problems: list[str]) -> bool:
     missing = [c for c in columns if c not in frame.columns]
@@ -437,310 +420,6 @@ def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
                 problems.append(f"{vdir}: the {name} check could not read its artifacts "
                                 f"({type(err).__name__}: {err})")
     return problems
-
-
-# --- bands ---------------------------------------------------------------------------------
-
-BAND_KINDS = ("max", "min", "eq", "target", "max_metric", "min_metric")
-METRIC_KINDS = ("max_metric", "min_metric")
-TOLERANCES = ("rel_tol", "abs_tol")
-SEVERITIES = ("fail", "warn")
-
-
-@dataclasses.dataclass(frozen=True)
-class Bound:
-    """What a band asks of every value of its metric.
-
-    Attributes
-    ----------
-    op : str
-        ``"<="``, ``">="``, ``"=="`` or ``"+-"`` (within ``tol`` of ``limit``).
-    limit : float
-        The number each value is compared with (a reference metric already times ``factor``).
-    tol : float
-        The half-width for ``"+-"``; 0 otherwise.
-    text : str
-        The band as printed, e.g. ``">= 18 x <metric> = 0.00018"``.
-    source : str
-        What ``limit`` came from (the band's number, ``@paper...`` or the reference metric),
-        named when it is NaN.
-    """
-
-    op: str
-    limit: float
-    tol: float
-    text: str
-    source: str
-
-
-def _number(value: Any, where: str) -> float:
-    """``value`` as a float, or a CheckError naming ``where``."""
-    if isinstance(value, bool):
-        raise CheckError(f"{where}: {value!r} is not a number")
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise CheckError(f"{where}: {value!r} is not a number") from None
-
-
-def resolve_metric(vdir: Path, metric: str) -> list[float]:
-    """The value(s) a metric names in one variant's results (one per matching CSV row).
-
-    Parameters
-    ----------
-    vdir : Path
-        ``results/<variant>``.
-    metric : str
-        ``"<path>[col=value,...]:<column>"`` (CSV) or ``"<path>:<key>.<key>.<index>"`` (JSON).
-
-    Returns
-    -------
-    list of float
-        NaN for an empty CSV cell or a JSON ``NaN``; a non-numeric value raises CheckError.
-    """
-    match = METRIC.match(metric)
-    if not match:
-        raise CheckError(f"metric {metric!r}: expected '<path>[col=value,...]:<field>'")
-    path = vdir / match["path"]
-    if not path.is_file():
-        raise CheckError(f"{path}: missing")
-    field = match["field"]
-    if path.suffix == ".json":
-        try:
-            node: Any = json.loads(path.read_text())
-        except ValueError as err:
-            raise CheckError(f"{path}: not valid JSON ({err})") from None
-        for part in field.split("."):
-            try:
-                node = node[int(part)] if isinstance(node, list) else node[part]
-            except (KeyError, IndexError, ValueError, TypeError):
-                raise CheckError(f"{path}: no key {field!r}") from None
-        return [_number(node, f"{path}: key {field!r}")]
-    try:
-        frame = pd.read_csv(path, dtype=str)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
-        raise CheckError(f"{path}: not a readable CSV ({err})") from None
-    for condition in filter(None, (match["filters"] or "").split(",")):
-        column, _, value = condition.partition("=")
-        if column not in frame.columns:
-            raise CheckError(f"{path}: no column {column!r} (metric {metric!r})")
-        frame = frame[frame[column] == value]
-    if field not in frame.columns:
-        raise CheckError(f"{path}: no column {field!r} (metric {metric!r})")
-    if frame.empty:
-        raise CheckError(f"{path}: no row matches {match['filters']!r}")
-    return [math.nan if pd.isna(x) or x == "" else _number(x, f"{path}: column {field!r}")
-            for x in frame[field]]
-
-
-def paper_value(paper: Mapping[str, Any], reference: str) -> float:
-    """``@paper.a.b.0`` -> the number at that path of the ``paper`` section."""
-    node: Any = paper
-    for part in reference.removeprefix("@paper.").split("."):
-        try:
-            node = node[int(part)] if isinstance(node, list) else node[part]
-        except (KeyError, IndexError, ValueError, TypeError):
-            raise CheckError(f"{reference}: no such value in expected.yaml's paper "
-                             "section") from None
-    return _number(node, reference)
-
-
-def expand_band(band: Mapping[str, Any], config: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """One band per combination of its ``for_each`` values, placeholders filled in."""
-    lists = {}
-    for key, values in band.get("for_each", {}).items():
-        if values == "@test_logs":
-            values = list(config["dataset"]["test"])
-        elif values == "@scenarios":
-            values = list(config.get("scenarios", {}))
-        lists[key] = values
-    expanded = []
-    for combo in itertools.product(*lists.values()):
-        fill = dict(zip(lists, (str(v) for v in combo)))
-        expanded.append({key: value.format(**fill) if isinstance(value, str) else value
-                         for key, value in band.items() if key != "for_each"})
-    return expanded
-
-
-def validate_band(band: Mapping[str, Any]) -> str:
-    """The band's kind, or a CheckError naming the band when its keys do not make one band.
-
-    A band has exactly one kind of ``BAND_KINDS``; ``target`` exactly one of ``TOLERANCES``
-    (and no other kind any); ``factor`` only with ``max_metric`` / ``min_metric`` (elsewhere it
-    would be silently ignored); a severity of ``SEVERITIES`` (a typo must not turn a fail band
-    into a warning).
-    """
-    name = band.get("name", band.get("metric"))
-    kinds = [k for k in BAND_KINDS if k in band]
-    if len(kinds) != 1:
-        raise CheckError(f"band {name!r}: needs exactly one of {', '.join(BAND_KINDS)}; "
-                         f"has {kinds or 'none'}")
-    (kind,) = kinds
-    tolerances = [k for k in TOLERANCES if k in band]
-    if kind == "target" and len(tolerances) != 1:
-        raise CheckError(f"band {name!r}: target needs exactly one of rel_tol, abs_tol; "
-                         f"has {tolerances or 'none'}")
-    if kind != "target" and tolerances:
-        raise CheckError(f"band {name!r}: {tolerances[0]} applies only to a target band, "
-                         f"not to {kind}")
-    if "factor" in band and kind not in METRIC_KINDS:
-        raise CheckError(f"band {name!r}: factor applies only to max_metric / min_metric, "
-                         f"not to {kind}")
-    if band.get("severity", "fail") not in SEVERITIES:
-        raise CheckError(f"band {name!r}: severity {band['severity']!r}, expected one of "
-                         f"{', '.join(SEVERITIES)}")
-    return kind
-
-
-def band_variants(band: Mapping[str, Any], config: Mapping[str, Any]):
-    """(run variants the band applies to, names in its ``variants`` the config does not define).
-
-    Without ``variants`` a band applies to every run variant; with it, to the run variants it
-    names (a named variant that is defined but not run is skipped, one not defined is a typo).
-    A single name given as a string is one variant, not its letters.
-    """
-    run_variants = list(config["run_variants"])
-    if "variants" not in band:
-        return run_variants, []
-    named = band["variants"]
-    named = [named] if isinstance(named, str) else list(named)
-    defined = set(config.get("variants", {})) | set(run_variants)
-    return [v for v in run_variants if v in named], [v for v in named if v not in defined]
-
-
-def band_bound(band: Mapping[str, Any], vdir: Path, paper: Mapping[str, Any]) -> Bound:
-    """The Bound of one valid, expanded band in one variant (reference metrics read here)."""
-    kind = validate_band(band)
-    name = band["name"]
-    if kind in ("max", "min", "eq"):
-        op = {"max": "<=", "min": ">=", "eq": "=="}[kind]
-        limit = _number(band[kind], f"band {name!r}: {kind}")
-        return Bound(op, limit, 0.0, f"{op} {band[kind]}", f"{kind} of band {name!r}")
-    if kind == "target":
-        source = str(band["target"])
-        target = (paper_value(paper, source) if source.startswith("@paper.")
-                  else _number(band["target"], f"band {name!r}: target"))
-        if "rel_tol" in band:
-            rel = _number(band["rel_tol"], f"band {name!r}: rel_tol")
-            return Bound("+-", target, rel * abs(target), f"{target} +- {100 * rel:g} %", source)
-        tol = _number(band["abs_tol"], f"band {name!r}: abs_tol")
-        return Bound("+-", target, tol, f"{target} +- {tol:g}", source)
-    other_metric = band[kind]
-    others = resolve_metric(vdir, other_metric)
-    if len(others) != 1:
-        raise CheckError(f"band {name!r}: {kind} {other_metric!r} names {len(others)} values, "
-                         "expected one")
-    factor = _number(band.get("factor", 1.0), f"band {name!r}: factor")
-    limit = factor * others[0]
-    op = "<=" if kind == "max_metric" else ">="
-    return Bound(op, limit, 0.0, f"{op} {factor:g} x {other_metric} = {limit:.6g}", other_metric)
-
-
-def meets(value: float, bound: Bound) -> bool:
-    """Whether one value is in its band; a NaN or infinite value or limit never is."""
-    if not (math.isfinite(value) and math.isfinite(bound.limit)):
-        return False
-    if bound.op == "<=":
-        return value <= bound.limit
-    if bound.op == ">=":
-        return value >= bound.limit
-    if bound.op == "==":
-        return value == bound.limit
-    return abs(value - bound.limit) <= bound.tol
-
-
-def worst_value(values: list[float], bound: Bound) -> float:
-    """The value a band reports: the first non-finite one, else the farthest toward a miss."""
-    for value in values:
-        if not math.isfinite(value):
-            return value
-    if bound.op == "<=":
-        return max(values)
-    if bound.op == ">=":
-        return min(values)
-    return max(values, key=lambda v: abs(v - bound.limit))
-
-
-def _non_finite_note(metric: str, values: list[float], bound: Bound) -> str:
-    """``"; <what> is NaN"`` when a value or the limit is not finite, else ``""``."""
-    if math.isnan(bound.limit):
-        return f"; the limit ({bound.source}) is NaN"
-    bad = [v for v in values if not math.isfinite(v)]
-    if not bad:
-        return ""
-    what = "NaN" if math.isnan(bad[0]) else f"{bad[0]}, not finite"
-    rows = f" in {len(bad)} of {len(values)} rows" if len(values) > 1 else ""
-    return f"; {metric} is {what}{rows}"
-
-
-def evaluate_band(band: Mapping[str, Any], variant: str, results: Path,
-                  paper: Mapping[str, Any]) -> BandResult:
-    """One expanded band judged in one variant's results.
-
-    Parameters
-    ----------
-    band : Mapping
-        One band of :func:`expand_band` (placeholders filled).
-    variant : str
-        The variant whose ``results/<variant>`` is read.
-    results : Path
-        The results directory.
-    paper : Mapping
-        The ``paper`` section of expected.yaml (for ``@paper.`` targets).
-
-    Returns
-    -------
-    BandResult
-        ``ok`` only when every value meets the band. A NaN value (or limit) is a miss whose band
-        text names the metric and says it is NaN. An unreadable metric is a miss of the band's
-        severity; a malformed band (see :func:`validate_band`) a miss of severity ``fail``.
-    """
-    name, metric = band.get("name", band.get("metric")), band.get("metric", "")
-    try:
-        validate_band(band)
-    except CheckError as err:
-        return BandResult(name, variant, metric, None, f"invalid band: {err}", False, "fail")
-    severity = band.get("severity", "fail")
-    vdir = results / variant
-    try:
-        values = resolve_metric(vdir, metric)
-        bound = band_bound(band, vdir, paper)
-    except CheckError as err:
-        return BandResult(name, variant, metric, None, f"unreadable: {err}", False, severity)
-    ok = all(meets(v, bound) for v in values)
-    text = bound.text + _non_finite_note(metric, values, bound)
-    return BandResult(name, variant, metric, worst_value(values, bound), text, ok, severity)
-
-
-def check_bands(results: Path, config: Mapping[str, Any],
-                expected: Mapping[str, Any]) -> list[BandResult]:
-    """Every band for every variant it names that runs; a named variant the config does not
-    define is a miss of that band."""
-    outcomes = []
-    for raw in expected["bands"]:
-        for band in expand_band(raw, config):
-            variants, undefined = band_variants(band, config)
-            for variant in undefined:
-                outcomes.append(BandResult(
-                    band["name"], variant, band.get("metric", ""), None,
-                    f"invalid band: variants names {variant!r}, which the config does not "
-                    f"define (defined: {sorted(config.get('variants', {}))})", False, "fail"))
-            outcomes += [evaluate_band(band, v, results, expected["paper"]) for v in variants]
-    return outcomes
-
-
-def band_status(outcome: BandResult) -> str:
-    """``"ok"`` (met), ``"warn"`` (missed, severity warn) or ``"MISS"`` (missed, fail)."""
-    if outcome.ok:
-        return "ok"
-    return "MISS" if outcome.severity == "fail" else "warn"
-
-
-def format_outcome(outcome: BandResult) -> str:
-    """One printed line: status, variant, band name, metric = value, band."""
-    value = "n/a" if outcome.value is None else f"{outcome.value:.6g}"
-    return (f"{band_status(outcome):<4}  [{outcome.variant}] {outcome.name}: {outcome.metric} = "
-            f"{value}, band {outcome.band}")
 
 
 def verdict_line(problems: list[str], outcomes: list[BandResult]) -> str:

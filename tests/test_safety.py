@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon import safety
+from mixedplatoon import safety, safety_findings
 from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
 from mixedplatoon.monte_carlo import Cell, step_ranges
 from mixedplatoon.safety import cell_summary, clopper_pearson, step_counts
@@ -114,7 +114,13 @@ def test_the_stage_writes_the_cells_the_table_throughput_and_figures(tmp_path):
     assert speed["headline"]["min_runs_per_s"] == pytest.approx(40.0)
     for kind in ("min_gap", "calibration", "cost_tradeoff"):
         assert (tmp_path / f"figures/safety_{kind}_s.png").stat().st_size > 0
-    assert (tmp_path / "safety/manifest.json").is_file()
+    found = json.loads((tmp_path / "safety/findings.json").read_text())
+    headline = {"scenario": "s", "human": "gp_sample", "p_def": "0.95"}
+    assert found == json.loads(json.dumps(safety_findings.findings(table, headline)))
+    assert found["sweep"]["p_defs"] == ["0.5", "0.95"]
+    assert [(f["scenario"], f["human"]) for f in found["others"]] == []  # no nominal replay
+    manifest = json.loads((tmp_path / "safety/manifest.json").read_text())
+    assert str(tmp_path / "safety/findings.json") in manifest["outputs"]
     # a batch that lost a seed stops the stage, naming the file
     path = safety.batch_dir(tmp_path / "safety", cells[0], 1) / "rows.csv"
     frame = pd.read_csv(path)

@@ -327,7 +327,8 @@ def check_published(vdir: Path, problems: list[str]) -> None:
 def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> None:
     """The Monte Carlo's artifacts (DESIGN.md section 5): ``tables/safety.csv`` with one row per
     configured cell and its configured runs, rates and Clopper-Pearson intervals in [0, 1]
-    around them; every cell's run file with those seeds; the figures, throughput and manifest."""
+    around them; every cell's run file with those seeds; the figures, throughput, findings
+    and manifest."""
     from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
     from mixedplatoon.monte_carlo import configured_cells
 
@@ -373,7 +374,7 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
             png = vdir / f"figures/safety_{kind}_{scenario}.png"
             if not png.is_file() or png.stat().st_size == 0:
                 problems.append(f"{png}: missing or empty")
-    for name in ("throughput.json", "manifest.json"):
+    for name in ("throughput.json", "findings.json", "manifest.json"):
         if not (vdir / "safety" / name).is_file():
             problems.append(f"{vdir / 'safety' / name}: missing")
 

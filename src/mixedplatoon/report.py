@@ -13,7 +13,6 @@ Everything in the summary is read from the artifacts on disk and the paper's num
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -24,7 +23,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from mixedplatoon import speed_index
+from mixedplatoon import safety_findings, speed_index
 from mixedplatoon.contract import CONTROLLERS
 from mixedplatoon.provenance import write_manifest, write_text_atomic
 
@@ -322,39 +321,104 @@ def _rate(row, rate: str, low: str, high: str) -> str:
     return f"{_pct(getattr(row, rate))} [{_pct(getattr(row, low))}, {_pct(getattr(row, high))}]"
 
 
-def _safer(nominal, gpmpc) -> str:
-    """Whether the GP-MPC's share of runs below Delta is below the nominal MPC's, judged by
-    their 95 % intervals."""
-    if gpmpc.ci_high < nominal.ci_low:
-        return "safer (the 95 % intervals do not overlap)"
-    if gpmpc.ci_low > nominal.ci_high:
-        return "less safe (the 95 % intervals do not overlap)"
-    return "not distinguishably safer (the 95 % intervals overlap)"
+#: How the summary says :func:`mixedplatoon.safety_findings.compare`'s verdicts.
+COMPARISON_TEXT = {
+    safety_findings.SAFER: "safer (the 95 % intervals do not overlap)",
+    safety_findings.LESS_SAFE: "less safe (the 95 % intervals do not overlap)",
+    safety_findings.OVERLAP: "not distinguishably safer (the 95 % intervals overlap)",
+}
+#: How the summary says a sweep break (:func:`mixedplatoon.safety_findings.sweep_breaks`).
+BREAK_TEXT = {
+    safety_findings.MORE_RUNS_BELOW: "p_def {p_def} has more runs below Delta than p_def "
+                                     "{lower_p_def}'s interval allows",
+    safety_findings.WORST_STEP_ABOVE: "p_def {p_def}'s worst step is above p_def "
+                                      "{lower_p_def}'s interval",
+    safety_findings.COSTS_LESS: "p_def {p_def} costs less than p_def {lower_p_def}'s interval "
+                                "allows",
+}
 
 
-def _promise(row, who: str = "the GP-MPC") -> str:
-    """The worst step's share of runs below Delta against the promised 1 - p_def, and the
-    share of runs below Delta at any step beside it."""
-    q = 1.0 - float(row.p_def)
-    if row.worst_step < 0:
-        return f"no run of {who} fell below Delta: within its promise of at most {_pct(q)}"
-    if row.max_step_ci_low > q:
-        verdict = f"above its promise of at most 1 - p_def = {_pct(q)}, significantly"
-    elif row.max_step_violation_rate > q:
-        verdict = f"above its promise of at most 1 - p_def = {_pct(q)}, but within the interval"
-    else:
-        verdict = f"within its promise of at most 1 - p_def = {_pct(q)}"
-    per_run = "above" if row.p_any_violation > q else "at or below"
+def _promise(row, promise: Mapping[str, Any], who: str = "the GP-MPC") -> str:
+    """The worst step's share of runs below Delta against the promised 1 - p_def (the
+    finding :func:`mixedplatoon.safety_findings.promise`), and the share of runs below Delta
+    at any step beside it."""
+    q = _pct(promise["promised_rate"])
+    verdict = {
+        safety_findings.SIGNIFICANTLY_ABOVE: f"above its promise of at most 1 - p_def = {q}, "
+                                             "significantly",
+        safety_findings.ABOVE_WITHIN_INTERVAL: f"above its promise of at most 1 - p_def = {q}, "
+                                               "but within the interval",
+        safety_findings.WITHIN: f"within its promise of at most 1 - p_def = {q}",
+    }.get(promise["verdict"])
+    if verdict is None:
+        return f"no run of {who} fell below Delta: within its promise of at most {q}"
+    per_run = "above" if promise["any_step_above"] else "at or below"
     return (f"{who}'s worst step (sample {int(row.worst_step)}) had "
             f"{_rate(row, 'max_step_violation_rate', 'max_step_ci_low', 'max_step_ci_high')} of "
             f"runs below Delta: {verdict} (counted per run, at any step, its share "
             f"{_pct(row.p_any_violation)} is {per_run} 1 - p_def)")
 
 
+def _below_delta(row) -> str:
+    return _rate(row, "p_any_violation", "ci_low", "ci_high")
+
+
+def safety_headline_lines(cells: Mapping[tuple, Any], finding: Mapping[str, Any]) -> list[str]:
+    """The headline finding in words: below Delta, the promise and the price."""
+    key = (finding["scenario"], finding["human"], finding["p_def"])
+    nominal, gpmpc = cells[(key[0], "nominal", *key[1:])], cells[(key[0], "gpmpc", *key[1:])]
+    return [
+        f"**Finding.** On `{key[0]}` with the `{key[1]}` human "
+        f"({int(gpmpc.runs)} runs each), the GP-MPC (p_def {key[2]}) let the HV gap fall below "
+        f"Delta in {_below_delta(gpmpc)} of runs, the nominal MPC in {_below_delta(nominal)}: "
+        f"the GP-MPC is {COMPARISON_TEXT[finding['comparison']]}. "
+        f"{_promise(gpmpc, finding['promise'], 'The GP-MPC')}; the nominal MPC's worst step "
+        f"had {_pct(nominal.max_step_violation_rate)}. The price: a mean control cost "
+        f"{100 * finding['cost_change']:+.1f} % from the nominal MPC's "
+        f"({fmt(gpmpc.mean_control_cost)} vs {fmt(nominal.mean_control_cost)}).", ""]
+
+
+def safety_sweep_lines(cells: Mapping[tuple, Any], sweep: Mapping[str, Any]) -> list[str]:
+    """The p_def sweep in words: its rows, then whether it is monotone and where the worst
+    step keeps 1 - p_def (the finding :func:`mixedplatoon.safety_findings.sweep_finding`)."""
+    rows = [cells[(sweep["scenario"], "gpmpc", sweep["human"], p)] for p in sweep["p_defs"]]
+    breaks = [BREAK_TEXT[b["kind"]].format(**b) for b in sweep["breaks"]]
+    kept, between = sweep["kept"], sweep["above_within_interval"]
+    missed = sweep["significantly_above"]
+    return [
+        "The p_def sweep (GP-MPC, same scenario and human): "
+        + "; ".join(f"p_def {r.p_def}: {_pct(r.p_any_violation)} below Delta, worst step "
+                    f"{_pct(r.max_step_violation_rate)}, cost {fmt(r.mean_control_cost)}"
+                    for r in rows) + ". "
+        + ("It is monotone within its intervals (a higher p_def, no higher violation rate, "
+           "no lower mean cost)" if not breaks else "It is NOT monotone within its "
+           "intervals: " + "; ".join(breaks))
+        + (", and so are the point estimates of the share below Delta. "
+           if sweep["point_estimates_monotone"] else
+           "; the point estimates of the share below Delta are not monotone. ")
+        + (f"The worst step keeps 1 - p_def at p_def {', '.join(kept)}" if kept else
+           "The worst step keeps 1 - p_def at no p_def")
+        + (f"; it is above it within the interval at p_def {', '.join(between)}"
+           if between else "")
+        + (f"; it is significantly above it at p_def {', '.join(missed)}." if missed
+           else "; it is nowhere significantly above it."), ""]
+
+
+def safety_other_line(cells: Mapping[tuple, Any], finding: Mapping[str, Any]) -> str:
+    """One (scenario, human) beside the headline's, in one line."""
+    s, h, p = finding["scenario"], finding["human"], finding["p_def"]
+    n, g = cells[(s, "nominal", h, p)], cells[(s, "gpmpc", h, p)]
+    return (f"- `{s}`, `{h}` ({int(g.runs)} runs): below Delta {_below_delta(g)} (GP-MPC) vs "
+            f"{_below_delta(n)} (nominal): the GP-MPC is "
+            f"{COMPARISON_TEXT[finding['comparison']]}; {_promise(g, finding['promise'])}; "
+            f"cost {100 * finding['cost_change']:+.1f} %; mean smallest HV gap "
+            f"{fmt(g.mean_min_gap_hv)} vs {fmt(n.mean_min_gap_hv)} m.")
+
+
 def safety_section(vdir: Path, config: Mapping[str, Any]) -> str:
-    """The Monte Carlo: every cell of ``tables/safety.csv``, then the finding in words, from
-    the numbers (is the GP-MPC safer, does it keep its promise, what does it cost), and the
-    loop's throughput."""
+    """The Monte Carlo: every cell of ``tables/safety.csv``, then its findings in words
+    (``safety/findings.json``: is the GP-MPC safer, does it keep its promise, what does it
+    cost, is the p_def sweep monotone), and the loop's throughput."""
     path = vdir / "tables/safety.csv"
     if "monte_carlo" not in config or not path.is_file():
         return _missing(path)
@@ -362,11 +426,9 @@ def safety_section(vdir: Path, config: Mapping[str, Any]) -> str:
 
     table = pd.read_csv(path, dtype={"p_def": str})
     mc, control = config["monte_carlo"], stage_params(config, vdir.name, "control")
-    head = mc["headline"]
-    hp = f"{float(head['p_def']):g}"
     cells = {(r.scenario, r.controller, r.human, r.p_def): r for r in table.itertuples()}
     rows = [(f"`{r.scenario}`", r.controller, r.human, r.p_def, str(int(r.runs)),
-             _rate(r, "p_any_violation", "ci_low", "ci_high"),
+             _below_delta(r),
              _rate(r, "max_step_violation_rate", "max_step_ci_low", "max_step_ci_high"),
              r.mean_min_gap_hv, r.q05_min_gap_hv, r.mean_control_cost, str(int(r.failed_steps)))
             for r in table.itertuples()]
@@ -385,68 +447,16 @@ def safety_section(vdir: Path, config: Mapping[str, Any]) -> str:
         markdown_table(["scenario", "controller", "human", "p_def", "runs", "below Delta",
                         "worst step", "mean min gap (m)", "5 % min gap (m)", "mean cost",
                         "failed"], rows), ""]
-    nominal = cells.get((head["scenario"], "nominal", head["human"], hp))
-    gpmpc = cells.get((head["scenario"], "gpmpc", head["human"], hp))
-    if nominal is not None and gpmpc is not None:
-        cost = gpmpc.mean_control_cost / nominal.mean_control_cost - 1.0
-        parts += [
-            f"**Finding.** On `{head['scenario']}` with the `{head['human']}` human "
-            f"({int(gpmpc.runs)} runs each), the GP-MPC (p_def {hp}) let the HV gap fall below "
-            f"Delta in {_rate(gpmpc, 'p_any_violation', 'ci_low', 'ci_high')} of runs, the "
-            f"nominal MPC in {_rate(nominal, 'p_any_violation', 'ci_low', 'ci_high')}: the "
-            f"GP-MPC is {_safer(nominal, gpmpc)}. {_promise(gpmpc, 'The GP-MPC')}; the nominal "
-            f"MPC's worst step had {_pct(nominal.max_step_violation_rate)}. The price: a mean "
-            f"control cost {100 * cost:+.1f} % from the nominal MPC's "
-            f"({fmt(gpmpc.mean_control_cost)} vs {fmt(nominal.mean_control_cost)}).", ""]
-    sweep = sorted((r for r in table.itertuples() if (r.scenario, r.controller, r.human)
-                    == (head["scenario"], "gpmpc", head["human"])), key=lambda r: float(r.p_def))
-    if len(sweep) > 1:
-        breaks = []
-        for lo, hi in itertools.pairwise(sweep):
-            if hi.p_any_violation > lo.ci_high:
-                breaks.append(f"p_def {hi.p_def} has more runs below Delta than p_def "
-                              f"{lo.p_def}'s interval allows")
-            if hi.max_step_violation_rate > lo.max_step_ci_high:
-                breaks.append(f"p_def {hi.p_def}'s worst step is above p_def {lo.p_def}'s "
-                              "interval")
-            if hi.mean_control_cost < lo.mean_control_cost_ci_low:
-                breaks.append(f"p_def {hi.p_def} costs less than p_def {lo.p_def}'s interval "
-                              "allows")
-        rates = [r.p_any_violation for r in sweep]
-        strictly = all(b <= a for a, b in itertools.pairwise(rates))
-        kept = [r.p_def for r in sweep if r.max_step_violation_rate <= 1 - float(r.p_def)]
-        missed = [r.p_def for r in sweep if r.max_step_ci_low > 1 - float(r.p_def)]
-        between = [r.p_def for r in sweep if r.p_def not in kept + missed]
-        parts += [
-            "The p_def sweep (GP-MPC, same scenario and human): "
-            + "; ".join(f"p_def {r.p_def}: {_pct(r.p_any_violation)} below Delta, worst step "
-                        f"{_pct(r.max_step_violation_rate)}, cost {fmt(r.mean_control_cost)}"
-                        for r in sweep) + ". "
-            + ("It is monotone within its intervals (a higher p_def, no higher violation rate, "
-               "no lower mean cost)" if not breaks else "It is NOT monotone within its "
-               "intervals: " + "; ".join(breaks))
-            + (", and so are the point estimates of the share below Delta. " if strictly else
-               "; the point estimates of the share below Delta are not monotone. ")
-            + (f"The worst step keeps 1 - p_def at p_def {', '.join(kept)}" if kept else
-               "The worst step keeps 1 - p_def at no p_def")
-            + (f"; it is above it within the interval at p_def {', '.join(between)}"
-               if between else "")
-            + (f"; it is significantly above it at p_def {', '.join(missed)}." if missed
-               else "; it is nowhere significantly above it."), ""]
-    humans = list(dict.fromkeys(table["human"]))
-    others = [(s, h) for s in mc["scenarios"] for h in humans
-              if (s, h) != (head["scenario"], head["human"])]
-    for s, h in others:
-        n, g = cells.get((s, "nominal", h, hp)), cells.get((s, "gpmpc", h, hp))
-        if n is None or g is None:
-            continue
-        parts.append(f"- `{s}`, `{h}` ({int(g.runs)} runs): below Delta "
-                     f"{_rate(g, 'p_any_violation', 'ci_low', 'ci_high')} (GP-MPC) vs "
-                     f"{_rate(n, 'p_any_violation', 'ci_low', 'ci_high')} (nominal): the GP-MPC "
-                     f"is {_safer(n, g)}; {_promise(g)}; cost "
-                     f"{100 * (g.mean_control_cost / n.mean_control_cost - 1):+.1f} %; mean "
-                     f"smallest HV gap {fmt(g.mean_min_gap_hv)} vs {fmt(n.mean_min_gap_hv)} m.")
-    parts += ["", *safety_throughput_lines(vdir, humans)]
+    findings = _read_json(vdir / "safety/findings.json")
+    if findings is None:
+        parts += [_missing(vdir / "safety/findings.json"), ""]
+    else:
+        if findings["headline"] is not None:
+            parts += safety_headline_lines(cells, findings["headline"])
+        if findings["sweep"] is not None:
+            parts += safety_sweep_lines(cells, findings["sweep"])
+        parts += [safety_other_line(cells, f) for f in findings["others"]]
+    parts += ["", *safety_throughput_lines(vdir, list(dict.fromkeys(table["human"])))]
     return "\n".join(parts)
 
 
@@ -766,7 +776,8 @@ def main(argv: list[str] | None = None) -> int:
     checks = json.loads(args.checks.read_text()) if args.checks and args.checks.is_file() else None
     write_text_atomic(args.out, summary_markdown(args.results, config, expected, checks))
     inputs = [args.expected] + ([args.checks] if args.checks else [])
-    inputs += sorted(p for v in config["run_variants"] for sub in ("identify", "gp", "tables")
+    inputs += sorted(p for v in config["run_variants"]
+                     for sub in ("identify", "gp", "tables", "safety")
                      for p in (args.results / v / sub).glob("*.[cj]s[vo]*")
                      if p.name != "manifest.json")
     write_manifest(args.out.parent / "report", "report", inputs, [args.out],

@@ -12,7 +12,9 @@ cell exactly once, or the stage stops), and summarised into one row of ``tables/
 (:func:`cell_summary`): the share of runs whose HV gap ever fell below Delta and the worst
 step's share, each with its Clopper-Pearson 95 % interval (:func:`clopper_pearson`), gap
 quantiles and the control cost. ``safety/throughput.json`` holds the closed-loop runs per
-second per core that the batch jobs measured (their loops only, one thread each). Figures per
+second per core that the batch jobs measured (their loops only, one thread each);
+``safety/findings.json`` what the table shows (:mod:`mixedplatoon.safety_findings`: is the GP-MPC
+safer, does it keep its promise, is the p_def sweep monotone). Figures per
 scenario: ``safety_min_gap_<scenario>`` (the distribution of the smallest HV gap),
 ``safety_calibration_<scenario>`` (violation rates against 1 - p_def),
 ``safety_cost_tradeoff_<scenario>`` (violation rate against control cost).
@@ -34,6 +36,7 @@ import pandas as pd
 from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
 from mixedplatoon.monte_carlo import Cell, parse_step_ranges, write_rows
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
+from mixedplatoon.safety_findings import findings
 
 #: Confidence level of every interval of the table.
 CONFIDENCE = 0.95
@@ -298,6 +301,10 @@ def tabulate(cells: list[Cell], safety_dir: Path, batch_size: int, base_seed: in
     with atomic_outputs(out) as (tmp,):
         table.to_csv(tmp, index=False, float_format="%.6g")
     written.append(out)
+    # Judged on the table as written (6 significant digits), the numbers the summary shows.
+    shown = pd.read_csv(out, dtype={"p_def": str})
+    write_json_atomic(safety_dir / "findings.json", findings(shown, headline))
+    written.append(safety_dir / "findings.json")
     speed = throughput(records, headline)
     write_json_atomic(safety_dir / "throughput.json", speed)
     written.append(safety_dir / "throughput.json")

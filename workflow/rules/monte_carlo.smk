@@ -3,9 +3,10 @@
 # GP's std table, or the test logs' residual sequences), then per cell (scenario, controller,
 # human, p_def; mixedplatoon.monte_carlo.configured_cells) its seeds in batches, one job each
 # (single-threaded, so the DAG fans out over cores or cluster nodes), and one collection:
-# tables/safety.csv, the per-cell run files, safety/throughput.json and the figures. The
-# config block `monte_carlo` is checked here, at parse time, beyond what the schema checks
-# (the block length against the residual logs' length, the other_driver human's splits).
+# tables/safety.csv, the per-cell run files, safety/throughput.json, safety/findings.json (what
+# the summary says of the table) and the figures. The config block `monte_carlo` is checked
+# here, at parse time, beyond what the schema checks (the block length against the residual
+# logs' length, the other_driver human's splits).
 
 import dataclasses
 
@@ -185,6 +186,7 @@ rule tabulate_safety:
         table=table_output(RESULTS + "/{variant}/tables/safety.csv", "6. Monte Carlo safety"),
         cells=[f"{SAFETY}/{c.scenario}/{c.name}.csv" for c in MC_CELLS],
         throughput=SAFETY + "/throughput.json",
+        findings=SAFETY + "/findings.json",
         manifest=SAFETY + "/manifest.json",
         figures=figure_outputs(SAFETY_FIGURES, "6. Monte Carlo safety"),
     input:

@@ -489,6 +489,14 @@ def test_repository_bands_are_well_formed():
                 bands.paper_value(expected["paper"], band["target"])
 
 
+def test_the_papers_improvements_agree_with_its_mean_rmse():
+    """The published percentages (typed once, in expected.yaml) are the published means'."""
+    paper = yaml.safe_load((ROOT / "workflow/expected.yaml").read_text())["paper"]
+    mean = {model: rows["mean"] for model, rows in paper["rmse"].items()}
+    for model, gain in paper["mean_rmse_improvement_over_arx"].items():
+        assert gain == pytest.approx(1 - mean[model] / mean["arx"], abs=5e-5), model
+
+
 def test_summary_shows_pipeline_beside_paper(results, tmp_path):
     expected = yaml.safe_load((ROOT / "workflow/expected.yaml").read_text())
     text = report.summary_markdown(results, small_config(), expected, None)

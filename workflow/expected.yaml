@@ -21,6 +21,7 @@ paper:
     arx: {1_RZ: 1.9025, 2_YN: 1.5327, 3_YN: 2.2054, mean: 1.88}
     gp_arx: {1_RZ: 1.2007, 2_YN: 0.9815, 3_YN: 1.4713, mean: 1.21}
     sparse_gp_arx: {1_RZ: 1.4917, 2_YN: 1.2206, 3_YN: 1.5950, mean: 1.43}
+  mean_rmse_improvement_over_arx: {gp_arx: 0.3564, sparse_gp_arx: 0.2394}  # the same table
   gp_seconds_per_call: {exact: 0.0037, sparse: 0.00021}   # MATLAB on a laptop
   tf: {K: 1.0, Tz: 6.96, Tw: 4.76, gamma: 0.65, Td: 0.512}
   arx_dt_100ms: {c: [-3.0227, 3.3543, -1.6329, 0.3014], b: [0.0063, -0.0303, 0.0495, -0.0254]}

@@ -117,10 +117,13 @@ def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
     parts = ["RMSE of the HV velocity (eq. 8, m/s) on the test logs:", "",
              markdown_table(["model", "dataset", "pipeline", "paper", "rel. diff"], rows), ""]
     mean = rmse[rmse["dataset"] == "mean"].set_index("model")["rmse"]
+    published_gain = paper["mean_rmse_improvement_over_arx"]
     if {"arx", "gp_arx", "sparse_gp_arx"} <= set(mean.index):
         parts += [f"Improvement over the ARX (mean RMSE): exact GP "
-                  f"{100 * (1 - mean['gp_arx'] / mean['arx']):.1f} % (paper 35.64 %), sparse GP "
-                  f"{100 * (1 - mean['sparse_gp_arx'] / mean['arx']):.1f} % (paper 23.94 %).", ""]
+                  f"{100 * (1 - mean['gp_arx'] / mean['arx']):.1f} % (paper "
+                  f"{100 * published_gain['gp_arx']:.2f} %), sparse GP "
+                  f"{100 * (1 - mean['sparse_gp_arx'] / mean['arx']):.1f} % (paper "
+                  f"{100 * published_gain['sparse_gp_arx']:.2f} %).", ""]
     numpy_rows = timing["path"] == "numpy"
     rows = [(r.model, r.path, int(r.points), r.seconds_per_call,
              paper["gp_seconds_per_call"].get(r.model) if int(r.points) == 1 and

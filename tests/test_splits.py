@@ -282,6 +282,40 @@ def test_summary_counts_a_marginal_improvement_as_no_transfer(tmp_path):
     assert "does not transfer in split `lodo_YN`" in text and "is within 5 % of" in text
 
 
+def _generalisation_table(mean_and_log: dict[str, dict[str, tuple[float, float]]]):
+    """A ``tables/generalisation.csv``: per split, per model (mean RMSE, RMSE on test log x)."""
+    rows = [(split, f"held {split}", model, dataset, rmse, "train", "t")
+            for split, models in mean_and_log.items() for model, values in models.items()
+            for dataset, rmse in zip(("mean", "x"), values)]
+    return pd.DataFrame(rows, columns=list(generalisation.GENERALISATION_COLUMNS))
+
+
+def test_findings_say_where_the_gp_transfers_and_where_a_test_log_is_worse():
+    """a: 50 % better, but no better on log x (equal); b: 2.5 % better, within 5 %: no
+    transfer; c: equal means, no better at all."""
+    found = generalisation.findings(_generalisation_table({
+        "a": {"arx": (2.0, 2.0), "gp_arx": (1.0, 2.0), "sparse_gp_arx": (1.5, 1.5)},
+        "b": {"arx": (2.0, 2.0), "gp_arx": (1.95, 2.5), "sparse_gp_arx": (1.5, 1.5)},
+        "c": {"arx": (2.0, 2.0), "gp_arx": (2.0, 1.0), "sparse_gp_arx": (2.5, 2.5)}}))
+    assert [s["split"] for s in found["splits"]] == ["a", "b", "c"]
+    assert found["splits"][0]["gp_arx_improvement"] == pytest.approx(0.5)
+    assert found["splits"][2]["sparse_gp_arx_improvement"] == pytest.approx(-0.25)
+    assert found["no_transfer"] == [{"split": "b", "worse": False}, {"split": "c", "worse": True}]
+    # b's worse log is not repeated: the split does not transfer as a whole
+    assert found["worse_logs"] == [{"split": "a", "dataset": "x", "gp_arx": 2.0, "arx": 2.0}]
+    assert found["smallest_improvement"] == {"split": "c", "gp_arx_improvement": 0.0}
+    assert json.loads(json.dumps(found)) == found
+
+
+def test_the_collection_writes_its_findings_beside_the_manifest(tmp_path):
+    vdir, outputs = _collect(tmp_path, gp_lodo=2.5)
+    found = json.loads((vdir / "generalisation/findings.json").read_text())
+    assert found["no_transfer"] == [{"split": "lodo_YN", "worse": True}]
+    assert vdir / "generalisation/findings.json" in outputs
+    manifest = json.loads((vdir / "generalisation/manifest.json").read_text())
+    assert str(vdir / "generalisation/findings.json") in manifest["outputs"]
+
+
 def _contract(vdir) -> list[str]:
     problems: list[str] = []
     checks.check_generalisation(vdir, SMALL, problems)

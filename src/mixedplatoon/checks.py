@@ -252,7 +252,7 @@ def check_manifests(vdir: Path, scenarios, problems: list[str]) -> None:
 def check_generalisation(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> None:
     """``tables/generalisation.csv`` (DESIGN.md section 5): one finite RMSE per split of the run,
     model and test log (and ``mean``); the paper split's rows equal the main run's
-    ``tables/rmse.csv``; every split job's and the collection's manifest."""
+    ``tables/rmse.csv``; every split job's and the collection's manifest; the findings."""
     from mixedplatoon.generalisation import GENERALISATION_COLUMNS
     from mixedplatoon.splits import PAPER, SplitError, configured_splits
 
@@ -294,6 +294,8 @@ def check_generalisation(vdir: Path, config: Mapping[str, Any], problems: list[s
         manifest = _read_json(vdir / stage / "manifest.json", problems)
         if manifest is not None and "outputs" not in manifest:
             problems.append(f"{vdir / stage}/manifest.json: missing key 'outputs'")
+    if not (vdir / "generalisation/findings.json").is_file():
+        problems.append(f"{vdir}/generalisation/findings.json: missing")
 
 
 def check_published(vdir: Path, problems: list[str]) -> None:

@@ -12,7 +12,9 @@ Command line (Snakemake rule ``tabulate_generalisation``)::
 ``paper`` first. The ``paper`` split's rows are the main run's ``tables/rmse.csv`` (its
 identification used ``--paper-profiles-from``, the variant's ``profiles_from``); every other
 split's are ``<split-dir>/<split>/tables/rmse.csv``, written by the split's evaluate job
-(identification on the training logs' profiles only). The manifest goes to ``--split-dir``.
+(identification on the training logs' profiles only). The manifest and ``findings.json``
+(:func:`findings`: the GP models' improvement per split, where the GP correction does not
+transfer) go to ``--split-dir``.
 """
 
 from __future__ import annotations
@@ -22,13 +24,14 @@ import json
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from mixedplatoon.contract import RMSE_MODELS
 from mixedplatoon.logs import scenario_of
-from mixedplatoon.provenance import atomic_outputs, write_manifest
+from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.splits import PAPER
 
 #: Columns of ``tables/generalisation.csv``: the contract's (DESIGN.md section 5), then the
@@ -104,6 +107,48 @@ def improvements(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+#: A split whose GP+ARX mean RMSE improves on the ARX's by less than this fraction is one where
+#: the GP correction does not transfer (the summary says so in words).
+NO_TRANSFER_BELOW = 0.05
+
+
+def findings(table: pd.DataFrame) -> dict[str, Any]:
+    """What ``tables/generalisation.csv`` says, the record ``generalisation/findings.json``
+    holds (the summary renders it).
+
+    Parameters
+    ----------
+    table : DataFrame
+        ``tables/generalisation.csv`` as written.
+
+    Returns
+    -------
+    dict
+        ``no_transfer_below`` (:data:`NO_TRANSFER_BELOW`); ``splits``: :func:`improvements`'
+        rows; ``no_transfer``: the splits whose GP+ARX improves on the ARX by less than that
+        (``split``, and ``worse``: GP+ARX no better than the ARX at all); ``worse_logs``: the
+        test logs of the other splits where GP+ARX is no better than the ARX (``split``,
+        ``dataset``, ``gp_arx``, ``arx``); ``smallest_improvement``: the split whose GP+ARX
+        improvement is smallest, and that improvement.
+    """
+    summary = improvements(table)
+    failing = summary[summary["gp_arx_improvement"] < NO_TRANSFER_BELOW]
+    logs = table[(table["model"] == "gp_arx") & (table["dataset"] != "mean")].merge(
+        table[table["model"] == "arx"], on=["split", "dataset"], suffixes=("", "_arx"))
+    logs = logs[(logs["rmse"] >= logs["rmse_arx"]) & ~logs["split"].isin(failing["split"])]
+    smallest = summary.loc[summary["gp_arx_improvement"].idxmin()]
+    return {
+        "no_transfer_below": NO_TRANSFER_BELOW,
+        "splits": summary.to_dict("records"),
+        "no_transfer": [{"split": r.split, "worse": bool(r.gp_arx >= r.arx)}
+                        for r in failing.itertuples()],
+        "worse_logs": [{"split": r.split, "dataset": r.dataset, "gp_arx": float(r.rmse),
+                        "arx": float(r.rmse_arx)} for r in logs.itertuples()],
+        "smallest_improvement": {"split": smallest["split"],
+                                 "gp_arx_improvement": float(smallest["gp_arx_improvement"])},
+    }
+
+
 def held_out_label(split: str, held_out: str) -> str:
     """A short axis label of what a split holds out: ``main run`` (the paper's split), ``driver
     YN``, ``scenario 2`` (test logs of one driving scenario) or the test log ids."""
@@ -155,7 +200,11 @@ def run(splits: Sequence[Mapping], dataset: str, paper_rmse: Path, paper_profile
     with atomic_outputs(out) as (tmp,):
         table.to_csv(tmp, index=False, float_format="%.6f")
     outputs.append(Path(out))
-    summary = improvements(table)
+    # Judged on the table as written (6 decimals), the numbers the summary shows.
+    found = findings(pd.read_csv(out))
+    write_json_atomic(Path(split_dir) / "findings.json", found)
+    outputs.append(Path(split_dir) / "findings.json")
+    summary = pd.DataFrame(found["splits"])
     print("generalisation: mean RMSE over each split's test logs (m/s) and improvement over ARX:")
     print(summary.to_string(index=False, float_format="%.4f"))
     write_manifest(split_dir, "generalisation", read, outputs,

@@ -268,51 +268,44 @@ def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
         *paper_distance(table, published)])
 
 
-#: A split whose GP+ARX mean RMSE improves on the ARX's by less than this fraction is one where
-#: the GP correction does not transfer (the summary says so in words).
-NO_TRANSFER_BELOW = 0.05
-
-
 def generalisation_section(vdir: Path) -> str:
     """Per data split: the mean RMSE over its test logs of each model, the GP models'
-    improvement over the ARX, and a sentence for each split where GP+ARX is not better."""
-    from mixedplatoon.generalisation import improvements
-
-    table = _read_csv(vdir / "tables/generalisation.csv")
-    if table is None:
-        return _missing(vdir / "tables/generalisation.csv")
-    summary = improvements(table)
-    rows = [(f"`{r.split}`" + (" (main run)" if r.split == "paper" else ""), r.held_out,
-             r.profiles_from, r.arx, r.gp_arx, r.sparse_gp_arx,
-             f"{100 * r.gp_arx_improvement:+.1f} %", f"{100 * r.sparse_gp_arx_improvement:+.1f} %")
-            for r in summary.itertuples()]
+    improvement over the ARX, and a sentence for each split where GP+ARX is not better
+    (``generalisation/findings.json``)."""
+    for path in (vdir / "tables/generalisation.csv", vdir / "generalisation/findings.json"):
+        if not path.is_file():
+            return _missing(path)
+    found = _read_json(vdir / "generalisation/findings.json")
+    below = found["no_transfer_below"]
+    splits = {s["split"]: s for s in found["splits"]}
+    rows = [(f"`{s['split']}`" + (" (main run)" if s["split"] == "paper" else ""),
+             s["held_out"], s["profiles_from"], s["arx"], s["gp_arx"], s["sparse_gp_arx"],
+             f"{100 * s['gp_arx_improvement']:+.1f} %",
+             f"{100 * s['sparse_gp_arx_improvement']:+.1f} %") for s in found["splits"]]
     parts = ["Mean RMSE of the HV velocity (m/s) over each split's test logs, and the GP models' "
              "improvement over the ARX (positive: lower RMSE). `paper` is the paper's split, read "
              "from the main run, whose transfer function was fitted on the profiles named by "
              "`profiles_from`; every other split's on its training logs' only. "
-             f"An improvement below {100 * NO_TRANSFER_BELOW:g} % counts as no better. "
+             f"An improvement below {100 * below:g} % counts as no better. "
              "Per test log: `tables/generalisation.csv`.", "",
              markdown_table(["split", "held out", "profiles", "ARX", "GP+ARX", "sparse GP+ARX",
                              "GP+ARX vs ARX", "sparse vs ARX"], rows), ""]
-    failing = summary[summary["gp_arx_improvement"] < NO_TRANSFER_BELOW]
-    for r in failing.itertuples():
-        how = ("worse than" if r.gp_arx >= r.arx else
-               f"within {100 * NO_TRANSFER_BELOW:g} % of")
-        parts.append(f"- The GP correction does not transfer in split `{r.split}` (held out: "
-                     f"{r.held_out}): GP+ARX {fmt(r.gp_arx)} m/s is {how} the ARX's "
-                     f"{fmt(r.arx)} m/s ({100 * r.gp_arx_improvement:+.1f} %; sparse GP+ARX "
-                     f"{fmt(r.sparse_gp_arx)} m/s, {100 * r.sparse_gp_arx_improvement:+.1f} %).")
-    worse_logs = table[(table["model"] == "gp_arx") & (table["dataset"] != "mean")].merge(
-        table[table["model"] == "arx"], on=["split", "dataset"], suffixes=("", "_arx"))
-    worse_logs = worse_logs[worse_logs["rmse"] >= worse_logs["rmse_arx"]]
-    for r in worse_logs.itertuples():
-        if r.split not in set(failing["split"]):
-            parts.append(f"- In split `{r.split}`, GP+ARX is no better than the ARX on test log "
-                         f"{r.dataset} ({fmt(r.rmse)} vs {fmt(r.rmse_arx)} m/s).")
-    if failing.empty:
+    for failing in found["no_transfer"]:
+        s = splits[failing["split"]]
+        how = "worse than" if failing["worse"] else f"within {100 * below:g} % of"
+        parts.append(f"- The GP correction does not transfer in split `{s['split']}` (held out: "
+                     f"{s['held_out']}): GP+ARX {fmt(s['gp_arx'])} m/s is {how} the ARX's "
+                     f"{fmt(s['arx'])} m/s ({100 * s['gp_arx_improvement']:+.1f} %; sparse "
+                     f"GP+ARX {fmt(s['sparse_gp_arx'])} m/s, "
+                     f"{100 * s['sparse_gp_arx_improvement']:+.1f} %).")
+    for log in found["worse_logs"]:
+        parts.append(f"- In split `{log['split']}`, GP+ARX is no better than the ARX on test log "
+                     f"{log['dataset']} ({fmt(log['gp_arx'])} vs {fmt(log['arx'])} m/s).")
+    if not found["no_transfer"]:
+        smallest = found["smallest_improvement"]
         parts.append(f"GP+ARX beats the ARX in every split (smallest improvement: "
-                     f"{100 * summary['gp_arx_improvement'].min():.1f} %, split "
-                     f"`{summary.loc[summary['gp_arx_improvement'].idxmin(), 'split']}`).")
+                     f"{100 * smallest['gp_arx_improvement']:.1f} %, split "
+                     f"`{smallest['split']}`).")
     return "\n".join(parts)
 
 

@@ -1,9 +1,10 @@
 # Generalisation across drivers: per variant and data split, the identification on the split's
 # training logs (the TF fitted on their driver-mean profiles only), the GP models and their RMSE
 # on the split's test logs; every split's RMSE collected into tables/generalisation.csv with its
-# figure. The splits (config `splits.<dataset>`, `run_splits`) are checked here, when the
-# workflow is parsed, so a bad split is refused before any job runs. The `paper` split is the
-# dataset's own train/test: its rows are the main run's tables/rmse.csv, nothing recomputed.
+# figure and generalisation/findings.json (where the GP correction transfers). The splits
+# (config `splits.<dataset>`, `run_splits`) are checked here, when the workflow is parsed, so a
+# bad split is refused before any job runs. The `paper` split is the dataset's own train/test:
+# its rows are the main run's tables/rmse.csv, nothing recomputed.
 
 from mixedplatoon.splits import PAPER, configured_splits, split_stage_params
 
@@ -157,6 +158,7 @@ rule tabulate_generalisation:
         table=table_output(RESULTS + "/{variant}/tables/generalisation.csv",
                            "5. Generalisation"),
         manifest=RESULTS + "/{variant}/generalisation/manifest.json",
+        findings=RESULTS + "/{variant}/generalisation/findings.json",
         figures=figure_outputs(["generalisation_rmse"], "5. Generalisation"),
     input:
         paper=RESULTS + "/{variant}/tables/rmse.csv",

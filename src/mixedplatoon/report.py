@@ -339,15 +339,15 @@ def _promise(row, promise: Mapping[str, Any], who: str = "the GP-MPC") -> str:
     finding :func:`mixedplatoon.safety_findings.promise`), and the share of runs below Delta
     at any step beside it."""
     q = _pct(promise["promised_rate"])
+    if promise["verdict"] == safety_findings.NONE_BELOW:
+        return f"no run of {who} fell below Delta: within its promise of at most {q}"
     verdict = {
         safety_findings.SIGNIFICANTLY_ABOVE: f"above its promise of at most 1 - p_def = {q}, "
                                              "significantly",
         safety_findings.ABOVE_WITHIN_INTERVAL: f"above its promise of at most 1 - p_def = {q}, "
                                                "but within the interval",
         safety_findings.WITHIN: f"within its promise of at most 1 - p_def = {q}",
-    }.get(promise["verdict"])
-    if verdict is None:
-        return f"no run of {who} fell below Delta: within its promise of at most {q}"
+    }[promise["verdict"]]
     per_run = "above" if promise["any_step_above"] else "at or below"
     return (f"{who}'s worst step (sample {int(row.worst_step)}) had "
             f"{_rate(row, 'max_step_violation_rate', 'max_step_ci_low', 'max_step_ci_high')} of "

@@ -773,7 +773,7 @@ def main(argv: list[str] | None = None) -> int:
     write_text_atomic(args.out, summary_markdown(args.results, config, expected, checks))
     inputs = [args.expected] + ([args.checks] if args.checks else [])
     inputs += sorted(p for v in config["run_variants"]
-                     for sub in ("identify", "gp", "tables", "safety")
+                     for sub in ("identify", "gp", "tables", "safety", "generalisation")
                      for p in (args.results / v / sub).glob("*.[cj]s[vo]*")
                      if p.name != "manifest.json")
     write_manifest(args.out.parent / "report", "report", inputs, [args.out],

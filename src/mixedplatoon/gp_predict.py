@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mixedplatoon.kernels import ScaledPoints, se_kernel
+
 KINDS = ("exact", "sparse")
 ARRAY_KEYS = ("points", "lengthscales", "alpha", "var_minus", "var_plus")
 SCALAR_KEYS = ("outputscale", "noise_variance", "mean_offset")
@@ -92,9 +94,7 @@ class GPPredictor:
             if getattr(self, key).ndim != 2 or getattr(self, key).shape[1] != m:
                 raise ValueError(f"GP predictor {key}: shape {getattr(self, key).shape}, "
                                  f"expected (r, {m})")
-        # Inputs scaled by the length scales once, so a call only subtracts and squares.
-        object.__setattr__(self, "_scaled_points", self.points / self.lengthscales)
-        object.__setattr__(self, "_inv_lengthscales", 1.0 / self.lengthscales)
+        object.__setattr__(self, "_scaled", ScaledPoints(self.points, self.lengthscales))
         # One product gives the mean and both variance terms: with e = exp(-0.5 |scaled diff|^2)
         # (so k = outputscale * e), e @ _weights = [mean, var_minus @ k, var_plus @ k], and
         # var = outputscale + (those last columns)^2 @ _signs.
@@ -105,7 +105,6 @@ class GPPredictor:
         weights[:, 1 + r:] = self.var_plus.T
         object.__setattr__(self, "_weights", self.outputscale * weights)
         object.__setattr__(self, "_signs", np.concatenate([-np.ones(r), np.ones(q)]))
-        object.__setattr__(self, "_neg_half", np.full(d, -0.5))
 
     @property
     def n_points(self) -> int:
@@ -117,8 +116,7 @@ class GPPredictor:
 
     def cross_kernel(self, x: np.ndarray) -> np.ndarray:
         """``k(x, points)`` for ``x`` of shape (n, d): an (n, m) array."""
-        diff = (x * self._inv_lengthscales)[:, None, :] - self._scaled_points[None, :, :]
-        return self.outputscale * np.exp(-0.5 * np.einsum("nmd,nmd->nm", diff, diff))
+        return self.outputscale * self._kernel_weights(x)
 
     def mean_one(self, x0: float, x1: float) -> float:
         """Posterior mean at the single input ``(x0, x1)``: ``mean_offset + k(x, points) @ alpha``.
@@ -177,10 +175,7 @@ class GPPredictor:
 
     def _kernel_weights(self, x: np.ndarray) -> np.ndarray:
         """``k(x, points) / outputscale`` for ``x`` of shape (n, d): an (n, m) array."""
-        # A few whole-array operations only: a small call is dominated by their overhead.
-        diff = (x * self._inv_lengthscales)[:, None, :] - self._scaled_points
-        diff *= diff
-        return np.exp(diff @ self._neg_half)
+        return self._scaled.unit_kernel(x)
 
     def _moments(self, projected: np.ndarray, include_noise: bool
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -274,8 +269,10 @@ def exact_mean_predictor(inputs: np.ndarray, targets: np.ndarray, lengthscales: 
 
     x = np.asarray(inputs, dtype=np.float64)
     lengthscales = np.asarray(lengthscales, dtype=np.float64)
+    # Differences scaled after subtracting (not ScaledPoints'): the bits of the predictors
+    # the sensitivity stage has always computed.
     d = (x[:, None, :] - x[None, :, :]) / lengthscales
-    k = outputscale * np.exp(-0.5 * np.sum(d * d, axis=-1))
+    k = se_kernel(np.sum(d * d, axis=-1), outputscale)
     k[np.diag_indices_from(k)] += noise_variance
     alpha = cho_solve(cho_factor(k, lower=True), np.asarray(targets, dtype=np.float64))
     empty = np.zeros((0, len(x)))
@@ -327,6 +324,7 @@ def gp_batch_function(predictor: GPPredictor, n_points: int, spread: str = "vari
     quad = predictor.var_plus.T @ predictor.var_plus - predictor.var_minus.T @ predictor.var_minus
 
     x_hv, x_last = ca.SX.sym("v_hv"), ca.SX.sym("v_last")
+    # kernels.se_kernel as a CasADi expression (symbolic: numpy cannot build it)
     k = ca.exp(-0.5 * ((x_hv * inv_ls[0] - ca.DM(scaled_points[:, 0])) ** 2
                        + (x_last * inv_ls[1] - ca.DM(scaled_points[:, 1])) ** 2))  # kernel / sf2
     mean = float(predictor.mean_offset) + ca.dot(k, ca.DM(sf2 * predictor.alpha))

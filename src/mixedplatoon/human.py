@@ -28,6 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from mixedplatoon.arx import ARX_ORDER, ArxModel
+from mixedplatoon.kernels import ScaledPoints, se_kernel
 
 
 class Plant(Protocol):
@@ -207,8 +208,8 @@ class GpMean:
     def __init__(self, gp):
         if gp.input_dim != 2:
             raise ValueError(f"GpMean: a GP of {gp.input_dim} inputs, expected 2")
-        inv = 1.0 / gp.lengthscales
-        scaled = gp.points / gp.lengthscales
+        points = ScaledPoints(gp.points, gp.lengthscales)
+        inv, scaled = points.inv_lengthscales, points.scaled
         self.inv0, self.inv1 = inv[0], inv[1]
         self.c0, self.c1 = np.ascontiguousarray(scaled[:, 0]), np.ascontiguousarray(scaled[:, 1])
         self.alpha = np.ascontiguousarray(gp.alpha)
@@ -236,9 +237,7 @@ class GpMean:
             np.subtract(s1[part, None], self.c1, out=b1)
             np.multiply(b1, b1, out=b1)
             np.add(b0, b1, out=b0)
-            np.multiply(-0.5, b0, out=b0)
-            np.exp(b0, out=b0)
-            np.multiply(self.outputscale, b0, out=b0)
+            se_kernel(b0, self.outputscale, out=b0)
             row_dots(b0, self.alpha, out[part])   # one BLAS dot per point, as mean_one's
         out += self.mean_offset
         return out

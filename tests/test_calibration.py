@@ -13,16 +13,23 @@ from scipy.stats import multivariate_normal
 
 from conftest import ROOT, synthetic_log
 from mixedplatoon import calibration as cal
+from mixedplatoon import constant_mean_gp as cmgp
 from mixedplatoon.arx import TransferFunction, discretise, free_run
 from mixedplatoon.config import load_config
-from mixedplatoon.gp import residual_data
+from mixedplatoon.kernels import se_kernel, squared_distances
 from mixedplatoon.provenance import sha256_of
+from mixedplatoon.scoring import residual_data
 
 #: The published runs' files and pinned checksums, as the pipeline reads them.
 PUBLISHED_RUNS = load_config(ROOT / "workflow/config.yaml")["published_runs"]
 
 #: The authors' identified transfer function (REFERENCE.md sec. 2): an input, not a result.
 AUTHORS_TF = TransferFunction(K=1.0, Tz=6.96, Tw=4.76, gamma=0.65, Td=0.512)
+def unit_kernel(a, b, lengthscale):
+    """The unit-variance isotropic SE kernel ``exp(-0.5 |a_i - b_j|^2 / l^2)``, (n, m)."""
+    return se_kernel(squared_distances(a, b) / lengthscale**2)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def one_blas_thread():
     """One BLAS thread if threadpoolctl is there: on a shared 2-core machine two OpenBLAS
@@ -54,10 +61,10 @@ def _synthetic_run_arrays(X, y, lengthscale, noise_to_signal) -> dict[str, np.nd
     av_velocities = np.column_stack([12.0 + 6.0 * np.sin(k / 20.0), 11.0 + 6.0 * np.sin(k / 23.0)])
     h_arx = 8.0 + 9.0 * np.sin(np.arange(cal.STEP_ROWS) / 15.0)     # negative stretches
     h_gp = np.zeros(cal.STEP_ROWS)
-    beta, alpha = cal.constant_mean_gp_weights(X, y, lengthscale, noise_to_signal)
+    beta, alpha = cmgp.constant_mean_gp_weights(X, y, lengthscale, noise_to_signal)
     for step in range(1, cal.STEP_ROWS):
         query = np.array([[h_gp[step - 1], av_velocities[step - 1, 1]]])
-        mu = beta + cal.se_kernel(query, X, lengthscale) @ alpha
+        mu = beta + unit_kernel(query, X, lengthscale) @ alpha
         h_gp[step] = max(0.0, h_arx[step] + mu[0])
     return {
         "AV_positions": np.cumsum(0.25 * av_velocities, axis=0),
@@ -89,32 +96,32 @@ def test_gls_weights_equal_a_dense_computation():
     beta_dense = ones @ inverse @ y / (ones @ inverse @ ones)
     alpha_dense = inverse @ (y - beta_dense)
 
-    beta, alpha = cal.constant_mean_gp_weights(X, y, lengthscale, ratio)
+    beta, alpha = cmgp.constant_mean_gp_weights(X, y, lengthscale, ratio)
     assert beta == pytest.approx(beta_dense, rel=1e-10)
     np.testing.assert_allclose(alpha, alpha_dense, rtol=1e-8, atol=1e-10)
     query = np.array([[0.0, 0.0], [5.0, 7.5], [19.0, 1.0]])
     qdiff = query[:, None, :] - X[None, :, :]
     mean_dense = beta_dense + np.exp(-0.5 * (qdiff**2).sum(-1) / lengthscale**2) @ alpha_dense
-    np.testing.assert_allclose(cal.constant_mean_gp_mean(X, y, lengthscale, ratio, query),
+    np.testing.assert_allclose(cmgp.constant_mean_gp_mean(X, y, lengthscale, ratio, query),
                                mean_dense, rtol=1e-9, atol=1e-12)
     # sigma_f^2 profiled: (y - beta)' A^-1 (y - beta) / n.
-    assert cal.profiled_outputscale(X, y, lengthscale, ratio) == pytest.approx(
+    assert cmgp.profiled_outputscale(X, y, lengthscale, ratio) == pytest.approx(
         (y - beta_dense) @ inverse @ (y - beta_dense) / len(y), rel=1e-10)
 
 
 def test_analytic_derivatives_match_finite_differences():
     X, y = _training_data(80, seed=4)
     query = _training_data(30, seed=5)[0]
-    gp = cal._ConstantMeanGP(X, y)
+    gp = cmgp.ConstantMeanGP(X, y)
     residuals = cal._MeanResiduals(gp, query, np.zeros(len(query)))
     theta, h = np.log([1.9, 0.2]), 1e-6
     central = np.column_stack([(residuals.residuals(theta + h * e)
                                 - residuals.residuals(theta - h * e)) / (2 * h)
                                for e in np.eye(2)])
     np.testing.assert_allclose(residuals.jacobian(theta), central, rtol=1e-5, atol=1e-8)
-    _, grad = cal._profiled_nlml(gp, theta)
-    central = [(cal._profiled_nlml(gp, theta + h * e)[0]
-                - cal._profiled_nlml(gp, theta - h * e)[0]) / (2 * h) for e in np.eye(2)]
+    _, grad = cmgp._profiled_nlml(gp, theta)
+    central = [(cmgp._profiled_nlml(gp, theta + h * e)[0]
+                - cmgp._profiled_nlml(gp, theta - h * e)[0]) / (2 * h) for e in np.eye(2)]
     np.testing.assert_allclose(grad, central, rtol=1e-5, atol=1e-6)
 
 
@@ -122,7 +129,7 @@ def test_ml2_maximises_the_full_marginal_likelihood():
     """The profiled objective is the Gaussian likelihood at (beta, sigma_f^2) profiled, and
     the fit is a maximum of it."""
     X, y = _training_data(120, seed=6)
-    fit = cal.fit_ml2(X, y, starts=[(1.0, 0.1), (5.0, 1.0)])
+    fit = cmgp.fit_ml2(X, y, starts=[(1.0, 0.1), (5.0, 1.0)])
     diff = X[:, None, :] - X[None, :, :]
 
     def log_likelihood(lengthscale, outputscale, noise, beta):
@@ -133,7 +140,7 @@ def test_ml2_maximises_the_full_marginal_likelihood():
     assert -fit.nlml == pytest.approx(best, rel=1e-9)
     assert fit.noise_variance == pytest.approx(fit.noise_to_signal * fit.outputscale)
     assert fit.outputscale == pytest.approx(
-        cal.profiled_outputscale(X, y, fit.lengthscale, fit.noise_to_signal), rel=1e-10)
+        cmgp.profiled_outputscale(X, y, fit.lengthscale, fit.noise_to_signal), rel=1e-10)
     for factors in ([1.05, 1, 1, 0], [0.95, 1, 1, 0], [1, 1.05, 1, 0], [1, 1, 0.95, 0],
                     [1, 1, 1.05, 0], [1, 1, 1, 0.02]):
         moved = log_likelihood(fit.lengthscale * factors[0], fit.outputscale * factors[1],
@@ -159,13 +166,13 @@ def test_calibration_recovers_a_known_plant_gp(tmp_path):
     assert fit.lengthscale == pytest.approx(TRUE_LENGTHSCALE_MPS, rel=1e-6)
     assert fit.noise_to_signal == pytest.approx(TRUE_NOISE_TO_SIGNAL, rel=1e-6)
     assert fit.beta == pytest.approx(
-        cal.constant_mean_gp_weights(X, y, TRUE_LENGTHSCALE_MPS, TRUE_NOISE_TO_SIGNAL)[0],
+        cmgp.constant_mean_gp_weights(X, y, TRUE_LENGTHSCALE_MPS, TRUE_NOISE_TO_SIGNAL)[0],
         rel=1e-8)
     assert fit.rms_mean_error_mps < 1e-9
 
-    ml2 = cal.fit_ml2(X, y, starts=[(1.0, 0.1)])
+    ml2 = cmgp.fit_ml2(X, y, starts=[(1.0, 0.1)])
     record = cal.calibration_record(
-        fit, ml2, outputscale=cal.profiled_outputscale(X, y, fit.lengthscale,
+        fit, ml2, outputscale=cmgp.profiled_outputscale(X, y, fit.lengthscale,
                                                        fit.noise_to_signal),
         sources=[run])
     record = json.loads(json.dumps(record))
@@ -281,22 +288,23 @@ def test_real_published_runs_are_reproduced(g1_mat):
 # --- the calibrated GP as the pipeline exports it ---------------------------------------------
 
 def test_export_with_a_mean_offset_equals_a_direct_gp_computation(tmp_path):
-    """gp.export_calibrated: mean beta + k A^-1 (y - beta), variance sf2 (1 - k_u A^-1 k_u')
+    """gp_export.export_calibrated: mean beta + k A^-1 (y - beta), variance sf2 (1 - k_u A^-1 k_u')
     (A = K_u + r I, unit kernel), in numpy, one point and CasADi alike."""
-    from mixedplatoon.gp import GPTrainingError, export_calibrated
+    from mixedplatoon.gp import export_calibrated
     from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
+    from mixedplatoon.scoring import GPTrainingError
 
     X, y = _training_data(80, seed=3)
     ls, ratio = 2.5, 0.3
-    beta, _ = cal.constant_mean_gp_weights(X, y, ls, ratio)
-    sf2 = cal.profiled_outputscale(X, y, ls, ratio)
+    beta, _ = cmgp.constant_mean_gp_weights(X, y, ls, ratio)
+    sf2 = cmgp.profiled_outputscale(X, y, ls, ratio)
     record = {"lengthscale": ls, "noise_to_signal": ratio, "outputscale": sf2, "beta": beta,
               "training_logs": ["a"]}
     predictor = export_calibrated(X, y, record, ["a"])
     assert predictor.mean_offset == pytest.approx(beta, abs=1e-12) and abs(beta) > 0.1
     q = np.random.default_rng(4).uniform(-5.0, 25.0, size=(7, 2))
-    a = cal.se_kernel(X, X, ls) + ratio * np.eye(len(y))
-    k = cal.se_kernel(q, X, ls)
+    a = unit_kernel(X, X, ls) + ratio * np.eye(len(y))
+    k = unit_kernel(q, X, ls)
     direct_mean = beta + k @ np.linalg.solve(a, y - beta)
     direct_var = sf2 * (1.0 - np.einsum("ij,ji->i", k, np.linalg.solve(a, k.T)))
     mean, var = predictor.predict(q)
@@ -318,24 +326,25 @@ def test_export_with_a_mean_offset_equals_a_direct_gp_computation(tmp_path):
         pytest.approx(beta, abs=1e-12)
 
 
-
 def test_calibrated_export_and_its_check_share_one_factorisation(monkeypatch):
-    """gp.calibrated_exact factorises K + r I once for the export and its check, and gives what
-    the export and the check give apart."""
-    from mixedplatoon import gp
+    """gp_stage.calibrated_exact factorises K + r I once for the export and its check, and
+    gives what the export and the check give apart."""
+    from mixedplatoon import gp as gp_export
+    from mixedplatoon.gp import calibrated_exact, check_points
 
     X, y = _training_data(60, seed=5)
     ls, ratio = 2.0, 0.2
     record = {"lengthscale": ls, "noise_to_signal": ratio, "beta": 0.0, "training_logs": ["a"],
-              "outputscale": cal.profiled_outputscale(X, y, ls, ratio)}
-    points = gp.check_points(X, 30, 0)
-    alone = gp.export_calibrated(X, y, record, ["b"])
-    error = gp.calibrated_export_error(alone, X, y, record, points)
+              "outputscale": cmgp.profiled_outputscale(X, y, ls, ratio)}
+    points = check_points(X, 30, 0)
+    alone = gp_export.export_calibrated(X, y, record, ["b"])
+    error = gp_export.calibrated_export_error(alone, X, y, record, points)
     calls = []
-    weights = gp.constant_mean_gp_weights
-    monkeypatch.setattr(gp, "constant_mean_gp_weights", lambda *a: calls.append(a) or weights(*a))
-    monkeypatch.setattr(cal, "constant_mean_gp_weights", lambda *a: calls.append(a) or weights(*a))
-    predictor, summary = gp.calibrated_exact(X, y, record, ["b"], points)
+    weights = cmgp.constant_mean_gp_weights
+    for module in (gp_export, cmgp):
+        monkeypatch.setattr(module, "constant_mean_gp_weights",
+                            lambda *a: calls.append(a) or weights(*a))
+    predictor, summary = calibrated_exact(X, y, record, ["b"], points)
     assert len(calls) == 1
     assert summary["export_error"] == error
     for key in ("alpha", "var_minus", "points"):

@@ -340,7 +340,7 @@ def test_cli_exports_the_calibrated_plant(tmp_path, arx_file, small_params):
     """exact.hyperparameters 'calibrated': the exact export is the constant-mean isotropic GP of
     the calibration record, the sparse GP approximates it (same offset); without the record
     the stage refuses to run."""
-    from mixedplatoon import calibration as cal
+    from mixedplatoon import constant_mean_gp as cmgp
 
     arx_path, model = arx_file
     dataset = synthetic_dataset(tmp_path / "data", model)
@@ -352,9 +352,9 @@ def test_cli_exports_the_calibrated_plant(tmp_path, arx_file, small_params):
     description = json.loads((dataset / "dataset.json").read_text())
     data = gp.residual_data(model, [logs[i] for i in description["train"]], 2, "published")
     ls, ratio = 3.0, 0.4
-    beta, _ = cal.constant_mean_gp_weights(data.inputs, data.targets_mps, ls, ratio)
+    beta, _ = cmgp.constant_mean_gp_weights(data.inputs, data.targets_mps, ls, ratio)
     record = {"lengthscale": ls, "noise_to_signal": ratio, "beta": beta,
-              "outputscale": cal.profiled_outputscale(data.inputs, data.targets_mps, ls, ratio),
+              "outputscale": cmgp.profiled_outputscale(data.inputs, data.targets_mps, ls, ratio),
               "training_logs": description["train"]}
     (tmp_path / "cal.json").write_text(json.dumps(record))
     out = tmp_path / "gp"
@@ -367,7 +367,7 @@ def test_cli_exports_the_calibrated_plant(tmp_path, arx_file, small_params):
     assert exact.mean_offset == pytest.approx(beta) == sparse.mean_offset
     np.testing.assert_allclose(exact.lengthscales, [ls, ls])
     q = data.inputs[::40]
-    np.testing.assert_allclose(exact.predict(q)[0], cal.constant_mean_gp_mean(
+    np.testing.assert_allclose(exact.predict(q)[0], cmgp.constant_mean_gp_mean(
         data.inputs, data.targets_mps, ls, ratio, q), atol=1e-9)
     np.testing.assert_allclose(sparse.lengthscales, [ls, ls])       # hyperparameters kept
     summary = json.loads((out / "training.json").read_text())

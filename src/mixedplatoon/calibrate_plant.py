@@ -14,7 +14,7 @@ training set under its parameters (scoring ``published``: the logs at their own 
 stride 5; :func:`mixedplatoon.scoring.residual_data`), so the calibration and the exported GP see
 the same data. Its length scale and noise-to-signal ratio are fitted to the implied means
 (:func:`~mixedplatoon.calibration.fit_to_implied_means`); the maximum-likelihood fit of the same
-family (:func:`~mixedplatoon.calibration.fit_ml2`) is recorded beside it, with how far its mean
+family (:func:`~mixedplatoon.constant_mean_gp.fit_ml2`) is recorded beside it, with how far its mean
 is from the published one.
 """
 
@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from mixedplatoon import calibration as cal
+from mixedplatoon import constant_mean_gp as cmgp
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.logs import LogValidationError, read_dataset
 from mixedplatoon.provenance import write_json_atomic, write_manifest
@@ -57,13 +58,13 @@ def calibrate(runs: list[cal.PublishedRun], inputs: np.ndarray, targets: np.ndar
           f"{fit.noise_to_signal:.6g}, beta {fit.beta:.6g} m/s, RMS error "
           f"{fit.rms_mean_error_mps:.3g} m/s ({fit_s:.1f} s)")
     started = time.perf_counter()
-    ml2 = cal.fit_ml2(inputs, targets, params["ml2_starts"])
-    ml2_rms = float(np.sqrt(np.mean((cal.constant_mean_gp_mean(
+    ml2 = cmgp.fit_ml2(inputs, targets, params["ml2_starts"])
+    ml2_rms = float(np.sqrt(np.mean((cmgp.constant_mean_gp_mean(
         inputs, targets, ml2.lengthscale, ml2.noise_to_signal, query) - means) ** 2)))
     print(f"calibrate_plant: ML-II of the same family: lengthscale {ml2.lengthscale:.6g} m/s, "
           f"ratio {ml2.noise_to_signal:.6g}; its mean is {ml2_rms:.3g} m/s RMS from the "
           f"published means ({time.perf_counter() - started:.1f} s)")
-    outputscale = cal.profiled_outputscale(inputs, targets, fit.lengthscale, fit.noise_to_signal)
+    outputscale = cmgp.profiled_outputscale(inputs, targets, fit.lengthscale, fit.noise_to_signal)
     return {**cal.calibration_record(fit, ml2, outputscale=outputscale,
                                      ml2_rms_mean_error_mps=ml2_rms, sources=runs),
             "seconds": fit_s}

@@ -49,7 +49,7 @@ import torch
 from scipy.optimize import minimize
 
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.calibration import constant_mean_gp_mean, constant_mean_gp_weights
+from mixedplatoon.constant_mean_gp import constant_mean_gp_mean, constant_mean_gp_weights
 from mixedplatoon.gp_predict import INPUT_NAMES, GPPredictor
 from mixedplatoon.logs import LogValidationError, read_dataset
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -570,7 +570,8 @@ def export_exact(inputs, targets, hyper: Hyperparameters) -> GPPredictor:
 
 #: ``gp.exact.hyperparameters``: the ARD zero-mean GP by maximum marginal likelihood (eq. 5-7),
 #: or the published plant's isotropic constant-mean GP with the hyperparameters recovered from
-#: the authors' closed-loop runs (:mod:`mixedplatoon.calibration`).
+#: the authors' closed-loop runs (:mod:`mixedplatoon.calibration`; the model is
+#: :mod:`mixedplatoon.constant_mean_gp`).
 EXACT_HYPERPARAMETERS = ("ml2", "calibrated")
 #: Largest |beta| difference (m/s) between a calibration and the GLS beta on this stage's data.
 CALIBRATION_BETA_TOL = 1e-9
@@ -578,7 +579,7 @@ CALIBRATION_BETA_TOL = 1e-9
 
 def calibrated_weights(inputs, targets, record: dict) -> tuple[float, np.ndarray]:
     """``(beta, alpha)`` of the constant-mean GP at the calibration's length scale and
-    noise-to-signal ratio (:func:`mixedplatoon.calibration.constant_mean_gp_weights`)."""
+    noise-to-signal ratio (:func:`mixedplatoon.constant_mean_gp.constant_mean_gp_weights`)."""
     return constant_mean_gp_weights(inputs, targets, float(record["lengthscale"]),
                                     float(record["noise_to_signal"]))
 
@@ -612,7 +613,7 @@ def export_calibrated(inputs, targets, record: dict, train_logs,
 def calibrated_export_error(predictor: GPPredictor, inputs, targets, record: dict, x,
                             weights: tuple[float, np.ndarray] | None = None) -> dict:
     """Largest relative difference of the export's mean from a direct dense computation of the
-    constant-mean GP (:func:`mixedplatoon.calibration.constant_mean_gp_mean`, numpy/scipy; the
+    constant-mean GP (:func:`mixedplatoon.constant_mean_gp.constant_mean_gp_mean`, numpy/scipy; the
     export's weights come from torch) at ``x``. ``weights``: :func:`calibrated_weights`, if
     already computed."""
     direct = constant_mean_gp_mean(inputs, targets, float(record["lengthscale"]),

@@ -290,7 +290,7 @@ def test_real_published_runs_are_reproduced(g1_mat):
 def test_export_with_a_mean_offset_equals_a_direct_gp_computation(tmp_path):
     """gp_export.export_calibrated: mean beta + k A^-1 (y - beta), variance sf2 (1 - k_u A^-1 k_u')
     (A = K_u + r I, unit kernel), in numpy, one point and CasADi alike."""
-    from mixedplatoon.gp import export_calibrated
+    from mixedplatoon.gp_export import export_calibrated
     from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
     from mixedplatoon.scoring import GPTrainingError
 
@@ -329,8 +329,9 @@ def test_export_with_a_mean_offset_equals_a_direct_gp_computation(tmp_path):
 def test_calibrated_export_and_its_check_share_one_factorisation(monkeypatch):
     """gp_stage.calibrated_exact factorises K + r I once for the export and its check, and
     gives what the export and the check give apart."""
-    from mixedplatoon import gp as gp_export
-    from mixedplatoon.gp import calibrated_exact, check_points
+    from mixedplatoon import gp_export
+    from mixedplatoon.gp_data import check_points
+    from mixedplatoon.gp_stage import calibrated_exact
 
     X, y = _training_data(60, seed=5)
     ls, ratio = 2.0, 0.2

@@ -14,13 +14,35 @@ from conftest import ROOT, synthetic_log
 from mixedplatoon import gp
 from mixedplatoon.arx import ArxModel, TransferFunction, discretise, free_run
 from mixedplatoon.config import load_config, stage_params
+from mixedplatoon.gp_data import Hyperparameters, check_training_data, log_box
+from mixedplatoon.gp_exact import _ExactObjective, exact_nlml, fit_exact
+from mixedplatoon.gp_export import export_exact, export_sparse
 from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function, lagged_inputs
+from mixedplatoon.gp_reference import (
+    exact_gpytorch_model,
+    gpytorch_nlml,
+    gpytorch_posterior,
+    model_hyperparameters,
+    sparse_gpytorch_model,
+)
+from mixedplatoon.gp_settings import ExactSettings, SparseSettings
+from mixedplatoon.gp_sparse import fit_sparse, initial_inducing_points, sparse_objective
 from mixedplatoon.logs import DatasetDescription, read_dataset, write_description, write_log
-from mixedplatoon.scoring import scored_log
+from mixedplatoon.scoring import GPTrainingError, residual_data, scored_log
 
-HYPER = gp.Hyperparameters(lengthscales=(2.5, 4.0), outputscale=1.7, noise_variance=0.04)
+HYPER = Hyperparameters(lengthscales=(2.5, 4.0), outputscale=1.7, noise_variance=0.04)
 #: Relative agreement of the exported predictors with GPyTorch (the issue's 1e-8).
 RTOL = 1e-8
+
+
+def exact_settings(params: dict) -> ExactSettings:
+    """The record of the stage parameters' ``exact`` part."""
+    return ExactSettings.from_params(params["exact"])
+
+
+def sparse_settings(params: dict) -> SparseSettings:
+    """The record of the stage parameters' ``sparse`` part."""
+    return SparseSettings.from_params(params["sparse"])
 
 
 def smooth_function(a: np.ndarray) -> np.ndarray:
@@ -98,48 +120,48 @@ def test_residuals_are_what_the_free_running_arx_misses():
 def test_residual_data_concatenates_the_logs_then_takes_every_stride_th_point():
     model = ArxModel(0.1, (0.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))   # v[k] = u[k-1]
     logs = [synthetic_log(f"{s}_AA", np.full(41, float(s)), np.arange(41.0)) for s in (1, 2)]
-    data = gp.residual_data(model, logs, 5)
+    data = residual_data(model, logs, 5)
     parts = [scored_log(model, log, "pipeline").residuals() for log in logs]
     every = np.concatenate([p[1] for p in parts])
     assert data.n_points == len(range(0, 80, 5))
     np.testing.assert_array_equal(data.targets_mps, every[::5])
     assert data.log_ids == ("1_AA", "2_AA")
-    with pytest.raises(gp.GPTrainingError, match="stride"):
-        gp.residual_data(model, logs, 0)
+    with pytest.raises(GPTrainingError, match="stride"):
+        residual_data(model, logs, 0)
 
 
 def test_training_set_with_a_nan_is_refused_naming_row_and_column(data, small_params):
     inputs, targets = data[0].copy(), data[1].copy()
     inputs[3, 1] = np.nan
-    with pytest.raises(gp.GPTrainingError, match=r"row 3, column 'v_av2_prev_mps'.*finite"):
-        gp.check_training_data(inputs, targets, 10)
-    with pytest.raises(gp.GPTrainingError, match="finite"):
-        gp.fit_exact(inputs, targets, small_params["exact"])
+    with pytest.raises(GPTrainingError, match=r"row 3, column 'v_av2_prev_mps'.*finite"):
+        check_training_data(inputs, targets, 10)
+    with pytest.raises(GPTrainingError, match="finite"):
+        fit_exact(inputs, targets, exact_settings(small_params))
     targets[7] = np.inf
-    with pytest.raises(gp.GPTrainingError, match=r"row 7, column 'target'"):
-        gp.check_training_data(data[0], targets, 10)
+    with pytest.raises(GPTrainingError, match=r"row 7, column 'target'"):
+        check_training_data(data[0], targets, 10)
 
 
 def test_too_few_training_points_are_refused(data, small_params):
-    with pytest.raises(gp.GPTrainingError, match=r"5 point\(s\); expected at least 50.*min_points"):
-        gp.check_training_data(data[0][:5], data[1][:5], 50)
-    with pytest.raises(gp.GPTrainingError, match="at least 13"):
-        gp.fit_sparse(data[0][:12], data[1][:12], HYPER, small_params["sparse"], 0)
+    with pytest.raises(GPTrainingError, match=r"5 point\(s\); expected at least 50.*min_points"):
+        check_training_data(data[0][:5], data[1][:5], 50)
+    with pytest.raises(GPTrainingError, match="at least 13"):
+        fit_sparse(data[0][:12], data[1][:12], HYPER, sparse_settings(small_params), 0)
 
 
 def test_malformed_training_set_is_refused(data):
-    with pytest.raises(gp.GPTrainingError, match="same n"):
-        gp.check_training_data(data[0], data[1][:-1], 10)
+    with pytest.raises(GPTrainingError, match="same n"):
+        check_training_data(data[0], data[1][:-1], 10)
 
 
 # --- objectives ------------------------------------------------------------------------------
 
 def test_exact_objective_is_gpytorch_marginal_likelihood_with_its_gradient(data):
     inputs, targets = data
-    model = gp.exact_gpytorch_model(inputs, targets, HYPER)
-    assert gp.exact_nlml(inputs, targets, HYPER) == pytest.approx(gp.gpytorch_nlml(model),
+    model = exact_gpytorch_model(inputs, targets, HYPER)
+    assert exact_nlml(inputs, targets, HYPER) == pytest.approx(gpytorch_nlml(model),
                                                                    rel=1e-10)
-    objective = gp._ExactObjective(inputs, targets)
+    objective = _ExactObjective(inputs, targets)
     theta = HYPER.to_log()
     _, grad = objective(theta)
     for j in range(len(theta)):
@@ -152,9 +174,9 @@ def test_exact_objective_is_gpytorch_marginal_likelihood_with_its_gradient(data)
 def test_vfe_objective_is_gpytorch_sgpr_objective(data):
     inputs, targets = data
     inducing = inputs[::20] + 0.1
-    model = gp.sparse_gpytorch_model(inputs, targets, HYPER, inducing)
-    value = gp.sparse_objective(inputs, targets, inducing, HYPER, "vfe")
-    assert value == pytest.approx(gp.gpytorch_nlml(model), rel=1e-10)
+    model = sparse_gpytorch_model(inputs, targets, HYPER, inducing)
+    value = sparse_objective(inputs, targets, inducing, HYPER, "vfe")
+    assert value == pytest.approx(gpytorch_nlml(model), rel=1e-10)
 
 
 def test_fitc_objective_is_the_fitc_log_likelihood(data):
@@ -169,36 +191,36 @@ def test_fitc_objective_is_the_fitc_log_likelihood(data):
     q = kuf.T @ np.linalg.solve(kernel(inducing, inducing), kuf)
     cov = q + np.diag(HYPER.outputscale - np.diag(q) + HYPER.noise_variance)
     expected = -multivariate_normal(np.zeros(len(targets)), cov).logpdf(targets)
-    value = gp.sparse_objective(inputs, targets, inducing, HYPER, "fitc")
+    value = sparse_objective(inputs, targets, inducing, HYPER, "fitc")
     assert value == pytest.approx(expected, rel=1e-9)
-    with pytest.raises(gp.GPTrainingError, match=r"sparse\.method"):
-        gp.sparse_objective(inputs, targets, inducing, HYPER, "dtc")
+    with pytest.raises(GPTrainingError, match=r"sparse\.method"):
+        sparse_objective(inputs, targets, inducing, HYPER, "dtc")
 
 
 # --- exported predictors ---------------------------------------------------------------------
 
 def test_exported_exact_predictor_matches_the_gpytorch_posterior(data):
     inputs, targets = data
-    model = gp.exact_gpytorch_model(inputs, targets, HYPER)
-    predictor = gp.export_exact(inputs, targets, gp.model_hyperparameters(model))
+    model = exact_gpytorch_model(inputs, targets, HYPER)
+    predictor = export_exact(inputs, targets, model_hyperparameters(model))
     points = random_points()
-    assert_matches(predictor.predict(points), gp.gpytorch_posterior(model, points))
+    assert_matches(predictor.predict(points), gpytorch_posterior(model, points))
     assert predictor.kind == "exact" and predictor.n_points == len(targets)
 
 
 def test_exported_sparse_predictor_matches_the_gpytorch_posterior(data, small_params):
     inputs, targets = data
-    fit = gp.fit_sparse(inputs, targets, HYPER, small_params["sparse"], 0)
-    model = gp.sparse_gpytorch_model(inputs, targets, fit.hyper, fit.inducing_points)
-    predictor = gp.export_sparse(inputs, targets, gp.model_hyperparameters(model),
+    fit = fit_sparse(inputs, targets, HYPER, sparse_settings(small_params), 0)
+    model = sparse_gpytorch_model(inputs, targets, fit.hyper, fit.inducing_points)
+    predictor = export_sparse(inputs, targets, model_hyperparameters(model),
                                  fit.inducing_points)
     points = random_points()
-    assert_matches(predictor.predict(points), gp.gpytorch_posterior(model, points))
+    assert_matches(predictor.predict(points), gpytorch_posterior(model, points))
     assert predictor.kind == "sparse" and predictor.n_points == 12
 
 
 def test_predictor_survives_npz_and_one_point_calls_equal_batch_calls(data, tmp_path):
-    predictor = gp.export_sparse(*data, HYPER, data[0][::25])
+    predictor = export_sparse(*data, HYPER, data[0][::25])
     predictor.to_npz(tmp_path / "sparse.npz")
     loaded = GPPredictor.from_npz(tmp_path / "sparse.npz")
     points = random_points(7)
@@ -219,8 +241,8 @@ def test_predictor_survives_npz_and_one_point_calls_equal_batch_calls(data, tmp_
 @pytest.mark.parametrize("include_noise", [False, True])
 def test_numpy_and_casadi_predictors_agree(data, kind, include_noise):
     inputs, targets = data
-    predictor = (gp.export_exact(inputs, targets, HYPER) if kind == "exact"
-                 else gp.export_sparse(inputs, targets, HYPER, inputs[::20] + 0.1))
+    predictor = (export_exact(inputs, targets, HYPER) if kind == "exact"
+                 else export_sparse(inputs, targets, HYPER, inputs[::20] + 0.1))
     points = random_points(20)
     function = gp_batch_function(predictor, len(points), "variance", include_noise)
     mean, var = predictor.predict(points, include_noise=include_noise)
@@ -235,14 +257,14 @@ def test_numpy_and_casadi_predictors_agree(data, kind, include_noise):
 def test_training_recovers_a_known_smooth_function(small_params):
     noise_std = 0.1
     inputs, targets = synthetic_residuals(300, seed=2, noise_std=noise_std)
-    exact = gp.fit_exact(inputs, targets, small_params["exact"])
+    exact = fit_exact(inputs, targets, exact_settings(small_params))
     assert exact.hyper.noise_variance == pytest.approx(noise_std**2, rel=0.5)
-    sparse = gp.fit_sparse(inputs, targets, exact.hyper, small_params["sparse"], 0,
-                           gp._log_box(inputs, targets, small_params["exact"]["bounds"]))
+    sparse = fit_sparse(inputs, targets, exact.hyper, sparse_settings(small_params), 0,
+                           log_box(inputs, targets, small_params["exact"]["bounds"]))
     grid = np.random.default_rng(3).uniform(1.0, 19.0, size=(400, 2))
     truth = smooth_function(grid)
-    for predictor in (gp.export_exact(inputs, targets, exact.hyper),
-                      gp.export_sparse(inputs, targets, sparse.hyper, sparse.inducing_points)):
+    for predictor in (export_exact(inputs, targets, exact.hyper),
+                      export_sparse(inputs, targets, sparse.hyper, sparse.inducing_points)):
         mean, var = predictor.predict(grid)
         error = mean - truth
         assert np.sqrt(np.mean(error**2)) < noise_std, predictor.kind
@@ -252,41 +274,41 @@ def test_training_recovers_a_known_smooth_function(small_params):
 
 def test_training_with_one_seed_is_repeatable(data, small_params):
     inputs, targets = data
-    first = gp.fit_exact(inputs, targets, small_params["exact"])
-    second = gp.fit_exact(inputs, targets, small_params["exact"])
+    first = fit_exact(inputs, targets, exact_settings(small_params))
+    second = fit_exact(inputs, targets, exact_settings(small_params))
     assert first.hyper == second.hyper and first.nlml == second.nlml
-    sparse = [gp.fit_sparse(inputs, targets, first.hyper, small_params["sparse"], 7)
+    sparse = [fit_sparse(inputs, targets, first.hyper, sparse_settings(small_params), 7)
               for _ in range(2)]
     assert sparse[0].hyper == sparse[1].hyper
     np.testing.assert_array_equal(sparse[0].inducing_points, sparse[1].inducing_points)
-    other = gp.fit_sparse(inputs, targets, first.hyper, small_params["sparse"], 8)
+    other = fit_sparse(inputs, targets, first.hyper, sparse_settings(small_params), 8)
     assert not np.array_equal(other.inducing_points, sparse[0].inducing_points)
 
 
 def test_exact_training_keeps_the_best_start(data, small_params):
     inputs, targets = data
-    fit = gp.fit_exact(inputs, targets, small_params["exact"])
+    fit = fit_exact(inputs, targets, exact_settings(small_params))
     assert len(fit.starts) == len(small_params["exact"]["starts"])
-    assert fit.nlml <= gp.exact_nlml(inputs, targets, HYPER)
-    assert fit.nlml == pytest.approx(gp.exact_nlml(inputs, targets, fit.hyper), rel=1e-12)
+    assert fit.nlml <= exact_nlml(inputs, targets, HYPER)
+    assert fit.nlml == pytest.approx(exact_nlml(inputs, targets, fit.hyper), rel=1e-12)
 
 
 def test_sparse_without_refit_keeps_the_given_hyperparameters(data, small_params):
     params = dict(small_params["sparse"], method="fitc", refit_hyperparameters=False,
                   restarts=1, max_iterations=30)
-    fit = gp.fit_sparse(*data, HYPER, params, 0)
+    fit = fit_sparse(*data, HYPER, SparseSettings.from_params(params), 0)
     assert fit.hyper == HYPER and fit.method == "fitc"
     assert fit.objective == pytest.approx(
-        gp.sparse_objective(*data, fit.inducing_points, HYPER, "fitc"), rel=1e-12)
+        sparse_objective(*data, fit.inducing_points, HYPER, "fitc"), rel=1e-12)
 
 
 def test_initial_inducing_points_are_distinct_training_inputs(data):
     points = np.unique(data[0], axis=0)
-    chosen = gp.initial_inducing_points(points, 20, np.random.default_rng(0))
+    chosen = initial_inducing_points(points, 20, np.random.default_rng(0))
     assert len(np.unique(chosen, axis=0)) == 20
     assert all((points == row).all(axis=1).any() for row in chosen)
-    with pytest.raises(gp.GPTrainingError, match="distinct"):
-        gp.initial_inducing_points(np.zeros((30, 2)), 3, np.random.default_rng(0))
+    with pytest.raises(GPTrainingError, match="distinct"):
+        initial_inducing_points(np.zeros((30, 2)), 3, np.random.default_rng(0))
 
 
 # --- command line ----------------------------------------------------------------------------
@@ -350,7 +372,7 @@ def test_cli_exports_the_calibrated_plant(tmp_path, arx_file, small_params):
     params["sparse"].update(method="fitc", refit_hyperparameters=False)
     _, logs = read_dataset(dataset)
     description = json.loads((dataset / "dataset.json").read_text())
-    data = gp.residual_data(model, [logs[i] for i in description["train"]], 2, "published")
+    data = residual_data(model, [logs[i] for i in description["train"]], 2, "published")
     ls, ratio = 3.0, 0.4
     beta, _ = cmgp.constant_mean_gp_weights(data.inputs, data.targets_mps, ls, ratio)
     record = {"lengthscale": ls, "noise_to_signal": ratio, "beta": beta,
@@ -406,9 +428,9 @@ def test_reference_residual_data_has_the_authors_2150_points(g1_logs, gp_params)
     config = load_config(ROOT / "workflow" / "config.yaml")
     train = config["dataset"]["train"]
     model = discretise(TransferFunction(1.0, 6.96, 4.76, 0.65, 0.512), 0.1)
-    data = gp.residual_data(model, [g1_logs[i] for i in train], gp_params["stride"])
+    data = residual_data(model, [g1_logs[i] for i in train], gp_params["stride"])
     assert data.n_points == pytest.approx(2150, abs=10)
-    gp.check_training_data(data.inputs, data.targets_mps, gp_params["min_points"])
+    check_training_data(data.inputs, data.targets_mps, gp_params["min_points"])
 
 
 def test_gp_on_the_consistent_variant_beats_the_arx_on_every_test_log(g1_logs):
@@ -416,10 +438,10 @@ def test_gp_on_the_consistent_variant_beats_the_arx_on_every_test_log(g1_logs):
     params = stage_params(config, "consistent", "gp")
     torch.manual_seed(params["seed"])
     model = discretise(TransferFunction(1.03, 4.8, 4.0, 0.65, 0.46), 0.25)
-    data = gp.residual_data(model, [g1_logs[i] for i in config["dataset"]["train"]],
+    data = residual_data(model, [g1_logs[i] for i in config["dataset"]["train"]],
                             params["stride"])
-    exact = gp.fit_exact(data.inputs, data.targets_mps, params["exact"])
-    predictor = gp.export_exact(data.inputs, data.targets_mps, exact.hyper)
+    exact = fit_exact(data.inputs, data.targets_mps, exact_settings(params))
+    predictor = export_exact(data.inputs, data.targets_mps, exact.hyper)
     from mixedplatoon.evaluate import predict_log, rmse_table
 
     table = rmse_table([predict_log(model, {"exact": predictor, "sparse": predictor},

@@ -1,12 +1,20 @@
 """A corrupt artifact is refused by its reader with the file's path and what was expected,
-never with a bare library error (issue 21): a truncated predictor, a broken ARX model."""
+never with a bare library error (issue 21): a truncated predictor, a broken ARX model, the
+shared readers of :mod:`mixedplatoon.artifacts` and the stages that read through them."""
 
 from __future__ import annotations
 
+import numpy as np
+import pandas as pd
 import pytest
 
+from mixedplatoon.artifacts import ArtifactError, open_npz, read_csv, read_json
 from mixedplatoon.arx import ArxModel
+from mixedplatoon.closed_loop_tables import read_run
+from mixedplatoon.contract import trace_columns
 from mixedplatoon.gp_predict import GPPredictor
+from mixedplatoon.human import PredictiveStdGrid
+from mixedplatoon.platoon import Scenario
 
 
 @pytest.mark.parametrize("content", [b"PK\x03\x04 truncated", b"", b"not a zip file"])
@@ -23,3 +31,70 @@ def test_a_broken_arx_model_is_named(tmp_path, content):
     path.write_text(content)
     with pytest.raises(ValueError, match=rf"^{path}: not a readable ARX model"):
         ArxModel.read(path)
+
+
+# --- the shared readers (mixedplatoon.artifacts) and the stages that use them ---------------
+
+@pytest.mark.parametrize(("content", "why"), [
+    ("", "JSONDecodeError"), ('{"a": 1', "JSONDecodeError"), ("[1, 2]", "a JSON list"),
+    ('{"a": 1}', "missing keys ['b']"),
+])
+def test_read_json_names_the_file_and_the_writer(tmp_path, content, why):
+    path = tmp_path / "run.json"
+    path.write_text(content)
+    with pytest.raises(ArtifactError) as refused:
+        read_json(path, "run record", "the closed loop", ["a", "b"])
+    message = str(refused.value)
+    assert message.startswith(f"{path}: not a readable run record (") and why in message
+    assert message.endswith("; rerun the closed loop")
+
+
+def test_read_json_of_a_missing_file(tmp_path):
+    with pytest.raises(ArtifactError, match=rf"^{tmp_path / 'x.json'}: not a readable .*"
+                                            "FileNotFoundError"):
+        read_json(tmp_path / "x.json", "record", "a stage")
+
+
+@pytest.mark.parametrize(("content", "why"), [
+    ("", "EmptyDataError"), ("a,b\n1,2\n", "missing columns ['c']"),
+    ('a,b,c\n1,"2\n', "ParserError"),
+])
+def test_read_csv_names_the_file(tmp_path, content, why):
+    path = tmp_path / "rows.csv"
+    path.write_text(content)
+    with pytest.raises(ArtifactError) as refused:
+        read_csv(path, "batch table", "simulate_safety_batch", ["a", "c"])
+    assert str(refused.value).startswith(f"{path}: not a readable batch table (")
+    assert why in str(refused.value)
+
+
+def test_open_npz_refuses_a_single_array_and_a_missing_one(tmp_path):
+    single, archive = tmp_path / "one.npy", tmp_path / "two.npz"
+    np.save(single, np.zeros(3))
+    np.savez(archive, low=np.zeros(2))
+    with pytest.raises(ArtifactError, match="one array, not an .npz archive"):
+        with open_npz(single, "grid", "prepare"):
+            pass
+    with pytest.raises(ArtifactError, match=r"missing arrays \['step'\]"):
+        with open_npz(archive, "grid", "prepare", ["low", "step"]):
+            pass
+    with open_npz(archive, "grid", "prepare", ["low"]) as data:
+        assert data["low"].shape == (2,)
+
+
+def test_a_truncated_human_std_grid_is_named(tmp_path):
+    path = tmp_path / "human.npz"
+    path.write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(ArtifactError, match=rf"^{path}: not a readable predictive std grid"):
+        PredictiveStdGrid.from_npz(path)
+
+
+def test_a_broken_closed_loop_record_is_named(tmp_path):
+    scenario = Scenario.from_config("s", {"n_av": 1, "duration_s": 1.0,
+                                          "reference_mps": [[0.0, 20.0]],
+                                          "initial_gaps_m": 20.0, "initial_velocities_mps": 20.0})
+    pd.DataFrame(columns=trace_columns(1)).to_csv(tmp_path / "gpmpc.csv", index=False)
+    (tmp_path / "gpmpc.json").write_text('{"timing": ')
+    with pytest.raises(ArtifactError, match=rf"^{tmp_path / 'gpmpc.json'}: not a readable "
+                                            "closed-loop run record"):
+        read_run(tmp_path, scenario, "gpmpc")

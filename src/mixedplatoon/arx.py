@@ -10,11 +10,12 @@ with ``v`` the HV velocity and ``u`` the velocity of the AV it follows (both m/s
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from mixedplatoon.artifacts import ArtifactError, read_json
 
 # python-control is imported where it is used: loading it (and scipy.signal with it) takes
 # about a second, which every job that only runs an ARX (the Monte Carlo's batches, the
@@ -88,11 +89,12 @@ class ArxModel:
     def read(cls, path: str | Path) -> ArxModel:
         """The model of an ``arx.json``; an unreadable or incomplete file is a ValueError
         naming it."""
+        record = read_json(path, "ARX model", "the identify stage", ("dt", "c", "b"))
         try:
-            return cls.from_json(json.loads(Path(path).read_text()))
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise ValueError(f"{path}: not a readable ARX model (keys dt, c, b; "
-                             f"{type(err).__name__}: {err}); rerun the identify stage") from None
+            return cls.from_json(record)
+        except (ValueError, TypeError) as err:
+            raise ArtifactError(f"{path}: not a readable ARX model ({type(err).__name__}: "
+                                f"{err}); rerun the identify stage") from None
 
 
 def discretise(tf: TransferFunction, dt_s: float) -> ArxModel:

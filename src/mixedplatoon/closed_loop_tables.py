@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.closed_loop_plots import plot_gap_overlay, plot_run
 from mixedplatoon.contract import CONTROLLERS, trace_columns
 from mixedplatoon.metrics import closed_loop_table, summarise
@@ -35,13 +36,9 @@ def read_run(run_dir: Path, scenario: Scenario, controller: str) -> tuple[pd.Dat
     csv, meta_path = run_dir / f"{controller}.csv", run_dir / f"{controller}.json"
     if not csv.is_file():
         raise ValueError(f"trace {csv} is missing (run the closed loop first)")
-    frame = pd.read_csv(csv, keep_default_na=False, na_values=[""])
-    if missing := sorted(set(trace_columns(scenario.n_av)) - set(frame.columns)):
-        raise ValueError(f"{csv} lacks columns {missing}")
-    meta = json.loads(meta_path.read_text())
-    if "timing" not in meta:
-        raise ValueError(f"{meta_path} has no 'timing' entry (written by an older "
-                         "simulate: rerun it)")
+    frame = read_csv(csv, "closed-loop trace", "simulate_platoon",
+                     trace_columns(scenario.n_av), keep_default_na=False, na_values=[""])
+    meta = read_json(meta_path, "closed-loop run record", "simulate_platoon", ["timing"])
     return frame, meta
 
 

@@ -33,11 +33,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from mixedplatoon.artifacts import open_npz
 from mixedplatoon.kernels import ScaledPoints, se_kernel
 
 KINDS = ("exact", "sparse")
@@ -203,19 +203,8 @@ class GPPredictor:
     def from_npz(cls, path: str | Path) -> GPPredictor:
         """Load and check an exported predictor; a file that is not one (truncated, not a
         zip archive, a missing array) is a ValueError naming the file."""
-        try:
-            data = np.load(path, allow_pickle=False)
-        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-            raise ValueError(f"{path}: not a readable exported GP predictor (.npz) "
-                             f"({type(err).__name__}: {err}); rerun the gp stage") from None
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError(f"{path}: not a readable exported GP predictor (.npz): it holds "
-                             "one array, not an archive; rerun the gp stage")
-        with data:
-            missing = [k for k in ("kind", *ARRAY_KEYS, *SCALAR_KEYS) if k not in data.files]
-            if missing:
-                raise ValueError(f"{path}: exported GP predictor lacks arrays {missing} "
-                                 "(written by an older gp stage? rerun it)")
+        with open_npz(path, "exported GP predictor (.npz)", "the gp stage",
+                      ("kind", *ARRAY_KEYS, *SCALAR_KEYS)) as data:
             arrays = {key: np.asarray(data[key], dtype=np.float64) for key in ARRAY_KEYS}
             scalars = {key: float(data[key]) for key in SCALAR_KEYS}
             return cls(kind=str(data["kind"]), **arrays, **scalars)

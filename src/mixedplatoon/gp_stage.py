@@ -8,13 +8,13 @@ process (a data split's job).
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from mixedplatoon.artifacts import read_json
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.gp_data import Hyperparameters, check_points, check_training_data, log_box
 from mixedplatoon.gp_exact import fit_exact
@@ -169,7 +169,8 @@ def exact_model(inputs, targets, params: GPSettings, calibration_path: Path | No
     """
     if params.exact.hyperparameters == "ml2":
         return ml2_exact(inputs, targets, params.exact, points)
-    record = json.loads(Path(calibration_path).read_text())
+    record = read_json(calibration_path, "plant calibration record", "calibrate_plant_gp",
+                       ("outputscale", "lengthscale", "noise_to_signal"))
     predictor, summary = calibrated_exact(inputs, targets, record, train_logs, points)
     summary["calibration"] = str(calibration_path)
     sf2 = float(record["outputscale"])

@@ -27,6 +27,7 @@ from typing import Protocol
 
 import numpy as np
 
+from mixedplatoon.artifacts import open_npz
 from mixedplatoon.arx import ARX_ORDER, ArxModel
 from mixedplatoon.kernels import ScaledPoints, se_kernel
 
@@ -335,10 +336,8 @@ class PredictiveStdGrid:
 
     @classmethod
     def from_npz(cls, path, gp=None) -> PredictiveStdGrid:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("low", "step", "values", "include_noise") if k not in data]
-            if missing:
-                raise ValueError(f"{path}: std grid lacks arrays {missing}")
+        with open_npz(path, "predictive std grid (.npz)", "prepare_safety_human",
+                      ("low", "step", "values", "include_noise")) as data:
             return cls(tuple(data["low"]), tuple(data["step"]), data["values"],
                        bool(data["include_noise"]), gp)
 

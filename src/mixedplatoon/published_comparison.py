@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.calibration import PublishedRun, read_published_run
 from mixedplatoon.contract import PUBLISHED_COMPARED, PUBLISHED_COMPARISON_COLUMNS
 from mixedplatoon.plotting import save_figure, subplots
@@ -146,9 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         compared, inputs = {}, []          # everything read and checked before anything is written
         for controller, path in paths.items():
             run = read_published_run(path, checksums[controller])
-            frame = pd.read_csv(args.run_dir / f"{controller}.csv", keep_default_na=False,
-                                na_values=[""])
-            meta = json.loads((args.run_dir / f"{controller}.json").read_text())
+            frame = read_csv(args.run_dir / f"{controller}.csv", "closed-loop trace",
+                             "simulate_platoon", keep_default_na=False, na_values=[""])
+            meta = read_json(args.run_dir / f"{controller}.json", "closed-loop run record",
+                             "simulate_platoon", ["loop_dt_s"])
             row = compare(frame, meta, run, controller, float(params["parting_mps"]),
                           float(meta["loop_dt_s"]))
             compared[controller] = frame, meta, run, row

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
 from mixedplatoon.monte_carlo import Cell, parse_step_ranges, write_rows
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -115,17 +116,17 @@ def collect_cell(safety_dir: Path, cell: Cell, batch_size: int, base_seed: int
     frames, records = [], []
     for index, first, count in cell.batches(batch_size, base_seed):
         folder = batch_dir(safety_dir, cell, index)
-        frame = pd.read_csv(folder / "rows.csv", keep_default_na=False,
-                            na_values={c: [""] for c in SAFETY_RUN_COLUMNS
-                                       if c != "violated_steps"})
-        if missing := sorted(set(SAFETY_RUN_COLUMNS) - set(frame.columns)):
-            raise ValueError(f"{folder / 'rows.csv'}: missing columns {missing}")
+        frame = read_csv(folder / "rows.csv", "Monte Carlo batch table",
+                         "simulate_safety_batch", SAFETY_RUN_COLUMNS, keep_default_na=False,
+                         na_values={c: [""] for c in SAFETY_RUN_COLUMNS
+                                    if c != "violated_steps"})
         expected = list(range(first, first + count))
         if frame["seed"].tolist() != expected:
             raise ValueError(f"{folder / 'rows.csv'}: seeds {frame['seed'].tolist()[:3]}...; "
                              f"expected {first} .. {first + count - 1} (rerun the batch)")
         frames.append(frame)
-        records.append(json.loads((folder / "run.json").read_text()))
+        records.append(read_json(folder / "run.json", "Monte Carlo batch record",
+                                 "simulate_safety_batch"))
     return pd.concat(frames, ignore_index=True), records
 
 

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from mixedplatoon import bands, checks, report
+from mixedplatoon import bands, checks, report, report_control
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.provenance import verify_manifests, write_manifest
 
@@ -520,9 +520,9 @@ def test_sensitivity_section_measures_each_case_against_the_configured_run():
         "controller": ["nominal", "gpmpc", "nominal", "gpmpc"],
         "final_p_av1": [100.0, 200.0, 110.0, 201.0], "final_p_av2": [90.0, 190.0, 90.0, 190.0],
         "final_p_hv": [80.0, 180.0, 80.0, 171.0]})
-    np.testing.assert_allclose(report.position_change(table), [0.0, 0.0, 0.10, 0.05])
+    np.testing.assert_allclose(report_control.position_change(table), [0.0, 0.0, 0.10, 0.05])
     paper = {"nominal": {"final_p_av1": 95.0, "final_p_av2": 90.0, "final_p_hv": 80.0}}
-    (line,) = report.paper_distance(table, paper)
+    (line,) = report_control.paper_distance(table, paper)
     assert line == ("- nominal: the configured run's final positions are at most 5.3 % from "
                     "the paper's.")
 

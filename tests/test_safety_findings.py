@@ -154,7 +154,7 @@ CONFIG = {"monte_carlo": {"base_seed": 0, "runs": "small"}, "variants": {"v": {}
 
 
 def test_the_summary_says_the_findings_in_words(tmp_path):
-    from mixedplatoon import report
+    from mixedplatoon import report_findings
     from mixedplatoon.provenance import write_json_atomic
 
     frame = table(row("nominal", mean_control_cost=100.0, **below(0.2, 0.15, 0.25),
@@ -166,10 +166,10 @@ def test_the_summary_says_the_findings_in_words(tmp_path):
     vdir = tmp_path / "v"
     (vdir / "tables").mkdir(parents=True)
     frame.to_csv(vdir / "tables/safety.csv", index=False)
-    assert "safety/findings.json is missing" in report.safety_section(vdir, CONFIG)
+    assert "safety/findings.json is missing" in report_findings.safety_section(vdir, CONFIG)
     write_json_atomic(vdir / "safety/findings.json",
                       sf.findings(frame, {"scenario": "s", "human": "h", "p_def": "0.95"}))
-    text = report.safety_section(vdir, CONFIG)
+    text = report_findings.safety_section(vdir, CONFIG)
     assert ("the GP-MPC is safer (the 95 % intervals do not overlap). The GP-MPC's worst step "
             "(sample 3) had 1.0 % [0.0 %, 4.0 %] of runs below Delta: within its promise of at "
             "most 1 - p_def = 5.0 % (counted per run, at any step, its share 2.0 % is at or "

@@ -1,0 +1,169 @@
+"""The summary's closed-loop sections: the scenarios' table, the sensitivity cases, the MPC
+solver benchmark and the controller scaling."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mixedplatoon.contract import CONTROLLERS
+from mixedplatoon.report_format import fmt, markdown_table, missing, read_csv, rel_diff
+
+COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps", "timing_repeats")
+
+
+def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    table = read_csv(vdir / "tables/closed_loop.csv")
+    if table is None:
+        return missing(vdir / "tables/closed_loop.csv")
+    parts = []
+    for scenario, group in table.groupby("scenario", sort=False):
+        published = paper["closed_loop"].get(scenario, {})
+        parts += [f"#### Scenario `{scenario}` ({int(group['n_av'].iloc[0])} AVs)", ""]
+        n_av = int(group["n_av"].iloc[0])
+        metrics = [f"final_p_av{i}" for i in range(1, n_av + 1)]
+        metrics += ["final_p_hv", "min_gap_av", "min_gap_hv", "mean_step_s", "median_step_s",
+                    "max_step_s", "std_step_s", "control_cost", "failed_steps"]
+        metrics += [c for c in group.columns if c not in metrics and c not in
+                    ("scenario", "controller", "n_av") and not c.startswith("final_p_av")]
+        header = ["metric"]
+        for controller in CONTROLLERS:
+            header += [controller] + ([f"paper {controller}", "rel. diff"] if published else [])
+        rows = []
+        for metric in metrics:
+            row = [metric]
+            for controller in CONTROLLERS:
+                match = group[group["controller"] == controller]
+                value = float(match[metric].iloc[0]) if len(match) and metric in match else None
+                if value is not None and metric in COUNT_COLUMNS:
+                    value = str(int(value))
+                row.append(value)
+                if published:
+                    ref = published.get(controller, {}).get(metric)
+                    row += [ref, rel_diff(value, ref)]
+            rows.append(row)
+        parts += [markdown_table(header, rows), ""]
+    return "\n".join(parts)
+
+
+def solver_benchmark_section(vdir: Path) -> str:
+    table = read_csv(vdir / "tables/mpc_solver_benchmark.csv")
+    if table is None:
+        return missing(vdir / "tables/mpc_solver_benchmark.csv")
+    rows = []
+    for r in table.itertuples():
+        built = "every step" if r.rebuilt_every_step else "once"
+        if isinstance(r.error, str) and r.error:
+            rows.append((r.solver, built, 0, "", "", "", "", f"not run: {r.error[:60]}..."))
+        else:
+            rows.append((r.solver, built, int(r.steps), r.mean_step_s, r.median_step_s,
+                         r.max_step_s, int(r.failed_steps), r.max_abs_accel_diff_mps2))
+    return "\n".join([
+        "Per-step time of each solver on the same recorded GP-MPC problems (`bench_mpc`); the "
+        "last column is the largest first-acceleration difference from the configured solver:",
+        "", markdown_table(["solver", "built", "steps", "mean (s)", "median (s)", "max (s)",
+                            "failed", "max accel diff (m/s^2)"], rows)])
+
+
+def scaling_section(vdir: Path) -> str:
+    """The scaling stage: median step per cell and case (``*``: timed on the config's fixed
+    sample of the cell's problems), the agreement of the formulations, and the fitted growth
+    exponents."""
+    table = read_csv(vdir / "tables/scaling.csv")
+    if table is None:
+        return missing(vdir / "tables/scaling.csv")
+    from mixedplatoon.scaling import growth_exponents
+
+    cases = list(dict.fromkeys(f"{r.formulation}/{r.solver}" for r in table.itertuples()))
+    cells = {}
+    for r in table.itertuples():
+        key = f"{r.formulation}/{r.solver}"
+        cells.setdefault((int(r.n_av), int(r.horizon)), {})[key] = (
+            f"{1e3 * r.median_step_s:.3g}" + ("*" if str(r.sampled) == "True" else "")
+            + (f" ({int(r.failed_steps)} failed)" if r.failed_steps else "")
+            if r.status == "ran" else "error")
+    rows = [(str(m), str(n), *(cells[(m, n)].get(c, "") for c in cases))
+            for m, n in sorted(cells)]
+    compared = table[(table["status"] == "ran") & (table["reference"] != "none")
+                     & (table["formulation"] == "sparse")]
+    parts = ["GP-MPC median step (ms) on the recorded closed-loop problems of a braking platoon "
+             "of n_av AVs (`analyse_controller_scaling`; warm-started from each case's own "
+             "previous plan; `*`: timed on the config's fixed sample of the cell's problems, "
+             "`sample_above_accelerations`; every configured cell runs on every machine):", "",
+             markdown_table(["n_av", "N", *cases], rows), ""]
+    if len(compared):
+        worst = compared.loc[compared["max_accel_diff"].idxmax()]
+        per_solver = "; ".join(
+            f"{solver} {fmt(float(group['max_accel_diff'].max()))}"
+            for solver, group in compared.groupby("solver", sort=False))
+        parts += [f"Sparse vs condensed plans on the same problems: largest first-acceleration "
+                  f"difference {fmt(float(worst['max_accel_diff']))} m/s^2 "
+                  f"({worst['solver']}, {int(worst['n_av'])} AVs, N = {int(worst['horizon'])}; "
+                  f"whole plans: {fmt(float(compared['max_plan_diff'].max()))}; per solver: "
+                  f"{per_solver}) over {int(compared['compared_steps'].sum())} problem "
+                  f"solves; {int(table['status'].eq('error').sum())} of {len(table)} rows "
+                  "ended in a solver error.", ""]
+    fits = growth_exponents(table)
+    parts += ["Growth exponents (log-log least squares slope of the median step):", "",
+              markdown_table(["case", "in N", "at", "over N", "in n_av", "at", "over n_av"],
+                             [(f"{f.formulation}/{f.solver}", f.exponent_N, f.N_fit_at, f.N_range,
+                               f.exponent_n_av, f.n_av_fit_at, f.n_av_range)
+                              for f in fits.itertuples()])]
+    return "\n".join(parts)
+
+
+def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    table = read_csv(vdir / "tables/closed_loop_sensitivity.csv")
+    if table is None:
+        return missing(vdir / "tables/closed_loop_sensitivity.csv")
+    scenario = str(table["scenario"].iloc[0])
+    published = paper["closed_loop"].get(scenario, {})
+    metrics = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "control_cost")
+    moved = position_change(table)
+    rows = []
+    for r, change in zip(table.itertuples(), moved):
+        ref = published.get(r.controller, {})
+        rows.append((r.case, r.controller,
+                     *(f"{fmt(getattr(r, m))} ({rel_diff(getattr(r, m), ref.get(m))})"
+                       if ref else fmt(getattr(r, m)) for m in metrics),
+                     f"{100 * change:.1f} %", int(r.failed_steps)))
+    return "\n".join([
+        f"What moves the closed-loop numbers (`{scenario}`; value and relative difference from "
+        "the paper; each case changes one thing of the configured run, the first case; "
+        "\"moved\" is the largest relative change of a final position from the configured "
+        "run's):", "",
+        markdown_table(["case", "controller", *metrics, "moved", "failed"], rows), "",
+        *paper_distance(table, published)])
+
+
+FINAL_POSITIONS = ("final_p_av1", "final_p_av2", "final_p_hv")
+
+
+def configured_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """The sensitivity table's configured run: the rows of its first case."""
+    return table[table["case"] == table["case"].iloc[0]]
+
+
+def position_change(table: pd.DataFrame) -> np.ndarray:
+    """Per row: the largest relative change of a final position from the configured run (the
+    table's first case) of the same controller."""
+    configured = configured_rows(table).set_index("controller")
+    base = configured.loc[table["controller"], list(FINAL_POSITIONS)].to_numpy()
+    return np.max(np.abs(table[list(FINAL_POSITIONS)].to_numpy() - base) / np.abs(base), axis=1)
+
+
+def paper_distance(table: pd.DataFrame, published: Mapping[str, Any]) -> list[str]:
+    """One line per controller with the paper's numbers: how far the configured run's final
+    positions are from them (largest relative difference)."""
+    lines = []
+    for r in configured_rows(table).itertuples():
+        ref = published.get(r.controller, {})
+        if all(m in ref for m in FINAL_POSITIONS):
+            off = max(abs(getattr(r, m) - ref[m]) / abs(ref[m]) for m in FINAL_POSITIONS)
+            lines.append(f"- {r.controller}: the configured run's final positions are at most "
+                         f"{100 * off:.1f} % from the paper's.")
+    return lines

@@ -1,0 +1,85 @@
+"""The summary's human-driver model sections: the transfer function and the ARX (stage
+``identify``), the GP correction's RMSE and prediction time (stage ``evaluate``)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from mixedplatoon.report_format import fmt, markdown_table, missing, read_csv, read_json, rel_diff
+
+TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
+
+
+def identify_section(vdir: Path, paper: Mapping[str, Any], test_logs: list[str]) -> str:
+    tf, arx = read_json(vdir / "identify/tf.json"), read_json(vdir / "identify/arx.json")
+    rmse = read_csv(vdir / "identify/arx_rmse.csv")
+    if tf is None or arx is None or rmse is None:
+        return missing(vdir / "identify")
+    parts = [
+        f"Transfer function (eq. 1), source `{tf['source']}`: fit RMSE on the driver-mean "
+        f"profiles {fmt(tf['fit_rmse'])} m/s; the authors' values on the same profiles "
+        f"{fmt(tf['reference_fit_rmse'])} m/s "
+        f"({rel_diff(tf['fit_rmse'], tf['reference_fit_rmse'])}).",
+        "",
+        markdown_table(["parameter", "pipeline", "paper", "rel. diff"],
+                       [(k, tf[k], paper["tf"][k], rel_diff(tf[k], paper["tf"][k]))
+                        for k in TF_KEYS]),
+        "",
+    ]
+    published = paper.get(f"arx_dt_{round(1000 * arx['dt'])}ms")
+    rows = []
+    for key in ("c", "b"):
+        for i, value in enumerate(arx[key]):
+            ref = published[key][i] if published else None
+            rows.append((f"{key}{i + 1}", f"{value:.4f}", "" if ref is None else f"{ref:.4f}",
+                         rel_diff(value, ref)))
+    note = ("the published coefficients at this dt" if published
+            else "no published coefficients at this dt")
+    parts += [f"ARX (eq. 2) at dt = {arx['dt']:g} s, beside {note}:", "",
+              markdown_table(["coefficient", "pipeline", "published", "rel. diff"], rows), ""]
+    parts += ["Free-running ARX RMSE on the test logs (m/s):", "",
+              markdown_table(["dataset", "pipeline", "paper", "rel. diff"],
+                             [(r.dataset, r.rmse, paper["rmse"]["arx"].get(r.dataset),
+                               rel_diff(r.rmse, paper["rmse"]["arx"].get(r.dataset)))
+                              for r in rmse.itertuples()])]
+    return "\n".join(parts)
+
+
+def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    rmse, timing = read_csv(vdir / "tables/rmse.csv"), read_csv(vdir / "tables/gp_timing.csv")
+    if rmse is None or timing is None:
+        return missing(vdir / "tables/rmse.csv")
+    rows = []
+    for r in rmse.itertuples():
+        ref = paper["rmse"].get(r.model, {}).get(r.dataset)
+        rows.append((r.model, r.dataset, r.rmse, ref, rel_diff(r.rmse, ref)))
+    parts = ["RMSE of the HV velocity (eq. 8, m/s) on the test logs:", "",
+             markdown_table(["model", "dataset", "pipeline", "paper", "rel. diff"], rows), ""]
+    mean = rmse[rmse["dataset"] == "mean"].set_index("model")["rmse"]
+    published_gain = paper["mean_rmse_improvement_over_arx"]
+    if {"arx", "gp_arx", "sparse_gp_arx"} <= set(mean.index):
+        parts += [f"Improvement over the ARX (mean RMSE): exact GP "
+                  f"{100 * (1 - mean['gp_arx'] / mean['arx']):.1f} % (paper "
+                  f"{100 * published_gain['gp_arx']:.2f} %), sparse GP "
+                  f"{100 * (1 - mean['sparse_gp_arx'] / mean['arx']):.1f} % (paper "
+                  f"{100 * published_gain['sparse_gp_arx']:.2f} %).", ""]
+    numpy_rows = timing["path"] == "numpy"
+    rows = [(r.model, r.path, int(r.points), r.seconds_per_call,
+             paper["gp_seconds_per_call"].get(r.model) if int(r.points) == 1 and
+             r.path == "numpy" else None)
+            for r in timing.itertuples()]
+    parts += ["Exported predictor, seconds per call (mean and variance; median after warm-up; "
+              "`numpy`: `GPPredictor.predict`, `controller`: the GP-MPC's compiled CasADi "
+              "batch; the paper's are MATLAB's `predict` on a laptop):", "",
+              markdown_table(["model", "path", "points", "pipeline (s)", "paper (s)"], rows)]
+    published = paper["gp_seconds_per_call"]
+    for points in sorted(set(timing["points"])):
+        at = timing[numpy_rows & (timing["points"] == points)].set_index("model")[
+            "seconds_per_call"]
+        if {"exact", "sparse"} <= set(at.index):
+            parts += ["", f"Exact/sparse time ratio (numpy) at {points} point(s): "
+                          f"{at['exact'] / at['sparse']:.1f}x (paper, one point: "
+                          f"{published['exact'] / published['sparse']:.1f}x)."]
+    return "\n".join(parts)

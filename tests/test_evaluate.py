@@ -95,6 +95,15 @@ def test_arx_rows_equal_the_identification_stage(predictors):
         evaluate.check_arx_rows(table, identified.iloc[1:], "arx_rmse.csv")
 
 
+def test_improvement_over_arx_is_one_minus_the_mean_rmse_ratio():
+    rmse = pd.DataFrame({"model": ["arx", "arx", "gp_arx", "gp_arx", "sparse_gp_arx"],
+                         "dataset": ["1_BB", "mean", "1_BB", "mean", "mean"],
+                         "rmse": [9.0, 2.0, 9.0, 1.5, 2.2]})
+    gain = evaluate.improvement_over_arx(rmse)
+    assert gain == pytest.approx({"gp_arx": 0.25, "sparse_gp_arx": -0.1})
+    assert evaluate.improvement_over_arx(rmse[rmse["model"] != "sparse_gp_arx"]) is None
+
+
 # --- timing ----------------------------------------------------------------------------------
 
 def test_timing_table_has_every_model_and_size(predictors):
@@ -107,6 +116,17 @@ def test_timing_table_has_every_model_and_size(predictors):
         ("exact", 1, "numpy"), ("exact", 7, "numpy"), ("sparse", 1, "numpy"),
         ("sparse", 1, "controller"), ("sparse", 7, "numpy"), ("sparse", 7, "controller")]
     assert (table["seconds_per_call"] > 0).all()
+
+
+def test_exact_sparse_time_ratio_per_point_count_on_the_numpy_path():
+    timing = pd.DataFrame(
+        [("exact", 7, 6e-3, "numpy"), ("sparse", 7, 2e-3, "numpy"), ("exact", 1, 4e-4, "numpy"),
+         ("sparse", 1, 1e-4, "numpy"), ("sparse", 1, 1e-6, "controller"),
+         ("exact", 30, 1e-2, "numpy")],
+        columns=["model", "points", "seconds_per_call", "path"])
+    ratios = evaluate.exact_sparse_time_ratios(timing)
+    assert list(ratios) == [1, 7]  # increasing points; 30 has no sparse row
+    assert ratios == pytest.approx({1: 4.0, 7: 3.0})
 
 
 def test_controller_path_computes_what_the_predictor_does(predictors):

@@ -213,6 +213,52 @@ def timing_table(predictors: dict[str, GPPredictor], inputs: np.ndarray,
     return pd.DataFrame(rows, columns=list(GP_TIMING_COLUMNS))
 
 
+
+# --- findings the summary states --------------------------------------------------------------
+def improvement_over_arx(rmse: pd.DataFrame) -> dict[str, float] | None:
+    """The GP models' improvement over the ARX in mean RMSE, ``1 - model / arx``.
+
+    Parameters
+    ----------
+    rmse : DataFrame
+        ``tables/rmse.csv`` as written (:func:`rmse_table`).
+
+    Returns
+    -------
+    dict or None
+        ``{"gp_arx": ..., "sparse_gp_arx": ...}`` (fractions; negative: worse than the ARX),
+        or None when a model's ``mean`` row is missing.
+    """
+    mean = rmse[rmse["dataset"] == "mean"].set_index("model")["rmse"]
+    if not set(MODELS) <= set(mean.index):
+        return None
+    return {model: float(1 - mean[model] / mean["arx"]) for model in MODELS if model != "arx"}
+
+
+def exact_sparse_time_ratios(timing: pd.DataFrame) -> dict[int, float]:
+    """How many times longer a call of the exact predictor takes than one of the sparse, per
+    number of query points, on the ``numpy`` path.
+
+    Parameters
+    ----------
+    timing : DataFrame
+        ``tables/gp_timing.csv`` as written (:func:`timing_table`).
+
+    Returns
+    -------
+    dict
+        ``{points: exact seconds per call / sparse seconds per call}``, in increasing
+        ``points``, for the numbers of points at which both were timed.
+    """
+    numpy_rows = timing[timing["path"] == "numpy"]
+    ratios = {}
+    for points in sorted(set(timing["points"])):
+        at = numpy_rows[numpy_rows["points"] == points].set_index("model")["seconds_per_call"]
+        if set(KINDS) <= set(at.index):
+            ratios[int(points)] = float(at["exact"] / at["sparse"])
+    return ratios
+
+
 # --- figures ---------------------------------------------------------------------------------
 
 def plot_log(p: LogPrediction, table: pd.DataFrame, band_sigma: float, stem):

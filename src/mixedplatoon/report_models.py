@@ -7,12 +7,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from mixedplatoon.evaluate import exact_sparse_time_ratios, improvement_over_arx
 from mixedplatoon.report_format import fmt, markdown_table, missing, read_csv, read_json, rel_diff
 
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
 
 
 def identify_section(vdir: Path, paper: Mapping[str, Any], test_logs: list[str]) -> str:
+    """The transfer function's parameters, the ARX coefficients and the ARX's RMSE on the
+    test logs, each beside the paper's."""
     tf, arx = read_json(vdir / "identify/tf.json"), read_json(vdir / "identify/arx.json")
     rmse = read_csv(vdir / "identify/arx_rmse.csv")
     if tf is None or arx is None or rmse is None:
@@ -48,6 +51,9 @@ def identify_section(vdir: Path, paper: Mapping[str, Any], test_logs: list[str])
 
 
 def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    """The models' RMSE beside the paper's, their improvement over the ARX, and the exported
+    predictors' time per call (:func:`mixedplatoon.evaluate.improvement_over_arx`,
+    :func:`~mixedplatoon.evaluate.exact_sparse_time_ratios`)."""
     rmse, timing = read_csv(vdir / "tables/rmse.csv"), read_csv(vdir / "tables/gp_timing.csv")
     if rmse is None or timing is None:
         return missing(vdir / "tables/rmse.csv")
@@ -57,15 +63,13 @@ def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
         rows.append((r.model, r.dataset, r.rmse, ref, rel_diff(r.rmse, ref)))
     parts = ["RMSE of the HV velocity (eq. 8, m/s) on the test logs:", "",
              markdown_table(["model", "dataset", "pipeline", "paper", "rel. diff"], rows), ""]
-    mean = rmse[rmse["dataset"] == "mean"].set_index("model")["rmse"]
-    published_gain = paper["mean_rmse_improvement_over_arx"]
-    if {"arx", "gp_arx", "sparse_gp_arx"} <= set(mean.index):
+    gain, published_gain = improvement_over_arx(rmse), paper["mean_rmse_improvement_over_arx"]
+    if gain is not None:
         parts += [f"Improvement over the ARX (mean RMSE): exact GP "
-                  f"{100 * (1 - mean['gp_arx'] / mean['arx']):.1f} % (paper "
+                  f"{100 * gain['gp_arx']:.1f} % (paper "
                   f"{100 * published_gain['gp_arx']:.2f} %), sparse GP "
-                  f"{100 * (1 - mean['sparse_gp_arx'] / mean['arx']):.1f} % (paper "
+                  f"{100 * gain['sparse_gp_arx']:.1f} % (paper "
                   f"{100 * published_gain['sparse_gp_arx']:.2f} %).", ""]
-    numpy_rows = timing["path"] == "numpy"
     rows = [(r.model, r.path, int(r.points), r.seconds_per_call,
              paper["gp_seconds_per_call"].get(r.model) if int(r.points) == 1 and
              r.path == "numpy" else None)
@@ -75,11 +79,7 @@ def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
               "batch; the paper's are MATLAB's `predict` on a laptop):", "",
               markdown_table(["model", "path", "points", "pipeline (s)", "paper (s)"], rows)]
     published = paper["gp_seconds_per_call"]
-    for points in sorted(set(timing["points"])):
-        at = timing[numpy_rows & (timing["points"] == points)].set_index("model")[
-            "seconds_per_call"]
-        if {"exact", "sparse"} <= set(at.index):
-            parts += ["", f"Exact/sparse time ratio (numpy) at {points} point(s): "
-                          f"{at['exact'] / at['sparse']:.1f}x (paper, one point: "
-                          f"{published['exact'] / published['sparse']:.1f}x)."]
+    for points, ratio in exact_sparse_time_ratios(timing).items():
+        parts += ["", f"Exact/sparse time ratio (numpy) at {points} point(s): {ratio:.1f}x "
+                      f"(paper, one point: {published['exact'] / published['sparse']:.1f}x)."]
     return "\n".join(parts)

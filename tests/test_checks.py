@@ -514,17 +514,12 @@ def test_verify_names_an_altered_result(results, tmp_path):
     assert "rmse.csv" in problem and "altered" in problem
 
 
-def test_sensitivity_section_measures_each_case_against_the_configured_run():
-    table = pd.DataFrame({
-        "case": ["as configured", "as configured", "slower plant", "slower plant"],
-        "controller": ["nominal", "gpmpc", "nominal", "gpmpc"],
-        "final_p_av1": [100.0, 200.0, 110.0, 201.0], "final_p_av2": [90.0, 190.0, 90.0, 190.0],
-        "final_p_hv": [80.0, 180.0, 80.0, 171.0]})
-    np.testing.assert_allclose(report_control.position_change(table), [0.0, 0.0, 0.10, 0.05])
-    paper = {"nominal": {"final_p_av1": 95.0, "final_p_av2": 90.0, "final_p_hv": 80.0}}
-    (line,) = report_control.paper_distance(table, paper)
-    assert line == ("- nominal: the configured run's final positions are at most 5.3 % from "
-                    "the paper's.")
+def test_sensitivity_section_says_how_far_the_configured_run_is_from_the_paper():
+    lines = report_control.paper_distance_lines({"nominal": 0.0526, "gpmpc": 0.1})
+    assert lines == ["- nominal: the configured run's final positions are at most 5.3 % from "
+                     "the paper's.",
+                     "- gpmpc: the configured run's final positions are at most 10.0 % from "
+                     "the paper's."]
 
 
 def test_check_scaling_expects_a_row_per_cell_within_each_case_s_max_accelerations(tmp_path):

@@ -125,6 +125,24 @@ def test_growth_exponents_are_log_log_slopes():
     assert fits["n_av_fit_at"] == "horizon = 20"
 
 
+def test_formulation_agreement_names_the_largest_differences_and_counts_errors():
+    columns = ["formulation", "solver", "n_av", "horizon", "status", "reference",
+               "max_accel_diff", "max_plan_diff", "compared_steps"]
+    rows = [("condensed", "daqp", 1, 6, "ran", "condensed/daqp", 0.0, 0.0, 10),
+            ("sparse", "piqp_native", 1, 6, "ran", "condensed/daqp", 2e-6, 5e-5, 10),
+            ("sparse", "piqp_native", 2, 6, "ran", "condensed/daqp", 7e-6, 1e-5, 10),
+            ("sparse", "dual_active_set", 1, 6, "ran", "condensed/daqp", 3e-6, 9e-5, 10),
+            ("sparse", "dual_active_set", 2, 6, "error", "condensed/daqp", np.nan, np.nan, 0),
+            ("sparse", "piqp_native", 50, 6, "ran", "none", 1.0, 1.0, 0)]
+    agreement = scaling.formulation_agreement(pd.DataFrame(rows, columns=columns))
+    assert agreement == {
+        "worst": {"solver": "piqp_native", "n_av": 2, "horizon": 6, "max_accel_diff": 7e-6},
+        "max_plan_diff": 9e-5, "per_solver": {"piqp_native": 7e-6, "dual_active_set": 3e-6},
+        "compared_steps": 30, "error_rows": 1, "rows": 6}
+    no_reference = pd.DataFrame(rows[-1:], columns=columns)
+    assert scaling.formulation_agreement(no_reference) is None
+
+
 def test_cli_writes_table_figure_and_manifest(gps, tmp_path):
     exact, sparse = gps
     exact.to_npz(tmp_path / "exact.npz")

@@ -7,9 +7,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import pandas as pd
-
 from mixedplatoon.contract import CONTROLLERS
 from mixedplatoon.report_format import fmt, markdown_table, missing, read_csv, rel_diff
 
@@ -17,6 +14,8 @@ COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps", "timing_repeats
 
 
 def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    """Per scenario: every metric of ``tables/closed_loop.csv`` for each controller, beside
+    the paper's where it has the scenario."""
     table = read_csv(vdir / "tables/closed_loop.csv")
     if table is None:
         return missing(vdir / "tables/closed_loop.csv")
@@ -51,6 +50,8 @@ def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
 
 
 def solver_benchmark_section(vdir: Path) -> str:
+    """Per solver of ``tables/mpc_solver_benchmark.csv``: its step times on the recorded
+    problems and how far its plans are from the configured solver's."""
     table = read_csv(vdir / "tables/mpc_solver_benchmark.csv")
     if table is None:
         return missing(vdir / "tables/mpc_solver_benchmark.csv")
@@ -71,12 +72,12 @@ def solver_benchmark_section(vdir: Path) -> str:
 
 def scaling_section(vdir: Path) -> str:
     """The scaling stage: median step per cell and case (``*``: timed on the config's fixed
-    sample of the cell's problems), the agreement of the formulations, and the fitted growth
-    exponents."""
+    sample of the cell's problems), the agreement of the formulations and the fitted growth
+    exponents (:func:`mixedplatoon.scaling.formulation_agreement`, ``growth_exponents``)."""
     table = read_csv(vdir / "tables/scaling.csv")
     if table is None:
         return missing(vdir / "tables/scaling.csv")
-    from mixedplatoon.scaling import growth_exponents
+    from mixedplatoon.scaling import formulation_agreement, growth_exponents
 
     cases = list(dict.fromkeys(f"{r.formulation}/{r.solver}" for r in table.itertuples()))
     cells = {}
@@ -88,24 +89,22 @@ def scaling_section(vdir: Path) -> str:
             if r.status == "ran" else "error")
     rows = [(str(m), str(n), *(cells[(m, n)].get(c, "") for c in cases))
             for m, n in sorted(cells)]
-    compared = table[(table["status"] == "ran") & (table["reference"] != "none")
-                     & (table["formulation"] == "sparse")]
     parts = ["GP-MPC median step (ms) on the recorded closed-loop problems of a braking platoon "
              "of n_av AVs (`analyse_controller_scaling`; warm-started from each case's own "
              "previous plan; `*`: timed on the config's fixed sample of the cell's problems, "
              "`sample_above_accelerations`; every configured cell runs on every machine):", "",
              markdown_table(["n_av", "N", *cases], rows), ""]
-    if len(compared):
-        worst = compared.loc[compared["max_accel_diff"].idxmax()]
-        per_solver = "; ".join(
-            f"{solver} {fmt(float(group['max_accel_diff'].max()))}"
-            for solver, group in compared.groupby("solver", sort=False))
+    agreement = formulation_agreement(table)
+    if agreement is not None:
+        worst = agreement["worst"]
+        per_solver = "; ".join(f"{solver} {fmt(diff)}"
+                               for solver, diff in agreement["per_solver"].items())
         parts += [f"Sparse vs condensed plans on the same problems: largest first-acceleration "
-                  f"difference {fmt(float(worst['max_accel_diff']))} m/s^2 "
-                  f"({worst['solver']}, {int(worst['n_av'])} AVs, N = {int(worst['horizon'])}; "
-                  f"whole plans: {fmt(float(compared['max_plan_diff'].max()))}; per solver: "
-                  f"{per_solver}) over {int(compared['compared_steps'].sum())} problem "
-                  f"solves; {int(table['status'].eq('error').sum())} of {len(table)} rows "
+                  f"difference {fmt(worst['max_accel_diff'])} m/s^2 "
+                  f"({worst['solver']}, {worst['n_av']} AVs, N = {worst['horizon']}; "
+                  f"whole plans: {fmt(agreement['max_plan_diff'])}; per solver: "
+                  f"{per_solver}) over {agreement['compared_steps']} problem "
+                  f"solves; {agreement['error_rows']} of {agreement['rows']} rows "
                   "ended in a solver error.", ""]
     fits = growth_exponents(table)
     parts += ["Growth exponents (log-log least squares slope of the median step):", "",
@@ -117,9 +116,15 @@ def scaling_section(vdir: Path) -> str:
 
 
 def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+    """Per case and controller of ``tables/closed_loop_sensitivity.csv``: the outcome beside
+    the paper's, how far it moved from the configured run, and how far that is from the
+    paper (:func:`mixedplatoon.sensitivity.position_change`, ``paper_distance``)."""
     table = read_csv(vdir / "tables/closed_loop_sensitivity.csv")
     if table is None:
         return missing(vdir / "tables/closed_loop_sensitivity.csv")
+    # Imported here, as the scaling stage below: the stage modules load CasADi.
+    from mixedplatoon.sensitivity import paper_distance, position_change
+
     scenario = str(table["scenario"].iloc[0])
     published = paper["closed_loop"].get(scenario, {})
     metrics = ("final_p_av1", "final_p_av2", "final_p_hv", "min_gap_hv", "control_cost")
@@ -137,33 +142,11 @@ def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
         "\"moved\" is the largest relative change of a final position from the configured "
         "run's):", "",
         markdown_table(["case", "controller", *metrics, "moved", "failed"], rows), "",
-        *paper_distance(table, published)])
+        *paper_distance_lines(paper_distance(table, published))])
 
 
-FINAL_POSITIONS = ("final_p_av1", "final_p_av2", "final_p_hv")
-
-
-def configured_rows(table: pd.DataFrame) -> pd.DataFrame:
-    """The sensitivity table's configured run: the rows of its first case."""
-    return table[table["case"] == table["case"].iloc[0]]
-
-
-def position_change(table: pd.DataFrame) -> np.ndarray:
-    """Per row: the largest relative change of a final position from the configured run (the
-    table's first case) of the same controller."""
-    configured = configured_rows(table).set_index("controller")
-    base = configured.loc[table["controller"], list(FINAL_POSITIONS)].to_numpy()
-    return np.max(np.abs(table[list(FINAL_POSITIONS)].to_numpy() - base) / np.abs(base), axis=1)
-
-
-def paper_distance(table: pd.DataFrame, published: Mapping[str, Any]) -> list[str]:
-    """One line per controller with the paper's numbers: how far the configured run's final
-    positions are from them (largest relative difference)."""
-    lines = []
-    for r in configured_rows(table).itertuples():
-        ref = published.get(r.controller, {})
-        if all(m in ref for m in FINAL_POSITIONS):
-            off = max(abs(getattr(r, m) - ref[m]) / abs(ref[m]) for m in FINAL_POSITIONS)
-            lines.append(f"- {r.controller}: the configured run's final positions are at most "
-                         f"{100 * off:.1f} % from the paper's.")
-    return lines
+def paper_distance_lines(distance: Mapping[str, float]) -> list[str]:
+    """One line per controller: how far the configured run's final positions are from the
+    paper's (:func:`mixedplatoon.sensitivity.paper_distance`)."""
+    return [f"- {controller}: the configured run's final positions are at most "
+            f"{100 * off:.1f} % from the paper's." for controller, off in distance.items()]

@@ -254,6 +254,42 @@ def growth_exponents(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def formulation_agreement(table: pd.DataFrame) -> dict[str, object] | None:
+    """How far the sparse formulation's plans are from the condensed reference's on the same
+    recorded problems, and how many rows ended in a solver error.
+
+    Parameters
+    ----------
+    table : DataFrame
+        ``tables/scaling.csv`` as written (:func:`scaling_table`).
+
+    Returns
+    -------
+    dict or None
+        ``worst``: the compared row with the largest first-acceleration difference
+        (``solver``, ``n_av``, ``horizon``, ``max_accel_diff``); ``max_plan_diff`` over every
+        compared row; ``per_solver``: each solver's largest first-acceleration difference (in
+        table order); ``compared_steps``: the problems compared in all; ``error_rows`` and
+        ``rows`` of the whole table. None when no sparse row that ran has a reference.
+    """
+    compared = table[(table["status"] == "ran") & (table["reference"] != "none")
+                     & (table["formulation"] == "sparse")]
+    if not len(compared):
+        return None
+    worst = compared.loc[compared["max_accel_diff"].idxmax()]
+    return {
+        "worst": {"solver": str(worst["solver"]), "n_av": int(worst["n_av"]),
+                  "horizon": int(worst["horizon"]),
+                  "max_accel_diff": float(worst["max_accel_diff"])},
+        "max_plan_diff": float(compared["max_plan_diff"].max()),
+        "per_solver": {str(solver): float(group["max_accel_diff"].max())
+                       for solver, group in compared.groupby("solver", sort=False)},
+        "compared_steps": int(compared["compared_steps"].sum()),
+        "error_rows": int(table["status"].eq("error").sum()),
+        "rows": len(table),
+    }
+
+
 def plot_scaling(table: pd.DataFrame, stem: Path) -> list[Path]:
     """Figure ``scaling_step_time``: small multiples, one panel per case (formulation/solver),
     the median step against the horizon N, one colour per platoon size; the dotted line is the

@@ -80,6 +80,61 @@ def sensitivity_table(arx: ArxModel, exact_gp, sparse_gp, residuals: tuple | Non
     return pd.DataFrame(rows).reindex(columns=["case", *columns])
 
 
+#: The final positions a case is measured by against the configured run and the paper.
+FINAL_POSITIONS = ("final_p_av1", "final_p_av2", "final_p_hv")
+
+
+def configured_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """The sensitivity table's configured run: the rows of its first case."""
+    return table[table["case"] == table["case"].iloc[0]]
+
+
+def position_change(table: pd.DataFrame) -> np.ndarray:
+    """How far each case moved the final positions from the configured run.
+
+    Parameters
+    ----------
+    table : DataFrame
+        ``tables/closed_loop_sensitivity.csv`` as written (:func:`sensitivity_table`).
+
+    Returns
+    -------
+    ndarray
+        Per row: the largest relative change of a final position (:data:`FINAL_POSITIONS`)
+        from the configured run's (the table's first case) of the same controller.
+    """
+    configured = configured_rows(table).set_index("controller")
+    base = configured.loc[table["controller"], list(FINAL_POSITIONS)].to_numpy()
+    return np.max(np.abs(table[list(FINAL_POSITIONS)].to_numpy() - base) / np.abs(base), axis=1)
+
+
+def paper_distance(table: pd.DataFrame, published: Mapping[str, Mapping[str, float]]
+                   ) -> dict[str, float]:
+    """How far the configured run's final positions are from the paper's, per controller.
+
+    Parameters
+    ----------
+    table : DataFrame
+        ``tables/closed_loop_sensitivity.csv`` as written.
+    published : mapping
+        The paper's closed-loop numbers of the table's scenario, per controller
+        (``expected.yaml``'s ``paper.closed_loop.<scenario>``).
+
+    Returns
+    -------
+    dict
+        ``{controller: largest relative difference of a final position}``, in table order,
+        for the controllers of which the paper gives every final position.
+    """
+    distance = {}
+    for r in configured_rows(table).itertuples():
+        ref = published.get(r.controller, {})
+        if all(m in ref for m in FINAL_POSITIONS):
+            distance[r.controller] = max(abs(getattr(r, m) - ref[m]) / abs(ref[m])
+                                         for m in FINAL_POSITIONS)
+    return distance
+
+
 def read_residuals(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(inputs, targets) of the GP stage's ``residuals.npz``."""
     with np.load(path, allow_pickle=False) as data:

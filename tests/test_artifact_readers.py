@@ -72,12 +72,12 @@ def test_open_npz_refuses_a_single_array_and_a_missing_one(tmp_path):
     single, archive = tmp_path / "one.npy", tmp_path / "two.npz"
     np.save(single, np.zeros(3))
     np.savez(archive, low=np.zeros(2))
-    with pytest.raises(ArtifactError, match="one array, not an .npz archive"):
-        with open_npz(single, "grid", "prepare"):
-            pass
-    with pytest.raises(ArtifactError, match=r"missing arrays \['step'\]"):
-        with open_npz(archive, "grid", "prepare", ["low", "step"]):
-            pass
+    with (pytest.raises(ArtifactError, match=r"one array, not an \.npz archive"),
+          open_npz(single, "grid", "prepare")):
+        pass
+    with (pytest.raises(ArtifactError, match=r"missing arrays \['step'\]"),
+          open_npz(archive, "grid", "prepare", ["low", "step"])):
+        pass
     with open_npz(archive, "grid", "prepare", ["low"]) as data:
         assert data["low"].shape == (2,)
 

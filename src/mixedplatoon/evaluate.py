@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon import arx as arx_model
+from mixedplatoon.artifacts import read_csv
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import GP_TIMING_COLUMNS
 from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
@@ -357,7 +358,8 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     predictions = [predict_log(model, predictors, logs[i], params["scoring"])
                    for i in description.test]
     table = rmse_table(predictions)
-    check_arx_rows(table, pd.read_csv(arx_rmse_path), str(arx_rmse_path))
+    check_arx_rows(table, read_csv(arx_rmse_path, "ARX RMSE table", "the identify stage"),
+                   str(arx_rmse_path))
     print("evaluate: RMSE on the test logs (m/s):")
     print(table.to_string(index=False, float_format="%.4f"))
 

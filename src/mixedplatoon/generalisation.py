@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from mixedplatoon.artifacts import read_csv
 from mixedplatoon.contract import RMSE_MODELS
 from mixedplatoon.logs import scenario_of
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -85,7 +86,8 @@ def collect(splits: Sequence[Mapping], paper_rmse: Path, paper_profiles_from: st
         if not path.is_file():
             raise GeneralisationError(f"{path}: split {split['name']!r}: RMSE table not found "
                                       "(run the split's evaluate job first)")
-        parts.append(split_rows(split, pd.read_csv(path), str(path), profiles_from))
+        table = read_csv(path, "RMSE table", f"split {split['name']!r}'s evaluate job")
+        parts.append(split_rows(split, table, str(path), profiles_from))
         read.append(path)
     return pd.concat(parts, ignore_index=True), read
 

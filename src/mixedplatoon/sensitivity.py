@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mixedplatoon.artifacts import open_npz
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.gp_predict import GPPredictor, exact_mean_predictor
 from mixedplatoon.metrics import closed_loop_table
@@ -137,9 +138,8 @@ def paper_distance(table: pd.DataFrame, published: Mapping[str, Mapping[str, flo
 
 def read_residuals(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(inputs, targets) of the GP stage's ``residuals.npz``."""
-    with np.load(path, allow_pickle=False) as data:
-        if "inputs" not in data.files or "targets" not in data.files:
-            raise ValueError(f"{path}: expected arrays 'inputs' and 'targets'")
+    with open_npz(path, "GP training set (.npz)", "the gp stage",
+                  ("inputs", "targets")) as data:
         return data["inputs"], data["targets"]
 
 

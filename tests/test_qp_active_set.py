@@ -181,11 +181,13 @@ def test_a_non_finite_cost_is_reported_not_called_infeasible():
     assert sol.status == "non-finite iterate" and sol.x is None
 
 
-def test_the_schur_inverse_follows_appends_removals_and_releases():
+def test_the_schur_inverse_follows_appends_removals_and_releases(monkeypatch):
     """The inverse of S kept by the active set (bordering on append, deletion on removal,
-    Sherman-Morrison on a released slack) stays the inverse, member by member."""
+    Sherman-Morrison on a released slack) stays the inverse, member by member (kept at
+    every size here: SMALL_SCHUR 0)."""
     from mixedplatoon.qp_active_set import _ActiveSet
 
+    monkeypatch.setattr("mixedplatoon.qp_active_set.SMALL_SCHUR", 0)
     rng = np.random.default_rng(0)
     L = rng.normal(size=(30, 30))
     M = L @ L.T + 30 * np.eye(30)                 # the Schur complement of 30 candidates
@@ -199,7 +201,7 @@ def test_the_schur_inverse_follows_appends_removals_and_releases():
     for i in range(30):
         column = M[members, i]
         r = W.S_inv @ column
-        W.append(i, 1.0, -1, 0.0, column, M[i, i], np.zeros(2), r, M[i, i] - column @ r)
+        W.append(i, 1.0, -1, 0.0, column, M[i, i], np.zeros(2), r, M[i, i] - column @ r, 0.0)
         members.append(i)
         check()
         if i % 4 == 3:                            # a removal in the middle
@@ -223,7 +225,63 @@ def test_primal_steps_by_a_solve_or_by_the_responses_agree(ratio, monkeypatch):
     qp = random_qp(11, n=30, p=5, m=20, slacks=4)
     expected = solve(qp)[1]
     monkeypatch.setattr("mixedplatoon.qp_active_set.SOLVE_COST_RATIO", ratio)
+    from mixedplatoon.qp_active_set import _Solve
+
+    original = _Solve.responses_times
+    compared = []
+
+    def both_ways(self, values):
+        by_responses = self.W.Y @ values
+        result = original(self, values)
+        np.testing.assert_allclose(result, by_responses, atol=1e-9 * max(1.0, np.abs(
+            by_responses).max()))
+        compared.append(len(values))
+        return result
+
+    monkeypatch.setattr(_Solve, "responses_times", both_ways)
     _, sol = solve(qp)
+    assert compared
     assert sol.status == expected.status == SOLVED
     np.testing.assert_allclose(sol.x, expected.x, atol=1e-9)
     assert_kkt(qp, sol)
+
+
+def unit_solve(lam, S_diagonal):
+    """A stand-in for a solve with an active set of these multipliers and Schur diagonal, for
+    the ratio tests alone."""
+    import types
+
+    from mixedplatoon.qp_active_set import _ActiveSet, _Solve
+
+    W = _ActiveSet(rows=1, capacity=len(lam))
+    for i, (value, diagonal) in enumerate(zip(lam, S_diagonal)):
+        W.append(i, value, -1, 0.0, np.zeros(i), diagonal, np.zeros(1), np.zeros(i), diagonal,
+                 0.0)
+    stand_in = types.SimpleNamespace(W=W)
+    stand_in.rising = lambda rate, scale: _Solve.rising(stand_in, rate, scale)
+    stand_in.ties = lambda lam_p: _Solve.ties(stand_in, lam_p)
+    return stand_in, _Solve
+
+
+def test_the_ratio_test_breaks_near_ties_by_the_largest_rate():
+    """Member 0's ratio (1e-13) is the smallest only by rounding (its multiplier 1e-22 is
+    noise, its rate 1e-9): of the near ties (within 1e-12 of the multipliers' scale, 1) the
+    member with the larger rate is dropped."""
+    stand_in, cls = unit_solve([1e-22, 1e-12, 1.0], [1.0, 1.0, 1.0])
+    t, q = cls.drop_step(stand_in, np.array([1e-9, 1.0, 1.0]), 0.0, 0.0)
+    assert q == 1 and t == pytest.approx(1e-12)
+
+
+def test_a_negative_multiplier_gives_a_zero_step_not_a_negative_one():
+    stand_in, cls = unit_solve([-1e-3, 1.0], [1.0, 1.0])
+    t, q = cls.drop_step(stand_in, np.array([1.0, 0.5]), 0.0, 0.0)
+    assert (t, q) == (0.0, 0)
+
+
+def test_a_rate_below_its_natural_scale_is_no_rate():
+    """Rates above RATE_RATIO of ``sqrt(s_pp / S_ii)`` count; 1e-12 of it does not."""
+    stand_in, cls = unit_solve([0.0, 0.0], [4.0, 4.0])
+    s_pp = 1e6
+    scale = 1e-10 * np.sqrt(s_pp)
+    rising = cls.rising(stand_in, np.array([1e-12, 1e-6]) * np.sqrt(s_pp / 4.0), scale)
+    np.testing.assert_array_equal(rising, [1])

@@ -45,7 +45,7 @@ STATIONARITY_RTOL = 1e-7
 
 #: Derandomised (the same examples every run, no example database): the default run is a
 #: gate; the soak runs draw new problems.
-PROPERTY_SETTINGS = settings(max_examples=40, deadline=None, derandomize=True, database=None,
+PROPERTY_SETTINGS = settings(max_examples=100, deadline=None, derandomize=True, database=None,
                              suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -221,16 +221,29 @@ def kkt_problems(qp: dict, sol) -> list[str]:
     return problems
 
 
+def infeasibility_gain(qp: dict, sol, x: np.ndarray) -> float:
+    """How much lower than the optimum the objective at a slightly infeasible ``x`` can be:
+    ``sum |multiplier| * violation`` with the answer's multipliers (Lagrangian duality)."""
+    gain = np.abs(sol.y) @ np.abs(qp["A"] @ x - qp["b"]) if len(qp["b"]) else 0.0
+    for value, low, high, lam in ((qp["G"] @ x, qp["h_l"], qp["h_u"], sol.z),
+                                  (x, qp["x_l"], qp["x_u"], sol.z_x)):
+        gain += np.abs(lam) @ np.maximum(np.maximum(low - value, value - high), 0.0)
+    return float(gain)
+
+
 def verdict(qp: dict, sol, reference: np.ndarray | None) -> str:
-    """``ok``, ``wrong: ...`` (solved, and its certificate fails or PIQP does better),
-    ``false infeasible`` (PIQP solves it), ``failed: <status>`` or ``unknown`` (neither
-    solves it and it is not called infeasible)."""
+    """``ok``, ``wrong: ...`` (solved, and its certificate fails or PIQP does better by more
+    than its own infeasibility allows), ``false infeasible`` (PIQP solves it),
+    ``failed: <status>`` or ``unknown`` (neither solves it and it is not called
+    infeasible)."""
     if sol.status == SOLVED:
         problems = kkt_problems(qp, sol)
         if reference is not None and violation(qp, reference) <= 1e-9:
             f, scale = objective(qp, sol.x)
             f_ref, scale_ref = objective(qp, reference)
-            if f - f_ref > OBJECTIVE_RTOL * max(scale, scale_ref):
+            allowed = OBJECTIVE_RTOL * max(scale, scale_ref) + infeasibility_gain(qp, sol,
+                                                                                 reference)
+            if f - f_ref > allowed:
                 problems.append(f"objective {f:.12g} above PIQP's {f_ref:.12g}")
         return f"wrong: {'; '.join(problems)}" if problems else "ok"
     if reference is not None:
@@ -313,6 +326,15 @@ def test_a_flat_direction(curvature, seed):
     assert_solves(flat_qp(curvature, seed))
 
 
+@pytest.mark.parametrize("seed", [1051, 1088, 1095])
+def test_a_flat_direction_whose_steps_travel_far(seed):
+    """Curvature 1e-12: the unconstrained point is 1e12 away and the steps back cancel
+    without moving any active row off its bound; only the check of the distance travelled
+    sends the answer to refinement (without it these came back solved with stationarity
+    residuals of 1e-5 relative)."""
+    assert_solves(flat_qp(1e-12, seed))
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_rows_scaled_by_1e4_and_1e_minus_4(seed):
     rng = np.random.default_rng(seed)
@@ -332,6 +354,59 @@ def test_a_stiff_cost_and_a_tiny_row(a):
           "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
     sol = assert_solves(qp)
     np.testing.assert_allclose(sol.x, [1.0], rtol=1e-12)
+
+
+def test_a_tiny_row_bounds_the_distance_it_says():
+    """``1e-12 x <= 1e-12`` is ``x <= 1``: its violation counts as a distance in ``x`` (rows
+    normalised), not in the row's own units, where 1e-4 would read as 1e-16."""
+    qp = {"H": np.eye(1), "A": np.zeros((0, 1)), "G": np.array([[1e-12]]), "c": np.array([-1.0001]),
+          "b": np.zeros(0), "h_l": np.array([-np.inf]), "h_u": np.array([1e-12]),
+          "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
+    sol = das_solve(qp)
+    assert sol.status == SOLVED
+    np.testing.assert_allclose(sol.x, [1.0], atol=1e-9)
+
+
+def test_a_problem_far_from_the_origin():
+    """Variables near 1e9: rounding in ``n'x`` (1e-7 and more) exceeds tol = 1e-9, so an
+    absolute tolerance would read the active rows as violated; the floor relative to
+    ``|n|'|x|`` does not."""
+    rng = np.random.default_rng(2)
+    n = 12
+    G = rng.normal(size=(8, n))
+    centre = np.full(n, 1e9)
+    qp = {"H": np.eye(n), "A": np.zeros((0, n)), "G": G, "c": -(centre + rng.normal(size=n)),
+          "b": np.zeros(0), "h_l": np.full(8, -np.inf), "h_u": G @ centre,
+          "x_l": np.full(n, -np.inf), "x_u": np.full(n, np.inf)}
+    sol = assert_solves(qp)
+    assert sol.active > 0
+
+
+#: Condition number 1e8 problems whose steps drift off the active rows (found by solving with
+#: the drift check disabled: each then ends without a step, 'no step satisfies ...').
+DRIFTING = [(Shape(38, 3, 75, 8.0, 0, False, 0.0, 1.0), 669652944),
+            (Shape(17, 2, 30, 8.0, 0, True, 0.0, 1.0), 1794371229),
+            (Shape(36, 1, 73, 8.0, 0, True, 0.0, 1.0), 522301232),
+            (Shape(14, 3, 25, 8.0, 0, False, 0.0, 1.0), 276323619)]
+
+
+@pytest.mark.parametrize("shape, seed", DRIFTING)
+def test_ill_conditioned_problems_whose_steps_drift(shape, seed):
+    assert_solves(random_qp(shape, seed))
+
+
+#: Condition number 1e8 problems that reach a vertex: a further constraint there depends on
+#: the active ones, whatever its computed curvature (found by solving without the rule that
+#: says so: each then ends with an active row read as violated).
+AT_A_VERTEX = [(Shape(26, 3, 53, 8.0, 0, False, 0.0, 1.0), 957498275),
+               (Shape(21, 1, 39, 8.0, 0, False, 0.0, 1.0), 1970482841),
+               (Shape(37, 2, 44, 8.0, 0, False, 0.0, 1.0), 476666074),
+               (Shape(22, 4, 24, 8.0, 0, False, 0.0, 1.0), 597933003)]
+
+
+@pytest.mark.parametrize("shape, seed", AT_A_VERTEX)
+def test_ill_conditioned_problems_at_a_vertex(shape, seed):
+    assert_solves(random_qp(shape, seed))
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -410,6 +485,43 @@ def test_an_asymmetric_hessian_is_refused_by_name():
                       qp["x_l"], qp["x_u"], qp["h_u"])
 
 
+@pytest.mark.parametrize("equalities", [0, 1])
+def test_a_degenerate_vertex_with_more_active_rows_than_dimensions(equalities):
+    """Five rows through the optimum of a 3-variable problem (one more with an equality):
+    the rows beyond the space's dimensions depend on the others and must not join the
+    active set (their multipliers stay with the independent ones)."""
+    rng = np.random.default_rng(equalities)
+    n, vertex = 3, np.array([1.0, -2.0, 0.5])
+    G = rng.normal(size=(5, n))
+    A = rng.normal(size=(equalities, n))
+    qp = {"H": np.diag([1.0, 2.0, 3.0]), "A": A, "b": A @ vertex, "G": G, "h_l": G @ vertex,
+          "h_u": np.full(5, np.inf), "x_l": np.full(n, -np.inf), "x_u": np.full(n, np.inf),
+          "c": G.T @ np.ones(5) - np.diag([1.0, 2.0, 3.0]) @ vertex}     # multipliers 1
+    sol = assert_solves(qp)
+    assert sol.active <= n - equalities
+    np.testing.assert_allclose(sol.x, vertex, atol=1e-9)
+
+
+def test_a_singular_schur_complement_is_a_failure_not_an_exception(monkeypatch):
+    def singular(self, rhs):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(qp_active_set._ActiveSet, "solve", singular)
+    sol = das_solve(small_qp(1))
+    assert sol.status.startswith("numerical failure: Singular matrix") and sol.x is None
+
+
+def test_an_indefinite_hessian_is_a_failure_naming_the_constraint():
+    """``H = diag(1, -1)`` with a nonsingular KKT matrix: the constraint along the negative
+    curvature is named, nothing is returned as solved."""
+    qp = {"H": np.diag([1.0, -1.0]), "A": np.zeros((0, 2)), "b": np.zeros(0),
+          "G": np.array([[0.0, 1.0]]), "h_l": np.array([1.0]), "h_u": np.array([np.inf]),
+          "x_l": np.full(2, -np.inf), "x_u": np.full(2, np.inf), "c": np.zeros(2)}
+    sol = das_solve(qp)
+    assert sol.status == ("numerical failure: negative curvature along row 0 lower bound (the "
+                          "Hessian is not positive definite on the equalities' null space)")
+
+
 def test_a_claimed_infeasibility_is_checked_by_phase_one(monkeypatch):
     """The thresholded step rule made to find no step at all: on a feasible problem the
     phase-one check refutes the claim and the step without thresholds solves it; on an
@@ -434,8 +546,8 @@ def test_a_drifted_iterate_is_refined(monkeypatch):
     set's KKT system still returns the solution, to the certificate's tolerances."""
     original = qp_active_set._Solve.move
 
-    def noisy_move(self, t, r, y_p, p_slack, p_coef, primal):
-        original(self, t, r, y_p, p_slack, p_coef, primal)
+    def noisy_move(self, t, d, primal, lam_p):
+        original(self, t, d, primal, lam_p)
         self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(len(self.y))
 
     monkeypatch.setattr(qp_active_set._Solve, "move", noisy_move)
@@ -443,33 +555,125 @@ def test_a_drifted_iterate_is_refined(monkeypatch):
         assert_solves(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed))
 
 
+def other_side(qp: DualActiveSet, cid: int) -> int:
+    """The constraint id of the other bound of ``cid``'s row or variable."""
+    if cid < 2 * qp.m:
+        return cid + qp.m if cid < qp.m else cid - qp.m
+    return cid + qp.n_base if cid < qp.x_upper_id else cid - qp.n_base
+
+
 def test_a_wrong_signed_multiplier_is_repaired(monkeypatch):
-    """Drops that rounding missed (the ratio test told to see no positive rate in a solve's
-    first ten steps): the final check finds the negative multipliers, drops their
-    constraints and still solves every problem."""
-    original = qp_active_set._Solve.drop_step
-    calls = collections.Counter()
+    """A constraint that does not belong to the active set kept in it (here one that holds
+    strictly, put in at the first final check of each solve, as rounding can leave one):
+    refined to the active set's KKT point its multiplier has the wrong sign; the check drops
+    it, refines, and goes on to the solution."""
+    original = qp_active_set._Solve.traveled_far
+    spoilt, repaired = set(), []
 
-    def blind_at_first(self, r, rate_floor, lam_p):
-        calls[id(self)] += 1
-        return (np.inf, -1) if calls[id(self)] <= 10 else original(self, r, rate_floor, lam_p)
+    def spoil_once(self):
+        if id(self) in spoilt or self.W.size + self.qp.p + 1 >= self.qp.n_base:
+            return original(self)
+        spoilt.add(id(self))
+        values = self.values()
+        inactive = [q for q in np.argsort(values) if np.isfinite(values[q])
+                    and values[q] > 1e-3 and q < self.qp.slack_bound_id and q not in self.W
+                    and other_side(self.qp, q) not in self.W]
+        self.add(int(inactive[0]))                # joins W at multiplier zero
+        return True
 
-    repaired = []
     original_repair = qp_active_set._Solve.repair
-    monkeypatch.setattr(qp_active_set._Solve, "drop_step", blind_at_first)
+    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
     monkeypatch.setattr(qp_active_set._Solve, "repair",
                         lambda self, *a: (repaired.append(a), original_repair(self, *a)))
-    for seed in range(10):
-        calls.clear()
-        assert_solves(random_qp(Shape(15, 2, 30, 2.0, 0, False, 0.0, 1.0), seed))
-    assert repaired
+    for seed in range(8):
+        spoilt.clear()
+        assert_solves(random_qp(Shape(20, 2, 6, 2.0, 0, False, 0.0, 1.0), seed))
+    assert len(repaired) >= 3
+
+
+def test_residuals_refinement_cannot_reduce_fail_the_solve(monkeypatch):
+    """The equality multipliers spoilt at the end and no correction possible: the residual
+    check before returning finds stationarity off and the solve ends as a numerical failure,
+    not as the spoilt point solved."""
+    spoilt = set()
+
+    def spoil_and_check(self):
+        if id(self) not in spoilt:
+            spoilt.add(id(self))
+            self.y[self.qp.n_base:] += 1.0
+        return True
+
+    def no_correction(self, res):
+        return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
+
+    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_and_check)
+    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", no_correction)
+    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", no_correction)
+    sol = das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0))
+    assert sol.status.startswith("numerical failure: KKT residuals") and sol.x is None
+
+
+def test_a_correction_is_checked_before_the_answer_is_returned(monkeypatch):
+    """The equality multipliers spoilt at the end, and refinement that only halves the
+    residual each time: after a correction the iterate is checked again before anything is
+    returned, so the answer is either right or a failure, never a spoilt point called
+    solved."""
+    spoilt = set()
+    original_far = qp_active_set._Solve.traveled_far
+    original_schur = qp_active_set._Solve.schur_correction
+
+    def spoil_once(self):
+        if id(self) in spoilt:
+            return original_far(self)
+        spoilt.add(id(self))
+        self.y[self.qp.n_base:] += 1.0
+        return True
+
+    def half(self, res):
+        return tuple(0.5 * part for part in original_schur(self, res))
+
+    def none(self, res):
+        return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
+
+    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
+    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", half)
+    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", none)
+    for seed in range(3):
+        spoilt.clear()
+        qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed)
+        outcome = verdict(qp, das_solve(qp), piqp_solve(qp))
+        assert not outcome.startswith("wrong"), outcome
+
+
+def test_a_correction_that_does_not_help_is_undone(monkeypatch):
+    """At a solution, the iterate moved off it by 1e-6, the factorised KKT matrix's
+    correction made garbage and tried first: refinement undoes it, takes the Schur
+    complement's instead, and the residual falls."""
+    finished = []
+    original = qp_active_set._Solve.solution
+    monkeypatch.setattr(qp_active_set._Solve, "solution",
+                        lambda self, z: (finished.append(self), original(self, z))[1])
+    assert das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)).status == SOLVED
+    solve = finished[0]
+    solve.y *= 1.0 + 1e-6 * np.random.default_rng(0).standard_normal(len(solve.y))
+    before = solve.residuals().size
+
+    def garbage(self, res):
+        rng = np.random.default_rng(0)
+        return (rng.normal(size=self.y.shape), np.zeros_like(self.s),
+                rng.normal(size=self.W.size))
+
+    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", garbage)
+    solve.prefer_direct = True
+    assert before > 1.0 and solve.refine()
+    assert solve.residuals().size < 1e-3 * before
 
 
 # --- the MPC's problems ------------------------------------------------------------------------
 
 #: Scaling-scenario cells of the MPC family (AVs, horizon), random states per cell.
 MPC_CELLS = ((20, 30), (50, 30))
-MPC_STATES = 3
+MPC_STATES = 4
 
 
 @pytest.fixture(scope="module")

@@ -51,13 +51,18 @@ problem's scale:
   ``K0`` and one with ``S``, or, where ``S`` is too ill-conditioned for that to converge, from
   a factorisation of the active set's KKT matrix) whenever an active constraint has drifted
   off its bound and before a solution is returned, until the residuals are at rounding level.
-- A constraint counts as dependent on the active set when its curvature ``n_p' z`` is at
+- A constraint counts as dependent on the active set when its curvature ``n_p' z``
+  (computed from the step ``z`` itself, the rate at which the step satisfies it) is at
   rounding level (:data:`NOISE`) of the terms it is computed from, or when ``W`` already has
-  as many members as the space has dimensions; a dependent constraint's step moves the
-  multipliers only. A multiplier's rate counts as positive above :data:`RATE_RATIO` of its
-  natural scale ``sqrt(n_p'K0^-1 n_p / S_ii)``; the step to a dropped constraint is a
-  two-pass (Harris) ratio test: of the members within :data:`MULTIPLIER_RATIO` of the
-  smallest ratio, the one with the largest rate is dropped.
+  as many members as the space has dimensions (rounding cannot tell there); a dependent
+  constraint's step moves the multipliers only. The
+  iterate's own travel is tracked: where the steps added up to much more than the iterate
+  (:data:`TRAVEL_RATIO`), it is refined before it is returned.
+- A multiplier's rate counts as positive above :data:`RATE_RATIO` of its natural scale
+  ``sqrt(n_p'K0^-1 n_p / S_ii)``; the step to a dropped constraint is a two-pass (Harris)
+  ratio test: of the members within :data:`MULTIPLIER_RATIO` of the smallest ratio, the one
+  with the largest rate is dropped; a member dropped with a multiplier off zero marks the
+  iterate for refinement.
 - A claimed infeasibility (no step can satisfy the added constraint) is checked with a
   phase-one problem (the smallest largest violation, a linear programme solved by HiGHS)
   before it is reported: ``infeasible`` only when that violation exceeds
@@ -97,8 +102,12 @@ SINGULAR_PIVOT_RATIO = 1e-13
 ROUNDING_FLOOR = 1e3 * np.finfo(float).eps
 #: Rounding's relative size (100 unit roundoffs): a curvature ``n_p' z`` at most this fraction
 #: of the terms it is computed from (``n_p' K0^-1 n_p``, ``|s_wp|' |r|``, ``|K0^-1 n_p|``) is
-#: zero, and ``n_p`` depends on ``W`` and the equalities.
+#: zero (``n_p`` depends on ``W`` and the equalities), and ``n_p' K0^-1 n_p`` below
+#: ``-NOISE |K0^-1 n_p|`` a negative one (the Hessian is not positive definite there).
 NOISE = 100.0 * np.finfo(float).eps
+#: Steps that added up to more than this many times the iterate's size (rounding beyond
+#: RESIDUAL_RATIO) are followed by a refinement before a solution is returned.
+TRAVEL_RATIO = 1e3
 #: A multiplier's rate at most this fraction of its natural scale counts as zero.
 RATE_RATIO = 1e-10
 #: Multipliers within this fraction of the multipliers' scale are ties of the ratio test.
@@ -107,6 +116,8 @@ MULTIPLIER_RATIO = 1e-12
 #: fraction of their tolerance) need no refinement.
 RESIDUAL_RATIO = 1e-12
 ACTIVE_RESIDUAL_RATIO = 1e-2
+#: Active sets up to this size solve with ``S`` by LU (faster there than keeping its inverse).
+SMALL_SCHUR = 40
 #: A solve with ``S``'s inverse whose residual exceeds this fraction of its terms recomputes it.
 SCHUR_RESIDUAL_RATIO = 1e-11
 #: A refinement with ``S`` that left more than this fraction of the residual it started from
@@ -275,10 +286,15 @@ class DualActiveSet:
         self.slack_bound_id = 2 * self.m + 2 * self.n_base
         self.n_ids = self.slack_bound_id + len(self.soft.variable)
         self.G_abs = abs(self.G_base)
+        self.no_slack_step = np.zeros(len(self.soft.variable))      # read only
+        self.G_base_T = sp.csr_matrix(self.G_base.T)
+        row_l1 = self.G_abs.sum(axis=1).A1
+        row_l1[self.soft.row] += self.kappa
+        self.max_l1_norm = max(row_l1.max(initial=0.0), 1.0)     # bounds: 1
         # matrix inf-norms, for the residuals' scale
         self.norm_H = _inf_norm(self.H_base)
         self.norm_A, self.norm_At = _inf_norm(self.A_base), _inf_norm(self.A_base.T)
-        self.norm_Gt = _inf_norm(self.G_base.T)
+        self.norm_Gt = _inf_norm(self.G_base_T)
         self._normals: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._responses: dict[int, np.ndarray] = {}
 
@@ -369,6 +385,11 @@ class DualActiveSet:
         return _Solve(self, c, b, h_l, h_u, x_l, x_u).run()
 
 
+def _at(values: np.ndarray | float, index: np.ndarray) -> np.ndarray | float:
+    """``values[index]``, or the scalar ``values`` itself."""
+    return values if isinstance(values, float) else values[index]
+
+
 def _solve_kkt(kkt: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
     """``kkt^-1 rhs`` by LU: dense where the matrix is small and dense enough for that to be
     the faster (:data:`DENSE_KKT_DENSITY`), else sparse; None where it is singular."""
@@ -392,6 +413,7 @@ def _row_norms(G: sp.spmatrix) -> np.ndarray:
 
 
 def _inf_norm(M: sp.spmatrix) -> float:
+    """The largest row sum of ``|M|`` (0 for an empty matrix)."""
     return float(abs(M).sum(axis=1).A1.max()) if M.shape[0] and M.shape[1] else 0.0
 
 
@@ -410,8 +432,10 @@ class _ActiveSet:
         self.lam = np.zeros(capacity)
         self.slack = np.zeros(capacity, dtype=np.intp)
         self.coef = np.zeros(capacity)
+        self.sizes = np.zeros(capacity)     # each response's largest entry
         self._S = np.zeros((capacity, capacity))
         self._S_inv = np.zeros((capacity, capacity))
+        self.inverse_fresh = True       # _S_inv holds S's inverse (kept beyond SMALL_SCHUR)
         self._Y = np.zeros((rows, capacity), order="F")
 
     @property
@@ -434,53 +458,71 @@ class _ActiveSet:
         return bool(np.any(self.ids[:self.size] == cid))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """``S^-1 rhs`` with the inverse and one step of refinement; the inverse is computed
-        afresh where the residual is above :data:`SCHUR_RESIDUAL_RATIO` of its terms."""
-        if not self.size:
+        """``S^-1 rhs``: by LU up to :data:`SMALL_SCHUR` members, else with the inverse and one
+        step of refinement, the inverse computed afresh where it is stale or the residual is
+        above :data:`SCHUR_RESIDUAL_RATIO` of its terms."""
+        k = self.size
+        if not k:
             return np.zeros(0)
-        S, S_inv = self.S, self.S_inv
+        S = self.S
+        if k <= SMALL_SCHUR:
+            return np.linalg.solve(S, rhs)
+        if not self.inverse_fresh:
+            self._S_inv[:k, :k] = np.linalg.inv(S)
+            self.inverse_fresh = True
+        S_inv = self.S_inv
         with np.errstate(over="ignore", invalid="ignore"):    # a spoilt inverse: recomputed
             r = S_inv @ rhs
             r += S_inv @ (rhs - S @ r)
             size = np.abs(S).sum(axis=1).max() * np.abs(r).max() + np.abs(rhs).max()
             accurate = np.abs(rhs - S @ r).max() <= SCHUR_RESIDUAL_RATIO * size
         if not accurate:
-            self._S_inv[:self.size, :self.size] = np.linalg.inv(S)
+            self._S_inv[:k, :k] = np.linalg.inv(S)
             r = np.linalg.solve(S, rhs)
         return r
 
+    def _keeps_inverse(self, size: int) -> bool:
+        """Whether to update the inverse for a change to ``size`` members (else it is marked
+        stale: small active sets solve with ``S`` itself)."""
+        self.inverse_fresh = self.inverse_fresh and size > SMALL_SCHUR
+        return self.inverse_fresh
+
     def append(self, cid, lam, slack, coef, schur_column, schur_diagonal, response,
-               r: np.ndarray, curvature: float) -> None:
+               r: np.ndarray, curvature: float, size: float) -> None:
         """A new member; ``r = S^-1 schur_column`` and ``curvature = schur_diagonal -
-        schur_column' r`` update the inverse."""
+        schur_column' r`` update the inverse; ``size`` is the response's largest entry."""
         k = self.size
         if k == len(self.ids):
             self._grow()
         self.ids[k], self.lam[k], self.slack[k], self.coef[k] = cid, lam, slack, coef
+        self.sizes[k] = size
         self._S[k, :k] = self._S[:k, k] = schur_column
         self._S[k, k] = schur_diagonal
-        S_inv = self._S_inv
-        S_inv[:k, :k] += np.outer(r, r / curvature)
-        S_inv[k, :k] = S_inv[:k, k] = -r / curvature
-        S_inv[k, k] = 1.0 / curvature
+        if self._keeps_inverse(k + 1):
+            S_inv = self._S_inv
+            S_inv[:k, :k] += np.outer(r, r / curvature)
+            S_inv[k, :k] = S_inv[:k, k] = -r / curvature
+            S_inv[k, k] = 1.0 / curvature
         self._Y[:, k] = response
         self.size = k + 1
 
     def add_to_schur(self, members: np.ndarray, coef: np.ndarray, hessian: float) -> None:
         """``S[members, members] += coef coef' / hessian`` (a slack released)."""
         self._S[np.ix_(members, members)] += np.outer(coef, coef) / hessian
-        u = np.zeros(self.size)
-        u[members] = coef / np.sqrt(hessian)
-        v = self.S_inv @ u
-        self._S_inv[:self.size, :self.size] -= np.outer(v, v / (1.0 + u @ v))
+        if self._keeps_inverse(self.size):
+            u = np.zeros(self.size)
+            u[members] = coef / np.sqrt(hessian)
+            v = self.S_inv @ u
+            self._S_inv[:self.size, :self.size] -= np.outer(v, v / (1.0 + u @ v))
 
     def remove(self, q: int) -> None:
         last = self.size - 1
-        S_inv = self.S_inv
-        column = S_inv[:, q].copy()
-        S_inv -= np.outer(column, column / column[q])
+        if self._keeps_inverse(last):
+            S_inv = self.S_inv
+            column = S_inv[:, q].copy()
+            S_inv -= np.outer(column, column / column[q])
         if q != last:
-            for array in (self.ids, self.lam, self.slack, self.coef):
+            for array in (self.ids, self.lam, self.slack, self.coef, self.sizes):
                 array[q] = array[last]
             for M in (self._S, self._S_inv):
                 M[q, :] = M[last, :]
@@ -491,7 +533,7 @@ class _ActiveSet:
 
     def _grow(self) -> None:
         capacity = 2 * len(self.ids)
-        for name in ("ids", "lam", "slack", "coef"):
+        for name in ("ids", "lam", "slack", "coef", "sizes"):
             old = getattr(self, name)
             setattr(self, name, np.concatenate([old, np.zeros_like(old)]))
         for name in ("_S", "_S_inv"):
@@ -505,15 +547,22 @@ class _ActiveSet:
 
 @dataclasses.dataclass
 class _Direction:
-    """The step of adding constraint ``p``: dual direction ``r`` (``W``'s multipliers change
-    by ``-r``, ``p``'s by ``+1`` per unit step), ``S``'s column ``s_wp`` and diagonal
-    ``s_pp`` for ``p``, the curvature ``n_p' z`` and the rates' natural scale."""
+    """The step of adding constraint ``p``, per unit step: ``W``'s multipliers change by
+    ``-r``, ``p``'s by ``+1``, the iterate by ``z`` (base variables, equality multipliers)
+    and ``ds`` (slacks). ``s_wp`` and ``s_pp`` are ``p``'s column and diagonal of ``S``;
+    ``schur_curvature = s_pp - s_wp' r`` (the pivot of ``S``'s inverse when ``p`` joins);
+    ``rate`` is ``p``'s value change along ``z``, the curvature ``n_p' z`` (the same in exact
+    arithmetic; computed from ``z``, it is the rate at which the step actually satisfies
+    ``p``)."""
 
     r: np.ndarray
     s_wp: np.ndarray
     s_pp: float
-    curvature: float
-    rate_scale: np.ndarray
+    schur_curvature: float
+    z: np.ndarray
+    ds: np.ndarray
+    rate: float
+    size: float              # a bound on the step's largest entry (|y_p| + |r|' |y_W|)
 
 
 @dataclasses.dataclass
@@ -543,35 +592,60 @@ class _Solve:
         nu = qp.row_norm
         self.bounds = np.concatenate([h_l / nu, -h_u / nu, x_l[qp.base], -x_u[qp.base],
                                       np.zeros(len(soft.variable))])   # beta of each id
-        self.bound_size = np.abs(self.bounds)
+        self.max_bound = np.abs(self.bounds[np.isfinite(self.bounds)]).max(initial=0.0)
         # A slack paid to grow (c_s < 0) starts off its bound (module doc, *Soft rows*).
         self.released = self.c_slack < 0
         self.y = qp.unconstrained(c, b)
         self.s = np.where(self.released, -self.c_slack / soft.hessian, 0.0)
+        self.n_released = int(np.count_nonzero(self.released))
+        self.any_released = self.n_released > 0
+        self.no_slack_step = qp.no_slack_step
+        # How far the iterate has come (the unconstrained point's size, then each step's):
+        # its rounding is at most that much times eps (module doc, *Numerics*).
+        self.traveled = self.size()
         self.W = _ActiveSet(qp.n_base + qp.p)
         self.iterations = 0
         self.prefer_direct = False      # refine with the KKT matrix's factor first
+        self.stale = False              # the iterate is off the active set's KKT point
+        self.accurate, self.residual = True, 0.0     # the last refinement's check
 
     # --- the constraints at the iterate ------------------------------------------------------
     def values(self) -> np.ndarray:
         """``n_a' x - beta_a`` of every constraint id (released slacks included)."""
         qp, s = self.qp, self.s
         v = qp.products(self.y[:qp.n_base])
-        released = np.flatnonzero(self.released)
-        rows = qp.soft.row[released]
-        v[rows] += qp.kappa[released] * s[released]
-        v[qp.m + rows] -= qp.kappa[released] * s[released]
-        v[qp.slack_bound_id:] = np.where(self.released, s, np.inf)
-        return v - self.bounds
+        v[qp.slack_bound_id:] = np.inf              # the bounds of slacks held at zero
+        if self.any_released:
+            released = np.flatnonzero(self.released)
+            rows = qp.soft.row[released]
+            v[rows] += qp.kappa[released] * s[released]
+            v[qp.m + rows] -= qp.kappa[released] * s[released]
+            v[qp.slack_bound_id + released] = s[released]
+        v -= self.bounds
+        return v
 
-    def tolerances(self) -> np.ndarray:
-        """The violation accepted of every constraint id (module doc, *Numerics*)."""
+    def size(self) -> float:
+        """The iterate's largest entry (base variables, equality multipliers, slacks)."""
+        return max(np.abs(self.y).max(initial=0.0), np.abs(self.s).max(initial=0.0))
+
+    def traveled_far(self) -> bool:
+        """Whether the steps so far were long enough, against the iterate, for their
+        rounding to exceed the residuals' thresholds (:data:`TRAVEL_RATIO`)."""
+        return self.traveled > TRAVEL_RATIO * max(self.size(), np.finfo(float).tiny)
+
+    def tolerances(self) -> np.ndarray | float:
+        """The violation accepted of every constraint id (module doc, *Numerics*): ``tol``
+        itself (a scalar) where a bound on every floor shows none exceeds it."""
         qp, s = self.qp, np.abs(self.s)
-        size = qp.products(np.abs(self.y[:qp.n_base]), absolute=True)
+        x = np.abs(self.y[:qp.n_base])
+        x_size = max(x.max(initial=0.0), s.max(initial=0.0))
+        if ROUNDING_FLOOR * (qp.max_l1_norm * x_size + self.max_bound) <= qp.tol:
+            return float(qp.tol)
+        size = qp.products(x, absolute=True)
         size[qp.soft.row] += qp.kappa * s
         size[qp.m + qp.soft.row] += qp.kappa * s
         size[qp.slack_bound_id:] = s
-        return np.maximum(qp.tol, ROUNDING_FLOOR * (size + self.bound_size))
+        return np.maximum(qp.tol, ROUNDING_FLOOR * (size + np.abs(self.bounds)))
 
     def value(self, cid: int) -> float:
         index, coef = self.qp.normal(cid)
@@ -606,23 +680,33 @@ class _Solve:
         W, refinements, repairs = self.W, 0, 0
         while True:
             violation = -self.values()
-            if np.isnan(violation).any() or not np.isfinite(self.y).all():
-                return self.failure(NON_FINITE)
             tolerance = self.tolerances()
-            excess = violation - tolerance
-            p = int(np.argmax(np.where(excess > 0, violation, -np.inf)))
+            if not isinstance(tolerance, float):
+                excess = violation - tolerance
+                p = int(np.argmax(np.where(excess > 0, violation, -np.inf)))
+            else:                              # one tolerance: the most violated is first
+                p = int(np.argmax(violation))  # (a NaN, if there is one)
+            if np.isnan(violation[p]):
+                return self.failure(NON_FINITE)
             members = W.ids[:W.size]
             drifted = np.any(np.abs(violation[members])
-                             > ACTIVE_RESIDUAL_RATIO * tolerance[members])
-            if (excess[p] <= 0 or p in W or drifted) and refinements < MAX_REFINEMENTS \
-                    and self.refine():
-                # Done, or an active constraint drifted off its bound: refine first.
+                             > ACTIVE_RESIDUAL_RATIO * _at(tolerance, members))
+            done = violation[p] <= _at(tolerance, p)
+            stuck = not done and p in W        # an active constraint reads as violated
+            # Refine where an active constraint drifted off its bound or reads as violated, a
+            # repair left the iterate off the active set's KKT point, or the iterate came so
+            # far that its rounding may exceed the residuals' thresholds.
+            check = drifted or stuck or self.stale or (done and self.traveled_far())
+            if check and refinements < MAX_REFINEMENTS and self.refine():
                 refinements += 1
                 continue
-            if excess[p] <= 0:
-                wrong, worst = self.wrong_sign()
+            if done and check and not self.accurate:
+                return self.failure(f"{NUMERICAL_FAILURE}: KKT residuals {self.residual:.1e} "
+                                    f"times their thresholds after {refinements} refinements")
+            if done:
+                wrong, worst, z = self.wrong_sign()
                 if wrong is None:
-                    return self.solution()
+                    return self.solution(z)
                 if repairs == MAX_REPAIRS:
                     return self.failure(f"{NUMERICAL_FAILURE}: a multiplier of {worst:.2e} "
                                         f"has the wrong sign after {repairs} repairs")
@@ -630,7 +714,7 @@ class _Solve:
                 refinements, self.prefer_direct = 0, False
                 self.repair(*wrong)
                 continue
-            if p in W:
+            if stuck:
                 return self.failure(f"{NUMERICAL_FAILURE}: active constraint "
                                     f"{self.qp.describe(p)} violated by {violation[p]:.2e} "
                                     f"after {refinements} refinements")
@@ -639,12 +723,13 @@ class _Solve:
             if status != SOLVED:
                 return self.failure(status)
 
-    def wrong_sign(self) -> tuple[tuple[str, int] | None, float]:
+    def wrong_sign(self) -> tuple[tuple[str, int] | None, float, np.ndarray]:
         """The multiplier furthest below zero (by more than :data:`DUAL_RATIO` of the
         multipliers' scale): ``("member", position in W)`` or ``("slack", k)`` for a slack
-        held at its bound, else None; and its value."""
+        held at its bound, else None; its value; and the multipliers by constraint id."""
         qp, W = self.qp, self.W
-        z, _, _ = self.forces()
+        z = np.zeros(qp.n_ids)
+        z[W.ids[:W.size]] = W.multipliers
         held = np.where(self.released, np.inf, self.c_slack - qp.kappa * z[qp.soft.row])
         scale = max(np.abs(W.multipliers).max(initial=0.0), np.abs(self.c_slack).max(initial=0.0),
                     np.abs(self.c_base).max(initial=0.0), np.finfo(float).tiny)
@@ -654,8 +739,9 @@ class _Solve:
         worst_slack = held[slack] if len(held) else 0.0
         worst = min(worst_member, worst_slack)
         if worst >= -DUAL_RATIO * scale:
-            return None, worst
-        return (("member", member) if worst_member <= worst_slack else ("slack", slack)), worst
+            return None, worst, z
+        kind = ("member", member) if worst_member <= worst_slack else ("slack", slack)
+        return kind, worst, z
 
     def repair(self, kind: str, which: int) -> None:
         """Restore dual feasibility that rounding lost (module doc, *Numerics*): drop the
@@ -665,6 +751,7 @@ class _Solve:
             self.W.remove(which)
         else:
             self.release(which)
+        self.stale = True
 
     def add(self, p: int) -> str:
         """Steps until constraint ``p`` holds (then it joins ``W``), dropping a member whose
@@ -678,7 +765,7 @@ class _Solve:
             self.iterations += 1
             if self.iterations > qp.max_iter:
                 return ITERATION_LIMIT
-            d = self.direction(p)
+            d = self.direction(p, y_p, y_p_size)
             if d.s_pp < -NOISE * y_p_size:
                 return (f"{NUMERICAL_FAILURE}: negative curvature along {qp.describe(p)} "
                         "(the Hessian is not positive definite on the equalities' null space)")
@@ -688,22 +775,42 @@ class _Solve:
                 if status:
                     return status
             t, kind, which, independent = step
-            self.move(t, d.r, y_p, p_slack, p_coef, independent)
+            self.move(t, d, independent, lam_p)
             lam_p += t
             if kind == "full":
-                W.append(p, lam_p, p_slack, p_coef, d.s_wp, d.s_pp, y_p, d.r, d.curvature)
+                W.append(p, lam_p, p_slack, p_coef, d.s_wp, d.s_pp, y_p, d.r, d.schur_curvature,
+                         y_p_size)
                 return SOLVED
             if kind == "release":
                 self.release(which)
             else:
+                # a member dropped with a multiplier off zero takes its force with it
+                self.stale = self.stale or abs(W.lam[which]) > self.ties(lam_p)
                 W.remove(which)
 
-    def direction(self, p: int) -> _Direction:
-        W = self.W
+    def direction(self, p: int, y_p: np.ndarray, y_p_size: float) -> _Direction:
+        """The step of adding ``p`` (``y_p``: its response, of largest entry ``y_p_size``)
+        with the current ``W``."""
+        qp, W, h = self.qp, self.W, self.qp.soft.hessian
         s_wp, s_pp = self.schur_column(p)
         r = W.solve(s_wp)
-        rate_scale = np.sqrt(max(s_pp, 0.0) / W.S.diagonal()) if W.size else np.zeros(0)
-        return _Direction(r, s_wp, s_pp, s_pp - s_wp @ r, rate_scale)
+        z = y_p - self.responses_times(r) if W.size else y_p
+        k_p, coef_p = qp.slack_of(p)
+        ds = self.no_slack_step
+        if self.any_released:
+            moved = self.held_released()
+            held = W.slack[moved]
+            ds = np.zeros(len(self.s))
+            np.add.at(ds, held, -r[moved] * W.coef[moved] / h[held])
+            if k_p >= 0 and self.released[k_p]:
+                ds[k_p] += coef_p / h[k_p]
+        x = z[:qp.n_base]
+        index, coef = qp.normal(p)
+        rate = coef @ x[index] + (coef_p * ds[k_p] if k_p >= 0 else 0.0)
+        size = y_p_size + np.abs(r) @ W.sizes[:W.size]
+        if self.any_released:
+            size += np.abs(ds).max(initial=0.0)
+        return _Direction(r, s_wp, s_pp, s_pp - s_wp @ r, z, ds, float(rate), float(size))
 
     def step(self, p: int, lam_p: float, d: _Direction, y_p_size: float, strict: bool
              ) -> tuple[float, str, int, bool]:
@@ -712,16 +819,16 @@ class _Solve:
         and the equalities (else the step moves the multipliers only); ``inf`` when nothing
         ends it. ``strict`` applies the thresholds of the module doc, else any positive
         curvature or rate counts. With as many members as the space has dimensions (base
-        variables and released slacks, less the equalities) ``n_p`` depends on them."""
+        variables and released slacks, less the equalities), ``n_p`` depends on them."""
         qp, W = self.qp, self.W
-        room = qp.n_base + int(np.count_nonzero(self.released)) - qp.p - W.size
+        room = qp.n_base + self.n_released - qp.p - W.size
         floor = (NOISE * (abs(d.s_pp) + np.abs(d.s_wp) @ np.abs(d.r) + y_p_size)
                  if strict else 0.0)
-        independent = room > 0 and d.curvature > floor
-        full = max(-self.value(p), 0.0) / d.curvature if independent else np.inf
-        rate_floor = RATE_RATIO * d.rate_scale if strict else np.zeros(W.size)
-        drop, member = self.drop_step(d.r, rate_floor, lam_p)
-        release, slack = self.release_step(d.r, rate_floor, p, lam_p)
+        independent = room > 0 and d.rate > floor
+        full = max(-self.value(p), 0.0) / d.rate if independent else np.inf
+        scale = RATE_RATIO * np.sqrt(max(d.s_pp, 0.0)) if strict else 0.0
+        drop, member = self.drop_step(d.r, scale, lam_p)
+        release, slack = self.release_step(d.r, scale, p, lam_p)
         t, kind, which = min((full, "full", -1), (drop, "drop", member),
                              (release, "release", slack), key=lambda option: option[0])
         return t, kind, which, independent
@@ -738,64 +845,87 @@ class _Solve:
         return (f"{NUMERICAL_FAILURE}: no step satisfies {self.qp.describe(p)}, yet the "
                 f"phase-one problem is feasible (largest violation {violation:.1e})"), step
 
-    def drop_step(self, r, rate_floor, lam_p) -> tuple[float, int]:
+    def rising(self, rate: np.ndarray, scale: float) -> np.ndarray:
+        """Positions in ``W`` whose ``rate`` is positive: above ``scale / sqrt(S_ii)``
+        (:data:`RATE_RATIO` of its natural scale ``sqrt(s_pp / S_ii)``; ``scale`` 0: above
+        zero)."""
+        candidate = np.flatnonzero(rate > 0.0)
+        if scale and len(candidate):
+            S_ii = self.W.S.diagonal()[candidate]
+            candidate = candidate[rate[candidate] * np.sqrt(S_ii) > scale]
+        return candidate
+
+    def drop_step(self, r, scale, lam_p) -> tuple[float, int]:
         """The step at which an active multiplier reaches zero, and its position in ``W``: a
-        two-pass ratio test (module doc, *Numerics*)."""
+        two-pass ratio test (module doc, *Numerics*); ``scale`` as in :meth:`rising`."""
         W = self.W
-        candidate = np.flatnonzero(r > rate_floor)
+        candidate = self.rising(r, scale)
         if not len(candidate):
             return np.inf, -1
         lam = np.maximum(W.lam[candidate], 0.0)
         rate = r[candidate]
-        ties = MULTIPLIER_RATIO * max(np.abs(W.multipliers).max(initial=0.0), lam_p)
-        limit = np.min((lam + ties) / rate)
+        if len(candidate) == 1:
+            return float(lam[0] / rate[0]), int(candidate[0])
+        limit = np.min((lam + self.ties(lam_p)) / rate)
         within = np.flatnonzero(lam <= limit * rate)
         q = within[np.argmax(rate[within] * np.sqrt(W.S.diagonal()[candidate[within]]))]
         return float(lam[q] / rate[q]), int(candidate[q])
 
-    def release_step(self, r, rate_floor, p, lam_p) -> tuple[float, int]:
+    def release_step(self, r, scale, p, lam_p) -> tuple[float, int]:
         """The step at which a slack's bound multiplier ``c_s - kappa lam`` reaches zero (its
         row's multiplier grows to ``c_s / kappa``), and that slack. Along the step ``W``'s
-        multipliers change by ``-r``, the added constraint ``p``'s by ``+1``."""
+        multipliers change by ``-r``, the added constraint ``p``'s by ``+1``; ``scale`` as in
+        :meth:`rising`."""
         qp, W = self.qp, self.W
+        best, slack = np.inf, -1
+        if self.n_released == len(self.released):       # none held at its bound
+            return best, slack
         k_p, coef_p = qp.slack_of(p) if p < qp.m else (-1, 0.0)
-        slack = np.append(np.where(W.ids[:W.size] < qp.m, W.slack[:W.size], -1), k_p)
-        rate = np.append(-r, 1.0)
-        candidate = np.flatnonzero((slack >= 0) & (rate > np.append(rate_floor, 0.0)))
-        candidate = candidate[~self.released[slack[candidate]]]
-        if not len(candidate):
-            return np.inf, -1
-        lam = np.append(W.multipliers, lam_p)[candidate]
-        coef = np.append(W.coef[:W.size], coef_p)[candidate]
-        steps = np.maximum(self.c_slack[slack[candidate]] / coef - lam, 0.0) / rate[candidate]
-        q = int(np.argmin(steps))
-        return float(steps[q]), int(slack[candidate[q]])
+        if k_p >= 0 and not self.released[k_p]:
+            best, slack = max(self.c_slack[k_p] / coef_p - lam_p, 0.0), k_p
+        # members' slacks (a released slack's bound member has its slack released too)
+        held = W.slack[:W.size]
+        candidate = self.rising(np.where(held >= 0, -r, 0.0), scale) if held.max(initial=-1) >= 0 \
+            else held[:0]
+        candidate = candidate[~self.released[held[candidate]]]
+        if len(candidate):
+            k = held[candidate]
+            steps = (np.maximum(self.c_slack[k] / W.coef[candidate] - W.lam[candidate], 0.0)
+                     / -r[candidate])
+            q = int(np.argmin(steps))
+            if steps[q] < best:
+                best, slack = float(steps[q]), int(k[q])
+        return best, slack
 
-    def move(self, t: float, r: np.ndarray, y_p: np.ndarray, p_slack: int, p_coef: float,
-             primal: bool) -> None:
-        """The step of length ``t``: ``W``'s multipliers by ``-t r`` (those within the ratio
-        test's ties of zero end at zero), the added constraint's by ``t`` (by the caller),
-        the equality multipliers and, with ``primal``, the iterate along ``K^-1 n_p`` (where
-        ``n_p`` depends on ``W`` that direction is zero but for rounding)."""
+    def ties(self, lam_p: float) -> float:
+        """Multipliers within this of each other (or of zero) are ties (module doc)."""
+        return MULTIPLIER_RATIO * max(np.abs(self.W.multipliers).max(initial=0.0), lam_p)
+
+    def move(self, t: float, d: _Direction, primal: bool, lam_p: float) -> None:
+        """The step of length ``t`` along ``d``: ``W``'s multipliers by ``-t r`` (those
+        within the ratio test's ties of zero end at zero), the added constraint's by ``t``
+        (by the caller; ``lam_p`` is its multiplier before), the equality multipliers and,
+        with ``primal``, the iterate (where ``n_p`` depends on ``W`` the primal direction is
+        zero but for rounding)."""
         W, nb = self.W, self.qp.n_base
-        step = t * y_p - self.responses_times(t * r) if W.size else t * y_p
-        if not primal:
-            self.y[nb:] += step[nb:]
+        self.traveled += abs(t) * d.size
+        if primal:
+            self.y += t * d.z
+            if self.any_released:
+                self.s += t * d.ds
         else:
-            self.y += step
-            held = W.slack[:W.size]
-            moved = np.flatnonzero(held >= 0)
-            moved = moved[self.released[held[moved]]]
-            np.add.at(self.s, held[moved], -t * r[moved] * W.coef[moved]
-                      / self.qp.soft.hessian[held[moved]])
-            if p_slack >= 0 and self.released[p_slack]:
-                self.s[p_slack] += t * p_coef / self.qp.soft.hessian[p_slack]
+            self.y[nb:] += t * d.z[nb:]
         if W.size:
-            W.lam[:W.size] = np.maximum(W.multipliers - t * r, 0.0)
+            lam = W.multipliers
+            lam -= t * d.r
+            negative = lam < 0.0
+            if negative.any():
+                lam[negative & (lam >= -self.ties(lam_p + t))] = 0.0
 
     def release(self, k: int) -> None:
         """Slack ``k`` leaves its bound: the members it enters see it through ``1/h``."""
-        self.released[k] = True
+        self.released[k] = self.any_released = True
+        self.n_released += 1
         self.s[k] = 0.0
         W = self.W
         holds = np.flatnonzero(W.slack[:W.size] == k)
@@ -809,7 +939,7 @@ class _Solve:
         z = np.zeros(qp.n_ids)
         z[W.ids[:W.size]] = values
         row_force = z[:qp.m] - z[qp.m:2 * qp.m]
-        force = qp.G_base.T @ row_force + z[qp.x_lower_id:qp.x_upper_id] \
+        force = qp.G_base_T @ row_force + z[qp.x_lower_id:qp.x_upper_id] \
             - z[qp.x_upper_id:qp.slack_bound_id]
         return z, force, row_force
 
@@ -850,8 +980,8 @@ class _Solve:
         ratios = [np.abs(stationarity).max(initial=0.0) / max(RESIDUAL_RATIO * size, tiny),
                   np.abs(equality).max(initial=0.0) / max(RESIDUAL_RATIO * equality_size, tiny),
                   (np.abs(slack) / np.maximum(RESIDUAL_RATIO * slack_size, tiny)).max(initial=0.0),
-                  (np.abs(active) / (ACTIVE_RESIDUAL_RATIO * self.tolerances()[W.ids[:W.size]])
-                   ).max(initial=0.0)]
+                  (np.abs(active) / (ACTIVE_RESIDUAL_RATIO
+                                     * _at(self.tolerances(), W.ids[:W.size]))).max(initial=0.0)]
         return _Residuals(stationarity, equality, slack, active, float(max(ratios)))
 
     def refine(self) -> bool:
@@ -863,7 +993,9 @@ class _Solve:
         other kind tried. Whether the iterate changed (False: the residuals are at rounding
         level, or neither kind reduces them)."""
         res = self.residuals()
-        if res.size <= 1.0:
+        self.residual, self.accurate = res.size, res.size <= 1.0
+        if self.accurate:
+            self.traveled, self.stale = self.size(), False
             return False
         W = self.W
         kinds = [self.schur_correction, self.direct_correction]
@@ -879,6 +1011,7 @@ class _Solve:
             if size < res.size:
                 self.prefer_direct = (correction == self.direct_correction
                                       or size > SCHUR_CONTRACTION * res.size)
+                self.stale = True              # until a check finds it at rounding level
                 return True
             self.y, self.s = saved[0], saved[1]
             W.lam[:W.size] = saved[2]
@@ -969,10 +1102,9 @@ class _Solve:
         return float(result.fun) if result.status == 0 else np.inf
 
     # --- results -----------------------------------------------------------------------------
-    def solution(self) -> Solution:
-        """The solution in the QP's terms."""
+    def solution(self, z: np.ndarray) -> Solution:
+        """The solution in the QP's terms (``z``: the multipliers by constraint id)."""
         qp, W = self.qp, self.W
-        z, _, _ = self.forces()
         held = np.where(self.released, z[qp.slack_bound_id:],
                         self.c_slack - qp.kappa * z[qp.soft.row])
         x = np.zeros(qp.n)

@@ -230,8 +230,9 @@ class NativePiqp(NativeQp):
 
 class NativeActiveSet(NativeQp):
     """The dual active-set method of :mod:`mixedplatoon.qp_active_set` (solver
-    ``dual_active_set``). ``options``: ``tol`` (violation accepted, in the constraints' units)
-    and ``max_iter`` (steps per solve); others are refused by name."""
+    ``dual_active_set``). ``options``: ``tol`` (violation accepted, as a distance: rows
+    normalised, :class:`~mixedplatoon.qp_active_set.DualActiveSet`) and ``max_iter`` (steps
+    per solve); others are refused by name."""
 
     name = "dual_active_set"
     OPTIONS = ("tol", "max_iter")

@@ -58,6 +58,12 @@ problem's scale:
   constraint's step moves the multipliers only. The
   iterate's own travel is tracked: where the steps added up to much more than the iterate
   (:data:`TRAVEL_RATIO`), it is refined before it is returned.
+- Solves with ``S`` use its kept inverse beyond :data:`SMALL_SCHUR` members (fast, but not
+  backward stable where ``S`` is ill-conditioned); once an active constraint has drifted off
+  its bound after a step, or an active one reads as violated, every later solve of that run
+  is by LU of ``S`` (the inverse's rounding, times a long step, is what moves the iterate off
+  the active set: on the random families this stopped runs that cycled to the iteration
+  limit or ended with an active row violated by 0.4).
 - A multiplier's rate counts as positive above :data:`RATE_RATIO` of its natural scale
   ``sqrt(n_p'K0^-1 n_p / S_ii)``; the step to a dropped constraint is a two-pass (Harris)
   ratio test: of the members within :data:`MULTIPLIER_RATIO` of the smallest ratio, the one
@@ -436,6 +442,7 @@ class _ActiveSet:
         self._S = np.zeros((capacity, capacity))
         self._S_inv = np.zeros((capacity, capacity))
         self.inverse_fresh = True       # _S_inv holds S's inverse (kept beyond SMALL_SCHUR)
+        self.by_lu = False              # solve with S by LU at every size (set on drift)
         self._Y = np.zeros((rows, capacity), order="F")
 
     @property
@@ -458,14 +465,15 @@ class _ActiveSet:
         return bool(np.any(self.ids[:self.size] == cid))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """``S^-1 rhs``: by LU up to :data:`SMALL_SCHUR` members, else with the inverse and one
+        """``S^-1 rhs``: by LU up to :data:`SMALL_SCHUR` members (or at every size once
+        ``by_lu`` is set), else with the inverse and one
         step of refinement, the inverse computed afresh where it is stale or the residual is
         above :data:`SCHUR_RESIDUAL_RATIO` of its terms."""
         k = self.size
         if not k:
             return np.zeros(0)
         S = self.S
-        if k <= SMALL_SCHUR:
+        if k <= SMALL_SCHUR or self.by_lu:
             return np.linalg.solve(S, rhs)
         if not self.inverse_fresh:
             self._S_inv[:k, :k] = np.linalg.inv(S)
@@ -484,7 +492,7 @@ class _ActiveSet:
     def _keeps_inverse(self, size: int) -> bool:
         """Whether to update the inverse for a change to ``size`` members (else it is marked
         stale: small active sets solve with ``S`` itself)."""
-        self.inverse_fresh = self.inverse_fresh and size > SMALL_SCHUR
+        self.inverse_fresh = self.inverse_fresh and size > SMALL_SCHUR and not self.by_lu
         return self.inverse_fresh
 
     def append(self, cid, lam, slack, coef, schur_column, schur_diagonal, response,
@@ -697,6 +705,10 @@ class _Solve:
             # repair left the iterate off the active set's KKT point, or the iterate came so
             # far that its rounding may exceed the residuals' thresholds.
             check = drifted or stuck or self.stale or (done and self.traveled_far())
+            if drifted or stuck:
+                # the steps' rounding exceeds the tolerances: S is ill-conditioned, so solves
+                # with it are by LU from here on (backward stable, unlike the kept inverse)
+                W.by_lu = True
             if check and refinements < MAX_REFINEMENTS and self.refine():
                 refinements += 1
                 continue

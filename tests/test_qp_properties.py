@@ -36,6 +36,11 @@ from mixedplatoon.scaling import case_params, cell_scenario
 from mixedplatoon.simulation import LoopSettings, simulate
 from test_mpc import ARX, synthetic_gp
 
+try:                        # a second reference where it installs (not in the requirements)
+    import clarabel
+except ImportError:
+    clarabel = None
+
 #: Relative accuracy demanded of a solved answer (the issue's "done when").
 OBJECTIVE_RTOL = 1e-8
 #: Primal feasibility accepted, relative to ``1 + |row| |x|`` (the solver's tol is 1e-9).
@@ -165,6 +170,45 @@ def piqp_solve(qp: dict) -> np.ndarray | None:
     return solver.result.x.copy() if solver.solve() == piqp.PIQP_SOLVED else None
 
 
+def clarabel_solve(qp: dict) -> np.ndarray | None:
+    """Clarabel's answer at 1e-10 tolerances, or None where it finds none (or Clarabel, not
+    in the requirements, is not installed)."""
+    if clarabel is None:
+        return None
+    n = len(qp["c"])
+    G, A = sp.csr_matrix(qp["G"]), sp.csr_matrix(qp["A"])
+    eye = sp.identity(n, format="csr")
+    rows, rhs = [A], [qp["b"]]                   # zero cone: A x = b
+    inequality_rows, inequality_rhs = [], []     # nonnegative cone: M x <= h
+    for M, low, high in ((G, qp["h_l"], qp["h_u"]), (eye, qp["x_l"], qp["x_u"])):
+        up, lo = np.isfinite(high), np.isfinite(low)
+        inequality_rows += [M[up], -M[lo]]
+        inequality_rhs += [high[up], -low[lo]]
+    rows += inequality_rows
+    rhs += inequality_rhs
+    m_ineq = sum(r.shape[0] for r in inequality_rows)
+    cones = [clarabel.ZeroConeT(A.shape[0])] if A.shape[0] else []
+    if m_ineq:
+        cones.append(clarabel.NonnegativeConeT(m_ineq))
+    settings_ = clarabel.DefaultSettings()
+    settings_.verbose = False
+    settings_.tol_gap_abs = settings_.tol_gap_rel = settings_.tol_feas = 1e-10
+    settings_.tol_ktratio = 1e-8
+    solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(full_hessian(qp)), format="csc"),
+                                    np.asarray(qp["c"], float),
+                                    sp.vstack(rows, format="csc"), np.concatenate(rhs), cones,
+                                    settings_)
+    result = solver.solve()
+    return np.array(result.x) if str(result.status) == "Solved" else None
+
+
+def reference_solutions(qp: dict) -> list[tuple[str, np.ndarray]]:
+    """The reference solvers' answers (PIQP, and Clarabel where it is installed), those that
+    found one."""
+    found = [("PIQP", piqp_solve(qp)), ("Clarabel", clarabel_solve(qp))]
+    return [(name, x) for name, x in found if x is not None]
+
+
 def full_hessian(qp: dict):
     H = qp["H"]
     if sp.issparse(H) and sp.tril(H, -1).nnz == 0:
@@ -231,29 +275,35 @@ def infeasibility_gain(qp: dict, sol, x: np.ndarray) -> float:
     return float(gain)
 
 
-def verdict(qp: dict, sol, reference: np.ndarray | None) -> str:
-    """``ok``, ``wrong: ...`` (solved, and its certificate fails or PIQP does better by more
-    than its own infeasibility allows), ``false infeasible`` (PIQP solves it),
-    ``failed: <status>`` or ``unknown`` (neither solves it and it is not called
+def verdict(qp: dict, sol, references: list[tuple[str, np.ndarray]],
+            feasible: bool | None = None) -> str:
+    """``ok``, ``wrong: ...`` (solved, and its certificate fails or a reference solver does
+    better by more than its own infeasibility allows), ``false infeasible`` (a feasible
+    problem: a reference solves it, or ``feasible`` says so, as for the random families, which
+    are feasible by construction), ``failed: <status>`` (a feasible problem not solved) or
+    ``unknown`` (no reference solves it, its feasibility is not known, and it is not called
     infeasible)."""
     if sol.status == SOLVED:
         problems = kkt_problems(qp, sol)
-        if reference is not None and violation(qp, reference) <= 1e-9:
-            f, scale = objective(qp, sol.x)
+        f, scale = objective(qp, sol.x)
+        for name, reference in references:
+            if violation(qp, reference) > 1e-9:
+                continue
             f_ref, scale_ref = objective(qp, reference)
             allowed = OBJECTIVE_RTOL * max(scale, scale_ref) + infeasibility_gain(qp, sol,
                                                                                  reference)
             if f - f_ref > allowed:
-                problems.append(f"objective {f:.12g} above PIQP's {f_ref:.12g}")
+                problems.append(f"objective {f:.12g} above {name}'s {f_ref:.12g}")
         return f"wrong: {'; '.join(problems)}" if problems else "ok"
-    if reference is not None:
+    if references or feasible:
         return "false infeasible" if sol.status == INFEASIBLE else f"failed: {sol.status}"
     return "ok" if sol.status == INFEASIBLE else "unknown"
 
 
 def assert_solves(qp: dict, **options) -> qp_active_set.Solution:
+    """The problem (feasible by construction, as every caller's) solved, and right."""
     sol = das_solve(qp, **options)
-    outcome = verdict(qp, sol, piqp_solve(qp))
+    outcome = verdict(qp, sol, reference_solutions(qp), feasible=True)
     assert outcome == "ok", outcome
     return sol
 
@@ -285,7 +335,7 @@ def test_the_same_solver_solves_a_sequence_of_vectors(shape, seed, changes):
     rng = np.random.default_rng(seed)
     for _ in range(changes + 1):
         sol = solver.solve(qp["c"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], qp["x_u"])
-        assert verdict(qp, sol, piqp_solve(qp)) == "ok"
+        assert verdict(qp, sol, reference_solutions(qp), feasible=True) == "ok"
         qp = {**qp, "c": qp["c"] * rng.uniform(0.5, 2.0) + rng.normal(size=len(qp["c"])),
               "h_l": qp["h_l"] - rng.uniform(0, 0.5, len(qp["h_l"]))}
 
@@ -555,6 +605,43 @@ def test_a_drifted_iterate_is_refined(monkeypatch):
         assert_solves(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed))
 
 
+def test_after_a_drift_the_schur_complement_is_solved_by_lu(monkeypatch):
+    """Beyond SMALL_SCHUR members (here 0) solves use S's kept inverse until a step leaves an
+    active constraint off its bound (every step spoilt as in the test above); from then on
+    they are by LU, and the answer is still right."""
+    monkeypatch.setattr(qp_active_set, "SMALL_SCHUR", 0)
+    original_move, original_solution = qp_active_set._Solve.move, qp_active_set._Solve.solution
+    by_lu, drifting = [], [False]
+
+    def move(self, t, d, primal, lam_p):
+        original_move(self, t, d, primal, lam_p)
+        if drifting[0]:
+            self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(
+                len(self.y))
+
+    monkeypatch.setattr(qp_active_set._Solve, "move", move)
+    monkeypatch.setattr(qp_active_set._Solve, "solution",
+                        lambda self, z: (by_lu.append(self.W.by_lu), original_solution(self, z))[1])
+    qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)
+    assert_solves(qp)
+    drifting[0] = True
+    assert_solves(qp)
+    assert by_lu == [False, True]
+
+
+#: Random-family problems that cycled to the iteration limit (b0_78) or ended with an active
+#: row violated by 0.4 (b1_77) while every solve with S beyond SMALL_SCHUR used the kept
+#: inverse (soak draws of blocks 0 and 1; 20-40 s each, so soak runs only).
+INVERSE_DRIFT = [(Shape(148, 46, 242, 5.152096752852798, 15, False, 2.0, 100.0), 823961162),
+                 (Shape(308, 3, 402, 7.232388327688433, 0, False, 4.0, 1.0), 4132316939)]
+
+
+@pytest.mark.soak
+@pytest.mark.parametrize("shape, seed", INVERSE_DRIFT)
+def test_problems_the_kept_inverse_failed(shape, seed):
+    assert_solves(random_qp(shape, seed))
+
+
 def other_side(qp: DualActiveSet, cid: int) -> int:
     """The constraint id of the other bound of ``cid``'s row or variable."""
     if cid < 2 * qp.m:
@@ -641,7 +728,7 @@ def test_a_correction_is_checked_before_the_answer_is_returned(monkeypatch):
     for seed in range(3):
         spoilt.clear()
         qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed)
-        outcome = verdict(qp, das_solve(qp), piqp_solve(qp))
+        outcome = verdict(qp, das_solve(qp), reference_solutions(qp), feasible=True)
         assert not outcome.startswith("wrong"), outcome
 
 
@@ -738,7 +825,7 @@ def check_mpc_states(cells, cell, states: int, spread: float, seed: int,
     for _ in range(states):
         state, gp = random_state(steps[rng.integers(len(steps))], rng, cell[1], spread)
         qp = mpc_qp(controller, state, gp)
-        outcomes[verdict(qp, das_solve(qp, **options), piqp_solve(qp))] += 1
+        outcomes[verdict(qp, das_solve(qp, **options), reference_solutions(qp))] += 1
     return outcomes
 
 
@@ -769,47 +856,79 @@ def soak_counts(outcomes: collections.Counter) -> tuple[int, int, int]:
     return feasible, bad, failed
 
 
-def assert_soak(outcomes: collections.Counter) -> None:
+def assert_soak(family: str, outcomes: collections.Counter, details: list[str]) -> None:
+    """The issue's criteria on one family: no wrong answer, no false infeasible, at most 1 %
+    of the feasible problems failed with another status (``details``: the non-ok ones)."""
     feasible, bad, failed = soak_counts(outcomes)
-    print(dict(outcomes))
+    print(f"\nsoak {family}: {feasible} feasible, {bad} wrong or false infeasible, {failed} "
+          f"other failures: {dict(outcomes)}")
+    for line in details:
+        print(f"  {line}")
     assert bad == 0, outcomes
     assert failed <= 0.01 * feasible, outcomes
 
 
+def soak_judge(outcomes, details, label, qp, feasible=None, **options) -> None:
+    outcome = verdict(qp, das_solve(qp, **options), reference_solutions(qp), feasible)
+    outcomes[outcome.split(":")[0]] += 1
+    if outcome != "ok":
+        details.append(f"{label}: {outcome}")
+
+
 @pytest.mark.soak
-@pytest.mark.parametrize("block", range(4))
-def test_soak_random_qps_up_to_400_variables(block):
-    """400 random QPs a block of 100 (n 1-400, condition numbers up to 1e8, degenerate,
-    scaled, slack-patterned), with the default iteration limit."""
-    rng = np.random.default_rng(1000 + block)
-    outcomes = collections.Counter()
-    for _ in range(100):
-        n = int(rng.integers(1, 401))
-        m = int(rng.integers(0, 2 * n + 2))
-        shape = Shape(n, int(rng.integers(0, max(1, n // 3) + 1)) if n > 1 else 0, m,
-                      float(rng.uniform(0, 8)),
-                      int(rng.integers(0, min(m, 20) + 1)) if rng.random() < 0.4 else 0,
-                      bool(rng.random() < 0.3), float(rng.choice([0.0, 2.0, 4.0])),
-                      float(rng.choice([1e-8, 1e-2, 1.0, 1e2])))
-        qp = random_qp(shape, int(rng.integers(2**32)))
-        outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
-    assert_soak(outcomes)
+def test_soak_random_qps_up_to_400_variables():
+    """400 random QPs (n 1-400, condition numbers up to 1e8, degenerate, scaled,
+    slack-patterned; feasible by construction), with the default iteration limit, in four
+    blocks of 100 draws (counts per block printed; the criteria hold for the family)."""
+    outcomes, details = collections.Counter(), []
+    for block in range(4):
+        rng = np.random.default_rng(1000 + block)
+        block_outcomes = collections.Counter()
+        for i in range(100):
+            n = int(rng.integers(1, 401))
+            m = int(rng.integers(0, 2 * n + 2))
+            shape = Shape(n, int(rng.integers(0, max(1, n // 3) + 1)) if n > 1 else 0, m,
+                          float(rng.uniform(0, 8)),
+                          int(rng.integers(0, min(m, 20) + 1)) if rng.random() < 0.4 else 0,
+                          bool(rng.random() < 0.3), float(rng.choice([0.0, 2.0, 4.0])),
+                          float(rng.choice([1e-8, 1e-2, 1.0, 1e2])))
+            seed = int(rng.integers(2**32))
+            soak_judge(block_outcomes, details, f"block {block} #{i} {shape} seed {seed}",
+                       random_qp(shape, seed), feasible=True)
+        print(f"\nsoak random block {block}: {dict(block_outcomes)}")
+        outcomes.update(block_outcomes)
+    assert_soak("random n 1-400", outcomes, details)
 
 
 @pytest.mark.soak
 def test_soak_hand_built_cases():
-    """Ten of each hand-built case of the issue, with new draws."""
-    outcomes = collections.Counter()
+    """Ten of each hand-built case of the issue, with new draws (feasible by construction):
+    flat directions, tiny slack curvature, rows scaled 1e+-4, a stiff cost with a tiny row,
+    slacks with negative costs."""
+    outcomes, details = collections.Counter(), []
     for seed in range(100, 110):
         for curvature in (1e-9, 1e-12):
-            qp = flat_qp(curvature, seed)
-            outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
+            soak_judge(outcomes, details, f"flat {curvature} seed {seed}",
+                       flat_qp(curvature, seed), feasible=True)
         shape = Shape(int(seed % 37 + 2), 1, 20, 2.0, 10, False, 0.0, 1e-8)
-        qp = random_qp(shape, seed)
-        outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
+        soak_judge(outcomes, details, f"tiny slack curvature seed {seed}",
+                   random_qp(shape, seed), feasible=True)
         qp = random_qp(Shape(int(seed % 37 + 2), 1, 30, 1.0, 0, False, 4.0, 1.0), seed)
-        outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
-    assert_soak(outcomes)
+        soak_judge(outcomes, details, f"rows scaled 1e+-4 seed {seed}", qp, feasible=True)
+        rng = np.random.default_rng(seed)
+        stiff, a = 10.0 ** rng.uniform(3, 7), 10.0 ** rng.uniform(-6, -2)
+        qp = {"H": np.array([[stiff]]), "A": np.zeros((0, 1)), "G": np.array([[a]]),
+              "c": rng.normal(size=1), "b": np.zeros(0), "h_l": np.array([a]),
+              "h_u": np.array([np.inf]), "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
+        soak_judge(outcomes, details, f"stiff cost {stiff:.1e}, tiny row {a:.1e}", qp,
+                   feasible=True)
+        shape = Shape(int(seed % 13 + 1), 0, int(seed % 5 + 1), 2.0, int(seed % 5 + 1), False,
+                      0.0, 1.0)
+        qp = random_qp(shape, seed)
+        qp["c"] = qp["c"].copy()
+        qp["c"][-shape.slacks:] = -np.abs(qp["c"][-shape.slacks:])    # slacks paid to grow
+        soak_judge(outcomes, details, f"negative slack costs seed {seed}", qp, feasible=True)
+    assert_soak("hand-built", outcomes, details)
 
 
 @pytest.mark.soak
@@ -819,5 +938,6 @@ def test_soak_random_mpc_states(mpc_cells, cell):
     several m/s: hundreds of active constraints), with the default iteration limit."""
     outcomes = check_mpc_states(mpc_cells, cell, 8, spread=5.0, seed=100 + cell[0],
                                 default_limit=True)
+    details = [f"{k} x{v}" for k, v in outcomes.items() if k != "ok"]
     outcomes = collections.Counter({k.split(":")[0]: v for k, v in outcomes.items()})
-    assert_soak(outcomes)
+    assert_soak(f"MPC {cell[0]}x{cell[1]}", outcomes, details)

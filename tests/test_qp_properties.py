@@ -629,19 +629,6 @@ def test_after_a_drift_the_schur_complement_is_solved_by_lu(monkeypatch):
     assert by_lu == [False, True]
 
 
-#: Random-family problems that cycled to the iteration limit (b0_78) or ended with an active
-#: row violated by 0.4 (b1_77) while every solve with S beyond SMALL_SCHUR used the kept
-#: inverse (soak draws of blocks 0 and 1; 20-40 s each, so soak runs only).
-INVERSE_DRIFT = [(Shape(148, 46, 242, 5.152096752852798, 15, False, 2.0, 100.0), 823961162),
-                 (Shape(308, 3, 402, 7.232388327688433, 0, False, 4.0, 1.0), 4132316939)]
-
-
-@pytest.mark.soak
-@pytest.mark.parametrize("shape, seed", INVERSE_DRIFT)
-def test_problems_the_kept_inverse_failed(shape, seed):
-    assert_solves(random_qp(shape, seed))
-
-
 def other_side(qp: DualActiveSet, cid: int) -> int:
     """The constraint id of the other bound of ``cid``'s row or variable."""
     if cid < 2 * qp.m:

@@ -62,8 +62,9 @@ problem's scale:
   backward stable where ``S`` is ill-conditioned); once an active constraint has drifted off
   its bound after a step, or an active one reads as violated, every later solve of that run
   is by LU of ``S`` (the inverse's rounding, times a long step, is what moves the iterate off
-  the active set: on the random families this stopped runs that cycled to the iteration
-  limit or ended with an active row violated by 0.4).
+  the active set). This does not make the hardest random problems (n 150-350 near a vertex,
+  condition numbers 1e5-1e7) reliable: whether they solve or cycle to the iteration limit
+  depends on rounding (the same problem solved in one process and failed in another).
 - A multiplier's rate counts as positive above :data:`RATE_RATIO` of its natural scale
   ``sqrt(n_p'K0^-1 n_p / S_ii)``; the step to a dropped constraint is a two-pass (Harris)
   ratio test: of the members within :data:`MULTIPLIER_RATIO` of the smallest ratio, the one

@@ -36,6 +36,11 @@ from mixedplatoon.scaling import case_params, cell_scenario
 from mixedplatoon.simulation import LoopSettings, simulate
 from test_mpc import ARX, synthetic_gp
 
+try:                        # a second reference where it installs (not in the requirements)
+    import clarabel
+except ImportError:
+    clarabel = None
+
 #: Relative accuracy demanded of a solved answer (the issue's "done when").
 OBJECTIVE_RTOL = 1e-8
 #: Primal feasibility accepted, relative to ``1 + |row| |x|`` (the solver's tol is 1e-9).
@@ -45,7 +50,7 @@ STATIONARITY_RTOL = 1e-7
 
 #: Derandomised (the same examples every run, no example database): the default run is a
 #: gate; the soak runs draw new problems.
-PROPERTY_SETTINGS = settings(max_examples=40, deadline=None, derandomize=True, database=None,
+PROPERTY_SETTINGS = settings(max_examples=100, deadline=None, derandomize=True, database=None,
                              suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -165,6 +170,45 @@ def piqp_solve(qp: dict) -> np.ndarray | None:
     return solver.result.x.copy() if solver.solve() == piqp.PIQP_SOLVED else None
 
 
+def clarabel_solve(qp: dict) -> np.ndarray | None:
+    """Clarabel's answer at 1e-10 tolerances, or None where it finds none (or Clarabel, not
+    in the requirements, is not installed)."""
+    if clarabel is None:
+        return None
+    n = len(qp["c"])
+    G, A = sp.csr_matrix(qp["G"]), sp.csr_matrix(qp["A"])
+    eye = sp.identity(n, format="csr")
+    rows, rhs = [A], [qp["b"]]                   # zero cone: A x = b
+    inequality_rows, inequality_rhs = [], []     # nonnegative cone: M x <= h
+    for M, low, high in ((G, qp["h_l"], qp["h_u"]), (eye, qp["x_l"], qp["x_u"])):
+        up, lo = np.isfinite(high), np.isfinite(low)
+        inequality_rows += [M[up], -M[lo]]
+        inequality_rhs += [high[up], -low[lo]]
+    rows += inequality_rows
+    rhs += inequality_rhs
+    m_ineq = sum(r.shape[0] for r in inequality_rows)
+    cones = [clarabel.ZeroConeT(A.shape[0])] if A.shape[0] else []
+    if m_ineq:
+        cones.append(clarabel.NonnegativeConeT(m_ineq))
+    settings_ = clarabel.DefaultSettings()
+    settings_.verbose = False
+    settings_.tol_gap_abs = settings_.tol_gap_rel = settings_.tol_feas = 1e-10
+    settings_.tol_ktratio = 1e-8
+    solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(full_hessian(qp)), format="csc"),
+                                    np.asarray(qp["c"], float),
+                                    sp.vstack(rows, format="csc"), np.concatenate(rhs), cones,
+                                    settings_)
+    result = solver.solve()
+    return np.array(result.x) if str(result.status) == "Solved" else None
+
+
+def reference_solutions(qp: dict) -> list[tuple[str, np.ndarray]]:
+    """The reference solvers' answers (PIQP, and Clarabel where it is installed), those that
+    found one."""
+    found = [("PIQP", piqp_solve(qp)), ("Clarabel", clarabel_solve(qp))]
+    return [(name, x) for name, x in found if x is not None]
+
+
 def full_hessian(qp: dict):
     H = qp["H"]
     if sp.issparse(H) and sp.tril(H, -1).nnz == 0:
@@ -221,26 +265,45 @@ def kkt_problems(qp: dict, sol) -> list[str]:
     return problems
 
 
-def verdict(qp: dict, sol, reference: np.ndarray | None) -> str:
-    """``ok``, ``wrong: ...`` (solved, and its certificate fails or PIQP does better),
-    ``false infeasible`` (PIQP solves it), ``failed: <status>`` or ``unknown`` (neither
-    solves it and it is not called infeasible)."""
+def infeasibility_gain(qp: dict, sol, x: np.ndarray) -> float:
+    """How much lower than the optimum the objective at a slightly infeasible ``x`` can be:
+    ``sum |multiplier| * violation`` with the answer's multipliers (Lagrangian duality)."""
+    gain = np.abs(sol.y) @ np.abs(qp["A"] @ x - qp["b"]) if len(qp["b"]) else 0.0
+    for value, low, high, lam in ((qp["G"] @ x, qp["h_l"], qp["h_u"], sol.z),
+                                  (x, qp["x_l"], qp["x_u"], sol.z_x)):
+        gain += np.abs(lam) @ np.maximum(np.maximum(low - value, value - high), 0.0)
+    return float(gain)
+
+
+def verdict(qp: dict, sol, references: list[tuple[str, np.ndarray]],
+            feasible: bool | None = None) -> str:
+    """``ok``, ``wrong: ...`` (solved, and its certificate fails or a reference solver does
+    better by more than its own infeasibility allows), ``false infeasible`` (a feasible
+    problem: a reference solves it, or ``feasible`` says so, as for the random families, which
+    are feasible by construction), ``failed: <status>`` (a feasible problem not solved) or
+    ``unknown`` (no reference solves it, its feasibility is not known, and it is not called
+    infeasible)."""
     if sol.status == SOLVED:
         problems = kkt_problems(qp, sol)
-        if reference is not None and violation(qp, reference) <= 1e-9:
-            f, scale = objective(qp, sol.x)
+        f, scale = objective(qp, sol.x)
+        for name, reference in references:
+            if violation(qp, reference) > 1e-9:
+                continue
             f_ref, scale_ref = objective(qp, reference)
-            if f - f_ref > OBJECTIVE_RTOL * max(scale, scale_ref):
-                problems.append(f"objective {f:.12g} above PIQP's {f_ref:.12g}")
+            allowed = OBJECTIVE_RTOL * max(scale, scale_ref) + infeasibility_gain(qp, sol,
+                                                                                 reference)
+            if f - f_ref > allowed:
+                problems.append(f"objective {f:.12g} above {name}'s {f_ref:.12g}")
         return f"wrong: {'; '.join(problems)}" if problems else "ok"
-    if reference is not None:
+    if references or feasible:
         return "false infeasible" if sol.status == INFEASIBLE else f"failed: {sol.status}"
     return "ok" if sol.status == INFEASIBLE else "unknown"
 
 
 def assert_solves(qp: dict, **options) -> qp_active_set.Solution:
+    """The problem (feasible by construction, as every caller's) solved, and right."""
     sol = das_solve(qp, **options)
-    outcome = verdict(qp, sol, piqp_solve(qp))
+    outcome = verdict(qp, sol, reference_solutions(qp), feasible=True)
     assert outcome == "ok", outcome
     return sol
 
@@ -272,7 +335,7 @@ def test_the_same_solver_solves_a_sequence_of_vectors(shape, seed, changes):
     rng = np.random.default_rng(seed)
     for _ in range(changes + 1):
         sol = solver.solve(qp["c"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], qp["x_u"])
-        assert verdict(qp, sol, piqp_solve(qp)) == "ok"
+        assert verdict(qp, sol, reference_solutions(qp), feasible=True) == "ok"
         qp = {**qp, "c": qp["c"] * rng.uniform(0.5, 2.0) + rng.normal(size=len(qp["c"])),
               "h_l": qp["h_l"] - rng.uniform(0, 0.5, len(qp["h_l"]))}
 
@@ -313,6 +376,15 @@ def test_a_flat_direction(curvature, seed):
     assert_solves(flat_qp(curvature, seed))
 
 
+@pytest.mark.parametrize("seed", [1051, 1088, 1095])
+def test_a_flat_direction_whose_steps_travel_far(seed):
+    """Curvature 1e-12: the unconstrained point is 1e12 away and the steps back cancel
+    without moving any active row off its bound; only the check of the distance travelled
+    sends the answer to refinement (without it these came back solved with stationarity
+    residuals of 1e-5 relative)."""
+    assert_solves(flat_qp(1e-12, seed))
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_rows_scaled_by_1e4_and_1e_minus_4(seed):
     rng = np.random.default_rng(seed)
@@ -332,6 +404,59 @@ def test_a_stiff_cost_and_a_tiny_row(a):
           "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
     sol = assert_solves(qp)
     np.testing.assert_allclose(sol.x, [1.0], rtol=1e-12)
+
+
+def test_a_tiny_row_bounds_the_distance_it_says():
+    """``1e-12 x <= 1e-12`` is ``x <= 1``: its violation counts as a distance in ``x`` (rows
+    normalised), not in the row's own units, where 1e-4 would read as 1e-16."""
+    qp = {"H": np.eye(1), "A": np.zeros((0, 1)), "G": np.array([[1e-12]]), "c": np.array([-1.0001]),
+          "b": np.zeros(0), "h_l": np.array([-np.inf]), "h_u": np.array([1e-12]),
+          "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
+    sol = das_solve(qp)
+    assert sol.status == SOLVED
+    np.testing.assert_allclose(sol.x, [1.0], atol=1e-9)
+
+
+def test_a_problem_far_from_the_origin():
+    """Variables near 1e9: rounding in ``n'x`` (1e-7 and more) exceeds tol = 1e-9, so an
+    absolute tolerance would read the active rows as violated; the floor relative to
+    ``|n|'|x|`` does not."""
+    rng = np.random.default_rng(2)
+    n = 12
+    G = rng.normal(size=(8, n))
+    centre = np.full(n, 1e9)
+    qp = {"H": np.eye(n), "A": np.zeros((0, n)), "G": G, "c": -(centre + rng.normal(size=n)),
+          "b": np.zeros(0), "h_l": np.full(8, -np.inf), "h_u": G @ centre,
+          "x_l": np.full(n, -np.inf), "x_u": np.full(n, np.inf)}
+    sol = assert_solves(qp)
+    assert sol.active > 0
+
+
+#: Condition number 1e8 problems whose steps drift off the active rows (found by solving with
+#: the drift check disabled: each then ends without a step, 'no step satisfies ...').
+DRIFTING = [(Shape(38, 3, 75, 8.0, 0, False, 0.0, 1.0), 669652944),
+            (Shape(17, 2, 30, 8.0, 0, True, 0.0, 1.0), 1794371229),
+            (Shape(36, 1, 73, 8.0, 0, True, 0.0, 1.0), 522301232),
+            (Shape(14, 3, 25, 8.0, 0, False, 0.0, 1.0), 276323619)]
+
+
+@pytest.mark.parametrize("shape, seed", DRIFTING)
+def test_ill_conditioned_problems_whose_steps_drift(shape, seed):
+    assert_solves(random_qp(shape, seed))
+
+
+#: Condition number 1e8 problems that reach a vertex: a further constraint there depends on
+#: the active ones, whatever its computed curvature (found by solving without the rule that
+#: says so: each then ends with an active row read as violated).
+AT_A_VERTEX = [(Shape(26, 3, 53, 8.0, 0, False, 0.0, 1.0), 957498275),
+               (Shape(21, 1, 39, 8.0, 0, False, 0.0, 1.0), 1970482841),
+               (Shape(37, 2, 44, 8.0, 0, False, 0.0, 1.0), 476666074),
+               (Shape(22, 4, 24, 8.0, 0, False, 0.0, 1.0), 597933003)]
+
+
+@pytest.mark.parametrize("shape, seed", AT_A_VERTEX)
+def test_ill_conditioned_problems_at_a_vertex(shape, seed):
+    assert_solves(random_qp(shape, seed))
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -410,6 +535,43 @@ def test_an_asymmetric_hessian_is_refused_by_name():
                       qp["x_l"], qp["x_u"], qp["h_u"])
 
 
+@pytest.mark.parametrize("equalities", [0, 1])
+def test_a_degenerate_vertex_with_more_active_rows_than_dimensions(equalities):
+    """Five rows through the optimum of a 3-variable problem (one more with an equality):
+    the rows beyond the space's dimensions depend on the others and must not join the
+    active set (their multipliers stay with the independent ones)."""
+    rng = np.random.default_rng(equalities)
+    n, vertex = 3, np.array([1.0, -2.0, 0.5])
+    G = rng.normal(size=(5, n))
+    A = rng.normal(size=(equalities, n))
+    qp = {"H": np.diag([1.0, 2.0, 3.0]), "A": A, "b": A @ vertex, "G": G, "h_l": G @ vertex,
+          "h_u": np.full(5, np.inf), "x_l": np.full(n, -np.inf), "x_u": np.full(n, np.inf),
+          "c": G.T @ np.ones(5) - np.diag([1.0, 2.0, 3.0]) @ vertex}     # multipliers 1
+    sol = assert_solves(qp)
+    assert sol.active <= n - equalities
+    np.testing.assert_allclose(sol.x, vertex, atol=1e-9)
+
+
+def test_a_singular_schur_complement_is_a_failure_not_an_exception(monkeypatch):
+    def singular(self, rhs):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(qp_active_set._ActiveSet, "solve", singular)
+    sol = das_solve(small_qp(1))
+    assert sol.status.startswith("numerical failure: Singular matrix") and sol.x is None
+
+
+def test_an_indefinite_hessian_is_a_failure_naming_the_constraint():
+    """``H = diag(1, -1)`` with a nonsingular KKT matrix: the constraint along the negative
+    curvature is named, nothing is returned as solved."""
+    qp = {"H": np.diag([1.0, -1.0]), "A": np.zeros((0, 2)), "b": np.zeros(0),
+          "G": np.array([[0.0, 1.0]]), "h_l": np.array([1.0]), "h_u": np.array([np.inf]),
+          "x_l": np.full(2, -np.inf), "x_u": np.full(2, np.inf), "c": np.zeros(2)}
+    sol = das_solve(qp)
+    assert sol.status == ("numerical failure: negative curvature along row 0 lower bound (the "
+                          "Hessian is not positive definite on the equalities' null space)")
+
+
 def test_a_claimed_infeasibility_is_checked_by_phase_one(monkeypatch):
     """The thresholded step rule made to find no step at all: on a feasible problem the
     phase-one check refutes the claim and the step without thresholds solves it; on an
@@ -434,8 +596,8 @@ def test_a_drifted_iterate_is_refined(monkeypatch):
     set's KKT system still returns the solution, to the certificate's tolerances."""
     original = qp_active_set._Solve.move
 
-    def noisy_move(self, t, r, y_p, p_slack, p_coef, primal):
-        original(self, t, r, y_p, p_slack, p_coef, primal)
+    def noisy_move(self, t, d, primal, lam_p):
+        original(self, t, d, primal, lam_p)
         self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(len(self.y))
 
     monkeypatch.setattr(qp_active_set._Solve, "move", noisy_move)
@@ -443,33 +605,149 @@ def test_a_drifted_iterate_is_refined(monkeypatch):
         assert_solves(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed))
 
 
+def test_after_a_drift_the_schur_complement_is_solved_by_lu(monkeypatch):
+    """Beyond SMALL_SCHUR members (here 0) solves use S's kept inverse until a step leaves an
+    active constraint off its bound (every step spoilt as in the test above); from then on
+    they are by LU, and the answer is still right."""
+    monkeypatch.setattr(qp_active_set, "SMALL_SCHUR", 0)
+    original_move, original_solution = qp_active_set._Solve.move, qp_active_set._Solve.solution
+    by_lu, drifting = [], [False]
+
+    def move(self, t, d, primal, lam_p):
+        original_move(self, t, d, primal, lam_p)
+        if drifting[0]:
+            self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(
+                len(self.y))
+
+    monkeypatch.setattr(qp_active_set._Solve, "move", move)
+    monkeypatch.setattr(qp_active_set._Solve, "solution",
+                        lambda self, z: (by_lu.append(self.W.by_lu), original_solution(self, z))[1])
+    qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)
+    assert_solves(qp)
+    drifting[0] = True
+    assert_solves(qp)
+    assert by_lu == [False, True]
+
+
+def other_side(qp: DualActiveSet, cid: int) -> int:
+    """The constraint id of the other bound of ``cid``'s row or variable."""
+    if cid < 2 * qp.m:
+        return cid + qp.m if cid < qp.m else cid - qp.m
+    return cid + qp.n_base if cid < qp.x_upper_id else cid - qp.n_base
+
+
 def test_a_wrong_signed_multiplier_is_repaired(monkeypatch):
-    """Drops that rounding missed (the ratio test told to see no positive rate in a solve's
-    first ten steps): the final check finds the negative multipliers, drops their
-    constraints and still solves every problem."""
-    original = qp_active_set._Solve.drop_step
-    calls = collections.Counter()
+    """A constraint that does not belong to the active set kept in it (here one that holds
+    strictly, put in at the first final check of each solve, as rounding can leave one):
+    refined to the active set's KKT point its multiplier has the wrong sign; the check drops
+    it, refines, and goes on to the solution."""
+    original = qp_active_set._Solve.traveled_far
+    spoilt, repaired = set(), []
 
-    def blind_at_first(self, r, rate_floor, lam_p):
-        calls[id(self)] += 1
-        return (np.inf, -1) if calls[id(self)] <= 10 else original(self, r, rate_floor, lam_p)
+    def spoil_once(self):
+        if id(self) in spoilt or self.W.size + self.qp.p + 1 >= self.qp.n_base:
+            return original(self)
+        spoilt.add(id(self))
+        values = self.values()
+        inactive = [q for q in np.argsort(values) if np.isfinite(values[q])
+                    and values[q] > 1e-3 and q < self.qp.slack_bound_id and q not in self.W
+                    and other_side(self.qp, q) not in self.W]
+        self.add(int(inactive[0]))                # joins W at multiplier zero
+        return True
 
-    repaired = []
     original_repair = qp_active_set._Solve.repair
-    monkeypatch.setattr(qp_active_set._Solve, "drop_step", blind_at_first)
+    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
     monkeypatch.setattr(qp_active_set._Solve, "repair",
                         lambda self, *a: (repaired.append(a), original_repair(self, *a)))
-    for seed in range(10):
-        calls.clear()
-        assert_solves(random_qp(Shape(15, 2, 30, 2.0, 0, False, 0.0, 1.0), seed))
-    assert repaired
+    for seed in range(8):
+        spoilt.clear()
+        assert_solves(random_qp(Shape(20, 2, 6, 2.0, 0, False, 0.0, 1.0), seed))
+    assert len(repaired) >= 3
+
+
+def test_residuals_refinement_cannot_reduce_fail_the_solve(monkeypatch):
+    """The equality multipliers spoilt at the end and no correction possible: the residual
+    check before returning finds stationarity off and the solve ends as a numerical failure,
+    not as the spoilt point solved."""
+    spoilt = set()
+
+    def spoil_and_check(self):
+        if id(self) not in spoilt:
+            spoilt.add(id(self))
+            self.y[self.qp.n_base:] += 1.0
+        return True
+
+    def no_correction(self, res):
+        return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
+
+    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_and_check)
+    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", no_correction)
+    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", no_correction)
+    sol = das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0))
+    assert sol.status.startswith("numerical failure: KKT residuals") and sol.x is None
+
+
+def test_a_correction_is_checked_before_the_answer_is_returned(monkeypatch):
+    """The equality multipliers spoilt at the end, and refinement that only halves the
+    residual each time: after a correction the iterate is checked again before anything is
+    returned, so the answer is either right or a failure, never a spoilt point called
+    solved."""
+    spoilt = set()
+    original_far = qp_active_set._Solve.traveled_far
+    original_schur = qp_active_set._Solve.schur_correction
+
+    def spoil_once(self):
+        if id(self) in spoilt:
+            return original_far(self)
+        spoilt.add(id(self))
+        self.y[self.qp.n_base:] += 1.0
+        return True
+
+    def half(self, res):
+        return tuple(0.5 * part for part in original_schur(self, res))
+
+    def none(self, res):
+        return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
+
+    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
+    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", half)
+    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", none)
+    for seed in range(3):
+        spoilt.clear()
+        qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed)
+        outcome = verdict(qp, das_solve(qp), reference_solutions(qp), feasible=True)
+        assert not outcome.startswith("wrong"), outcome
+
+
+def test_a_correction_that_does_not_help_is_undone(monkeypatch):
+    """At a solution, the iterate moved off it by 1e-6, the factorised KKT matrix's
+    correction made garbage and tried first: refinement undoes it, takes the Schur
+    complement's instead, and the residual falls."""
+    finished = []
+    original = qp_active_set._Solve.solution
+    monkeypatch.setattr(qp_active_set._Solve, "solution",
+                        lambda self, z: (finished.append(self), original(self, z))[1])
+    assert das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)).status == SOLVED
+    solve = finished[0]
+    solve.y *= 1.0 + 1e-6 * np.random.default_rng(0).standard_normal(len(solve.y))
+    before = solve.residuals().size
+
+    def garbage(self, res):
+        rng = np.random.default_rng(0)
+        return (rng.normal(size=self.y.shape), np.zeros_like(self.s),
+                rng.normal(size=self.W.size))
+
+    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", garbage)
+    solve.prefer_direct = True
+    assert before > 1.0 and solve.refine()
+    assert solve.residuals().size < 1e-3 * before
 
 
 # --- the MPC's problems ------------------------------------------------------------------------
 
 #: Scaling-scenario cells of the MPC family (AVs, horizon), random states per cell.
 MPC_CELLS = ((20, 30), (50, 30))
-MPC_STATES = 3
+MPC_STATES = 4
 
 
 @pytest.fixture(scope="module")
@@ -534,7 +812,7 @@ def check_mpc_states(cells, cell, states: int, spread: float, seed: int,
     for _ in range(states):
         state, gp = random_state(steps[rng.integers(len(steps))], rng, cell[1], spread)
         qp = mpc_qp(controller, state, gp)
-        outcomes[verdict(qp, das_solve(qp, **options), piqp_solve(qp))] += 1
+        outcomes[verdict(qp, das_solve(qp, **options), reference_solutions(qp))] += 1
     return outcomes
 
 
@@ -565,47 +843,79 @@ def soak_counts(outcomes: collections.Counter) -> tuple[int, int, int]:
     return feasible, bad, failed
 
 
-def assert_soak(outcomes: collections.Counter) -> None:
+def assert_soak(family: str, outcomes: collections.Counter, details: list[str]) -> None:
+    """The issue's criteria on one family: no wrong answer, no false infeasible, at most 1 %
+    of the feasible problems failed with another status (``details``: the non-ok ones)."""
     feasible, bad, failed = soak_counts(outcomes)
-    print(dict(outcomes))
+    print(f"\nsoak {family}: {feasible} feasible, {bad} wrong or false infeasible, {failed} "
+          f"other failures: {dict(outcomes)}")
+    for line in details:
+        print(f"  {line}")
     assert bad == 0, outcomes
     assert failed <= 0.01 * feasible, outcomes
 
 
+def soak_judge(outcomes, details, label, qp, feasible=None, **options) -> None:
+    outcome = verdict(qp, das_solve(qp, **options), reference_solutions(qp), feasible)
+    outcomes[outcome.split(":")[0]] += 1
+    if outcome != "ok":
+        details.append(f"{label}: {outcome}")
+
+
 @pytest.mark.soak
-@pytest.mark.parametrize("block", range(4))
-def test_soak_random_qps_up_to_400_variables(block):
-    """400 random QPs a block of 100 (n 1-400, condition numbers up to 1e8, degenerate,
-    scaled, slack-patterned), with the default iteration limit."""
-    rng = np.random.default_rng(1000 + block)
-    outcomes = collections.Counter()
-    for _ in range(100):
-        n = int(rng.integers(1, 401))
-        m = int(rng.integers(0, 2 * n + 2))
-        shape = Shape(n, int(rng.integers(0, max(1, n // 3) + 1)) if n > 1 else 0, m,
-                      float(rng.uniform(0, 8)),
-                      int(rng.integers(0, min(m, 20) + 1)) if rng.random() < 0.4 else 0,
-                      bool(rng.random() < 0.3), float(rng.choice([0.0, 2.0, 4.0])),
-                      float(rng.choice([1e-8, 1e-2, 1.0, 1e2])))
-        qp = random_qp(shape, int(rng.integers(2**32)))
-        outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
-    assert_soak(outcomes)
+def test_soak_random_qps_up_to_400_variables():
+    """400 random QPs (n 1-400, condition numbers up to 1e8, degenerate, scaled,
+    slack-patterned; feasible by construction), with the default iteration limit, in four
+    blocks of 100 draws (counts per block printed; the criteria hold for the family)."""
+    outcomes, details = collections.Counter(), []
+    for block in range(4):
+        rng = np.random.default_rng(1000 + block)
+        block_outcomes = collections.Counter()
+        for i in range(100):
+            n = int(rng.integers(1, 401))
+            m = int(rng.integers(0, 2 * n + 2))
+            shape = Shape(n, int(rng.integers(0, max(1, n // 3) + 1)) if n > 1 else 0, m,
+                          float(rng.uniform(0, 8)),
+                          int(rng.integers(0, min(m, 20) + 1)) if rng.random() < 0.4 else 0,
+                          bool(rng.random() < 0.3), float(rng.choice([0.0, 2.0, 4.0])),
+                          float(rng.choice([1e-8, 1e-2, 1.0, 1e2])))
+            seed = int(rng.integers(2**32))
+            soak_judge(block_outcomes, details, f"block {block} #{i} {shape} seed {seed}",
+                       random_qp(shape, seed), feasible=True)
+        print(f"\nsoak random block {block}: {dict(block_outcomes)}")
+        outcomes.update(block_outcomes)
+    assert_soak("random n 1-400", outcomes, details)
 
 
 @pytest.mark.soak
 def test_soak_hand_built_cases():
-    """Ten of each hand-built case of the issue, with new draws."""
-    outcomes = collections.Counter()
+    """Ten of each hand-built case of the issue, with new draws (feasible by construction):
+    flat directions, tiny slack curvature, rows scaled 1e+-4, a stiff cost with a tiny row,
+    slacks with negative costs."""
+    outcomes, details = collections.Counter(), []
     for seed in range(100, 110):
         for curvature in (1e-9, 1e-12):
-            qp = flat_qp(curvature, seed)
-            outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
+            soak_judge(outcomes, details, f"flat {curvature} seed {seed}",
+                       flat_qp(curvature, seed), feasible=True)
         shape = Shape(int(seed % 37 + 2), 1, 20, 2.0, 10, False, 0.0, 1e-8)
-        qp = random_qp(shape, seed)
-        outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
+        soak_judge(outcomes, details, f"tiny slack curvature seed {seed}",
+                   random_qp(shape, seed), feasible=True)
         qp = random_qp(Shape(int(seed % 37 + 2), 1, 30, 1.0, 0, False, 4.0, 1.0), seed)
-        outcomes[verdict(qp, das_solve(qp), piqp_solve(qp)).split(":")[0]] += 1
-    assert_soak(outcomes)
+        soak_judge(outcomes, details, f"rows scaled 1e+-4 seed {seed}", qp, feasible=True)
+        rng = np.random.default_rng(seed)
+        stiff, a = 10.0 ** rng.uniform(3, 7), 10.0 ** rng.uniform(-6, -2)
+        qp = {"H": np.array([[stiff]]), "A": np.zeros((0, 1)), "G": np.array([[a]]),
+              "c": rng.normal(size=1), "b": np.zeros(0), "h_l": np.array([a]),
+              "h_u": np.array([np.inf]), "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
+        soak_judge(outcomes, details, f"stiff cost {stiff:.1e}, tiny row {a:.1e}", qp,
+                   feasible=True)
+        shape = Shape(int(seed % 13 + 1), 0, int(seed % 5 + 1), 2.0, int(seed % 5 + 1), False,
+                      0.0, 1.0)
+        qp = random_qp(shape, seed)
+        qp["c"] = qp["c"].copy()
+        qp["c"][-shape.slacks:] = -np.abs(qp["c"][-shape.slacks:])    # slacks paid to grow
+        soak_judge(outcomes, details, f"negative slack costs seed {seed}", qp, feasible=True)
+    assert_soak("hand-built", outcomes, details)
 
 
 @pytest.mark.soak
@@ -615,5 +925,6 @@ def test_soak_random_mpc_states(mpc_cells, cell):
     several m/s: hundreds of active constraints), with the default iteration limit."""
     outcomes = check_mpc_states(mpc_cells, cell, 8, spread=5.0, seed=100 + cell[0],
                                 default_limit=True)
+    details = [f"{k} x{v}" for k, v in outcomes.items() if k != "ok"]
     outcomes = collections.Counter({k.split(":")[0]: v for k, v in outcomes.items()})
-    assert_soak(outcomes)
+    assert_soak(f"MPC {cell[0]}x{cell[1]}", outcomes, details)

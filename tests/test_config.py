@@ -73,6 +73,17 @@ def test_a_scenario_and_a_comparison_log_a_job_would_refuse_are_refused_at_start
             "dataset 'g1'") in message
 
 
+def test_controller_settings_a_job_would_refuse_are_refused_at_start(config):
+    """A check across keys (v_min < v_max) that the schema cannot state."""
+    config["variants"]["consistent"]["control"] = {"v_min_mps": 40.0}
+    with pytest.raises(ConfigError) as refused:
+        validate_config(config, SCHEMA)
+    assert ("config (variant 'consistent'): control parameter 'v_min_mps' = 40.0: expected "
+            "v_min < v_max") in str(refused.value)
+    config["variants"]["consistent"]["control"] = {}
+    validate_config(config, SCHEMA)
+
+
 def test_a_dataset_json_that_disagrees_with_the_config_is_refused(config, tmp_path):
     config["dataset"] = {"name": "mystudy", "source": "csv", "train": ["1_A", "2_A", "1_B"],
                          "test": ["2_B"]}

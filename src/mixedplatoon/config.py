@@ -151,8 +151,11 @@ def dataset_problems(config: Mapping[str, Any], dataset_dir: str | Path) -> list
 
 def stage_problems(config: Mapping[str, Any]) -> list[str]:
     """What a job would refuse, found when the workflow is parsed: every scenario must build
-    (:meth:`mixedplatoon.platoon.Scenario.from_config`), and every variant's
+    (:meth:`mixedplatoon.platoon.Scenario.from_config`), every variant's controller settings
+    (:meth:`mixedplatoon.mpc_problem.MpcSettings.from_params`: the checks across keys a schema
+    cannot state, such as ``a_min < 0 < a_max``), and every variant's
     ``evaluate.comparison_log`` must be one of the dataset's test logs."""
+    from mixedplatoon.mpc_problem import MpcSettings
     from mixedplatoon.platoon import Scenario
 
     problems = []
@@ -163,6 +166,10 @@ def stage_problems(config: Mapping[str, Any]) -> list[str]:
             problems.append(f"config {err}")
     test = list(config["dataset"]["test"])
     for variant in config["run_variants"]:
+        try:
+            MpcSettings.from_params(stage_params(config, variant, "control"))
+        except ValueError as err:
+            problems.append(f"config (variant {variant!r}): {err}")
         log = stage_params(config, variant, "evaluate")["comparison_log"]
         if log not in test:
             problems.append(f"config evaluate.comparison_log (variant {variant!r}): {log!r} is "

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from mixedplatoon import monte_carlo
+from mixedplatoon import mc_cells, monte_carlo
 from mixedplatoon.human import (
     ArxGpHuman,
     ArxLanes,
@@ -23,14 +23,9 @@ from mixedplatoon.human import (
     PredictiveStdGrid,
     ResidualReplayHuman,
 )
+from mixedplatoon.mc_cells import configured_cells
+from mixedplatoon.mc_loop import LeanLoop, parse_step_ranges, run_seeds, step_ranges
 from mixedplatoon.metrics import summarise
-from mixedplatoon.monte_carlo import (
-    LeanLoop,
-    configured_cells,
-    parse_step_ranges,
-    run_seeds,
-    step_ranges,
-)
 from mixedplatoon.mpc import FALLBACK_STATUSES, MpcController, MpcSettings
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.simulation import LoopSettings, simulate
@@ -374,32 +369,32 @@ def test_block_longer_than_the_residual_logs_is_refused(config, tmp_path):
                   tmp_path / f"{log_id}.csv")
     # reference: published scoring on the raw samples, 300 - 2; consistent: 0.25 s, 119
     config["monte_carlo"]["humans"]["residual_replay"]["block_steps"] = 119
-    monte_carlo.check_config(config, tmp_path)
+    mc_cells.check_config(config, tmp_path)
     config["monte_carlo"]["humans"]["residual_replay"]["block_steps"] = 120
     with pytest.raises(ValueError, match=r"monte_carlo\.humans\.residual_replay\.block_steps = "
                                          r"120: expected 1 \.\. 119 .*'consistent'"):
-        monte_carlo.check_config(config, tmp_path)
+        mc_cells.check_config(config, tmp_path)
 
 
 def test_other_driver_needs_its_splits_and_the_headline_its_lists(config):
     splits = ["lodo_YN", "only_YN", "lodo_RZ"]
-    monte_carlo.check_config(config, None, splits)
+    mc_cells.check_config(config, None, splits)
     with pytest.raises(ValueError, match=r"other_driver\.drivers\.g1 = 'YN' needs data "
                                          r"split 'only_YN'"):
-        monte_carlo.check_config(config, None, ["lodo_YN"])
+        mc_cells.check_config(config, None, ["lodo_YN"])
     other = copy.deepcopy(config)
     other["dataset"]["name"] = "mystudy"           # no driver named for it: not run
-    monte_carlo.check_config(other, None, [])
+    mc_cells.check_config(other, None, [])
     assert "other_driver" not in {c.human for c in configured_cells(other)}
     bad = copy.deepcopy(config)
     bad["monte_carlo"]["headline"]["scenario"] = "five_av_hard_braking"
     with pytest.raises(ValueError, match=r"monte_carlo\.headline\.scenario"):
-        monte_carlo.check_config(bad, None, splits)
+        mc_cells.check_config(bad, None, splits)
     bad = copy.deepcopy(config)
     bad["monte_carlo"]["p_def_sweep"].append(0.950)
     with pytest.raises(ValueError, match="names a p_def twice"):
-        monte_carlo.check_config(bad, None, splits)
+        mc_cells.check_config(bad, None, splits)
     bad = copy.deepcopy(config)
     bad["monte_carlo"]["scenarios"].append("nowhere")
     with pytest.raises(ValueError, match=r"monte_carlo\.scenarios\[2\]: 'nowhere'"):
-        monte_carlo.check_config(bad, None, splits)
+        mc_cells.check_config(bad, None, splits)

@@ -10,7 +10,8 @@ import pytest
 
 from mixedplatoon import safety, safety_findings
 from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
-from mixedplatoon.monte_carlo import Cell, step_ranges
+from mixedplatoon.mc_cells import Cell
+from mixedplatoon.mc_loop import step_ranges
 from mixedplatoon.safety import cell_summary, clopper_pearson, step_counts
 
 

@@ -35,7 +35,8 @@ import pandas as pd
 
 from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
-from mixedplatoon.monte_carlo import Cell, parse_step_ranges, write_rows
+from mixedplatoon.mc_cells import Cell
+from mixedplatoon.mc_loop import parse_step_ranges, write_rows
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.safety_findings import findings
 

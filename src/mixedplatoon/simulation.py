@@ -13,7 +13,7 @@ parameters.
 
 The loop's states, the measurement (:func:`measurement` defines it; the loop reads it as
 views) and the step's dynamics are :class:`PlatoonLanes`, for one run or for many stepped
-together: the Monte Carlo's loop (:class:`mixedplatoon.monte_carlo.LeanLoop`) is the same
+together: the Monte Carlo's loop (:class:`mixedplatoon.mc_loop.LeanLoop`) is the same
 states under the controller's lanes.
 
 The trace has one row per step (the state at the step and the acceleration applied in it); the

@@ -1,0 +1,48 @@
+"""The Monte Carlo's humans, built from a job's inputs (:func:`make_human`).
+
+- ``gp_sample``: ARX + the plant GP's mean + its predictive std times a standard normal, drawn
+  at every step (:class:`~mixedplatoon.human.GpSampleHuman`); the std from a table of the exact
+  GP made once per variant (:class:`~mixedplatoon.human.PredictiveStdGrid`, job ``prepare``);
+- ``residual_replay``: ARX + blocks of the real residual sequences of the held-out test logs
+  (:class:`~mixedplatoon.human.ResidualReplayHuman`, :mod:`mixedplatoon.mc_residuals`);
+- ``other_driver``: as ``gp_sample``, with the ARX and exact GP of data split ``only_<D>``
+  (trained on driver D's logs only) as the plant, while the controller has the ARX and sparse GP
+  of split ``lodo_<D>`` (trained on the other drivers' logs); D per dataset
+  (``drivers.<dataset>``, :func:`mixedplatoon.mc_cells.other_driver`), a dataset without one
+  does not run it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mixedplatoon.arx import ArxModel
+from mixedplatoon.human import GpSampleHuman, PredictiveStdGrid, ResidualReplayHuman
+from mixedplatoon.mc_cells import GP_HUMANS, HUMANS
+
+
+def make_human(human: Mapping[str, Any], plant_arx: ArxModel, plant_gp, human_data: Path,
+               v_min_mps: float | None):
+    """The human ``human`` (``{"name": ..., <entry>}``) of one job: the plant's ARX (the
+    loop's), its exact GP (GP humans) and the ``prepare`` job's data (std table or residuals)."""
+    name = human["name"]
+    if name in GP_HUMANS:
+        if plant_gp is None:
+            raise ValueError(f"human {name!r} needs the plant's exact GP (--plant-gp)")
+        grid = PredictiveStdGrid.from_npz(human_data, gp=plant_gp)
+        if grid.include_noise != bool(human["include_noise"]):
+            raise ValueError(f"{human_data}: std table with include_noise = "
+                             f"{grid.include_noise}, the human's entry says "
+                             f"{human['include_noise']} (rerun prepare)")
+        return GpSampleHuman(plant_arx, plant_gp, grid, v_min_mps)
+    if name == "residual_replay":
+        with np.load(human_data, allow_pickle=False) as data:
+            ids = [str(i) for i in data["log_ids"]]
+            residuals = tuple(data[f"residual_{i}"] for i in range(len(ids)))
+        return ResidualReplayHuman(plant_arx, residuals, int(human["block_steps"]), v_min_mps)
+    raise ValueError(f"human {name!r}: expected one of {HUMANS}")
+

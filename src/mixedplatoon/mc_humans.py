@@ -18,8 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from mixedplatoon.artifacts import open_npz
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.human import GpSampleHuman, PredictiveStdGrid, ResidualReplayHuman
 from mixedplatoon.mc_cells import GP_HUMANS, HUMANS
@@ -40,7 +39,8 @@ def make_human(human: Mapping[str, Any], plant_arx: ArxModel, plant_gp, human_da
                              f"{human['include_noise']} (rerun prepare)")
         return GpSampleHuman(plant_arx, plant_gp, grid, v_min_mps)
     if name == "residual_replay":
-        with np.load(human_data, allow_pickle=False) as data:
+        with open_npz(human_data, "replayed residuals (.npz)", "prepare_safety_human",
+                      ["log_ids"]) as data:
             ids = [str(i) for i in data["log_ids"]]
             residuals = tuple(data[f"residual_{i}"] for i in range(len(ids)))
         return ResidualReplayHuman(plant_arx, residuals, int(human["block_steps"]), v_min_mps)

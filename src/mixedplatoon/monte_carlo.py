@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.human import PredictiveStdGrid
@@ -211,7 +212,8 @@ def rerun(args) -> int:
     """One seed of a batch again, from the batch's ``run.json``: prints the row, compares it
     with the batch's (exit 1 when they differ), and writes the run's trace with ``--trace``."""
     batch_dir = Path(args.batch)
-    record = json.loads((batch_dir / "run.json").read_text())
+    record = read_json(batch_dir / "run.json", "Monte Carlo batch record",
+                       "simulate_safety_batch", ["args"])
     job = build_job(argparse.Namespace(**record["args"]))
     frame = pd.DataFrame([job.loop.run(job.human, args.seed)], columns=list(SAFETY_RUN_COLUMNS))
     text = frame.to_csv(index=False, float_format="%.15g")
@@ -219,7 +221,8 @@ def rerun(args) -> int:
     if args.trace:
         with atomic_outputs(args.trace) as (tmp,):
             job.loop.trace().to_csv(tmp, index=False, float_format="%.15g")
-    stored = pd.read_csv(batch_dir / "rows.csv", keep_default_na=False, dtype=str)
+    stored = read_csv(batch_dir / "rows.csv", "Monte Carlo batch table",
+                      "simulate_safety_batch", ["seed"], keep_default_na=False, dtype=str)
     match = stored[stored["seed"] == str(args.seed)]
     if match.empty:
         print(f"monte_carlo rerun: seed {args.seed} is not in {batch_dir / 'rows.csv'}")

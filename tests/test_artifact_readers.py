@@ -35,37 +35,33 @@ def test_a_broken_arx_model_is_named(tmp_path, content):
 
 # --- the shared readers (mixedplatoon.artifacts) and the stages that use them ---------------
 
-@pytest.mark.parametrize(("content", "why"), [
-    ("", "JSONDecodeError"), ('{"a": 1', "JSONDecodeError"), ("[1, 2]", "a JSON list"),
-    ('{"a": 1}', "missing keys ['b']"),
+def _read_json(path):
+    return read_json(path, "record", "the closed loop", ["a", "b"])
+
+
+def _read_csv(path):
+    return read_csv(path, "record", "the closed loop", ["a", "c"])
+
+
+@pytest.mark.parametrize(("reader", "name", "content", "why"), [
+    (_read_json, "run.json", "", "JSONDecodeError"),
+    (_read_json, "run.json", '{"a": 1', "JSONDecodeError"),
+    (_read_json, "run.json", "[1, 2]", "a JSON list"),
+    (_read_json, "run.json", '{"a": 1}', "missing keys ['b']"),
+    (_read_json, "absent.json", None, "FileNotFoundError"),
+    (_read_csv, "rows.csv", "", "EmptyDataError"),
+    (_read_csv, "rows.csv", "a,b\n1,2\n", "missing columns ['c']"),
+    (_read_csv, "rows.csv", 'a,b,c\n1,"2\n', "ParserError"),
 ])
-def test_read_json_names_the_file_and_the_writer(tmp_path, content, why):
-    path = tmp_path / "run.json"
-    path.write_text(content)
+def test_the_shared_readers_name_the_file_and_the_writer(tmp_path, reader, name, content, why):
+    path = tmp_path / name
+    if content is not None:
+        path.write_text(content)
     with pytest.raises(ArtifactError) as refused:
-        read_json(path, "run record", "the closed loop", ["a", "b"])
+        reader(path)
     message = str(refused.value)
-    assert message.startswith(f"{path}: not a readable run record (") and why in message
+    assert message.startswith(f"{path}: not a readable record (") and why in message
     assert message.endswith("; rerun the closed loop")
-
-
-def test_read_json_of_a_missing_file(tmp_path):
-    with pytest.raises(ArtifactError, match=rf"^{tmp_path / 'x.json'}: not a readable .*"
-                                            "FileNotFoundError"):
-        read_json(tmp_path / "x.json", "record", "a stage")
-
-
-@pytest.mark.parametrize(("content", "why"), [
-    ("", "EmptyDataError"), ("a,b\n1,2\n", "missing columns ['c']"),
-    ('a,b,c\n1,"2\n', "ParserError"),
-])
-def test_read_csv_names_the_file(tmp_path, content, why):
-    path = tmp_path / "rows.csv"
-    path.write_text(content)
-    with pytest.raises(ArtifactError) as refused:
-        read_csv(path, "batch table", "simulate_safety_batch", ["a", "c"])
-    assert str(refused.value).startswith(f"{path}: not a readable batch table (")
-    assert why in str(refused.value)
 
 
 def test_open_npz_refuses_a_single_array_and_a_missing_one(tmp_path):

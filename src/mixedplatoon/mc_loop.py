@@ -30,6 +30,7 @@ import pandas as pd
 
 from mixedplatoon.contract import SAFETY_RUN_COLUMNS
 from mixedplatoon.human import start_lanes
+from mixedplatoon.metrics import eq18_cost
 from mixedplatoon.mpc import STATELESS_SOLVERS, MpcController, MpcLanes
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs
@@ -130,18 +131,16 @@ class LeanLoop:
         """Lane ``lane``'s run's metrics (:data:`~mixedplatoon.contract.SAFETY_RUN_COLUMNS`):
         gaps over every sample ``0 .. K`` (the final state included, as the closed-loop table
         takes them), the control cost of eq. (18) over the K steps (as
-        :func:`mixedplatoon.metrics.control_cost`)."""
+        :func:`mixedplatoon.metrics.eq18_cost`)."""
         s = self.controller.settings
         p_av, p_hv = state.lane("p_av", lane), state.lane("p_hv", lane)
         gap_hv = p_av[:, -1] - p_hv
         below = np.flatnonzero(gap_hv < s.gap_m)
         v, a = state.lane("v_av", lane)[:self.K], state.lane("a_av", lane)
-        cost = s.q_ref * np.sum((v[:, 0] - self.v_ref_trace) ** 2)
-        cost += s.q_follow * np.sum(np.diff(v, axis=1) ** 2)
-        cost += s.r_acc * np.sum(a**2)
+        cost = eq18_cost(v, a, self.v_ref_trace, s)
         return {"seed": int(seed), "min_gap_hv": float(gap_hv.min()),
                 "violation_steps": int(below.size), "any_violation": int(below.size > 0),
-                "final_p_hv": float(p_hv[-1]), "control_cost": float(cost),
+                "final_p_hv": float(p_hv[-1]), "control_cost": cost,
                 "failed_steps": int(failed),
                 "min_gap_av": (float(np.min(p_av[:, :-1] - p_av[:, 1:]))
                                if self.M > 1 else math.nan),

@@ -11,18 +11,25 @@ from mixedplatoon.contract import closed_loop_columns
 from mixedplatoon.mpc import FALLBACK_STATUSES, RETRY_PREFIXES, MpcSettings
 
 
-def control_cost(frame: pd.DataFrame, n_av: int, settings: MpcSettings) -> float:
+def eq18_cost(v_mps: np.ndarray, a_mps2: np.ndarray, v_ref_mps: np.ndarray,
+              settings: MpcSettings) -> float:
     """Eq. (18) summed over all AVs and the steps, as the published loop accumulates it.
 
     Per step k: ``Q1 (v1 - vref)^2 + Q2 sum_{m>=2} (v_m - v_{m-1})^2 + R sum_m a_m^2`` at the
-    step's measured velocities and applied accelerations, summed over the K steps.
+    step's measured velocities ``v_mps`` (K, n_av) and applied accelerations ``a_mps2``
+    (K, n_av), with the lead's reference ``v_ref_mps`` (K,), summed over the K steps.
     """
+    cost = settings.q_ref * np.sum((v_mps[:, 0] - v_ref_mps) ** 2)
+    cost += settings.q_follow * np.sum(np.diff(v_mps, axis=1) ** 2)
+    cost += settings.r_acc * np.sum(a_mps2**2)
+    return float(cost)
+
+
+def control_cost(frame: pd.DataFrame, n_av: int, settings: MpcSettings) -> float:
+    """:func:`eq18_cost` of a closed-loop trace."""
     v = frame[[f"v_av{i + 1}" for i in range(n_av)]].to_numpy()
     a = frame[[f"a_av{i + 1}" for i in range(n_av)]].to_numpy()
-    cost = settings.q_ref * np.sum((v[:, 0] - frame["v_ref"].to_numpy()) ** 2)
-    cost += settings.q_follow * np.sum(np.diff(v, axis=1) ** 2)
-    cost += settings.r_acc * np.sum(a**2)
-    return float(cost)
+    return eq18_cost(v, a, frame["v_ref"].to_numpy(), settings)
 
 
 def summarise(frame: pd.DataFrame, final: Mapping[str, object], scenario: str,

@@ -17,6 +17,7 @@ from typing import Any
 
 from mixedplatoon.contract import CONTROLLERS
 from mixedplatoon.mc_residuals import residual_lengths
+from mixedplatoon.mpc_problem import P_DEF_EXPECTED, valid_p_def
 
 #: The Monte Carlo's humans (config ``monte_carlo.humans``).
 HUMANS = ("gp_sample", "residual_replay", "other_driver")
@@ -163,9 +164,8 @@ def check_config(config: Mapping[str, Any], dataset_dir: str | Path | None = Non
                          f"{active_humans(config)} (monte_carlo.humans)")
     for key, value in [("headline.p_def", head["p_def"]),
                        *((f"p_def_sweep[{i}]", p) for i, p in enumerate(mc["p_def_sweep"]))]:
-        if not 0.5 <= float(value) < 1.0:
-            raise ValueError(f"config monte_carlo.{key} = {value}: expected a probability in "
-                             "[0.5, 1)")
+        if not valid_p_def(value):
+            raise ValueError(f"config monte_carlo.{key} = {value}: expected {P_DEF_EXPECTED}")
     texts = [p_def_text(p) for p in mc["p_def_sweep"]]
     if len(set(texts)) != len(texts):
         raise ValueError(f"config monte_carlo.p_def_sweep: {list(mc['p_def_sweep'])} names a "

@@ -32,6 +32,13 @@ SOLVERS = QP_SOLVERS + NLP_SOLVERS + NATIVE_SOLVERS
 #: except ``auto``, which picks one of the two by the platoon's size
 #: (:meth:`MpcSettings.for_platoon`).
 FORMULATIONS = ("condensed", "sparse", "auto")
+#: What a chance-constraint level p_def may be (eq. 17g: Phi^-1(p_def) >= 0 tightens).
+P_DEF_EXPECTED = "a probability in [0.5, 1)"
+
+
+def valid_p_def(p_def: float) -> bool:
+    """Whether ``p_def`` is :data:`P_DEF_EXPECTED`."""
+    return 0.5 <= float(p_def) < 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +92,7 @@ class MpcSettings:
             ("horizon_steps", self.horizon_steps >= 2, "an integer >= 2"),
             ("a_min_mps2", self.a_min_mps2 < 0 < self.a_max_mps2, "a_min < 0 < a_max"),
             ("v_min_mps", self.v_min_mps < self.v_max_mps, "v_min < v_max"),
-            ("p_def", 0.5 <= self.p_def < 1.0, "a probability in [0.5, 1)"),
+            ("p_def", valid_p_def(self.p_def), P_DEF_EXPECTED),
             ("gp_spread", self.gp_spread in GP_SPREADS, f"one of {GP_SPREADS}"),
             ("gp_plan_shift_steps", self.gp_plan_shift_steps in (0, 1), "0 or 1"),
             ("formulation", self.formulation in FORMULATIONS, f"one of {FORMULATIONS}"),

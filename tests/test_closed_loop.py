@@ -21,9 +21,9 @@ from mixedplatoon.metrics import control_cost, retried_steps, summarise
 from mixedplatoon.mpc import (
     FALLBACK_STATUSES,
     RETRY_SOLVER_OPTIONS,
-    STATUS_SLACK,
     MpcController,
     MpcSettings,
+    StepStatus,
 )
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.simulation import (
@@ -281,7 +281,7 @@ def test_infeasible_start_runs_with_slack_and_reports_it(gps):
         s = meta["summary"]
         assert s["failed_steps"] == 0, name
         assert s["slack_steps"] > 0 and s["max_slack_m"] >= 8.0 - 1e-6
-        assert frame["status"].iloc[0] == STATUS_SLACK
+        assert frame["status"].iloc[0] == StepStatus.SLACK
         assert s["min_gap_hv"] == pytest.approx(12.0)
         assert frame["gap_hv"].iloc[-1] > 20.0 - 1e-3       # recovered
 

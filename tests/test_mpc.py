@@ -14,14 +14,11 @@ from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_functi
 from mixedplatoon.mpc import (
     FALLBACK_STATUSES,
     RETRY_SOLVER_OPTIONS,
-    STATUS_FALLBACK_BRAKE,
-    STATUS_FALLBACK_SHIFT,
-    STATUS_OK,
-    STATUS_SLACK,
     GpTerms,
     Measurement,
     MpcController,
     MpcSettings,
+    StepStatus,
     braking_accelerations,
     gp_terms,
 )
@@ -161,7 +158,7 @@ def assert_plan_consistent(plan, meas, gp, s, arx, tol=1e-6):
     shortfall = max(0.0, np.max(s.gap_m + tight[1:] - hv_gap),
                     np.max(s.gap_m - (p[:-1, 1:] - p[1:, 1:])) if p.shape[0] > 1 else 0.0)
     assert plan.slack_m == pytest.approx(shortfall, abs=tol)
-    assert (plan.status == STATUS_SLACK) == (shortfall > s.feasibility_tol) or plan.failed
+    assert (plan.status == StepStatus.SLACK) == (shortfall > s.feasibility_tol) or plan.failed
 
 
 # --- tests -----------------------------------------------------------------------------------
@@ -203,7 +200,7 @@ def test_chance_constraint_is_active_and_met_on_a_feasible_problem(sparse_gp):
     gp = GpTerms.of(np.zeros(s.horizon_steps + 1), np.full(s.horizon_steps + 1, spread))
     nominal = controller(s, 2).solve(meas, None, None)
     gpmpc = controller(s, 2, sparse_gp).solve(meas, gp, None)
-    assert gpmpc.status == STATUS_OK and gpmpc.slack_m <= 1e-9, gpmpc.solver_status
+    assert gpmpc.status == StepStatus.OK and gpmpc.slack_m <= 1e-9, gpmpc.solver_status
     # Sigma[j] = Sigma[j-1] + T^2 s[j-1], s[0] = 0 (shift 1: the GP's point j at index j).
     T, N = s.dt_s, s.horizon_steps
     sigma = np.concatenate([[0.0, 0.0], T**2 * spread * np.arange(1, N)])
@@ -295,7 +292,7 @@ def test_solvers_agree_on_the_plan(sparse_gp):
     plans = {name: controller(settings(solver=name), 3, sparse_gp)
              .solve(meas, gp, None) for name in ("qpoases", "daqp", "ipopt")}
     for name, plan in plans.items():
-        assert plan.status == STATUS_OK, (name, plan.solver_status)
+        assert plan.status == StepStatus.OK, (name, plan.solver_status)
         np.testing.assert_allclose(plan.a_av_mps2, plans["qpoases"].a_av_mps2, atol=1e-5,
                                    err_msg=name)
 
@@ -314,7 +311,7 @@ def test_infeasible_start_is_solved_with_reported_slack(sparse_gp):
     meas = measurement(2, v=10.0, hv_gap=12.0)      # HV 8 m inside Delta
     gp = GpTerms.of(np.full(7, 0.1), np.full(7, 0.2))
     plan = c.solve(meas, gp, None)
-    assert plan.status == STATUS_SLACK and not plan.failed
+    assert plan.status == StepStatus.SLACK and not plan.failed
     assert plan.slack_m > 1.0
     assert_plan_consistent(plan, meas, gp, s, ARX)
     assert plan.first_acceleration[-1] > 0.0        # the last AV pulls away from the HV
@@ -327,20 +324,20 @@ def test_forced_solver_failure_falls_back_shifted_then_braking(sparse_gp):
         settings(solver_options={"daqp": {"daqp": {"iter_limit": 1}}}), 2, sparse_gp)
     meas = measurement(2, seed=2, v_ref=30.0)
     previous = step(good, meas, None)
-    assert previous.status == STATUS_OK
+    assert previous.status == StepStatus.OK
     statuses = []
     plan = previous
     for _ in range(s.horizon_steps + 1):
         new = step(failing, meas, plan)
         assert "DAQP exit flag -4 (iteration limit)" in new.solver_status, "a failure says why"
         statuses.append(new.status)
-        if new.status == STATUS_FALLBACK_SHIFT:
+        if new.status == StepStatus.FALLBACK_SHIFT:
             np.testing.assert_allclose(new.a_av_mps2[:, :-1], plan.a_av_mps2[:, 1:])
         plan = new
-    assert statuses == [STATUS_FALLBACK_SHIFT] * (s.horizon_steps - 1) + \
-        [STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_SHIFT]
+    assert statuses == [StepStatus.FALLBACK_SHIFT] * (s.horizon_steps - 1) + \
+        [StepStatus.FALLBACK_BRAKE, StepStatus.FALLBACK_SHIFT]
     no_plan = step(failing, meas, None)
-    assert no_plan.status == STATUS_FALLBACK_BRAKE
+    assert no_plan.status == StepStatus.FALLBACK_BRAKE
     np.testing.assert_allclose(no_plan.a_av_mps2, braking_accelerations(meas.v_av_mps, s))
 
 
@@ -379,7 +376,7 @@ def test_a_failed_retry_falls_back_naming_both_failures(sparse_gp, monkeypatch):
     monkeypatch.setitem(RETRY_SOLVER_OPTIONS, "piqp_native", {"max_iter": 1, "retry": []})
     capped = controller(sparse_settings(max_iter=1), 3, sparse_gp)
     plan = capped.solve(measurement(3, seed=3), None, None)
-    assert plan.status == STATUS_FALLBACK_BRAKE
+    assert plan.status == StepStatus.FALLBACK_BRAKE
     assert plan.solver_status == ("dual_active_set: iteration limit; piqp_native retry: "
                                   "PIQP_MAX_ITER_REACHED")
 
@@ -446,11 +443,11 @@ def test_solver_recovers_after_a_failure_breaks_its_state(sparse_gp):
     c = controller(settings(), 2, sparse_gp)
     good = measurement(2, seed=3)
     first = step(c, good, None)
-    assert first.status == STATUS_OK
+    assert first.status == StepStatus.OK
     bad = Measurement(good.p_av_m, good.v_av_mps, good.p_hv_m, np.nan, good.v_hv_hist_mps,
                       good.v_last_hist_mps, good.v_ref_mps)
     failed = step(c, bad, first)
-    assert failed.status == STATUS_FALLBACK_SHIFT and "after reset" in failed.solver_status
+    assert failed.status == StepStatus.FALLBACK_SHIFT and "after reset" in failed.solver_status
     recovered = step(c, good, failed)
     assert not recovered.failed
     np.testing.assert_allclose(recovered.a_av_mps2, c.solve(good, first.gp_next, first).a_av_mps2,

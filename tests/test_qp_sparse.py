@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.mpc import STATUS_SLACK, GpTerms, MpcController, MpcSettings
+from mixedplatoon.mpc import GpTerms, MpcController, MpcSettings, StepStatus
 from mixedplatoon.qp_sparse import StageLayout, build_sparse_qp
 from test_mpc import ARX, CONTROL, assert_plan_consistent, measurement, synthetic_gp
 
@@ -78,7 +78,7 @@ def test_infeasible_start_is_handled_with_slacks_in_both(solver, sparse_gp):
         c = MpcController.for_predictor(settings(formulation, sparse_solver=solver), ARX, 2,
                                         sparse_gp)
         plans[formulation] = plan = c.solve(meas, gp, None)
-        assert plan.status == STATUS_SLACK and not plan.failed, plan.solver_status
+        assert plan.status == StepStatus.SLACK and not plan.failed, plan.solver_status
         assert plan.slack_m > 1.0
         assert plan.first_acceleration[-1] > 0.0
         assert_plan_consistent(plan, meas, gp, c.settings, ARX)

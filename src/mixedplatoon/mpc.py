@@ -32,6 +32,7 @@ CasADi.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import time
 from collections.abc import Mapping
@@ -76,12 +77,27 @@ DAQP_EXIT_FLAGS = {2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbo
                    -4: "iteration limit", -5: "nonconvex",
                    -6: "overdetermined initial working set"}
 
-#: Step status values: a verified solution (with or without slack) or a fallback.
-STATUS_OK = "ok"
-STATUS_SLACK = "slack"
-STATUS_FALLBACK_SHIFT = "fallback_shift"
-STATUS_FALLBACK_BRAKE = "fallback_brake"
-FALLBACK_STATUSES = (STATUS_FALLBACK_SHIFT, STATUS_FALLBACK_BRAKE)
+class StepStatus(enum.StrEnum):
+    """What a controller step applied (the traces' ``status`` column holds the values)."""
+
+    OK = "ok"
+    SLACK = "slack"
+    FALLBACK_SHIFT = "fallback_shift"
+    FALLBACK_BRAKE = "fallback_brake"
+
+    @property
+    def meaning(self) -> str:
+        return STEP_MEANINGS[self]
+
+
+STEP_MEANINGS = {
+    StepStatus.OK: "a verified solution, every gap constraint met",
+    StepStatus.SLACK: "a verified solution that needed slack: some planned gap falls short",
+    StepStatus.FALLBACK_SHIFT: "the solve failed: the previous plan, shifted by one step",
+    StepStatus.FALLBACK_BRAKE: "the solve failed and no previous plan was left: full braking",
+}
+#: The statuses of a failed step (counted in ``failed_steps``).
+FALLBACK_STATUSES = (StepStatus.FALLBACK_SHIFT, StepStatus.FALLBACK_BRAKE)
 
 
 class Measurement(NamedTuple):
@@ -149,7 +165,7 @@ class Plan(NamedTuple):
     gp_next: GpTerms | None      # the GP at this plan's points: the next step's GP terms
     slack_m: float               # largest gap shortfall of the planned trajectory (>= 0)
     violation: float             # largest bound violation (a, v); 0 when within bounds
-    status: str                  # one of the STATUS_* values
+    status: StepStatus
     solver_status: str           # "" for a clean solve; else what failed (and any recovery)
     valid_steps: int             # inputs of this plan a shifted fallback may still use
     x: np.ndarray                # raw decision vector and multipliers (warm start)
@@ -352,7 +368,7 @@ class MpcController:
         if not success:
             return fallback_plan(self, meas, previous, solver_status)
         res = self.solver.res
-        plan = self._plan(res["x"].copy(), STATUS_OK, solver_status,
+        plan = self._plan(res["x"].copy(), StepStatus.OK, solver_status,
                           self.settings.horizon_steps, res["lam_x"].copy(), res["lam_g"].copy())
         if plan.violation > self.settings.feasibility_tol:
             return fallback_plan(self, meas, previous,
@@ -360,7 +376,7 @@ class MpcController:
         return plan
 
     def evaluate(self, a: np.ndarray, meas: Measurement, gp: GpTerms | None = None,
-                 status: str = STATUS_OK, solver_status: str = "",
+                 status: StepStatus = StepStatus.OK, solver_status: str = "",
                  valid_steps: int | None = None) -> Plan:
         """The plan of accelerations ``a`` (M, N) from ``meas`` and ``gp``: rolled out, checked."""
         self._set_parameters(meas, gp)
@@ -425,8 +441,8 @@ class MpcController:
         """The plan of decision vector ``x`` from the plan function's outputs ``r`` (the
         rollout of ``x``'s accelerations, :data:`ROLLOUT_OUTPUTS`, and the GP there), copied."""
         slack, violation = float(r["shortfall"][0]), float(r["violation"][0])
-        if status == STATUS_OK and slack > self.settings.feasibility_tol:
-            status = STATUS_SLACK
+        if status == StepStatus.OK and slack > self.settings.feasibility_tol:
+            status = StepStatus.SLACK
         gp_next = None                       # no usable GP terms: the next step goes without
         if self.use_gp and math.isfinite(r["gp_sum"][0]):
             gp_next = GpTerms(r["gp"].copy())
@@ -515,7 +531,7 @@ class MpcLanes:
             return step.solved[lane]
         c = self.controller
         return c._assemble({name: values[lane] for name, values in step.rollout.res.items()},
-                           step.x[lane].copy(), STATUS_OK, step.solver_status[lane],
+                           step.x[lane].copy(), StepStatus.OK, step.solver_status[lane],
                            c.settings.horizon_steps, step.lam_x[lane].copy(),
                            step.lam_g[lane].copy())
 
@@ -623,10 +639,10 @@ def fallback_plan(controller: MpcController, meas: Measurement, previous: Plan |
     if previous is not None and previous.valid_steps > 1:
         a_prev = previous.a_av_mps2
         a = np.concatenate([a_prev[:, 1:], a_prev[:, -1:]], axis=1)
-        return controller._rollout(a, STATUS_FALLBACK_SHIFT, solver_status,
+        return controller._rollout(a, StepStatus.FALLBACK_SHIFT, solver_status,
                                    previous.valid_steps - 1)
     a = braking_accelerations(meas.v_av_mps, controller.settings)
-    return controller._rollout(a, STATUS_FALLBACK_BRAKE, solver_status)
+    return controller._rollout(a, StepStatus.FALLBACK_BRAKE, solver_status)
 
 
 def gp_terms(predictor, plan: Plan | None, settings: MpcSettings) -> GpTerms:

@@ -41,6 +41,7 @@ from mixedplatoon.contract import (
     RMSE_MODELS,
     SCALING_COLUMNS,
     TRACE_TEXT_COLUMNS,
+    RowStatus,
     closed_loop_columns,
     scaling_case_covers,
     trace_columns,
@@ -211,10 +212,10 @@ def check_scaling(vdir: Path, scaling: Mapping[str, Any], problems: list[str]) -
                        ("unexpected", sorted(set(found) - expected))):
         if rows:
             problems.append(f"{path}: {what} (n_av, horizon, formulation, solver) rows {rows}")
-    for row in frame[frame["status"] != "ran"].itertuples():
+    for row in frame[frame["status"] != RowStatus.RAN].itertuples():
         problems.append(f"{path}: n_av {row.n_av} N {row.horizon} {row.formulation}/"
                         f"{row.solver}: status {row.status!r} ({row.error}); expected 'ran'")
-    _require_finite(path, frame[frame["status"] == "ran"],
+    _require_finite(path, frame[frame["status"] == RowStatus.RAN],
                     ("median_step_s", "max_step_s", "median_step_kernels", "build_s", "steps",
                      "failed_steps"), problems, minimum=0.0)
     manifest = _read_json(vdir / "scaling/manifest.json", problems)

@@ -6,6 +6,7 @@ all read the controller names and the column lists here, so they cannot drift ap
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Mapping
 
 #: Closed-loop controllers, in table order: the nominal MPC and the chance-constrained GP-MPC.
@@ -57,6 +58,14 @@ def scaling_case_covers(case: Mapping[str, object], n_av: int, horizon: int) -> 
     machine; a case has no row in a cell beyond its limit."""
     limit = case.get("max_accelerations")
     return limit is None or int(n_av) * int(horizon) <= int(limit)
+
+
+class RowStatus(enum.StrEnum):
+    """Whether a timed row of ``tables/scaling.csv`` ran: ``ran``, or ``error`` (the solver
+    refused the problem; its message in ``error``)."""
+
+    RAN = "ran"
+    ERROR = "error"
 
 
 #: Trace columns that hold text, not numbers.

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from mixedplatoon.contract import CONTROLLERS
+from mixedplatoon.contract import CONTROLLERS, RowStatus
 from mixedplatoon.report_format import fmt, markdown_table, missing, read_csv, rel_diff
 
 COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps", "timing_repeats")
@@ -86,7 +86,7 @@ def scaling_section(vdir: Path) -> str:
         cells.setdefault((int(r.n_av), int(r.horizon)), {})[key] = (
             f"{1e3 * r.median_step_s:.3g}" + ("*" if str(r.sampled) == "True" else "")
             + (f" ({int(r.failed_steps)} failed)" if r.failed_steps else "")
-            if r.status == "ran" else "error")
+            if r.status == RowStatus.RAN else RowStatus.ERROR)
     rows = [(str(m), str(n), *(cells[(m, n)].get(c, "") for c in cases))
             for m, n in sorted(cells)]
     parts = ["GP-MPC median step (ms) on the recorded closed-loop problems of a braking platoon "

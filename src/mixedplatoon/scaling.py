@@ -55,7 +55,7 @@ import pandas as pd
 
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.bench_mpc import Recorded, record_problems
-from mixedplatoon.contract import SCALING_COLUMNS, scaling_case_covers
+from mixedplatoon.contract import SCALING_COLUMNS, RowStatus, scaling_case_covers
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.mpc import MpcController, MpcSettings, checked_gp_function
 from mixedplatoon.platoon import Scenario
@@ -203,7 +203,7 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
             except RuntimeError as err:        # a solver that refuses the problem
                 lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
                 why = (lines[-1] if lines else type(err).__name__)[:160]
-                rows.append({**row, "steps": 0, "status": "error", "error": why,
+                rows.append({**row, "steps": 0, "status": RowStatus.ERROR, "error": why,
                              "reference": "none"})
                 log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} error: {why}")
                 continue
@@ -216,7 +216,7 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
             # cell's problems, e.g. DAQP at its iteration limit): no agreement to band
             rows.append({**row, **timed,
                          "reference": reference if timed["compared_steps"] else "none",
-                         "status": "ran", "error": ""})
+                         "status": RowStatus.RAN, "error": ""})
             last = rows[-1]
             log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} median "
                 f"{last['median_step_s'] * 1e3:9.3f} ms  max {last['max_step_s'] * 1e3:9.2f} ms"
@@ -235,7 +235,7 @@ def growth_exponents(table: pd.DataFrame) -> pd.DataFrame:
     """Per case that ran: the log-log slope of the median step in ``N`` (at the largest
     ``n_av`` with at least :data:`MIN_FIT_POINTS` horizons run) and in ``n_av`` (at the largest
     ``N`` with that many sizes run); NaN where no line has enough cells."""
-    ran = table[table["status"] == "ran"]
+    ran = table[table["status"] == RowStatus.RAN]
     rows = []
     for (formulation, solver), group in ran.groupby(["formulation", "solver"], sort=False):
         row = {"formulation": formulation, "solver": solver}
@@ -272,7 +272,7 @@ def formulation_agreement(table: pd.DataFrame) -> dict[str, object] | None:
         table order); ``compared_steps``: the problems compared in all; ``error_rows`` and
         ``rows`` of the whole table. None when no sparse row that ran has a reference.
     """
-    compared = table[(table["status"] == "ran") & (table["reference"] != "none")
+    compared = table[(table["status"] == RowStatus.RAN) & (table["reference"] != "none")
                      & (table["formulation"] == "sparse")]
     if not len(compared):
         return None
@@ -285,7 +285,7 @@ def formulation_agreement(table: pd.DataFrame) -> dict[str, object] | None:
         "per_solver": {str(solver): float(group["max_accel_diff"].max())
                        for solver, group in compared.groupby("solver", sort=False)},
         "compared_steps": int(compared["compared_steps"].sum()),
-        "error_rows": int(table["status"].eq("error").sum()),
+        "error_rows": int(table["status"].eq(RowStatus.ERROR).sum()),
         "rows": len(table),
     }
 
@@ -298,7 +298,7 @@ def plot_scaling(table: pd.DataFrame, stem: Path) -> list[Path]:
 
     from mixedplatoon.plotting import save_figure, subplots
 
-    ran = table[table["status"] == "ran"]
+    ran = table[table["status"] == RowStatus.RAN]
     cases = list(dict.fromkeys(zip(ran["formulation"], ran["solver"])))
     sizes = sorted(ran["n_av"].unique())
     colours = dict(zip(sizes, plt_colours(len(sizes))))

@@ -94,17 +94,29 @@ class GPPredictor:
             if getattr(self, key).ndim != 2 or getattr(self, key).shape[1] != m:
                 raise ValueError(f"GP predictor {key}: shape {getattr(self, key).shape}, "
                                  f"expected (r, {m})")
-        object.__setattr__(self, "_scaled", ScaledPoints(self.points, self.lengthscales))
-        # One product gives the mean and both variance terms: with e = exp(-0.5 |scaled diff|^2)
-        # (so k = outputscale * e), e @ _weights = [mean, var_minus @ k, var_plus @ k], and
-        # var = outputscale + (those last columns)^2 @ _signs.
+
+    # Derived once, on first use (the fields are frozen; these are functions of them).
+    @functools.cached_property
+    def _scaled(self) -> ScaledPoints:
+        return ScaledPoints(self.points, self.lengthscales)
+
+    @functools.cached_property
+    def _weights(self) -> np.ndarray:
+        """One product gives the mean and both variance terms: with e = exp(-0.5 |scaled
+        diff|^2) (so k = outputscale * e), e @ _weights = [mean, var_minus @ k, var_plus @ k],
+        and var = outputscale + (those last columns)^2 @ _signs."""
+        m = self.points.shape[0]
         r, q = self.var_minus.shape[0], self.var_plus.shape[0]
         weights = np.empty((m, 1 + r + q))
         weights[:, 0] = self.alpha
         weights[:, 1:1 + r] = self.var_minus.T
         weights[:, 1 + r:] = self.var_plus.T
-        object.__setattr__(self, "_weights", self.outputscale * weights)
-        object.__setattr__(self, "_signs", np.concatenate([-np.ones(r), np.ones(q)]))
+        return self.outputscale * weights
+
+    @functools.cached_property
+    def _signs(self) -> np.ndarray:
+        r, q = self.var_minus.shape[0], self.var_plus.shape[0]
+        return np.concatenate([-np.ones(r), np.ones(q)])
 
     @property
     def n_points(self) -> int:

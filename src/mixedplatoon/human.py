@@ -22,6 +22,7 @@ last AV are taken to have held their initial velocities.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Protocol
 
@@ -372,8 +373,10 @@ class GpSampleHuman:
     v_min_mps: float | None
     std_scale: float = 1.0
 
-    def __post_init__(self):
-        object.__setattr__(self, "_mean", GpMean(self.gp))
+    @functools.cached_property
+    def mean(self) -> GpMean:
+        """The GP's mean, evaluated as the deterministic human's (built on first use)."""
+        return GpMean(self.gp)
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
               rng: np.random.Generator) -> OneLane:
@@ -399,7 +402,7 @@ class GpSampleLanes(ArxLanes):
             z[lane] = rng.standard_normal()
         v_arx = self.arx_step(v_last_mps)
         v_prev = self.v_mps
-        np.add(v_arx, m._mean.at(v_prev, v_last_mps), out=out)
+        np.add(v_arx, m.mean.at(v_prev, v_last_mps), out=out)
         for lane, (v, v_last) in enumerate(zip(v_prev.tolist(), v_last_mps.tolist())):
             std[lane] = m.std(v, v_last)          # a table look-up: cheaper point by point
         np.multiply(m.std_scale, std, out=std)
@@ -430,16 +433,24 @@ class ResidualReplayHuman:
         if self.block_steps < 1 or not lengths or self.block_steps > min(lengths):
             raise ValueError(f"residual replay: block_steps = {self.block_steps}; expected 1 .. "
                              f"{min(lengths, default=0)} (the shortest residual sequence)")
-        starts = np.array([n - self.block_steps + 1 for n in lengths])
-        object.__setattr__(self, "_offsets", np.concatenate([[0], np.cumsum(starts)]))
-        object.__setattr__(self, "_lists", tuple(np.asarray(r, float).tolist()
-                                                 for r in self.residuals))
+
+    @functools.cached_property
+    def block_offsets(self) -> np.ndarray:
+        """Where each sequence's block starts begin in the concatenation of all of them."""
+        starts = np.array([len(r) - self.block_steps + 1 for r in self.residuals])
+        return np.concatenate([[0], np.cumsum(starts)])
+
+    @functools.cached_property
+    def residual_lists(self) -> tuple[list[float], ...]:
+        """The residual sequences as lists (a lane reads them sample by sample)."""
+        return tuple(np.asarray(r, float).tolist() for r in self.residuals)
 
     def draw_block(self, rng: np.random.Generator) -> tuple[int, int]:
         """(sequence index, first sample) of a new block."""
-        u = int(rng.integers(self._offsets[-1]))
-        log = int(np.searchsorted(self._offsets, u, side="right")) - 1
-        return log, u - int(self._offsets[log])
+        offsets = self.block_offsets
+        u = int(rng.integers(offsets[-1]))
+        log = int(np.searchsorted(offsets, u, side="right")) - 1
+        return log, u - int(offsets[log])
 
     def start(self, v0_hv_mps: float, v0_last_mps: float,
               rng: np.random.Generator) -> OneLane:
@@ -467,7 +478,7 @@ class ResidualReplayLanes(ArxLanes):
         for lane, rng in enumerate(self.rngs):
             if positions[lane] == len(blocks[lane]):
                 log, first = m.draw_block(rng)
-                blocks[lane] = m._lists[log][first:first + m.block_steps]
+                blocks[lane] = m.residual_lists[log][first:first + m.block_steps]
                 positions[lane] = 0
             self._residual[lane] = blocks[lane][positions[lane]]
             positions[lane] += 1

@@ -127,3 +127,11 @@ def test_a_dataset_name_must_be_a_plain_identifier(config, schema, name):
     config["dataset"]["name"] = name
     (problem,) = config_problems(config, schema)
     assert problem.startswith(f"config dataset.name: {name!r} does not match")
+
+
+def test_the_schema_names_the_solvers_of_the_solver_table(schema):
+    """The schema cannot import the solver table (mixedplatoon.mpc_problem.SOLVER_TABLE); this
+    keeps its list of solver names equal to it."""
+    from mixedplatoon.mpc_problem import SOLVERS
+
+    assert tuple(schema["$defs"]["solver_name"]["enum"]) == SOLVERS

@@ -49,9 +49,11 @@ from mixedplatoon.mpc_problem import (
     NLP_SOLVERS,
     QP_SOLVERS,
     ROLLOUT_OUTPUTS,
+    SOLVER_TABLE,
     SOLVERS,
     MpcSettings,
     QpProblem,
+    solvers_where,
 )
 from mixedplatoon.qp_condensed import build_condensed_qp
 from mixedplatoon.qp_native import NATIVE_QP_SOLVERS, NativeQp
@@ -61,21 +63,11 @@ from mixedplatoon.qp_sparse import build_sparse_qp
 #: one of them by :meth:`MpcSettings.for_platoon` before a problem is built).
 PROBLEM_BUILDERS = {"condensed": build_condensed_qp, "sparse": build_sparse_qp}
 
-#: Solvers that take no initial guess (DAQP's CasADi interface sets up and solves every QP from
-#: scratch; the native ones start from their own point: PIQP, an interior-point method, and the
-#: dual active-set method, from the unconstrained optimum): the controller does not prepare a
-#: warm start for them.
-COLD_START_SOLVERS = ("daqp", *NATIVE_SOLVERS)
-#: Solvers whose every call sets up, solves and frees its QP from scratch (DAQP's CasADi
-#: interface: ``setup_daqp``, ``daqp_solve``, ``free_daqp_workspace``; the output arrays are
-#: only written): a solve depends on its parameters alone, never on an earlier solve, so a
-#: reset changes nothing and one solver can take the problems of independent loops in turn
-#: (:class:`MpcLanes`).
-STATELESS_SOLVERS = ("daqp",)
-#: DAQP's exit flags (``stats()["return_status"]``), named in a failed step's solver status.
-DAQP_EXIT_FLAGS = {2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
-                   -4: "iteration limit", -5: "nonconvex",
-                   -6: "overdetermined initial working set"}
+#: Solvers the controller prepares no warm start for, and those whose one instance can take
+#: independent loops' problems in turn (:class:`MpcLanes`): :class:`~.mpc_problem.Solver`.
+COLD_START_SOLVERS = solvers_where(cold_start=True)
+STATELESS_SOLVERS = solvers_where(stateless=True)
+
 
 class StepStatus(enum.StrEnum):
     """What a controller step applied (the traces' ``status`` column holds the values)."""
@@ -185,10 +177,10 @@ class Plan(NamedTuple):
         return np.column_stack([self.v_hv_gp_mps, self.v_av_mps[-1]])
 
 
-#: The solver a failed solve is retried with, by failed solver, before the fallback: PIQP (an
-#: interior-point method) where the dual active-set method stops. A step it answers has a
-#: solver status that starts with :func:`retry_prefix` of it.
-RETRY_SOLVERS = {"dual_active_set": "piqp_native"}
+#: The solver a failed solve is retried with, by failed solver, before the fallback
+#: (:attr:`~.mpc_problem.Solver.retry`). A step it answers has a solver status that starts
+#: with :func:`retry_prefix` of it.
+RETRY_SOLVERS = {name: s.retry for name, s in SOLVER_TABLE.items() if s.retry}
 #: The retry solvers' options: ``control.solver_options`` of the configuration, written here
 #: because :class:`MpcSettings` keeps only its own solver's options (tests/test_mpc.py checks
 #: them against every variant of workflow/config.yaml).
@@ -602,9 +594,11 @@ def checked_gp_function(sparse_gp, settings: MpcSettings) -> ca.Function:
 
 
 def _status_text(solver: str, return_status: object) -> str:
-    """A solver's return status as text; DAQP's numeric exit flags with their names."""
-    if solver == "daqp" and return_status in DAQP_EXIT_FLAGS:
-        return f"DAQP exit flag {return_status} ({DAQP_EXIT_FLAGS[return_status]})"
+    """A solver's return status as text; a numeric exit flag with its name
+    (:attr:`~.mpc_problem.Solver.exit_flags`: DAQP's)."""
+    flags = SOLVER_TABLE[solver].exit_flags if solver in SOLVER_TABLE else {}
+    if return_status in flags:
+        return f"{solver.upper()} exit flag {return_status} ({flags[return_status]})"
     return str(return_status)
 
 

@@ -22,12 +22,71 @@ import numpy as np
 from mixedplatoon.arx import ARX_ORDER
 from mixedplatoon.gp_predict import GP_SPREADS
 
-#: Solver names: CasADi ``qpsol`` plugins, ``ipopt`` through ``nlpsol``, and solvers called
-#: through their own packages (:mod:`mixedplatoon.qp_native`).
-QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "proxqp", "highs", "qrqp", "piqp", "fatrop")
-NLP_SOLVERS = ("ipopt",)
-NATIVE_SOLVERS = ("piqp_native", "dual_active_set")
-SOLVERS = QP_SOLVERS + NLP_SOLVERS + NATIVE_SOLVERS
+
+@dataclasses.dataclass(frozen=True)
+class Solver:
+    """What the controller needs to know of one solver (``control.solver``/``sparse_solver``).
+
+    Attributes
+    ----------
+    name : str
+        The config's name.
+    interface : str
+        ``qpsol`` (a CasADi QP plugin), ``nlpsol`` (``ipopt``) or ``native`` (called through
+        its own package, :mod:`mixedplatoon.qp_native`).
+    cold_start : bool
+        Takes no initial guess, so the controller prepares no warm start: DAQP's CasADi
+        interface sets up and solves every QP from scratch; the native ones start from their
+        own point (PIQP, an interior-point method; the dual active-set method, from the
+        unconstrained optimum).
+    stateless : bool
+        Every call sets up, solves and frees its QP (DAQP's CasADi interface: ``setup_daqp``,
+        ``daqp_solve``, ``free_daqp_workspace``; its outputs are only written): a solve depends
+        on its parameters alone, so one solver can take the problems of independent loops in
+        turn (``mpc.MpcLanes``).
+    ocp_structure : bool
+        Needs the sparse QP's stage structure (CasADi options ``N``, ``nx``, ``nu``, ``ng``).
+    retry : str or None
+        The solver a failed solve is retried with before the fallback (PIQP, an interior-point
+        method, where the dual active-set method stops).
+    exit_flags : Mapping[int, str]
+        Names of its numeric return statuses, for a failed step's solver status.
+    """
+
+    name: str
+    interface: str
+    cold_start: bool = False
+    stateless: bool = False
+    ocp_structure: bool = False
+    retry: str | None = None
+    exit_flags: Mapping[int, str] = dataclasses.field(default_factory=dict)
+
+
+#: Every solver, in the order the config's messages list them.
+SOLVER_TABLE = {solver.name: solver for solver in (
+    Solver("qpoases", "qpsol"), Solver("osqp", "qpsol"),
+    Solver("hpipm", "qpsol", ocp_structure=True),
+    Solver("daqp", "qpsol", cold_start=True, stateless=True, exit_flags={
+        2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
+        -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial working set"}),
+    Solver("proxqp", "qpsol"), Solver("highs", "qpsol"), Solver("qrqp", "qpsol"),
+    Solver("piqp", "qpsol"), Solver("fatrop", "qpsol", ocp_structure=True),
+    Solver("ipopt", "nlpsol"),
+    Solver("piqp_native", "native", cold_start=True),
+    Solver("dual_active_set", "native", cold_start=True, retry="piqp_native"),
+)}
+SOLVERS = tuple(SOLVER_TABLE)
+
+
+def solvers_where(**flags: object) -> tuple[str, ...]:
+    """The names of the solvers whose :class:`Solver` fields equal ``flags``."""
+    return tuple(name for name, solver in SOLVER_TABLE.items()
+                 if all(getattr(solver, key) == value for key, value in flags.items()))
+
+
+QP_SOLVERS = solvers_where(interface="qpsol")
+NLP_SOLVERS = solvers_where(interface="nlpsol")
+NATIVE_SOLVERS = solvers_where(interface="native")
 #: QP formulations (config ``control.formulation``); each is a builder of a :class:`QpProblem`,
 #: except ``auto``, which picks one of the two by the platoon's size
 #: (:meth:`MpcSettings.for_platoon`).

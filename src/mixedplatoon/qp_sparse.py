@@ -59,11 +59,12 @@ from mixedplatoon.mpc_problem import (
     ParameterLayout,
     QpProblem,
     plan_checks,
+    solvers_where,
 )
 from mixedplatoon.qp_condensed import _predict_symbolic
 
-#: Solvers that need the OCP structure (CasADi options ``N``, ``nx``, ``nu``, ``ng``).
-OCP_SOLVERS = ("hpipm", "fatrop")
+#: Solvers that need the OCP structure (:attr:`~.mpc_problem.Solver.ocp_structure`).
+OCP_SOLVERS = solvers_where(ocp_structure=True)
 #: HV entries of a Markov state: 4 ARX velocities, 3 last-AV lags, the position mean.
 MARKOV_HV_STATES = ARX_ORDER + (ARX_ORDER - 1) + 1
 #: HV entries of a banded state: the ARX velocity and the position mean.

@@ -14,12 +14,17 @@ from mixedplatoon.config import stage_params, validate_config
 PRESET = config.get("preset")
 if PRESET:
     if PRESET not in config.get("presets", {}):
-        raise ValueError(f"config preset: {PRESET!r} is not defined under 'presets' "
-                         f"(defined: {sorted(config.get('presets', {}))})")
+        raise ValueError(
+            f"config preset: {PRESET!r} is not defined under 'presets' "
+            f"(defined: {sorted(config.get('presets', {}))})"
+        )
     update_config(config, copy.deepcopy(config["presets"][PRESET]))
     update_config(config, copy.deepcopy(workflow.config_settings.overwrite_config))
-validate_config(config, Path(workflow.basedir) / "workflow/schemas/config.schema.yaml",
-                dataset_dir=f"data/raw/{config['dataset']['name']}")
+validate_config(
+    config,
+    Path(workflow.basedir) / "workflow/schemas/config.schema.yaml",
+    dataset_dir=f"data/raw/{config['dataset']['name']}",
+)
 
 PACKAGE = "src/mixedplatoon"
 # Timed jobs ask for this many threads so nothing runs beside them: Snakemake caps a job's
@@ -34,11 +39,22 @@ LOG_IDS = sorted(set(DATASET["train"]) | set(DATASET["test"]))
 # with RESULTS; the checks and the report get it as --results.
 DEFAULT_DATASET = "g1"
 # A preset's results go to results/<preset>/ (then the dataset's folder, as above).
-RESULTS = "/".join(["results", *([PRESET] if PRESET else []),
-                    *([DATASET["name"]] if DATASET["name"] != DEFAULT_DATASET else [])])
+RESULTS = "/".join(
+    [
+        "results",
+        *([PRESET] if PRESET else []),
+        *([DATASET["name"]] if DATASET["name"] != DEFAULT_DATASET else []),
+    ]
+)
 # Top-level folders of results/ that a dataset's results/<name>/ must not land on.
-RESERVED_RESULT_DIRS = {*config["variants"], *config.get("presets", {}), "logs", "benchmarks",
-                        "report", "generalisation"}
+RESERVED_RESULT_DIRS = {
+    *config["variants"],
+    *config.get("presets", {}),
+    "logs",
+    "benchmarks",
+    "report",
+    "generalisation",
+}
 if DATASET["name"] != DEFAULT_DATASET and DATASET["name"] in RESERVED_RESULT_DIRS:
     raise ValueError(
         f"config dataset.name: {DATASET['name']!r} would put its results in results/"
@@ -63,7 +79,9 @@ def stage_params_json(stage):
 
     Snakemake reruns a job whose params changed, so each rule sees only its own stage's keys.
     """
-    return lambda wildcards: json.dumps(stage_params(config, wildcards.variant, stage), sort_keys=True)
+    return lambda wildcards: json.dumps(
+        stage_params(config, wildcards.variant, stage), sort_keys=True
+    )
 
 
 def package_imports(name):
@@ -77,8 +95,11 @@ def package_imports(name):
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             found.add(node.module)
             found |= {f"{node.module}.{a.name}" for a in node.names}
-    return {m.split(".", 1)[1] if "." in m else "__init__" for m in found
-            if m.split(".")[0] == "mixedplatoon"} & PACKAGE_MODULES
+    return {
+        m.split(".", 1)[1] if "." in m else "__init__"
+        for m in found
+        if m.split(".")[0] == "mixedplatoon"
+    } & PACKAGE_MODULES
 
 
 PACKAGE_MODULES = {p.stem for p in Path(PACKAGE).glob("*.py")}
@@ -118,16 +139,26 @@ def figure_outputs(names, category):
     outputs = []
     for name in names:
         stem = f"{RESULTS}/{{variant}}/figures/{name}"
-        outputs.append(report(f"{stem}.png", caption=figure_caption(name), category=category,
-                              subcategory="{variant}", labels={"figure": name}))
-        outputs.append(f"{stem}.pdf")
+        png = report(
+            f"{stem}.png",
+            caption=figure_caption(name),
+            category=category,
+            subcategory="{variant}",
+            labels={"figure": name},
+        )
+        outputs += [png, f"{stem}.pdf"]
     return outputs
 
 
 def table_output(path, category, caption="../report/table.rst"):
     """A CSV/JSON table output, also shown in the HTML report."""
-    return report(path, caption=caption, category=category, subcategory="{variant}",
-                  labels={"table": path.rsplit("/", 1)[-1]})
+    return report(
+        path,
+        caption=caption,
+        category=category,
+        subcategory="{variant}",
+        labels={"table": path.rsplit("/", 1)[-1]},
+    )
 
 
 def run_dir(wildcards):

@@ -29,8 +29,9 @@ def control_params_json(*blocks):
 
 
 def sensitivity_json(wildcards):
-    return json.dumps(stage_params(config, wildcards.variant, "control")["sensitivity"],
-                      sort_keys=True)
+    return json.dumps(
+        stage_params(config, wildcards.variant, "control")["sensitivity"], sort_keys=True
+    )
 
 
 def scenario_json(name):
@@ -44,8 +45,10 @@ def named_scenario_json(block):
     def params(wildcards):
         name = stage_params(config, wildcards.variant, "control")[block]["scenario"]
         if name not in config["scenarios"]:
-            raise ValueError(f"config control.{block}.scenario: {name!r} is not a scenario "
-                             f"(defined: {SCENARIOS})")
+            raise ValueError(
+                f"config control.{block}.scenario: {name!r} is not a scenario "
+                f"(defined: {SCENARIOS})"
+            )
         return scenario_json(name)
 
     return params
@@ -59,26 +62,30 @@ CONTROL_INPUTS = {
 
 
 rule simulate_platoon:
-    output:
-        traces=expand(RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.csv",
-                      controller=CONTROLLERS),
-        runs=expand(RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.json",
-                    controller=CONTROLLERS),
-        manifest=RESULTS + "/{variant}/closed_loop/{scenario}/manifest.json",
     input:
         **CONTROL_INPUTS,
         code=module_files("closed_loop"),
-    params:
-        json=control_params_json(),
-        scenario=lambda wildcards: scenario_json(wildcards.scenario),
-    threads: ALL_CORES
-    resources:
-        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
-        runtime=30,  # minutes
+    output:
+        traces=expand(
+            RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.csv",
+            controller=CONTROLLERS,
+        ),
+        runs=expand(
+            RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.json",
+            controller=CONTROLLERS,
+        ),
+        manifest=RESULTS + "/{variant}/closed_loop/{scenario}/manifest.json",
     log:
         rule_log("simulate_{scenario}"),
     benchmark:
         rule_benchmark("simulate_{scenario}")
+    threads: ALL_CORES
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=30,  # minutes
+    params:
+        json=control_params_json(),
+        scenario=lambda wildcards: scenario_json(wildcards.scenario),
     shell:
         "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
@@ -88,24 +95,23 @@ rule simulate_platoon:
 
 
 rule benchmark_mpc_solvers:
-    output:
-        table=table_output(RESULTS + "/{variant}/tables/mpc_solver_benchmark.csv",
-                           "4. Closed loop"),
-        manifest=RESULTS + "/{variant}/solver_benchmark/manifest.json",
     input:
         **CONTROL_INPUTS,
         code=module_files("bench_mpc"),
-    params:
-        json=control_params_json("benchmark"),
-        scenario=named_scenario_json("benchmark"),
-    threads: ALL_CORES
-    resources:
-        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
-        runtime=20,  # minutes
+    output:
+        table=table_output(RESULTS + "/{variant}/tables/mpc_solver_benchmark.csv", "4. Closed loop"),
+        manifest=RESULTS + "/{variant}/solver_benchmark/manifest.json",
     log:
         rule_log("benchmark_mpc_solvers"),
     benchmark:
         rule_benchmark("benchmark_mpc_solvers")
+    threads: ALL_CORES
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=20,  # minutes
+    params:
+        json=control_params_json("benchmark"),
+        scenario=named_scenario_json("benchmark"),
     shell:
         "python -m mixedplatoon.bench_mpc --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --scenario {params.scenario:q}"
@@ -114,25 +120,26 @@ rule benchmark_mpc_solvers:
 
 
 rule analyse_closed_loop_sensitivity:
-    output:
-        table=table_output(RESULTS + "/{variant}/tables/closed_loop_sensitivity.csv",
-                           "4. Closed loop"),
-        manifest=RESULTS + "/{variant}/sensitivity/manifest.json",
     input:
         **CONTROL_INPUTS,
         residuals=RESULTS + "/{variant}/gp/residuals.npz",
         code=module_files("sensitivity"),
-    params:
-        json=control_params_json(),
-        sensitivity=sensitivity_json,
-        scenario=named_scenario_json("sensitivity"),
-    resources:
-        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
-        runtime=30,  # minutes
+    output:
+        table=table_output(
+            RESULTS + "/{variant}/tables/closed_loop_sensitivity.csv", "4. Closed loop"
+        ),
+        manifest=RESULTS + "/{variant}/sensitivity/manifest.json",
     log:
         rule_log("analyse_closed_loop_sensitivity"),
     benchmark:
         rule_benchmark("analyse_closed_loop_sensitivity")
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=30,  # minutes
+    params:
+        json=control_params_json(),
+        sensitivity=sensitivity_json,
+        scenario=named_scenario_json("sensitivity"),
     shell:
         "python -m mixedplatoon.sensitivity --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --residuals {input.residuals}"
@@ -142,26 +149,28 @@ rule analyse_closed_loop_sensitivity:
 
 
 rule tabulate_closed_loop:
-    output:
-        table=table_output(RESULTS + "/{variant}/tables/closed_loop.csv", "4. Closed loop"),
-        manifest=RESULTS + "/{variant}/closed_loop/manifest.json",
-        figures=figure_outputs([f"closed_loop_{s}_{c}" for s in SCENARIOS for c in CONTROLLERS]
-                               + [f"closed_loop_{s}_gap_overlay" for s in SCENARIOS],
-                               "4. Closed loop"),
     input:
         **CONTROL_INPUTS,
         runs=expand(rules.simulate_platoon.output, scenario=SCENARIOS, allow_missing=True),
         code=module_files("closed_loop_tables"),
-    params:
-        json=control_params_json(),
-        scenarios=lambda wildcards: json.dumps(config["scenarios"], sort_keys=True),
-    resources:
-        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=10,  # minutes
+    output:
+        table=table_output(RESULTS + "/{variant}/tables/closed_loop.csv", "4. Closed loop"),
+        manifest=RESULTS + "/{variant}/closed_loop/manifest.json",
+        figures=figure_outputs(
+            [f"closed_loop_{s}_{c}" for s in SCENARIOS for c in CONTROLLERS]
+            + [f"closed_loop_{s}_gap_overlay" for s in SCENARIOS],
+            "4. Closed loop",
+        ),
     log:
         rule_log("tabulate_closed_loop"),
     benchmark:
         rule_benchmark("tabulate_closed_loop")
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
+    params:
+        json=control_params_json(),
+        scenarios=lambda wildcards: json.dumps(config["scenarios"], sort_keys=True),
     shell:
         "python -m mixedplatoon.closed_loop_tables --params {params.json:q}"
         " --scenarios {params.scenarios:q}"

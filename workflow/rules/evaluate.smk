@@ -4,12 +4,6 @@
 
 
 rule evaluate_models:
-    output:
-        rmse=table_output(RESULTS + "/{variant}/tables/rmse.csv", "3. GP evaluation"),
-        timing=table_output(RESULTS + "/{variant}/tables/gp_timing.csv", "3. GP evaluation"),
-        manifest=RESULTS + "/{variant}/evaluate/manifest.json",
-        figures=figure_outputs([f"gp_arx_{log}" for log in DATASET["test"]]
-                               + ["gp_sparse_vs_exact"], "3. GP evaluation"),
     input:
         data=dataset_files(),
         arx=RESULTS + "/{variant}/identify/arx.json",
@@ -17,16 +11,24 @@ rule evaluate_models:
         gp_exact=RESULTS + "/{variant}/gp/exact.npz",
         gp_sparse=RESULTS + "/{variant}/gp/sparse.npz",
         code=module_files("evaluate"),
-    params:
-        json=stage_params_json("evaluate"),
-    threads: ALL_CORES
-    resources:
-        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
-        runtime=15,  # minutes
+    output:
+        rmse=table_output(RESULTS + "/{variant}/tables/rmse.csv", "3. GP evaluation"),
+        timing=table_output(RESULTS + "/{variant}/tables/gp_timing.csv", "3. GP evaluation"),
+        manifest=RESULTS + "/{variant}/evaluate/manifest.json",
+        figures=figure_outputs(
+            [f"gp_arx_{log}" for log in DATASET["test"]] + ["gp_sparse_vs_exact"],
+            "3. GP evaluation",
+        ),
     log:
         rule_log("evaluate"),
     benchmark:
         rule_benchmark("evaluate")
+    threads: ALL_CORES
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=15,  # minutes
+    params:
+        json=stage_params_json("evaluate"),
     shell:
         "python -m mixedplatoon.evaluate --dataset " + DATASET_DIR + " --arx {input.arx}"
         " --arx-rmse {input.arx_rmse} --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"

@@ -31,8 +31,9 @@ def split_params_json(stage):
     figure on a test log of the split, a smoke-sized predictor timing)."""
 
     def params(wildcards):
-        merged = split_stage_params(stage_params(config, wildcards.variant, stage), stage,
-                                    SPLITS[wildcards.split])
+        merged = split_stage_params(
+            stage_params(config, wildcards.variant, stage), stage, SPLITS[wildcards.split]
+        )
         return json.dumps(merged, sort_keys=True)
 
     return params
@@ -53,23 +54,25 @@ def split_benchmark(stage):
 
 
 rule write_split_description:
-    output:
-        description=SPLIT_DESCRIPTION,
-        manifest=RESULTS + "/generalisation/{split}/manifest.json",
     input:
         description=f"{DATASET_DIR}/dataset.json",
         code=module_files("splits"),
-    params:
-        split=split_json,
-    resources:
-        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=5,  # minutes
+    output:
+        description=SPLIT_DESCRIPTION,
+        manifest=RESULTS + "/generalisation/{split}/manifest.json",
     log:
         RESULTS + "/logs/write_split_description_{split}.log",
     benchmark:
         RESULTS + "/benchmarks/write_split_description_{split}.tsv"
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=5,  # minutes
+    params:
+        split=split_json,
     shell:
-        "python -m mixedplatoon.splits write --dataset " + DATASET_DIR + " --split {params.split:q}"
+        "python -m mixedplatoon.splits write --dataset "
+        + DATASET_DIR
+        + " --split {params.split:q}"
         " --out {output.description} 2>&1 | tee {log}"
 
 
@@ -78,34 +81,38 @@ rule write_split_description:
 # processes would each pay the start-up of Python and its libraries. Each stage still writes its
 # own folder and manifest, as the main run's stages do.
 rule fit_split_models:
-    output:
-        tf=SPLIT_DIR + "/identify/tf.json",
-        arx=SPLIT_DIR + "/identify/arx.json",
-        rmse=SPLIT_DIR + "/identify/arx_rmse.csv",
-        identify_manifest=SPLIT_DIR + "/identify/manifest.json",
-        figures=expand(SPLIT_DIR + "/figures/{name}.{ext}", ext=("png", "pdf"),
-                       name=("identify_profiles", "identify_arx_test_logs"), allow_missing=True),
-        exact=SPLIT_DIR + "/gp/exact.npz",
-        sparse=SPLIT_DIR + "/gp/sparse.npz",
-        residuals=SPLIT_DIR + "/gp/residuals.npz",
-        training=SPLIT_DIR + "/gp/training.json",
-        gp_manifest=SPLIT_DIR + "/gp/manifest.json",
     input:
         unpack(gp_extra_inputs),
         description=SPLIT_DESCRIPTION,
         data=dataset_files(),
         code=module_files("gp"),
-    params:
-        identify=split_params_json("identify"),
-        gp=split_params_json("gp"),
-        gp_inputs=split_gp_options,
-    resources:
-        mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=20,  # minutes
+    output:
+        tf=SPLIT_DIR + "/identify/tf.json",
+        arx=SPLIT_DIR + "/identify/arx.json",
+        rmse=SPLIT_DIR + "/identify/arx_rmse.csv",
+        identify_manifest=SPLIT_DIR + "/identify/manifest.json",
+        figures=expand(
+            SPLIT_DIR + "/figures/{name}.{ext}",
+            ext=("png", "pdf"),
+            name=("identify_profiles", "identify_arx_test_logs"),
+            allow_missing=True,
+        ),
+        exact=SPLIT_DIR + "/gp/exact.npz",
+        sparse=SPLIT_DIR + "/gp/sparse.npz",
+        residuals=SPLIT_DIR + "/gp/residuals.npz",
+        training=SPLIT_DIR + "/gp/training.json",
+        gp_manifest=SPLIT_DIR + "/gp/manifest.json",
     log:
         split_log("fit"),
     benchmark:
         split_benchmark("fit")
+    resources:
+        mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=20,  # minutes
+    params:
+        identify=split_params_json("identify"),
+        gp=split_params_json("gp"),
+        gp_inputs=split_gp_options,
     shell:
         "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --description {input.description}"
         " --identify-params {params.identify:q} --fig-dir " + SPLIT_DIR_SHELL + "/figures"
@@ -120,12 +127,6 @@ rule fit_split_models:
 # test log (gp_arx_<log>) is named by the split's logs, which a static DAG cannot name per
 # split, so it is recorded (with its sha256) in the stage manifest only.
 rule evaluate_split_models:
-    output:
-        rmse=SPLIT_DIR + "/tables/rmse.csv",
-        timing=SPLIT_DIR + "/tables/gp_timing.csv",
-        manifest=SPLIT_DIR + "/evaluate/manifest.json",
-        figures=expand(SPLIT_DIR + "/figures/evaluate/gp_sparse_vs_exact.{ext}",
-                       ext=("png", "pdf"), allow_missing=True),
     input:
         description=SPLIT_DESCRIPTION,
         data=dataset_files(),
@@ -134,18 +135,28 @@ rule evaluate_split_models:
         gp_exact=SPLIT_DIR + "/gp/exact.npz",
         gp_sparse=SPLIT_DIR + "/gp/sparse.npz",
         code=module_files("evaluate"),
-    params:
-        json=split_params_json("evaluate"),
-    resources:
-        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
-        runtime=15,  # minutes
+    output:
+        rmse=SPLIT_DIR + "/tables/rmse.csv",
+        timing=SPLIT_DIR + "/tables/gp_timing.csv",
+        manifest=SPLIT_DIR + "/evaluate/manifest.json",
+        figures=expand(
+            SPLIT_DIR + "/figures/evaluate/gp_sparse_vs_exact.{ext}",
+            ext=("png", "pdf"),
+            allow_missing=True,
+        ),
     log:
         split_log("evaluate"),
     benchmark:
         split_benchmark("evaluate")
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=15,  # minutes
+    params:
+        json=split_params_json("evaluate"),
     shell:
         "rm -rf " + SPLIT_DIR_SHELL + "/figures/evaluate && "
-        "python -m mixedplatoon.evaluate --dataset " + DATASET_DIR
+        "python -m mixedplatoon.evaluate --dataset "
+        + DATASET_DIR
         + " --description {input.description} --arx {input.arx} --arx-rmse {input.arx_rmse}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --params {params.json:q}"
         " --tables-dir " + SPLIT_DIR_SHELL + "/tables"
@@ -154,27 +165,27 @@ rule evaluate_split_models:
 
 
 rule tabulate_generalisation:
-    output:
-        table=table_output(RESULTS + "/{variant}/tables/generalisation.csv",
-                           "5. Generalisation"),
-        manifest=RESULTS + "/{variant}/generalisation/manifest.json",
-        findings=RESULTS + "/{variant}/generalisation/findings.json",
-        figures=figure_outputs(["generalisation_rmse"], "5. Generalisation"),
     input:
         paper=RESULTS + "/{variant}/tables/rmse.csv",
         splits=expand(SPLIT_DIR + "/tables/rmse.csv", split=SPLIT_NAMES, allow_missing=True),
         code=module_files("generalisation"),
-    params:
-        splits=json.dumps([split.to_json() for split in SPLITS.values()], sort_keys=True),
-        profiles_from=lambda wildcards: stage_params(config, wildcards.variant,
-                                                     "identify")["profiles_from"],
-    resources:
-        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=10,  # minutes
+    output:
+        table=table_output(RESULTS + "/{variant}/tables/generalisation.csv", "5. Generalisation"),
+        manifest=RESULTS + "/{variant}/generalisation/manifest.json",
+        findings=RESULTS + "/{variant}/generalisation/findings.json",
+        figures=figure_outputs(["generalisation_rmse"], "5. Generalisation"),
     log:
         rule_log("tabulate_generalisation"),
     benchmark:
         rule_benchmark("tabulate_generalisation")
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
+    params:
+        splits=json.dumps([split.to_json() for split in SPLITS.values()], sort_keys=True),
+        profiles_from=lambda wildcards: stage_params(config, wildcards.variant, "identify")[
+            "profiles_from"
+        ],
     shell:
         "python -m mixedplatoon.generalisation --splits {params.splits:q}"
         " --dataset " + DATASET["name"] + " --paper-rmse {input.paper}"

@@ -27,26 +27,26 @@ def gp_calibration_option(wildcards, input):
 
 
 rule train_gp_models:
+    input:
+        unpack(gp_stage_inputs),
+        data=dataset_files(),
+        code=module_files("gp"),
     output:
         exact=RESULTS + "/{variant}/gp/exact.npz",
         sparse=RESULTS + "/{variant}/gp/sparse.npz",
         residuals=RESULTS + "/{variant}/gp/residuals.npz",
         training=table_output(RESULTS + "/{variant}/gp/training.json", "2. GP models"),
         manifest=RESULTS + "/{variant}/gp/manifest.json",
-    input:
-        unpack(gp_stage_inputs),
-        data=dataset_files(),
-        code=module_files("gp"),
-    params:
-        json=stage_params_json("gp"),
-        calibration=gp_calibration_option,
-    resources:
-        mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=20,  # minutes
     log:
         rule_log("gp"),
     benchmark:
         rule_benchmark("gp")
+    resources:
+        mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=20,  # minutes
+    params:
+        json=stage_params_json("gp"),
+        calibration=gp_calibration_option,
     shell:
         "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --arx {input.arx}"
         " --params {params.json:q} {params.calibration}"

@@ -3,25 +3,24 @@
 
 
 rule identify_driver_model:
+    input:
+        data=dataset_files(),
+        code=module_files("identify"),
     output:
         tf=table_output(RESULTS + "/{variant}/identify/tf.json", "1. Identification"),
         arx=table_output(RESULTS + "/{variant}/identify/arx.json", "1. Identification"),
         rmse=table_output(RESULTS + "/{variant}/identify/arx_rmse.csv", "1. Identification"),
         manifest=RESULTS + "/{variant}/identify/manifest.json",
-        figures=figure_outputs(["identify_profiles", "identify_arx_test_logs"],
-                               "1. Identification"),
-    input:
-        data=dataset_files(),
-        code=module_files("identify"),
-    params:
-        json=stage_params_json("identify"),
-    resources:
-        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=10,  # minutes
+        figures=figure_outputs(["identify_profiles", "identify_arx_test_logs"], "1. Identification"),
     log:
         rule_log("identify"),
     benchmark:
         rule_benchmark("identify")
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
+    params:
+        json=stage_params_json("identify"),
     shell:
         "python -m mixedplatoon.identify --dataset " + DATASET_DIR + " --params {params.json:q}"
         " --out-dir " + RESULTS + "/{wildcards.variant}/identify"

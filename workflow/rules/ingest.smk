@@ -6,20 +6,20 @@ if DATASET["source"] == "g1_mat":
     # Where the file came from does not change it (its sha256 is pinned), so the source is read
     # at run time in a run: block, not as a param: passing raw_mat or not reruns nothing.
     rule fetch_raw_data:
-        output:
-            "data/raw/G1.mat",
         input:
             module_files("ingest"),
-        params:
-            url=config["raw_url"],
-            sha256=config["raw_sha256"],
-        resources:
-            mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-            runtime=5,  # minutes
+        output:
+            "data/raw/G1.mat",
         log:
             RESULTS + "/logs/fetch_raw_data.log",
         benchmark:
             RESULTS + "/benchmarks/fetch_raw_data.tsv"
+        resources:
+            mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+            runtime=5,  # minutes
+        params:
+            url=config["raw_url"],
+            sha256=config["raw_sha256"],
         run:
             source = f"--source {config['raw_mat']!r}" if config.get("raw_mat") else ""
             shell(
@@ -28,24 +28,25 @@ if DATASET["source"] == "g1_mat":
             )
 
     rule convert_raw_data:
-        output:
-            dataset_files(),
         input:
             mat="data/raw/G1.mat",
             code=module_files("ingest"),
+        output:
+            dataset_files(),
+        log:
+            RESULTS + "/logs/convert_raw_data.log",
+        benchmark:
+            RESULTS + "/benchmarks/convert_raw_data.tsv"
+        resources:
+            mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+            runtime=5,  # minutes
         params:
             name=DATASET["name"],
             train=" ".join(DATASET["train"]),
             test=" ".join(DATASET["test"]),
             sample_limits=json.dumps(DATASET.get("sample_limits", {}), sort_keys=True),
-        resources:
-            mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-            runtime=5,  # minutes
-        log:
-            RESULTS + "/logs/convert_raw_data.log",
-        benchmark:
-            RESULTS + "/benchmarks/convert_raw_data.tsv"
         shell:
-            "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir " + DATASET_DIR
+            "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir "
+            + DATASET_DIR
             + " --name {params.name} --train {params.train} --test {params.test}"
             " --sample-limits {params.sample_limits:q} 2>&1 | tee {log}"

@@ -30,10 +30,14 @@ MC_BATCH_SIZE = run_preset(MC)["batch_size"]
 MC_CELL = {(c.scenario, c.name): c for c in MC_CELLS}
 MC_HUMANS = active_humans(config)
 SAFETY = RESULTS + "/{variant}/safety"
-SAFETY_BATCH = (SAFETY + "/{scenario}/batches/{mc_controller}_{mc_human}_p{mc_p_def}"
-                "/batch{mc_batch}")
-SAFETY_FIGURES = [f"safety_{kind}_{s}" for s in MC["scenarios"]
-                  for kind in ("min_gap", "calibration", "cost_tradeoff")]
+SAFETY_BATCH = (
+    SAFETY + "/{scenario}/batches/{mc_controller}_{mc_human}_p{mc_p_def}" "/batch{mc_batch}"
+)
+SAFETY_FIGURES = [
+    f"safety_{kind}_{s}"
+    for s in MC["scenarios"]
+    for kind in ("min_gap", "calibration", "cost_tradeoff")
+]
 
 
 wildcard_constraints:
@@ -55,8 +59,10 @@ def mc_split_dirs(wildcards):
     if wildcards.mc_human != "other_driver":
         return base, base
     driver = other_driver(config)
-    return (f"{base}/generalisation/{CONTROLLER_SPLIT.format(driver=driver)}",
-            f"{base}/generalisation/{PLANT_SPLIT.format(driver=driver)}")
+    return (
+        f"{base}/generalisation/{CONTROLLER_SPLIT.format(driver=driver)}",
+        f"{base}/generalisation/{PLANT_SPLIT.format(driver=driver)}",
+    )
 
 
 def mc_human_inputs(wildcards):
@@ -64,8 +70,10 @@ def mc_human_inputs(wildcards):
     logs (residual_replay)."""
     if wildcards.mc_human in GP_HUMANS:
         return {"gp_exact": f"{mc_split_dirs(wildcards)[1]}/gp/exact.npz"}
-    return {"arx": f"{RESULTS}/{wildcards.variant}/identify/arx.json",
-            "logs": [f"{DATASET_DIR}/{i}.csv" for i in DATASET["test"]]}
+    return {
+        "arx": f"{RESULTS}/{wildcards.variant}/identify/arx.json",
+        "logs": [f"{DATASET_DIR}/{i}.csv" for i in DATASET["test"]],
+    }
 
 
 def mc_prepare_options(wildcards, input):
@@ -73,25 +81,27 @@ def mc_prepare_options(wildcards, input):
         return f"--gp-exact {input.gp_exact}"
     loop = {k: stage_params(config, wildcards.variant, "control")[k] for k in LOOP_KEYS}
     scoring = stage_params(config, wildcards.variant, "gp")["scoring"]
-    return (f"--arx {input.arx} --params '{json.dumps(loop, sort_keys=True)}'"
-            f" --dataset {DATASET_DIR} --logs {' '.join(DATASET['test'])} --scoring {scoring}")
+    return (
+        f"--arx {input.arx} --params '{json.dumps(loop, sort_keys=True)}'"
+        f" --dataset {DATASET_DIR} --logs {' '.join(DATASET['test'])} --scoring {scoring}"
+    )
 
 
 rule prepare_safety_human:
+    input:
+        unpack(mc_human_inputs),
+        code=module_files("monte_carlo"),
     output:
         data=SAFETY + "/humans/{mc_human}/human.npz",
         info=SAFETY + "/humans/{mc_human}/human.json",
         manifest=SAFETY + "/humans/{mc_human}/manifest.json",
-    input:
-        unpack(mc_human_inputs),
-        code=module_files("monte_carlo"),
-    params:
-        human=mc_human_json,
-        options=mc_prepare_options,
     log:
         rule_log("prepare_safety_human_{mc_human}"),
     benchmark:
         rule_benchmark("prepare_safety_human_{mc_human}")
+    params:
+        human=mc_human_json,
+        options=mc_prepare_options,
     shell:
         "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo prepare"
         " --human {params.human:q} {params.options}"
@@ -100,8 +110,10 @@ rule prepare_safety_human:
 
 
 def mc_cell(wildcards):
-    key = (wildcards.scenario,
-           f"{wildcards.mc_controller}_{wildcards.mc_human}_p{wildcards.mc_p_def}")
+    key = (
+        wildcards.scenario,
+        f"{wildcards.mc_controller}_{wildcards.mc_human}_p{wildcards.mc_p_def}",
+    )
     if key not in MC_CELL:
         raise ValueError(f"no Monte Carlo cell {key[0]}/{key[1]} in the config")
     return MC_CELL[key]
@@ -109,10 +121,12 @@ def mc_cell(wildcards):
 
 def mc_batch_inputs(wildcards):
     controller_dir, plant_dir = mc_split_dirs(wildcards)
-    inputs = {"arx": f"{controller_dir}/identify/arx.json",
-              "plant_arx": f"{plant_dir}/identify/arx.json",
-              "human_data": f"{RESULTS}/{wildcards.variant}/safety/humans/{wildcards.mc_human}"
-                            "/human.npz"}
+    inputs = {
+        "arx": f"{controller_dir}/identify/arx.json",
+        "plant_arx": f"{plant_dir}/identify/arx.json",
+        "human_data": f"{RESULTS}/{wildcards.variant}/safety/humans/{wildcards.mc_human}"
+        "/human.npz",
+    }
     if wildcards.mc_controller == "gpmpc":
         inputs["gp_sparse"] = f"{controller_dir}/gp/sparse.npz"
     if wildcards.mc_human in GP_HUMANS:
@@ -121,13 +135,18 @@ def mc_batch_inputs(wildcards):
 
 
 def mc_batch_options(wildcards, input):
-    options = [f"--{key.replace('_', '-')} {input[key]}" for key in ("gp_sparse", "plant_gp")
-               if key in input.keys()]
+    options = [
+        f"--{key.replace('_', '-')} {input[key]}"
+        for key in ("gp_sparse", "plant_gp")
+        if key in input.keys()
+    ]
     for index, first, count in mc_cell(wildcards).batches(MC_BATCH_SIZE, MC["base_seed"]):
         if index == int(wildcards.mc_batch):
             return " ".join([*options, f"--first-seed {first} --count {count}"])
-    raise ValueError(f"Monte Carlo cell {wildcards.scenario}/{mc_cell(wildcards).name} has no "
-                     f"batch {wildcards.mc_batch}")
+    raise ValueError(
+        f"Monte Carlo cell {wildcards.scenario}/{mc_cell(wildcards).name} has no "
+        f"batch {wildcards.mc_batch}"
+    )
 
 
 def mc_control_json(wildcards):
@@ -141,25 +160,25 @@ def mc_control_json(wildcards):
 # One batch of a cell's seeds; single-threaded (OMP/BLAS too), so its runs per second are per
 # core. Its log and benchmark go to a folder of their own (there are many).
 rule simulate_safety_batch:
+    input:
+        unpack(mc_batch_inputs),
+        code=module_files("monte_carlo"),
     output:
         rows=SAFETY_BATCH + "/rows.csv",
         run=SAFETY_BATCH + "/run.json",
         manifest=SAFETY_BATCH + "/manifest.json",
-    input:
-        unpack(mc_batch_inputs),
-        code=module_files("monte_carlo"),
-    params:
-        control=mc_control_json,
-        human=mc_human_json,
-        scenario=lambda wildcards: scenario_json(wildcards.scenario),
-        options=mc_batch_options,
-    threads: 1
     log:
         RESULTS + "/{variant}/logs/safety/{scenario}_{mc_controller}_{mc_human}_p{mc_p_def}"
         "_batch{mc_batch}.log",
     benchmark:
         RESULTS + "/{variant}/benchmarks/safety/{scenario}_{mc_controller}_{mc_human}"
         "_p{mc_p_def}_batch{mc_batch}.tsv"
+    threads: 1
+    params:
+        control=mc_control_json,
+        human=mc_human_json,
+        scenario=lambda wildcards: scenario_json(wildcards.scenario),
+        options=mc_batch_options,
     shell:
         "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo batch"
         " --controller {wildcards.mc_controller} --p-def {wildcards.mc_p_def}"
@@ -173,15 +192,28 @@ rule simulate_safety_batch:
 
 def mc_batch_files():
     """Every output of every batch of the configured cells (`{variant}` left open)."""
-    return [path.format(variant="{variant}", scenario=cell.scenario,
-                        mc_controller=cell.controller, mc_human=cell.human,
-                        mc_p_def=cell.p_def, mc_batch=index)
-            for cell in MC_CELLS
-            for index, _, _ in cell.batches(MC_BATCH_SIZE, MC["base_seed"])
-            for path in rules.simulate_safety_batch.output]
+    return [
+        path.format(
+            variant="{variant}",
+            scenario=cell.scenario,
+            mc_controller=cell.controller,
+            mc_human=cell.human,
+            mc_p_def=cell.p_def,
+            mc_batch=index,
+        )
+        for cell in MC_CELLS
+        for index, _, _ in cell.batches(MC_BATCH_SIZE, MC["base_seed"])
+        for path in rules.simulate_safety_batch.output
+    ]
 
 
 rule tabulate_safety:
+    input:
+        batches=mc_batch_files(),
+        humans=expand(
+            SAFETY + "/humans/{mc_human}/human.json", mc_human=MC_HUMANS, allow_missing=True
+        ),
+        code=module_files("safety"),
     output:
         table=table_output(RESULTS + "/{variant}/tables/safety.csv", "6. Monte Carlo safety"),
         cells=[f"{SAFETY}/{c.scenario}/{c.name}.csv" for c in MC_CELLS],
@@ -189,23 +221,23 @@ rule tabulate_safety:
         findings=SAFETY + "/findings.json",
         manifest=SAFETY + "/manifest.json",
         figures=figure_outputs(SAFETY_FIGURES, "6. Monte Carlo safety"),
-    input:
-        batches=mc_batch_files(),
-        humans=expand(SAFETY + "/humans/{mc_human}/human.json", mc_human=MC_HUMANS,
-                      allow_missing=True),
-        code=module_files("safety"),
-    params:
-        cells=json.dumps([dataclasses.asdict(c) for c in MC_CELLS], sort_keys=True),
-        headline=json.dumps(MC["headline"], sort_keys=True),
-        gap_m=lambda wildcards: stage_params(config, wildcards.variant, "control")["gap_m"],
     log:
         rule_log("tabulate_safety"),
     benchmark:
         rule_benchmark("tabulate_safety")
+    params:
+        cells=json.dumps([dataclasses.asdict(c) for c in MC_CELLS], sort_keys=True),
+        headline=json.dumps(MC["headline"], sort_keys=True),
+        gap_m=lambda wildcards: stage_params(config, wildcards.variant, "control")["gap_m"],
     shell:
         "python -m mixedplatoon.safety --cells {params.cells:q} --headline {params.headline:q}"
-        " --batch-size " + str(MC_BATCH_SIZE) + " --base-seed " + str(MC["base_seed"]) +
-        " --safety-dir " + RESULTS + "/{wildcards.variant}/safety --gap-m {params.gap_m}"
+        " --batch-size "
+        + str(MC_BATCH_SIZE)
+        + " --base-seed "
+        + str(MC["base_seed"])
+        + " --safety-dir "
+        + RESULTS
+        + "/{wildcards.variant}/safety --gap-m {params.gap_m}"
         " --out {output.table} --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
         " --inputs {input.humans} 2>&1 | tee {log}"
 

@@ -19,20 +19,20 @@ def published_run_files():
 # As for G1.mat, where a file came from does not change it (its sha256 is pinned): the source
 # is read at run time in a run: block, so passing published_dir or not reruns nothing.
 rule fetch_published_run:
-    output:
-        "data/raw/published/{published_run}.mat",
     input:
         module_files("ingest"),
-    params:
-        url=lambda wildcards: PUBLISHED_RUNS[wildcards.published_run]["url"],
-        sha256=lambda wildcards: PUBLISHED_RUNS[wildcards.published_run]["sha256"],
-    resources:
-        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=5,  # minutes
+    output:
+        "data/raw/published/{published_run}.mat",
     log:
         "results/logs/fetch_published_run_{published_run}.log",
     benchmark:
         "results/benchmarks/fetch_published_run_{published_run}.tsv"
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=5,  # minutes
+    params:
+        url=lambda wildcards: PUBLISHED_RUNS[wildcards.published_run]["url"],
+        sha256=lambda wildcards: PUBLISHED_RUNS[wildcards.published_run]["sha256"],
     run:
         entry = PUBLISHED_RUNS[wildcards.published_run]
         folder = config.get("published_dir")
@@ -48,27 +48,28 @@ def published_params_json(wildcards):
 
 
 rule calibrate_plant_gp:
-    output:
-        calibration=table_output(RESULTS + "/{variant}/published/plant_calibration.json",
-                                 "5. Published runs"),
-        manifest=RESULTS + "/{variant}/published/manifest.json",
     input:
         **published_run_files(),
         data=dataset_files(),
         arx=RESULTS + "/{variant}/identify/arx.json",
         code=module_files("calibrate_plant"),
+    output:
+        calibration=table_output(
+            RESULTS + "/{variant}/published/plant_calibration.json", "5. Published runs"
+        ),
+        manifest=RESULTS + "/{variant}/published/manifest.json",
+    log:
+        rule_log("calibrate_plant_gp"),
+    benchmark:
+        rule_benchmark("calibrate_plant_gp")
+    resources:
+        mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=15,  # minutes
     params:
         json=published_params_json,
         gp=stage_params_json("gp"),
         runs=lambda wildcards, input: " ".join(input[name] for name in PUBLISHED_RUNS),
         sha256=" ".join(run["sha256"] for run in PUBLISHED_RUNS.values()),
-    resources:
-        mem_mb=1500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=15,  # minutes
-    log:
-        rule_log("calibrate_plant_gp"),
-    benchmark:
-        rule_benchmark("calibrate_plant_gp")
     shell:
         "python -m mixedplatoon.calibrate_plant --runs {params.runs} --sha256 {params.sha256}"
         " --dataset " + DATASET_DIR + " --arx {input.arx} --gp-params {params.gp:q}"
@@ -78,36 +79,42 @@ rule calibrate_plant_gp:
 def published_scenario_runs(wildcards):
     scenario = stage_params(config, wildcards.variant, "published")["scenario"]
     if scenario not in config["scenarios"]:
-        raise ValueError(f"config published.scenario: {scenario!r} is not a scenario "
-                         f"(defined: {SCENARIOS})")
-    return {f"{c}_{kind}": f"{RESULTS}/{wildcards.variant}/closed_loop/{scenario}/{c}.{kind}"
-            for c in CONTROLLERS for kind in ("csv", "json")}
+        raise ValueError(
+            f"config published.scenario: {scenario!r} is not a scenario " f"(defined: {SCENARIOS})"
+        )
+    return {
+        f"{c}_{kind}": f"{RESULTS}/{wildcards.variant}/closed_loop/{scenario}/{c}.{kind}"
+        for c in CONTROLLERS
+        for kind in ("csv", "json")
+    }
 
 
 rule compare_published_runs:
-    output:
-        table=table_output(RESULTS + "/{variant}/tables/published_comparison.csv",
-                           "5. Published runs"),
-        manifest=RESULTS + "/{variant}/published_comparison/manifest.json",
-        figures=figure_outputs([f"published_vs_pipeline_{c}" for c in CONTROLLERS],
-                               "5. Published runs"),
     input:
         unpack(published_scenario_runs),
         **published_run_files(),
         code=module_files("published_comparison"),
+    output:
+        table=table_output(
+            RESULTS + "/{variant}/tables/published_comparison.csv", "5. Published runs"
+        ),
+        manifest=RESULTS + "/{variant}/published_comparison/manifest.json",
+        figures=figure_outputs(
+            [f"published_vs_pipeline_{c}" for c in CONTROLLERS], "5. Published runs"
+        ),
+    log:
+        rule_log("compare_published_runs"),
+    benchmark:
+        rule_benchmark("compare_published_runs")
+    resources:
+        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
     params:
         json=published_params_json,
         gap_m=lambda wildcards: stage_params(config, wildcards.variant, "control")["gap_m"],
         runs=lambda wildcards, input: " ".join(f"{c}={input[c]}" for c in CONTROLLERS),
         sha256=" ".join(f"{c}={PUBLISHED_RUNS[c]['sha256']}" for c in CONTROLLERS),
         run_dir=lambda wildcards, input: str(Path(input["nominal_csv"]).parent),
-    resources:
-        mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
-        runtime=10,  # minutes
-    log:
-        rule_log("compare_published_runs"),
-    benchmark:
-        rule_benchmark("compare_published_runs")
     shell:
         "python -m mixedplatoon.published_comparison --run-dir {params.run_dir}"
         " --published {params.runs} --sha256 {params.sha256} --params {params.json:q}"

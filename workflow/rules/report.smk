@@ -11,53 +11,54 @@ def checked_config_json(wildcards):
     """The configuration the checks and the summary read; where G1.mat and the published runs
     came from is left out (their checksums are pinned), so passing raw_mat or published_dir
     or not reruns nothing."""
-    return json.dumps({k: v for k, v in config.items()
-                       if k not in ("raw_mat", "published_dir", "presets")},
-                      sort_keys=True)
+    return json.dumps(
+        {k: v for k, v in config.items() if k not in ("raw_mat", "published_dir", "presets")},
+        sort_keys=True,
+    )
 
 
 rule check_artifacts:
-    output:
-        RESULTS + "/checks.json",
     input:
         targets=STAGE_TARGETS,
         expected="workflow/expected.yaml",
         code=module_files("checks"),
-    params:
-        config=checked_config_json,
-    resources:
-        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
-        runtime=10,  # minutes
+    output:
+        RESULTS + "/checks.json",
     log:
         RESULTS + "/logs/check_artifacts.log",
     benchmark:
         RESULTS + "/benchmarks/check_artifacts.tsv"
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
+    params:
+        config=checked_config_json,
     shell:
         "python -m mixedplatoon.checks --results " + RESULTS + " --config-json {params.config:q}"
         " --expected {input.expected} --out {output} 2>&1 | tee {log}"
 
 
 rule write_summary:
+    input:
+        targets=STAGE_TARGETS,
+        checks=RESULTS + "/checks.json",
+        expected="workflow/expected.yaml",
+        code=module_files("report"),
     output:
         report(
             RESULTS + "/summary.md",
             caption="../report/summary.rst",
             category="Summary",
         ),
-    input:
-        targets=STAGE_TARGETS,
-        checks=RESULTS + "/checks.json",
-        expected="workflow/expected.yaml",
-        code=module_files("report"),
-    params:
-        config=checked_config_json,
-    resources:
-        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
-        runtime=10,  # minutes
     log:
         RESULTS + "/logs/write_summary.log",
     benchmark:
         RESULTS + "/benchmarks/write_summary.tsv"
+    resources:
+        mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
+    params:
+        config=checked_config_json,
     shell:
         "python -m mixedplatoon.report --results " + RESULTS + " --config-json {params.config:q}"
         " --expected {input.expected} --checks {input.checks} --out {output} 2>&1 | tee {log}"
@@ -71,13 +72,13 @@ SUMMARY_TARGETS = [RESULTS + "/checks.json", RESULTS + "/summary.md"]
 rule list_expected_outputs:
     output:
         RESULTS + "/outputs.json",
-    params:
-        outputs=lambda wildcards: sorted(map(str, STAGE_TARGETS + SUMMARY_TARGETS)),
+    log:
+        RESULTS + "/logs/list_expected_outputs.log",
     resources:
         mem_mb=200,  # MB
         runtime=1,  # minutes
-    log:
-        RESULTS + "/logs/list_expected_outputs.log",
+    params:
+        outputs=lambda wildcards: sorted(map(str, STAGE_TARGETS + SUMMARY_TARGETS)),
     run:
         from mixedplatoon.provenance import write_expected_outputs
 
@@ -94,22 +95,30 @@ def print_checks_verdict(path):
     try:
         checks = json.loads(Path(path).read_text())
     except (OSError, ValueError):
-        print(f"\nArtifact checks: {path} is missing or unreadable; run "
-              "python -m mixedplatoon.checks --strict")
+        print(
+            f"\nArtifact checks: {path} is missing or unreadable; run "
+            "python -m mixedplatoon.checks --strict"
+        )
         return
     bands = checks["bands"]
     missed = [b for b in bands if b["status"] == "MISS"]
     warned = [b for b in bands if b["status"] == "warn"]
-    print(f"\nArtifact checks ({path}): {'passed' if checks['passed'] else 'FAILED'}: "
-          f"{len(bands)} bands, {len(missed)} missed, {len(warned)} warnings, "
-          f"{len(checks['contract_problems'])} contract problems")
+    print(
+        f"\nArtifact checks ({path}): {'passed' if checks['passed'] else 'FAILED'}: "
+        f"{len(bands)} bands, {len(missed)} missed, {len(warned)} warnings, "
+        f"{len(checks['contract_problems'])} contract problems"
+    )
     for b in missed + warned:
-        print(f"  {'MISSED' if b in missed else 'warning'} [{b['variant']}] {b['name']}: "
-              f"{b['metric']} = {b['value']}, band {b['band']}")
+        print(
+            f"  {'MISSED' if b in missed else 'warning'} [{b['variant']}] {b['name']}: "
+            f"{b['metric']} = {b['value']}, band {b['band']}"
+        )
     for problem in checks["contract_problems"]:
         print(f"  contract: {problem}")
-    print(f"Summary: {Path(path).parent}/summary.md; the gate: python -m mixedplatoon.checks "
-          "--strict")
+    print(
+        f"Summary: {Path(path).parent}/summary.md; the gate: python -m mixedplatoon.checks "
+        "--strict"
+    )
 
 
 onsuccess:

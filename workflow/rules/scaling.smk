@@ -5,20 +5,20 @@
 
 
 rule analyse_controller_scaling:
+    input:
+        **CONTROL_INPUTS,
+        code=module_files("scaling"),
     output:
         table=table_output(RESULTS + "/{variant}/tables/scaling.csv", "4. Closed loop"),
         figures=figure_outputs(["scaling_step_time"], "4. Closed loop"),
         manifest=RESULTS + "/{variant}/scaling/manifest.json",
-    input:
-        **CONTROL_INPUTS,
-        code=module_files("scaling"),
-    params:
-        json=control_params_json("scaling"),
-    threads: ALL_CORES
     log:
         rule_log("analyse_controller_scaling"),
     benchmark:
         rule_benchmark("analyse_controller_scaling")
+    threads: ALL_CORES
+    params:
+        json=control_params_json("scaling"),
     shell:
         "python -m mixedplatoon.scaling --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --out {output.table}"

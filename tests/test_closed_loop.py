@@ -19,12 +19,12 @@ from mixedplatoon.gp_predict import exact_mean_predictor
 from mixedplatoon.human import ArxGpHuman, start_lanes
 from mixedplatoon.metrics import control_cost, retried_steps, summarise
 from mixedplatoon.mpc import (
-    FALLBACK_STATUSES,
     RETRY_SOLVER_OPTIONS,
     MpcController,
     MpcSettings,
     StepStatus,
 )
+from mixedplatoon.mpc_records import FALLBACK_STATUSES
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.simulation import (
     LoopSettings,

@@ -26,7 +26,8 @@ from mixedplatoon.human import (
 from mixedplatoon.mc_cells import configured_cells
 from mixedplatoon.mc_loop import LeanLoop, parse_step_ranges, run_seeds, step_ranges
 from mixedplatoon.metrics import summarise
-from mixedplatoon.mpc import FALLBACK_STATUSES, MpcController, MpcSettings
+from mixedplatoon.mpc import MpcController, MpcSettings
+from mixedplatoon.mpc_records import FALLBACK_STATUSES
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.simulation import LoopSettings, simulate
 from test_mpc import ARX, CONTROL, synthetic_gp

@@ -12,7 +12,6 @@ from mixedplatoon.arx import ArxModel
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function
 from mixedplatoon.mpc import (
-    FALLBACK_STATUSES,
     RETRY_SOLVER_OPTIONS,
     GpTerms,
     Measurement,
@@ -22,6 +21,7 @@ from mixedplatoon.mpc import (
     braking_accelerations,
     gp_terms,
 )
+from mixedplatoon.mpc_records import FALLBACK_STATUSES
 
 #: The published 0.1-s ARX (REFERENCE.md section 2), rounded as the published code has it.
 ARX = ArxModel(0.1, (-3.0227, 3.3543, -1.6329, 0.3014), (0.0063, -0.0303, 0.0495, -0.0254))

@@ -10,7 +10,7 @@ numbers), and so do the cells of the p_def sweep.
 The loop (:class:`LeanLoop`) is :func:`mixedplatoon.simulation.closed_loop_steps` without the
 trace, for :data:`LANES` runs stepped together: the same measurements, the same plans (each
 lane's problem solved by the controller's solver, the plans rolled out together,
-:class:`~mixedplatoon.mpc.MpcLanes`), the same plant (its lanes,
+:class:`~mixedplatoon.mpc_lanes.MpcLanes`), the same plant (its lanes,
 :func:`~mixedplatoon.human.start_lanes`), on arrays allocated once per job, the runs' metrics
 taken from them at the end. Its runs are those of :func:`~mixedplatoon.simulation.simulate` to
 the bit, however many lanes (``tests/test_monte_carlo.py``).
@@ -31,7 +31,8 @@ import pandas as pd
 from mixedplatoon.contract import SAFETY_RUN_COLUMNS
 from mixedplatoon.human import start_lanes
 from mixedplatoon.metrics import eq18_cost
-from mixedplatoon.mpc import STATELESS_SOLVERS, MpcController, MpcLanes
+from mixedplatoon.mpc import STATELESS_SOLVERS, MpcController
+from mixedplatoon.mpc_lanes import MpcLanes
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs
 from mixedplatoon.simulation import LoopSettings, PlatoonLanes
@@ -67,7 +68,7 @@ class LeanLoop:
     :func:`~mixedplatoon.simulation.closed_loop_steps` without the trace, ``lanes`` runs at a
     time: the same states (:class:`~mixedplatoon.simulation.PlatoonLanes`, one lane per run,
     allocated once per number of lanes), the same plans (the controller steps the lanes,
-    :class:`~mixedplatoon.mpc.MpcLanes`), the same plants (the human's lanes). Every operation
+    :class:`~mixedplatoon.mpc_lanes.MpcLanes`), the same plants (the human's lanes). Every operation
     on a lane's numbers is the one its run alone makes, so a row does not depend on the lanes
     beside it. With a solver that keeps state between solves
     (:data:`~mixedplatoon.mpc.STATELESS_SOLVERS` names those that do not) runs go one at a

@@ -8,7 +8,8 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.contract import closed_loop_columns
-from mixedplatoon.mpc import FALLBACK_STATUSES, RETRY_PREFIXES, MpcSettings
+from mixedplatoon.mpc import RETRY_PREFIXES, MpcSettings
+from mixedplatoon.mpc_records import FALLBACK_STATUSES
 
 
 def eq18_cost(v_mps: np.ndarray, a_mps2: np.ndarray, v_ref_mps: np.ndarray,

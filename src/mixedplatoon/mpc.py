@@ -31,12 +31,9 @@ CasADi.
 
 from __future__ import annotations
 
-import dataclasses
-import enum
 import math
 import time
 from collections.abc import Mapping
-from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -55,6 +52,13 @@ from mixedplatoon.mpc_problem import (
     QpProblem,
     solvers_where,
 )
+from mixedplatoon.mpc_records import (  # the step's records, re-exported
+    MEASURED_PARAMETERS,
+    GpTerms,
+    Measurement,
+    Plan,
+    StepStatus,
+)
 from mixedplatoon.qp_condensed import build_condensed_qp
 from mixedplatoon.qp_native import NATIVE_QP_SOLVERS, NativeQp
 from mixedplatoon.qp_sparse import build_sparse_qp
@@ -64,117 +68,10 @@ from mixedplatoon.qp_sparse import build_sparse_qp
 PROBLEM_BUILDERS = {"condensed": build_condensed_qp, "sparse": build_sparse_qp}
 
 #: Solvers the controller prepares no warm start for, and those whose one instance can take
-#: independent loops' problems in turn (:class:`MpcLanes`): :class:`~.mpc_problem.Solver`.
+#: independent loops' problems in turn (:class:`~mixedplatoon.mpc_lanes.MpcLanes`): see
+#: :class:`~mixedplatoon.mpc_problem.Solver`.
 COLD_START_SOLVERS = solvers_where(cold_start=True)
 STATELESS_SOLVERS = solvers_where(stateless=True)
-
-
-class StepStatus(enum.StrEnum):
-    """What a controller step applied (the traces' ``status`` column holds the values)."""
-
-    OK = "ok"
-    SLACK = "slack"
-    FALLBACK_SHIFT = "fallback_shift"
-    FALLBACK_BRAKE = "fallback_brake"
-
-    @property
-    def meaning(self) -> str:
-        return STEP_MEANINGS[self]
-
-
-STEP_MEANINGS = {
-    StepStatus.OK: "a verified solution, every gap constraint met",
-    StepStatus.SLACK: "a verified solution that needed slack: some planned gap falls short",
-    StepStatus.FALLBACK_SHIFT: "the solve failed: the previous plan, shifted by one step",
-    StepStatus.FALLBACK_BRAKE: "the solve failed and no previous plan was left: full braking",
-}
-#: The statuses of a failed step (counted in ``failed_steps``).
-FALLBACK_STATUSES = (StepStatus.FALLBACK_SHIFT, StepStatus.FALLBACK_BRAKE)
-
-
-class Measurement(NamedTuple):
-    """What the controller knows at one step (arrays float64).
-
-    ``v_hv_hist_mps`` and ``v_last_hist_mps`` are the 4 previous HV and last-AV velocities,
-    most recent first; ``v_ref_mps`` the lead reference at horizon points ``0..N``. A named
-    tuple, immutable like a frozen dataclass but made in a fifth of the time: the closed loop
-    makes one per step.
-    """
-
-    p_av_m: np.ndarray
-    v_av_mps: np.ndarray
-    p_hv_m: float
-    v_hv_mps: float
-    v_hv_hist_mps: np.ndarray
-    v_last_hist_mps: np.ndarray
-    v_ref_mps: np.ndarray
-
-
-#: The parameter blocks (:class:`~mixedplatoon.mpc_problem.ParameterLayout`) that hold the
-#: fields of a :class:`Measurement`, in the order of its fields.
-MEASURED_PARAMETERS = ("p_av", "v_av", "p_hv", "v_hv", "v_hv_hist", "v_last_hist", "v_ref")
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class GpTerms:
-    """GP mean (m/s) and spread (variance (m/s)^2 or std m/s) at the previous plan's N+1
-    points, as one vector ``values = [mean; spread]`` (the GP part of the parameters)."""
-
-    values: np.ndarray
-
-    @classmethod
-    def of(cls, mean_mps: np.ndarray, spread: np.ndarray) -> GpTerms:
-        return cls(np.concatenate([np.asarray(mean_mps, np.float64),
-                                   np.asarray(spread, np.float64)]))
-
-    @classmethod
-    def zeros(cls, horizon_steps: int) -> GpTerms:
-        return cls(np.zeros(2 * (horizon_steps + 1)))
-
-    @property
-    def mean_mps(self) -> np.ndarray:
-        return self.values[: self.values.size // 2]
-
-    @property
-    def spread(self) -> np.ndarray:
-        return self.values[self.values.size // 2:]
-
-
-class Plan(NamedTuple):
-    """One step's plan: inputs, the states rolled out from them, and how it came about.
-
-    A named tuple (immutable; made once per step, as cheaply as Python makes an object).
-    """
-
-    a_av_mps2: np.ndarray        # (M, N)
-    v_av_mps: np.ndarray         # (M, N+1)
-    p_av_m: np.ndarray           # (M, N+1)
-    v_hv_arx_mps: np.ndarray     # (N+1,)
-    v_hv_gp_mps: np.ndarray      # (N+1,)
-    p_hv_m: np.ndarray           # (N+1,)
-    var_p_hv_m2: np.ndarray      # (N+1,)
-    tightening_m: np.ndarray     # (N+1,)
-    gp_next: GpTerms | None      # the GP at this plan's points: the next step's GP terms
-    slack_m: float               # largest gap shortfall of the planned trajectory (>= 0)
-    violation: float             # largest bound violation (a, v); 0 when within bounds
-    status: StepStatus
-    solver_status: str           # "" for a clean solve; else what failed (and any recovery)
-    valid_steps: int             # inputs of this plan a shifted fallback may still use
-    x: np.ndarray                # raw decision vector and multipliers (warm start)
-    lam_x: np.ndarray
-    lam_g: np.ndarray
-
-    @property
-    def first_acceleration(self) -> np.ndarray:
-        return self.a_av_mps2[:, 0]
-
-    @property
-    def failed(self) -> bool:
-        return self.status in FALLBACK_STATUSES
-
-    def gp_inputs(self) -> np.ndarray:
-        """``(N+1, 2)`` GP inputs of this plan: (GP-corrected HV velocity, last-AV velocity)."""
-        return np.column_stack([self.v_hv_gp_mps, self.v_av_mps[-1]])
 
 
 #: The solver a failed solve is retried with, by failed solver, before the fallback
@@ -442,146 +339,6 @@ class MpcController:
                     r["v_hv_arx"].copy(), r["v_hv_gp"].copy(), r["p_hv"].copy(),
                     r["var_p_hv"].copy(), r["tightening"].copy(), gp_next,
                     slack, violation, status, solver_status, valid_steps, x, lam_x, lam_g)
-
-
-class _LaneStep:
-    """One step of every lane as arrays (lane first): the solutions (blocks of
-    :attr:`MpcController.solution`), the plan function's outputs (bound to the function mapped
-    over the lanes, which reads the lanes' parameters ``theta``), and the plans of the lanes
-    that :meth:`MpcController.solve` made."""
-
-    def __init__(self, controller: MpcController, mapped: ca.Function, theta: np.ndarray):
-        n, problem = theta.shape[0], controller.problem
-        n_x = problem.n_x
-        self.solution = np.zeros((n, controller.solution.size))
-        self.x, self.lam_x = self.solution[:, :n_x], self.solution[:, n_x:2 * n_x]
-        self.lam_g = self.solution[:, 2 * n_x:]
-        self.solver_status = [""] * n
-        self.rollout = Bound.bind(
-            mapped, args={"a": np.zeros((n, problem.n_acc)), "theta": theta},
-            res={name: np.zeros((n, *values.shape))
-                 for name, values in controller.plan_fn.res.items()})
-        self.solved: dict[int, Plan] = {}
-
-
-class MpcLanes:
-    """One controller's steps for ``n`` independent closed loops at once (lanes).
-
-    Each step, every lane's problem goes to the controller's solver in turn (its parameters
-    copied into :attr:`MpcController.theta`), and the plans of all lanes are rolled out and
-    checked in one call of the plan function mapped over the lanes (a map evaluates the same
-    function once per lane, so a lane's rollout is the one :meth:`MpcController.solve` makes).
-    A lane whose solve fails, or whose plan fails the bound check, is solved again by
-    :meth:`MpcController.solve`, which makes the recovery and fallback decisions: the solver
-    being stateless (:data:`STATELESS_SOLVERS`), its first attempt repeats the failed one
-    exactly. Every lane thus gets the plan that :meth:`~MpcController.solve` gives its loop.
-    With a solver that keeps state there is a single lane and every step is
-    :meth:`~MpcController.solve` (the caller resets the solver before each run).
-
-    State: the lanes' parameters :attr:`theta` (lane, parameter), written by each
-    :meth:`step` (the measurements it is given, the GP terms of each lane's previous plan);
-    this step's and the previous step's plans, as arrays (:meth:`plan` makes one lane's
-    :class:`Plan`). After a step, :attr:`first_acceleration` (lane, AV) holds the accelerations
-    to apply and :attr:`failed` whether the lane's step fell back.
-    """
-
-    def __init__(self, controller: MpcController, n: int):
-        self.controller, self.n = controller, n
-        self.fast = controller.settings.solver in STATELESS_SOLVERS
-        if n < 1 or not (self.fast or n == 1):
-            raise ValueError(f"{n} lanes for solver {controller.settings.solver!r}: expected 1 "
-                             f"lane, or any number >= 1 for one of {STATELESS_SOLVERS} (a "
-                             "solver without state between solves)")
-        problem = controller.problem
-        slices = problem.layout.slices
-        self.theta = np.zeros((n, problem.layout.size))
-        self._measured = tuple(self.theta[:, slices[name]] for name in MEASURED_PARAMETERS)
-        self._gp = (self.theta[:, slices["gp_mean"].start: slices["gp_spread"].stop]
-                    if controller.use_gp else None)
-        mapped = controller.plan_fn.function.map(n, "serial")
-        self._steps = (_LaneStep(controller, mapped, self.theta),
-                       _LaneStep(controller, mapped, self.theta))
-        # Where the accelerations (AV-major, as the plan function takes them) sit in x.
-        self._a_index = problem.accelerations(np.arange(problem.n_x, dtype=np.float64)
-                                              ).ravel().astype(np.intp)
-        self.first_acceleration = np.zeros((n, controller.n_av))
-        self.failed = np.zeros(n, dtype=bool)
-        self._k = 0
-
-    def start(self) -> None:
-        """New runs in every lane: the next step has no previous plans (zero GP terms)."""
-        self._k = 0
-
-    def plan(self, lane: int, previous: bool = False) -> Plan | None:
-        """Lane ``lane``'s plan of the last step (of the step before it with ``previous``),
-        as :meth:`MpcController.solve` returned it; None before the first step."""
-        k = self._k - 1 - previous
-        if k < 0:
-            return None
-        step = self._steps[k % 2]
-        if lane in step.solved:
-            return step.solved[lane]
-        c = self.controller
-        return c._assemble({name: values[lane] for name, values in step.rollout.res.items()},
-                           step.x[lane].copy(), StepStatus.OK, step.solver_status[lane],
-                           c.settings.horizon_steps, step.lam_x[lane].copy(),
-                           step.lam_g[lane].copy())
-
-    def step(self, measured: tuple[np.ndarray, ...], measurement) -> None:
-        """One step of every lane: ``measured`` holds the fields of every lane's
-        :class:`Measurement` as arrays (lane first, in the order of the fields; broadcast over
-        the lanes where the same), and ``measurement(lane)`` gives one lane's, asked for only
-        when the lane goes to :meth:`MpcController.solve`."""
-        for view, values in zip(self._measured, measured):
-            view[...] = values
-        step, previous = self._steps[self._k % 2], self._steps[(self._k + 1) % 2]
-        if self._gp is not None:
-            self._set_gp_terms(previous if self._k > 0 else None)
-        step.solved = {}
-        alone = self._solve_lanes(step) if self.fast else range(self.n)
-        self._k += 1
-        for lane in alone:
-            before = self.plan(lane, previous=True)
-            step.solved[lane] = self.controller.solve(
-                measurement(lane), None if before is None else before.gp_next, before)
-        N = self.controller.settings.horizon_steps
-        self.first_acceleration[:] = step.rollout.args["a"].reshape(self.n, -1, N)[:, :, 0]
-        self.failed[:] = False
-        for lane, plan in step.solved.items():
-            self.first_acceleration[lane] = plan.a_av_mps2[:, 0]
-            self.failed[lane] = plan.failed
-
-    def _set_gp_terms(self, previous: _LaneStep | None) -> None:
-        """Each lane's GP terms: its previous plan's ``gp_next`` (zero where there is none)."""
-        gp = self._gp
-        if previous is None:
-            gp[:] = 0.0
-            return
-        r = previous.rollout.res
-        gp[:] = r["gp"]
-        gp[~np.isfinite(r["gp_sum"][:, 0])] = 0.0
-        for lane, plan in previous.solved.items():
-            gp[lane] = 0.0 if plan.gp_next is None else plan.gp_next.values
-
-    def _solve_lanes(self, step: _LaneStep) -> list[int]:
-        """Every lane's problem solved and its plan rolled out; the lanes left to
-        :meth:`MpcController.solve` (a failed solve, or a plan off its bounds)."""
-        c = self.controller
-        theta, solution, statuses = c.theta, c.solution, step.solver_status
-        alone = []
-        for lane, (theta_lane, solution_lane) in enumerate(zip(self.theta, step.solution)):
-            theta[:] = theta_lane
-            success, statuses[lane] = c._run_solver()
-            if success:
-                solution_lane[:] = solution
-            else:
-                alone.append(lane)
-        np.take(step.x, self._a_index, axis=1, out=step.rollout.args["a"])
-        step.rollout()
-        off = step.rollout.res["violation"][:, 0] > c.settings.feasibility_tol
-        if off.any():
-            alone = sorted(set(alone).union(np.flatnonzero(off).tolist()))
-        return alone
 
 
 def checked_gp_function(sparse_gp, settings: MpcSettings) -> ca.Function:

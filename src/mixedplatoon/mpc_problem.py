@@ -43,7 +43,7 @@ class Solver:
         Every call sets up, solves and frees its QP (DAQP's CasADi interface: ``setup_daqp``,
         ``daqp_solve``, ``free_daqp_workspace``; its outputs are only written): a solve depends
         on its parameters alone, so one solver can take the problems of independent loops in
-        turn (``mpc.MpcLanes``).
+        turn (``mpc_lanes.MpcLanes``).
     ocp_structure : bool
         Needs the sparse QP's stage structure (CasADi options ``N``, ``nx``, ``nu``, ``ng``).
     retry : str or None

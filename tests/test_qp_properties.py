@@ -439,12 +439,6 @@ DRIFTING = [(Shape(38, 3, 75, 8.0, 0, False, 0.0, 1.0), 669652944),
             (Shape(36, 1, 73, 8.0, 0, True, 0.0, 1.0), 522301232),
             (Shape(14, 3, 25, 8.0, 0, False, 0.0, 1.0), 276323619)]
 
-
-@pytest.mark.parametrize("shape, seed", DRIFTING)
-def test_ill_conditioned_problems_whose_steps_drift(shape, seed):
-    assert_solves(random_qp(shape, seed))
-
-
 #: Condition number 1e8 problems that reach a vertex: a further constraint there depends on
 #: the active ones, whatever its computed curvature (found by solving without the rule that
 #: says so: each then ends with an active row read as violated).
@@ -454,8 +448,8 @@ AT_A_VERTEX = [(Shape(26, 3, 53, 8.0, 0, False, 0.0, 1.0), 957498275),
                (Shape(22, 4, 24, 8.0, 0, False, 0.0, 1.0), 597933003)]
 
 
-@pytest.mark.parametrize("shape, seed", AT_A_VERTEX)
-def test_ill_conditioned_problems_at_a_vertex(shape, seed):
+@pytest.mark.parametrize("shape, seed", DRIFTING + AT_A_VERTEX)
+def test_ill_conditioned_problems_that_drift_or_reach_a_vertex(shape, seed):
     assert_solves(random_qp(shape, seed))
 
 

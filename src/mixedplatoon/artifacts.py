@@ -48,7 +48,7 @@ def read_json(path: str | Path, what: str, writer: str,
     """
     try:
         record = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as err:
+    except (OSError, ValueError) as err:    # JSONDecodeError, UnicodeDecodeError too
         raise _refusal(path, what, writer, f"{type(err).__name__}: {err}") from None
     if not isinstance(record, dict):
         raise _refusal(path, what, writer, f"a JSON {type(record).__name__}, not an object")
@@ -71,8 +71,7 @@ def read_csv(path: str | Path, what: str, writer: str, columns: Iterable[str] = 
 
     try:
         frame = pd.read_csv(path, **read_options)
-    except (OSError, UnicodeDecodeError, ValueError, pd.errors.ParserError,
-            pd.errors.EmptyDataError) as err:
+    except (OSError, ValueError) as err:    # pandas' ParserError, EmptyDataError too
         raise _refusal(path, what, writer, f"{type(err).__name__}: {err}") from None
     if missing := sorted(set(columns) - set(frame.columns)):
         raise _refusal(path, what, writer, f"missing columns {missing}")

@@ -333,7 +333,7 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
     around them; every cell's run file with those seeds; the figures, throughput, findings
     and manifest."""
     from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
-    from mixedplatoon.monte_carlo import configured_cells
+    from mixedplatoon.mc_cells import configured_cells
 
     cells = configured_cells(config)
     base_seed = int(config["monte_carlo"]["base_seed"])

@@ -14,8 +14,8 @@ is the stage's command line (the batches); its parts, one job each:
 - :mod:`mixedplatoon.mc_loop`: the lean loop of many seeds (:class:`~mixedplatoon.mc_loop.LeanLoop`)
   and the seeds' rule (a row depends on its seed only).
 
-The names the rules import from here (``workflow/rules/monte_carlo.smk``, and
-:mod:`mixedplatoon.checks`) are re-exported below.
+The rules (``workflow/rules/monte_carlo.smk``) and :mod:`mixedplatoon.checks` take the cells
+from :mod:`mixedplatoon.mc_cells` directly.
 
 Command line::
 
@@ -47,18 +47,7 @@ from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.human import PredictiveStdGrid
-from mixedplatoon.mc_cells import (
-    CONTROLLER_SPLIT,
-    GP_HUMANS,
-    HUMANS,
-    PLANT_SPLIT,
-    active_humans,
-    check_config,
-    configured_cells,
-    human_entry,
-    other_driver,
-    run_preset,
-)
+from mixedplatoon.mc_cells import GP_HUMANS, HUMANS
 from mixedplatoon.mc_humans import make_human
 from mixedplatoon.mc_loop import LeanLoop, run_seeds, write_rows
 from mixedplatoon.mc_residuals import replay_residuals
@@ -66,11 +55,6 @@ from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.simulation import LoopSettings
 from mixedplatoon.speed_index import measure as measure_speed_index
-
-#: The configuration rules' names, re-exported for the rules that import them from here
-#: (``workflow/rules/monte_carlo.smk``) and for :mod:`mixedplatoon.checks`.
-__all__ = ["CONTROLLER_SPLIT", "GP_HUMANS", "PLANT_SPLIT", "active_humans", "check_config",
-           "configured_cells", "human_entry", "main", "other_driver", "run_preset"]
 
 
 def prepare(args) -> int:

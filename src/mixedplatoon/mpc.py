@@ -353,7 +353,7 @@ def checked_gp_function(sparse_gp, settings: MpcSettings) -> ca.Function:
 def _status_text(solver: str, return_status: object) -> str:
     """A solver's return status as text; a numeric exit flag with its name
     (:attr:`~.mpc_problem.Solver.exit_flags`: DAQP's)."""
-    flags = SOLVER_TABLE[solver].exit_flags if solver in SOLVER_TABLE else {}
+    flags = SOLVER_TABLE[solver].exit_flags
     if return_status in flags:
         return f"{solver.upper()} exit flag {return_status} ({flags[return_status]})"
     return str(return_status)

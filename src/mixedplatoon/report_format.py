@@ -6,13 +6,14 @@ an error, so one stage that has not run never withholds the rest of the summary.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
+
+from mixedplatoon import artifacts
 
 
 def fmt(value: Any) -> str:
@@ -46,13 +47,15 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
 
 
 def read_json(path: Path) -> dict | None:
-    """The JSON artifact at ``path``, or None when the stage has not written it."""
-    return json.loads(path.read_text()) if path.is_file() else None
+    """The JSON artifact at ``path``, or None when the stage has not written it (an unreadable
+    one is an :class:`~mixedplatoon.artifacts.ArtifactError` naming it)."""
+    return artifacts.read_json(path, "artifact", "its stage") if path.is_file() else None
 
 
 def read_csv(path: Path) -> pd.DataFrame | None:
-    """The table at ``path``, or None when the stage has not written it."""
-    return pd.read_csv(path) if path.is_file() else None
+    """The table at ``path``, or None when the stage has not written it (an unreadable one is
+    an :class:`~mixedplatoon.artifacts.ArtifactError` naming it)."""
+    return artifacts.read_csv(path, "table", "its stage") if path.is_file() else None
 
 
 def missing(path: Path) -> str:

@@ -6,7 +6,7 @@ Command line (Snakemake rule ``tabulate_safety``)::
         --safety-dir results/<v>/safety --gap-m 20 --out results/<v>/tables/safety.csv \\
         --fig-dir results/<v>/figures
 
-Per cell (:func:`mixedplatoon.monte_carlo.configured_cells`) the batches' rows are concatenated
+Per cell (:func:`mixedplatoon.mc_cells.configured_cells`) the batches' rows are concatenated
 in seed order into ``safety/<scenario>/<controller>_<human>_p<p_def>.csv`` (every seed of the
 cell exactly once, or the stage stops), and summarised into one row of ``tables/safety.csv``
 (:func:`cell_summary`): the share of runs whose HV gap ever fell below Delta and the worst

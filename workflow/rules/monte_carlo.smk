@@ -10,7 +10,7 @@
 
 import dataclasses
 
-from mixedplatoon.monte_carlo import (
+from mixedplatoon.mc_cells import (
     CONTROLLER_SPLIT,
     GP_HUMANS,
     PLANT_SPLIT,

@@ -12,13 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from mixedplatoon.config import (
-    DEFAULT_SCHEMA,
-    ConfigError,
-    config_problems,
-    load_config,
-    validate_config,
-)
+from mixedplatoon.config import DEFAULT_SCHEMA, ConfigError, config_problems, load_config
+from mixedplatoon.config_checks import validate_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = ROOT / DEFAULT_SCHEMA

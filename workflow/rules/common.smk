@@ -7,7 +7,8 @@ from pathlib import Path
 
 from snakemake.utils import update_config
 
-from mixedplatoon.config import stage_params, validate_config
+from mixedplatoon.config import stage_params
+from mixedplatoon.config_checks import validate_config
 
 # A run preset (`--config preset=smoke`): its overrides, then the command line's again, so an
 # explicit --config value beats the preset's.

@@ -16,6 +16,7 @@ import yaml
 
 from mixedplatoon import bands, checks, report, report_control
 from mixedplatoon.gp_predict import GPPredictor
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.provenance import verify_manifests, write_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -542,7 +543,7 @@ def test_check_scaling_expects_a_row_per_cell_within_each_case_s_max_acceleratio
         pd.DataFrame(frame_rows).reindex(columns=list(SCALING_COLUMNS)).to_csv(
             tmp_path / "tables/scaling.csv", index=False)
         found = []
-        checks.check_scaling(tmp_path, scaling, found)
+        checks.check_scaling(VariantLayout(tmp_path), scaling, found)
         return found
 
     assert len(rows) == 4 + 3 and problems_of(rows) == []

@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "mixedplatoon"
 
 #: Layer -> modules, from the bottom up.
 LAYERS: dict[str, tuple[str, ...]] = {
-    "core": ("contract", "config", "provenance", "artifacts", "speed_index", "plotting",
+    "core": ("contract", "layout", "config", "provenance", "artifacts", "speed_index", "plotting",
              "casadi_util", "kernels"),
     "data": ("logs", "ingest", "splits"),
     "models": ("scoring", "arx", "identify", "gp", "gp_stage", "gp_settings", "gp_data",

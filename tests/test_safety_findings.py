@@ -7,6 +7,7 @@ import pytest
 
 from mixedplatoon import safety_findings as sf
 from mixedplatoon.contract import SAFETY_COLUMNS
+from mixedplatoon.layout import VariantLayout
 
 
 def row(controller="gpmpc", p_def="0.95", scenario="s", human="h", **values) -> dict:
@@ -166,10 +167,11 @@ def test_the_summary_says_the_findings_in_words(tmp_path):
     vdir = tmp_path / "v"
     (vdir / "tables").mkdir(parents=True)
     frame.to_csv(vdir / "tables/safety.csv", index=False)
-    assert "safety/findings.json is missing" in report_findings.safety_section(vdir, CONFIG)
+    run = VariantLayout(vdir)
+    assert "safety/findings.json is missing" in report_findings.safety_section(run, CONFIG)
     write_json_atomic(vdir / "safety/findings.json",
                       sf.findings(frame, {"scenario": "s", "human": "h", "p_def": "0.95"}))
-    text = report_findings.safety_section(vdir, CONFIG)
+    text = report_findings.safety_section(run, CONFIG)
     assert ("the GP-MPC is safer (the 95 % intervals do not overlap). The GP-MPC's worst step "
             "(sample 3) had 1.0 % [0.0 %, 4.0 %] of runs below Delta: within its promise of at "
             "most 1 - p_def = 5.0 % (counted per run, at any step, its share 2.0 % is at or "

@@ -14,6 +14,7 @@ import pytest
 from conftest import ROOT
 from mixedplatoon import checks, generalisation, report_findings
 from mixedplatoon.config import load_config, stage_params
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.logs import read_description
 from mixedplatoon.splits import (
     PAPER,
@@ -261,7 +262,7 @@ def test_collection_refuses_a_split_table_missing_a_test_log(tmp_path):
 
 def test_summary_reports_improvement_and_says_where_the_gp_does_not_transfer(tmp_path):
     vdir, _ = _collect(tmp_path, gp_lodo=2.5)
-    text = report_findings.generalisation_section(vdir)
+    text = report_findings.generalisation_section(VariantLayout(vdir))
     assert "| `paper` (main run) | 2_YN | all |" in text
     assert "+24.9 %" in text  # paper: 1 - 1.51 / 2.01
     assert "-24.8 %" in text  # lodo_YN: 1 - 2.52 / 2.02
@@ -271,14 +272,14 @@ def test_summary_reports_improvement_and_says_where_the_gp_does_not_transfer(tmp
 
 def test_summary_says_when_the_gp_transfers_everywhere(tmp_path):
     vdir, _ = _collect(tmp_path, gp_lodo=1.5)
-    text = report_findings.generalisation_section(vdir)
+    text = report_findings.generalisation_section(VariantLayout(vdir))
     assert "does not transfer" not in text
     assert "GP+ARX beats the ARX in every split" in text
 
 
 def test_summary_counts_a_marginal_improvement_as_no_transfer(tmp_path):
     vdir, _ = _collect(tmp_path, gp_lodo=1.98)  # lodo: 1 - 1.99 / 2.02 = 1.5 %
-    text = report_findings.generalisation_section(vdir)
+    text = report_findings.generalisation_section(VariantLayout(vdir))
     assert "does not transfer in split `lodo_YN`" in text and "is within 5 % of" in text
 
 
@@ -318,7 +319,7 @@ def test_the_collection_writes_its_findings_beside_the_manifest(tmp_path):
 
 def _contract(vdir) -> list[str]:
     problems: list[str] = []
-    checks.check_generalisation(vdir, SMALL, problems)
+    checks.check_generalisation(VariantLayout(vdir), SMALL, problems)
     return problems
 
 

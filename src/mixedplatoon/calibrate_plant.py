@@ -31,7 +31,7 @@ import numpy as np
 from mixedplatoon import calibration as cal
 from mixedplatoon import constant_mean_gp as cmgp
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.logs import LogValidationError, read_dataset
+from mixedplatoon.logs import LogValidationError, description_file, log_path, read_dataset
 from mixedplatoon.provenance import write_json_atomic, write_manifest
 from mixedplatoon.scoring import residual_data
 
@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     record["training_logs"] = list(description.train)
     write_json_atomic(args.out, record)
-    used = [*args.runs, args.arx, args.dataset / "dataset.json",
-            *(args.dataset / f"{i}.csv" for i in description.train)]
+    used = [*args.runs, args.arx, description_file(args.dataset),
+            *(log_path(args.dataset, i) for i in description.train)]
     write_manifest(args.out.parent, "published", used, [args.out],
                    {"calibration": params, "gp": json.loads(args.gp_params)})
     return 0

@@ -46,6 +46,7 @@ from mixedplatoon.contract import (
     scaling_case_covers,
     trace_columns,
 )
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.provenance import write_json_atomic
 
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
@@ -96,27 +97,27 @@ def _read_json(path: Path, problems: list[str]) -> dict | None:
         return None
 
 
-def check_identify(vdir: Path, test_logs: list[str], problems: list[str]) -> None:
-    tf = _read_json(vdir / "identify/tf.json", problems)
+def check_identify(run: VariantLayout, test_logs: list[str], problems: list[str]) -> None:
+    tf = _read_json(run.tf_json, problems)
     if tf is not None:
         for key in (*TF_KEYS, "fit_rmse", "reference_fit_rmse"):
             if not isinstance(tf.get(key), (int, float)) or not math.isfinite(tf[key]):
-                problems.append(f"{vdir}/identify/tf.json: key {key!r} must be a finite number,"
+                problems.append(f"{run.tf_json}: key {key!r} must be a finite number,"
                                 f" got {tf.get(key)!r}")
         if tf.get("source") not in ("fitted", "reference"):
-            problems.append(f"{vdir}/identify/tf.json: key 'source' must be 'fitted' or "
+            problems.append(f"{run.tf_json}: key 'source' must be 'fitted' or "
                             f"'reference', got {tf.get('source')!r}")
-    arx = _read_json(vdir / "identify/arx.json", problems)
+    arx = _read_json(run.arx_json, problems)
     if arx is not None:
         if not isinstance(arx.get("dt"), (int, float)) or not arx["dt"] > 0:
-            problems.append(f"{vdir}/identify/arx.json: key 'dt' must be a positive number")
+            problems.append(f"{run.arx_json}: key 'dt' must be a positive number")
         for key in ("c", "b"):
             values = arx.get(key)
             if not (isinstance(values, list) and len(values) == 4
                     and all(isinstance(x, (int, float)) and math.isfinite(x) for x in values)):
-                problems.append(f"{vdir}/identify/arx.json: key {key!r} must be 4 finite numbers,"
+                problems.append(f"{run.arx_json}: key {key!r} must be 4 finite numbers,"
                                 f" got {values!r}")
-    path = vdir / "identify/arx_rmse.csv"
+    path = run.arx_rmse_csv
     frame = _read_csv(path, problems)
     if frame is not None and _require_columns(path, frame, ("dataset", "rmse"), problems):
         _require_finite(path, frame, ("rmse",), problems, minimum=0.0)
@@ -126,11 +127,12 @@ def check_identify(vdir: Path, test_logs: list[str], problems: list[str]) -> Non
                             f"{sorted(expected)}")
 
 
-def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: list[str]) -> None:
+def check_gp(run: VariantLayout, test_logs: list[str], horizon: int | None,
+             problems: list[str]) -> None:
     from mixedplatoon.gp_predict import GPPredictor
 
     for kind in ("exact", "sparse"):
-        path = vdir / f"gp/{kind}.npz"
+        path = run.gp_npz(kind)
         if not path.is_file():
             problems.append(f"{path}: missing")
             continue
@@ -141,7 +143,7 @@ def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: li
             continue
         if predictor.kind != kind:
             problems.append(f"{path}: kind {predictor.kind!r}, expected {kind!r}")
-    path = vdir / "tables/rmse.csv"
+    path = run.rmse_csv
     frame = _read_csv(path, problems)
     if frame is not None and _require_columns(path, frame, ("model", "dataset", "rmse"), problems):
         _require_finite(path, frame, ("rmse",), problems, minimum=0.0)
@@ -150,7 +152,7 @@ def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: li
         if found != expected:
             problems.append(f"{path}: (model, dataset) rows {sorted(found)}, expected "
                             f"{sorted(expected)}")
-    path = vdir / "tables/gp_timing.csv"
+    path = run.gp_timing_csv
     frame = _read_csv(path, problems)
     columns = ("model", "points", "seconds_per_call")
     if frame is not None and _require_columns(path, frame, columns, problems):
@@ -163,11 +165,12 @@ def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: li
                                 f"expected {sorted(points)}")
 
 
-def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: list[str]) -> None:
+def check_closed_loop(run: VariantLayout, scenarios: Mapping[str, Mapping],
+                      problems: list[str]) -> None:
     for name, scenario in scenarios.items():
         n_av = int(scenario["n_av"])
         for controller in CONTROLLERS:
-            path = vdir / f"closed_loop/{name}/{controller}.csv"
+            path = run.closed_loop_trace(name, controller)
             frame = _read_csv(path, problems)
             columns = trace_columns(n_av)
             if frame is None or not _require_columns(path, frame, columns, problems):
@@ -180,7 +183,7 @@ def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: li
                 problems.append(f"{path}: gap_hv differs from p_av{n_av} - p_hv")
             if "duration_s" in scenario and len(frame) < 2:
                 problems.append(f"{path}: {len(frame)} row(s); expected one per step")
-    path = vdir / "tables/closed_loop.csv"
+    path = run.closed_loop_csv
     frame = _read_csv(path, problems)
     max_av = max(int(s["n_av"]) for s in scenarios.values())
     if frame is None or not _require_columns(path, frame, closed_loop_columns(max_av), problems):
@@ -194,12 +197,12 @@ def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: li
                                   "failed_steps"), problems)
 
 
-def check_scaling(vdir: Path, scaling: Mapping[str, Any], problems: list[str]) -> None:
+def check_scaling(run: VariantLayout, scaling: Mapping[str, Any], problems: list[str]) -> None:
     """``tables/scaling.csv``: the columns; exactly one row per configured (n_av, N, case)
     (:func:`~mixedplatoon.contract.scaling_case_covers`), each
     ``ran`` with finite step times (an ``error`` row, a solver that refused the problem, is a
     problem too: no configured cell goes untimed); the manifest with its speed index."""
-    path = vdir / "tables/scaling.csv"
+    path = run.scaling_csv
     frame = _read_csv(path, problems)
     if frame is None or not _require_columns(path, frame, SCALING_COLUMNS, problems):
         return
@@ -218,16 +221,16 @@ def check_scaling(vdir: Path, scaling: Mapping[str, Any], problems: list[str]) -
     _require_finite(path, frame[frame["status"] == RowStatus.RAN],
                     ("median_step_s", "max_step_s", "median_step_kernels", "build_s", "steps",
                      "failed_steps"), problems, minimum=0.0)
-    manifest = _read_json(vdir / "scaling/manifest.json", problems)
+    manifest = _read_json(run.manifest("scaling"), problems)
     for key in ("params", "speed_index"):
         if manifest is not None and key not in manifest:
-            problems.append(f"{vdir}/scaling/manifest.json: missing key {key!r}")
+            problems.append(f"{run.manifest('scaling')}: missing key {key!r}")
 
 
-def check_figures(vdir: Path, problems: list[str]) -> None:
-    pngs = sorted((vdir / "figures").glob("*.png"))
+def check_figures(run: VariantLayout, problems: list[str]) -> None:
+    pngs = sorted((run.figures_dir).glob("*.png"))
     if not pngs:
-        problems.append(f"{vdir}/figures: no figures")
+        problems.append(f"{run.figures_dir}: no figures")
     for png in pngs:
         if not png.with_suffix(".pdf").is_file():
             problems.append(f"{png}: no PDF beside it")
@@ -240,9 +243,9 @@ def check_figures(vdir: Path, problems: list[str]) -> None:
 MANIFEST_STAGES = ("identify", "gp", "evaluate", "closed_loop", "solver_benchmark", "sensitivity")
 
 
-def check_manifests(vdir: Path, scenarios, problems: list[str]) -> None:
+def check_manifests(run: VariantLayout, scenarios, problems: list[str]) -> None:
     for stage in [*MANIFEST_STAGES, *(f"closed_loop/{name}" for name in scenarios)]:
-        path = vdir / stage / "manifest.json"
+        path = run.manifest(stage)
         manifest = _read_json(path, problems)
         if manifest is not None:
             for key in ("inputs", "outputs", "params", "versions", "git_commit"):
@@ -250,7 +253,8 @@ def check_manifests(vdir: Path, scenarios, problems: list[str]) -> None:
                     problems.append(f"{path}: missing key {key!r}")
 
 
-def check_generalisation(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> None:
+def check_generalisation(run: VariantLayout, config: Mapping[str, Any],
+                         problems: list[str]) -> None:
     """``tables/generalisation.csv`` (DESIGN.md section 5): one finite RMSE per split of the run,
     model and test log (and ``mean``); the paper split's rows equal the main run's
     ``tables/rmse.csv``; every split job's and the collection's manifest; the findings."""
@@ -262,7 +266,7 @@ def check_generalisation(vdir: Path, config: Mapping[str, Any], problems: list[s
     except SplitError as err:
         problems.append(str(err))
         return
-    path = vdir / "tables/generalisation.csv"
+    path = run.generalisation_csv
     frame = _read_csv(path, problems)
     if frame is None or not _require_columns(path, frame, GENERALISATION_COLUMNS, problems):
         return
@@ -282,7 +286,7 @@ def check_generalisation(vdir: Path, config: Mapping[str, Any], problems: list[s
         if held and held != {split.held_out}:
             problems.append(f"{path}: split {split.name!r}: held_out {sorted(held)}, expected "
                             f"{split.held_out!r}")
-    main = vdir / "tables/rmse.csv"
+    main = run.rmse_csv
     if main.is_file():
         ours = frame[frame["split"] == PAPER].set_index(["model", "dataset"])["rmse"]
         theirs = pd.read_csv(main, dtype={"dataset": str}).set_index(["model", "dataset"])["rmse"]
@@ -292,23 +296,23 @@ def check_generalisation(vdir: Path, config: Mapping[str, Any], problems: list[s
     stages = [f"generalisation/{s.name}/{stage}" for s in splits if s.name != PAPER
               for stage in ("identify", "gp", "evaluate")]
     for stage in ["generalisation", *stages]:
-        manifest = _read_json(vdir / stage / "manifest.json", problems)
+        manifest = _read_json(run.manifest(stage), problems)
         if manifest is not None and "outputs" not in manifest:
-            problems.append(f"{vdir / stage}/manifest.json: missing key 'outputs'")
-    if not (vdir / "generalisation/findings.json").is_file():
-        problems.append(f"{vdir}/generalisation/findings.json: missing")
+            problems.append(f"{run.manifest(stage)}: missing key 'outputs'")
+    if not run.generalisation_findings_json.is_file():
+        problems.append(f"{run.generalisation_findings_json}: missing")
 
 
-def check_published(vdir: Path, problems: list[str]) -> None:
+def check_published(run: VariantLayout, problems: list[str]) -> None:
     """The published stage's artifacts: the plant calibration, the comparison table and its
     figures and manifests."""
-    path = vdir / "published/plant_calibration.json"
+    path = run.plant_calibration_json
     record = _read_json(path, problems)
     if record is not None:
         missing = [k for k in PLANT_CALIBRATION_KEYS if k not in record]
         if missing:
             problems.append(f"{path}: missing key(s) {missing}")
-    path = vdir / "tables/published_comparison.csv"
+    path = run.published_comparison_csv
     frame = _read_csv(path, problems)
     columns = PUBLISHED_COMPARISON_COLUMNS
     if frame is not None and _require_columns(path, frame, columns, problems):
@@ -319,15 +323,15 @@ def check_published(vdir: Path, problems: list[str]) -> None:
                                                                       "first_parting_t_s")],
                         problems)
     for controller in CONTROLLERS:
-        png = vdir / f"figures/published_vs_pipeline_{controller}.png"
+        png = run.figure(f"published_vs_pipeline_{controller}")
         if not png.is_file() or png.stat().st_size == 0:
             problems.append(f"{png}: missing or empty")
     for stage in ("published", "published_comparison"):
-        if not (vdir / stage / "manifest.json").is_file():
-            problems.append(f"{vdir / stage / 'manifest.json'}: missing")
+        if not run.manifest(stage).is_file():
+            problems.append(f"{run.manifest(stage)}: missing")
 
 
-def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> None:
+def check_safety(run: VariantLayout, config: Mapping[str, Any], problems: list[str]) -> None:
     """The Monte Carlo's artifacts (DESIGN.md section 5): ``tables/safety.csv`` with one row per
     configured cell and its configured runs, rates and Clopper-Pearson intervals in [0, 1]
     around them; every cell's run file with those seeds; the figures, throughput, findings
@@ -337,7 +341,7 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
 
     cells = configured_cells(config)
     base_seed = int(config["monte_carlo"]["base_seed"])
-    path = vdir / "tables/safety.csv"
+    path = run.safety_csv
     frame = _read_csv(path, problems)
     if frame is not None and _require_columns(path, frame, SAFETY_COLUMNS, problems):
         frame = frame.astype({"p_def": str})
@@ -364,7 +368,7 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
                     problems.append(f"{path}: cell {key}: {low} <= {rate} <= {high} in [0, 1] "
                                     f"does not hold ({values})")
     for cell in cells:
-        path = vdir / f"safety/{cell.scenario}/{cell.name}.csv"
+        path = run.safety.cell_csv(cell.scenario, cell.name)
         runs = _read_csv(path, problems)
         if runs is None or not _require_columns(path, runs, SAFETY_RUN_COLUMNS, problems):
             continue
@@ -374,36 +378,36 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
             problems.append(f"{path}: seeds are not {base_seed} .. {base_seed + cell.runs - 1}")
     for scenario in config["monte_carlo"]["scenarios"]:
         for kind in ("min_gap", "calibration", "cost_tradeoff"):
-            png = vdir / f"figures/safety_{kind}_{scenario}.png"
+            png = run.figure(f"safety_{kind}_{scenario}")
             if not png.is_file() or png.stat().st_size == 0:
                 problems.append(f"{png}: missing or empty")
-    for name in ("throughput.json", "findings.json", "manifest.json"):
-        if not (vdir / "safety" / name).is_file():
-            problems.append(f"{vdir / 'safety' / name}: missing")
+    for path in (run.safety.throughput_json, run.safety.findings_json, run.safety.manifest):
+        if not path.is_file():
+            problems.append(f"{path}: missing")
 
 
-def variant_checks(vdir: Path, variant: str, config: Mapping[str, Any]) -> list[tuple]:
+def variant_checks(run: VariantLayout, variant: str, config: Mapping[str, Any]) -> list[tuple]:
     """The contract checks of one variant, as (name, function, arguments) in report order."""
     test_logs = list(config["dataset"]["test"])
     scenarios = config.get("scenarios", {})
     control = ("control" in config["defaults"]
                and stage_params(config, variant, "control")) or {}
     horizon = int(control["horizon"]) if control else None
-    checks = [("identify", check_identify, (vdir, test_logs)),
-              ("gp", check_gp, (vdir, test_logs, horizon))]
+    checks = [("identify", check_identify, (run, test_logs)),
+              ("gp", check_gp, (run, test_logs, horizon))]
     if scenarios:
-        checks.append(("closed_loop", check_closed_loop, (vdir, scenarios)))
+        checks.append(("closed_loop", check_closed_loop, (run, scenarios)))
     if "scaling" in control:
-        checks.append(("scaling", check_scaling, (vdir, control["scaling"])))
-    checks += [("figures", check_figures, (vdir,)),
-               ("manifests", check_manifests, (vdir, scenarios))]
+        checks.append(("scaling", check_scaling, (run, control["scaling"])))
+    checks += [("figures", check_figures, (run,)),
+               ("manifests", check_manifests, (run, scenarios))]
     if "splits" in config:  # the generalisation stage's config block (schema: required)
-        checks.append(("generalisation", check_generalisation, (vdir, config)))
+        checks.append(("generalisation", check_generalisation, (run, config)))
     if "published" in config["defaults"] and stage_params(config, variant,
                                                           "published")["enabled"]:
-        checks.append(("published", check_published, (vdir,)))
+        checks.append(("published", check_published, (run,)))
     if "monte_carlo" in config:
-        checks.append(("safety", check_safety, (vdir, config)))
+        checks.append(("safety", check_safety, (run, config)))
     return checks
 
 
@@ -416,12 +420,12 @@ def check_contract(results: Path, config: Mapping[str, Any]) -> list[str]:
     """
     problems: list[str] = []
     for variant in config["run_variants"]:
-        vdir = results / variant
-        for name, check, args in variant_checks(vdir, variant, config):
+        run = VariantLayout(results / variant)
+        for name, check, args in variant_checks(run, variant, config):
             try:
                 check(*args, problems)
             except Exception as err:  # any unreadable artifact is a problem, never a crash
-                problems.append(f"{vdir}: the {name} check could not read its artifacts "
+                problems.append(f"{run.root}: the {name} check could not read its artifacts "
                                 f"({type(err).__name__}: {err})")
     return problems
 

@@ -17,7 +17,7 @@ from typing import Any
 import yaml
 
 from mixedplatoon.config import DEFAULT_SCHEMA, ConfigError, config_problems, stage_params
-from mixedplatoon.logs import SampleLimits
+from mixedplatoon.logs import SampleLimits, description_file
 from mixedplatoon.mpc_problem import MpcSettings
 from mixedplatoon.platoon import Scenario
 
@@ -43,7 +43,7 @@ def dataset_problems(config: Mapping[str, Any], dataset_dir: str | Path) -> list
     GP, the splits and the Monte Carlo all see one split of the logs, checked one way. (A
     ``g1_mat`` dataset's file is written from the config.)"""
     dataset = config["dataset"]
-    path = Path(dataset_dir) / "dataset.json"
+    path = description_file(dataset_dir)
     if dataset["source"] != "csv" or not path.is_file():
         return []
     try:

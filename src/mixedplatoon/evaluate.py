@@ -41,7 +41,14 @@ from mixedplatoon.artifacts import read_csv
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import GP_TIMING_COLUMNS
 from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
-from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset
+from mixedplatoon.layout import GP_TIMING_CSV, RMSE_CSV
+from mixedplatoon.logs import (
+    DriverLog,
+    LogValidationError,
+    description_file,
+    log_path,
+    read_dataset,
+)
 from mixedplatoon.provenance import atomic_outputs, write_manifest
 from mixedplatoon.scoring import scored_log
 from mixedplatoon.speed_index import measure
@@ -374,7 +381,7 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
 
     tables_dir.mkdir(parents=True, exist_ok=True)
     fig_dir.mkdir(parents=True, exist_ok=True)
-    paths = [tables_dir / "rmse.csv", tables_dir / "gp_timing.csv"]
+    paths = [tables_dir / RMSE_CSV, tables_dir / GP_TIMING_CSV]
     with atomic_outputs(*paths) as (tmp_rmse, tmp_timing):
         table.to_csv(tmp_rmse, index=False, float_format="%.6f")
         timing.to_csv(tmp_timing, index=False, float_format="%.6e")
@@ -386,8 +393,8 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     outputs += plot_sparse_vs_exact(compared, table, predictors, band,
                                     fig_dir / "gp_sparse_vs_exact")
     inputs = [Path(arx_path), Path(arx_rmse_path), *(Path(gp_paths[k]) for k in KINDS),
-              description_path or Path(dataset_dir) / "dataset.json"]
-    inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.test]
+              description_path or description_file(dataset_dir)]
+    inputs += [log_path(dataset_dir, i) for i in description.test]
     write_manifest(manifest_dir, "evaluate", inputs, outputs, params, speed_index=measure())
     return outputs
 

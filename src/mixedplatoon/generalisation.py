@@ -31,6 +31,7 @@ import pandas as pd
 
 from mixedplatoon.artifacts import read_csv
 from mixedplatoon.contract import RMSE_MODELS
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.logs import scenario_of
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.splits import PAPER
@@ -74,6 +75,11 @@ def split_rows(split: Mapping, rmse: pd.DataFrame, source: str, profiles_from: s
     }, columns=list(GENERALISATION_COLUMNS))
 
 
+def _variant(split_dir: str | Path) -> VariantLayout:
+    """The variant whose ``generalisation/`` folder is ``split_dir``."""
+    return VariantLayout(Path(split_dir).parent)
+
+
 def collect(splits: Sequence[Mapping], paper_rmse: Path, paper_profiles_from: str,
             split_dir: Path) -> tuple[pd.DataFrame, list[Path]]:
     """The generalisation table (columns :data:`GENERALISATION_COLUMNS`) and the files read."""
@@ -82,7 +88,7 @@ def collect(splits: Sequence[Mapping], paper_rmse: Path, paper_profiles_from: st
         if split["name"] == PAPER:
             path, profiles_from = Path(paper_rmse), paper_profiles_from
         else:
-            path, profiles_from = Path(split_dir) / split["name"] / "tables/rmse.csv", "train"
+            path, profiles_from = _variant(split_dir).split(split["name"]).rmse_csv, "train"
         if not path.is_file():
             raise GeneralisationError(f"{path}: split {split['name']!r}: RMSE table not found "
                                       "(run the split's evaluate job first)")
@@ -204,8 +210,9 @@ def run(splits: Sequence[Mapping], dataset: str, paper_rmse: Path, paper_profile
     outputs.append(Path(out))
     # Judged on the table as written (6 decimals), the numbers the summary shows.
     found = findings(pd.read_csv(out))
-    write_json_atomic(Path(split_dir) / "findings.json", found)
-    outputs.append(Path(split_dir) / "findings.json")
+    findings_json = _variant(split_dir).generalisation_findings_json
+    write_json_atomic(findings_json, found)
+    outputs.append(findings_json)
     summary = pd.DataFrame(found["splits"])
     print("generalisation: mean RMSE over each split's test logs (m/s) and improvement over ARX:")
     print(summary.to_string(index=False, float_format="%.4f"))

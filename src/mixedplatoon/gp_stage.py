@@ -35,7 +35,8 @@ from mixedplatoon.gp_reference import (
 )
 from mixedplatoon.gp_settings import ExactSettings, GPSettings
 from mixedplatoon.gp_sparse import fit_sparse
-from mixedplatoon.logs import read_dataset
+from mixedplatoon.layout import ARX_JSON, GP_TRAINING_JSON, gp_npz_name
+from mixedplatoon.logs import description_file, log_path, read_dataset
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.scoring import GPTrainingError, residual_data
 
@@ -218,10 +219,10 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, out_dir: Path,
             "sparse": sparse_summary.pop("export_error")}},
         "training_seconds": exact_summary["training_seconds"] + sparse_summary["training_seconds"],
     }
-    inputs_used = [Path(arx_path), description_path or Path(dataset_dir) / "dataset.json"]
+    inputs_used = [Path(arx_path), description_path or description_file(dataset_dir)]
     inputs_used += [Path(calibration_path)] if settings.exact.hyperparameters == "calibrated" \
         else []
-    inputs_used += [Path(dataset_dir) / f"{i}.csv" for i in description.train]
+    inputs_used += [log_path(dataset_dir, i) for i in description.train]
     return write_outputs(out_dir, exact_predictor, sparse_predictor, inputs, targets, summary,
                          inputs_used, params)
 
@@ -231,13 +232,13 @@ def write_outputs(out_dir: Path, exact: GPPredictor, sparse: GPPredictor, inputs
     """Write the stage's files (``exact.npz``, ``sparse.npz``, ``residuals.npz``,
     ``training.json``, the manifest) into ``out_dir``; return the paths of the first four."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [out_dir / "exact.npz", out_dir / "sparse.npz", out_dir / "residuals.npz"]
+    paths = [out_dir / gp_npz_name(kind) for kind in ("exact", "sparse", "residuals")]
     with atomic_outputs(*paths) as (tmp_exact, tmp_sparse, tmp_data):
         exact.to_npz(tmp_exact)
         sparse.to_npz(tmp_sparse)
         np.savez(tmp_data, inputs=inputs, targets=targets, input_names=np.array(INPUT_NAMES))
-    write_json_atomic(out_dir / "training.json", summary)
-    outputs = [*paths, out_dir / "training.json"]
+    write_json_atomic(out_dir / GP_TRAINING_JSON, summary)
+    outputs = [*paths, out_dir / GP_TRAINING_JSON]
     write_manifest(out_dir, "gp", inputs_used, outputs, params)
     return outputs
 
@@ -256,7 +257,7 @@ def identify_then_run(dataset_dir: Path, identify_params: dict, fig_dir: Path, a
     from mixedplatoon import identify
 
     arx_path = Path(arx_path)
-    if arx_path.name != "arx.json":
+    if arx_path.name != ARX_JSON:
         raise GPTrainingError(f"--arx {arx_path}: expected the identify stage's arx.json, "
                               "which it writes into that folder")
     outputs = identify.run(dataset_dir, identify_params, arx_path.parent, Path(fig_dir),

@@ -27,7 +27,15 @@ from scipy.signal import cont2discrete, lfilter
 
 from mixedplatoon import arx as arx_model
 from mixedplatoon.arx import ArxModel, TransferFunction
-from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset, resample
+from mixedplatoon.layout import ARX_JSON, ARX_RMSE_CSV, TF_JSON
+from mixedplatoon.logs import (
+    DriverLog,
+    LogValidationError,
+    description_file,
+    log_path,
+    read_dataset,
+    resample,
+)
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.scoring import scored_log
 
@@ -226,13 +234,14 @@ def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path,
     outputs = plot_profiles(profiles, tf, reference, fig_dir / "identify_profiles")
     outputs += plot_arx_test_logs(model, [logs[i] for i in description.test], scoring,
                                   fig_dir / "identify_arx_test_logs")
-    write_json_atomic(out_dir / "tf.json", tf_json)
-    write_json_atomic(out_dir / "arx.json", model.to_json())
-    with atomic_outputs(out_dir / "arx_rmse.csv") as (tmp,):
+    tf_path, arx_path, rmse_path = (out_dir / name for name in (TF_JSON, ARX_JSON, ARX_RMSE_CSV))
+    write_json_atomic(tf_path, tf_json)
+    write_json_atomic(arx_path, model.to_json())
+    with atomic_outputs(rmse_path) as (tmp,):
         rmse_table.to_csv(tmp, index=False, float_format="%.6f")
-    outputs += [out_dir / "tf.json", out_dir / "arx.json", out_dir / "arx_rmse.csv"]
-    inputs = [description_path or Path(dataset_dir) / "dataset.json"]
-    inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.logs]
+    outputs += [tf_path, arx_path, rmse_path]
+    inputs = [description_path or description_file(dataset_dir)]
+    inputs += [log_path(dataset_dir, i) for i in description.logs]
     write_manifest(out_dir, "identify", inputs, outputs, params)
     return outputs
 

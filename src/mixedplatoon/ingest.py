@@ -30,6 +30,7 @@ from mixedplatoon.logs import (
     DriverLog,
     LogValidationError,
     SampleLimits,
+    log_path,
     validate_frame,
     write_description,
     write_log,
@@ -126,7 +127,7 @@ def convert(
             f"{mat_path}: dataset logs {unknown} not in the file; it holds {sorted(available)}"
         )
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [out_dir / f"{log.log_id}.csv" for log in logs]
+    paths = [log_path(out_dir, log.log_id) for log in logs]
     with atomic_outputs(*paths) as temps:
         for log, tmp in zip(logs, temps):
             write_log(log, tmp)

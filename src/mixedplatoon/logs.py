@@ -29,6 +29,16 @@ VELOCITY_RANGE_MPS = (-1.0, 70.0)
 DESCRIPTION_NAME = "dataset.json"
 
 
+def description_file(folder: str | Path) -> Path:
+    """A dataset folder's description, ``<folder>/dataset.json``."""
+    return Path(folder) / DESCRIPTION_NAME
+
+
+def log_path(folder: str | Path, log_id: str) -> Path:
+    """A dataset folder's log ``<folder>/<S>_<driver>.csv``."""
+    return Path(folder) / f"{log_id}.csv"
+
+
 class LogValidationError(ValueError):
     """A driver log or dataset description that does not meet the schema."""
 
@@ -242,7 +252,7 @@ def read_description(folder: str | Path, path: str | Path | None = None) -> Data
     """Read and check ``dataset.json`` of a dataset folder (or the description at ``path``,
     e.g. a data split, naming logs of that folder); every named log must exist."""
     folder = Path(folder)
-    path = folder / DESCRIPTION_NAME if path is None else Path(path)
+    path = description_file(folder) if path is None else Path(path)
     if not path.exists():
         raise LogValidationError(
             f"{path}: dataset description not found; expected a JSON file with keys "
@@ -267,7 +277,7 @@ def read_description(folder: str | Path, path: str | Path | None = None) -> Data
                 scenario_of(log_id)
             except LogValidationError as err:
                 raise LogValidationError(f"{path}: key {key!r}: {err}") from None
-            if not (folder / f"{log_id}.csv").exists():
+            if not log_path(folder, log_id).exists():
                 raise LogValidationError(f"{path}: {key} log {log_id!r} has no file {log_id}.csv")
     limits = SampleLimits.from_mapping(raw.get("sample_limits", {}), str(path))
     return DatasetDescription(str(raw["name"]), tuple(raw["train"]), tuple(raw["test"]), limits)
@@ -277,7 +287,7 @@ def write_description(description: DatasetDescription, folder: str | Path) -> Pa
     """Write ``dataset.json`` into a dataset folder."""
     from mixedplatoon.provenance import write_json_atomic
 
-    path = Path(folder) / DESCRIPTION_NAME
+    path = description_file(folder)
     write_json_atomic(path, dataclasses.asdict(description) | {
         "train": list(description.train), "test": list(description.test),
     })
@@ -291,7 +301,7 @@ def read_dataset(folder: str | Path, description_path: str | Path | None = None
     description = read_description(folder, description_path)
     limits = (description if description_path is None
               else read_description(folder)).sample_limits
-    logs = {log_id: read_log(Path(folder) / f"{log_id}.csv", limits)
+    logs = {log_id: read_log(log_path(folder, log_id), limits)
             for log_id in description.logs}
     return description, logs
 

@@ -28,6 +28,8 @@ GP_HUMANS = ("gp_sample", "other_driver")
 ROLES = ("headline", "p_def_sweep", "humans", "scenarios")
 #: The data splits of the ``other_driver`` human: the plant's and the controller's.
 PLANT_SPLIT, CONTROLLER_SPLIT = "only_{driver}", "lodo_{driver}"
+#: A cell's name, its file stem (``gpmpc_gp_sample_p0.95``).
+CELL_NAME = "{controller}_{human}_p{p_def}"
 
 
 
@@ -51,8 +53,8 @@ class Cell:
 
     @property
     def name(self) -> str:
-        """``<controller>_<human>_p<p_def>``: the cell's file stem."""
-        return f"{self.controller}_{self.human}_p{self.p_def}"
+        """``<controller>_<human>_p<p_def>`` (:data:`CELL_NAME`): the cell's file stem."""
+        return CELL_NAME.format(controller=self.controller, human=self.human, p_def=self.p_def)
 
     def batches(self, batch_size: int, base_seed: int) -> list[tuple[int, int, int]]:
         """``(batch index, first seed, number of seeds)`` of each batch."""

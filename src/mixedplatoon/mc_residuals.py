@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.arx import ArxModel
+from mixedplatoon.logs import log_path
 
 
 def residual_lengths(dataset_dir: str | Path, log_ids: Sequence[str], arx_dt_s: float,
@@ -23,7 +24,7 @@ def residual_lengths(dataset_dir: str | Path, log_ids: Sequence[str], arx_dt_s: 
     job checks again)."""
     out = {}
     for log_id in log_ids:
-        path = Path(dataset_dir) / f"{log_id}.csv"
+        path = log_path(dataset_dir, log_id)
         try:
             t = pd.read_csv(path, usecols=["t_s"])["t_s"].to_numpy(dtype=float)
         except (OSError, ValueError, pd.errors.EmptyDataError):
@@ -45,7 +46,7 @@ def replay_residuals(arx: ArxModel, dataset_dir: str | Path, log_ids: Sequence[s
     from mixedplatoon.scoring import scored_log
 
     limits = read_description(dataset_dir).sample_limits
-    return {log_id: scored_log(arx, read_log(Path(dataset_dir) / f"{log_id}.csv", limits),
+    return {log_id: scored_log(arx, read_log(log_path(dataset_dir, log_id), limits),
                                scoring).residuals()[1]
             for log_id in log_ids}
 

@@ -47,6 +47,8 @@ from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.human import PredictiveStdGrid
+from mixedplatoon.layout import BATCH_RECORD, BATCH_ROWS, HUMAN_DATA, HUMAN_INFO
+from mixedplatoon.logs import log_path
 from mixedplatoon.mc_cells import GP_HUMANS, HUMANS
 from mixedplatoon.mc_humans import make_human
 from mixedplatoon.mc_loop import LeanLoop, run_seeds, write_rows
@@ -63,7 +65,7 @@ def prepare(args) -> int:
     human = json.loads(args.human)
     name = human["name"]
     out_dir = Path(args.out_dir)
-    npz, info_path = out_dir / "human.npz", out_dir / "human.json"
+    npz, info_path = out_dir / HUMAN_DATA, out_dir / HUMAN_INFO
     started = time.perf_counter()
     if name in GP_HUMANS:
         from mixedplatoon.gp_predict import GPPredictor
@@ -106,7 +108,7 @@ def prepare(args) -> int:
                 "arx_dt_s": arx.dt_s, "block_steps": block,
                 "logs": {k: {"samples": len(r), "mean_mps": float(np.mean(r)),
                              "std_mps": float(np.std(r))} for k, r in residuals.items()}}
-        inputs = [args.arx, *(Path(args.dataset) / f"{i}.csv" for i in args.logs)]
+        inputs = [args.arx, *(log_path(args.dataset, i) for i in args.logs)]
     else:
         raise ValueError(f"human {name!r}: expected one of {HUMANS}")
     info["seconds"] = time.perf_counter() - started
@@ -162,7 +164,7 @@ def batch(args) -> int:
     gc.freeze()          # the objects of the build are never collected; runs make little cycles
     frame, seconds = run_seeds(job.loop, job.human, seeds)
     out_dir = Path(args.out_dir)
-    rows, run_json = out_dir / "rows.csv", out_dir / "run.json"
+    rows, run_json = out_dir / BATCH_ROWS, out_dir / BATCH_RECORD
     write_rows(frame, rows)
     grid = getattr(job.human, "std", None)
     record = {
@@ -196,7 +198,7 @@ def rerun(args) -> int:
     """One seed of a batch again, from the batch's ``run.json``: prints the row, compares it
     with the batch's (exit 1 when they differ), and writes the run's trace with ``--trace``."""
     batch_dir = Path(args.batch)
-    record = read_json(batch_dir / "run.json", "Monte Carlo batch record",
+    record = read_json(batch_dir / BATCH_RECORD, "Monte Carlo batch record",
                        "simulate_safety_batch", ["args"])
     job = build_job(argparse.Namespace(**record["args"]))
     frame = pd.DataFrame([job.loop.run(job.human, args.seed)], columns=list(SAFETY_RUN_COLUMNS))
@@ -205,16 +207,16 @@ def rerun(args) -> int:
     if args.trace:
         with atomic_outputs(args.trace) as (tmp,):
             job.loop.trace().to_csv(tmp, index=False, float_format="%.15g")
-    stored = read_csv(batch_dir / "rows.csv", "Monte Carlo batch table",
+    stored = read_csv(batch_dir / BATCH_ROWS, "Monte Carlo batch table",
                       "simulate_safety_batch", ["seed"], keep_default_na=False, dtype=str)
     match = stored[stored["seed"] == str(args.seed)]
     if match.empty:
-        print(f"monte_carlo rerun: seed {args.seed} is not in {batch_dir / 'rows.csv'}")
+        print(f"monte_carlo rerun: seed {args.seed} is not in {batch_dir / BATCH_ROWS}")
         return 0
     again = pd.read_csv(pd.io.common.StringIO(text), keep_default_na=False, dtype=str)
     same = match.reset_index(drop=True).equals(again)
     print(f"monte_carlo rerun: seed {args.seed}: "
-          f"{'identical to' if same else 'DIFFERS from'} the row in {batch_dir / 'rows.csv'}")
+          f"{'identical to' if same else 'DIFFERS from'} the row in {batch_dir / BATCH_ROWS}")
     return 0 if same else 1
 
 

@@ -24,15 +24,15 @@ from importlib import metadata
 from pathlib import Path
 
 from mixedplatoon import __version__
+from mixedplatoon.layout import CHECKS, EXPECTED_OUTPUTS, MANIFEST, SUMMARY
 
 TRACKED_LIBRARIES = ("numpy", "scipy", "torch", "gpytorch", "casadi", "control", "pandas")
-MANIFEST_NAME = "manifest.json"
+MANIFEST_NAME = MANIFEST
 #: The DAG's expected outputs, one list per results folder (rule ``list_expected_outputs``).
-EXPECTED_OUTPUTS_NAME = "outputs.json"
+EXPECTED_OUTPUTS_NAME = EXPECTED_OUTPUTS
 #: Expected outputs no stage manifest records: the manifests, Snakemake's logs and benchmarks, the
 #: checks and the summary (both rebuilt from the manifested results), the list itself.
-UNMANIFESTED = (MANIFEST_NAME, "logs", "benchmarks", "checks.json", "summary.md",
-                EXPECTED_OUTPUTS_NAME)
+UNMANIFESTED = (MANIFEST_NAME, "logs", "benchmarks", CHECKS, SUMMARY, EXPECTED_OUTPUTS_NAME)
 
 
 def _umask() -> int:

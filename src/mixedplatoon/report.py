@@ -29,6 +29,7 @@ from typing import Any
 
 import yaml
 
+from mixedplatoon.layout import MANIFEST, ResultsLayout, VariantLayout
 from mixedplatoon.provenance import write_manifest, write_text_atomic
 from mixedplatoon.report_control import (
     closed_loop_section,
@@ -77,21 +78,21 @@ def rendered(section, *args) -> str:
                 f"{type(err).__name__}: {err}_")
 
 
-def variant_sections(vdir: Path, config: Mapping[str, Any], paper: Mapping[str, Any]
+def variant_sections(run: VariantLayout, config: Mapping[str, Any], paper: Mapping[str, Any]
                      ) -> list[tuple[str, Any, tuple]]:
     """(heading, section function, arguments) of one variant's part of the summary."""
     test_logs = list(config["dataset"]["test"])
     return [
         ("### Human-driver model: transfer function and ARX", identify_section,
-         (vdir, paper, test_logs)),
-        ("### GP correction: RMSE and prediction time", gp_section, (vdir, paper)),
-        ("### Closed loop", closed_loop_section, (vdir, paper)),
-        ("#### Sensitivity", sensitivity_section, (vdir, paper)),
-        ("#### MPC solvers", solver_benchmark_section, (vdir,)),
-        ("#### Controller scaling", scaling_section, (vdir,)),
-        ("### The authors' published runs", published_section, (vdir,)),
-        ("### Generalisation across drivers", generalisation_section, (vdir,)),
-        ("### Monte Carlo safety", safety_section, (vdir, config)),
+         (run, paper, test_logs)),
+        ("### GP correction: RMSE and prediction time", gp_section, (run, paper)),
+        ("### Closed loop", closed_loop_section, (run, paper)),
+        ("#### Sensitivity", sensitivity_section, (run, paper)),
+        ("#### MPC solvers", solver_benchmark_section, (run,)),
+        ("#### Controller scaling", scaling_section, (run,)),
+        ("### The authors' published runs", published_section, (run,)),
+        ("### Generalisation across drivers", generalisation_section, (run,)),
+        ("### Monte Carlo safety", safety_section, (run, config)),
     ]
 
 
@@ -113,7 +114,8 @@ def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping
     ]
     for variant in config["run_variants"]:
         parts += ["", f"## Variant `{variant}`"]
-        for heading, section, args in variant_sections(results / variant, config, paper):
+        run = VariantLayout(results / variant)
+        for heading, section, args in variant_sections(run, config, paper):
             parts += ["", heading, "", rendered(section, *args)]
     parts += ["", "## Where the variants differ", "",
               rendered(differences_section, results, config)]
@@ -130,8 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config-json", required=True, help="the effective configuration")
     parser.add_argument("--expected", type=Path, default=Path("workflow/expected.yaml"))
     parser.add_argument("--checks", type=Path, default=None)
-    parser.add_argument("--out", type=Path, default=Path("results/summary.md"))
+    parser.add_argument("--out", type=Path, default=None, help="default: in --results")
     args = parser.parse_args(argv)
+    args.out = args.out or ResultsLayout(args.results).summary_md
     config = json.loads(args.config_json)
     expected = yaml.safe_load(args.expected.read_text())
     checks = json.loads(args.checks.read_text()) if args.checks and args.checks.is_file() else None
@@ -140,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     inputs += sorted(p for v in config["run_variants"]
                      for sub in ("identify", "gp", "tables", "safety", "generalisation")
                      for p in (args.results / v / sub).glob("*.[cj]s[vo]*")
-                     if p.name != "manifest.json")
+                     if p.name != MANIFEST)
     write_manifest(args.out.parent / "report", "report", inputs, [args.out],
                    {"run_variants": config["run_variants"]})
     print(f"report: wrote {args.out}")

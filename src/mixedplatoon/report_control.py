@@ -4,21 +4,21 @@ solver benchmark and the controller scaling."""
 from __future__ import annotations
 
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 from mixedplatoon.contract import CONTROLLERS, RowStatus
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.report_format import fmt, markdown_table, missing, read_csv, rel_diff
 
 COUNT_COLUMNS = ("n_av", "failed_steps", "slack_steps", "steps", "timing_repeats")
 
 
-def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+def closed_loop_section(run: VariantLayout, paper: Mapping[str, Any]) -> str:
     """Per scenario: every metric of ``tables/closed_loop.csv`` for each controller, beside
     the paper's where it has the scenario."""
-    table = read_csv(vdir / "tables/closed_loop.csv")
+    table = read_csv(run.closed_loop_csv)
     if table is None:
-        return missing(vdir / "tables/closed_loop.csv")
+        return missing(run.closed_loop_csv)
     parts = []
     for scenario, group in table.groupby("scenario", sort=False):
         published = paper["closed_loop"].get(scenario, {})
@@ -49,12 +49,12 @@ def closed_loop_section(vdir: Path, paper: Mapping[str, Any]) -> str:
     return "\n".join(parts)
 
 
-def solver_benchmark_section(vdir: Path) -> str:
+def solver_benchmark_section(run: VariantLayout) -> str:
     """Per solver of ``tables/mpc_solver_benchmark.csv``: its step times on the recorded
     problems and how far its plans are from the configured solver's."""
-    table = read_csv(vdir / "tables/mpc_solver_benchmark.csv")
+    table = read_csv(run.solver_benchmark_csv)
     if table is None:
-        return missing(vdir / "tables/mpc_solver_benchmark.csv")
+        return missing(run.solver_benchmark_csv)
     rows = []
     for r in table.itertuples():
         built = "every step" if r.rebuilt_every_step else "once"
@@ -70,13 +70,13 @@ def solver_benchmark_section(vdir: Path) -> str:
                             "failed", "max accel diff (m/s^2)"], rows)])
 
 
-def scaling_section(vdir: Path) -> str:
+def scaling_section(run: VariantLayout) -> str:
     """The scaling stage: median step per cell and case (``*``: timed on the config's fixed
     sample of the cell's problems), the agreement of the formulations and the fitted growth
     exponents (:func:`mixedplatoon.scaling.formulation_agreement`, ``growth_exponents``)."""
-    table = read_csv(vdir / "tables/scaling.csv")
+    table = read_csv(run.scaling_csv)
     if table is None:
-        return missing(vdir / "tables/scaling.csv")
+        return missing(run.scaling_csv)
     from mixedplatoon.scaling import formulation_agreement, growth_exponents
 
     cases = list(dict.fromkeys(f"{r.formulation}/{r.solver}" for r in table.itertuples()))
@@ -115,13 +115,13 @@ def scaling_section(vdir: Path) -> str:
     return "\n".join(parts)
 
 
-def sensitivity_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+def sensitivity_section(run: VariantLayout, paper: Mapping[str, Any]) -> str:
     """Per case and controller of ``tables/closed_loop_sensitivity.csv``: the outcome beside
     the paper's, how far it moved from the configured run, and how far that is from the
     paper (:func:`mixedplatoon.sensitivity.position_change`, ``paper_distance``)."""
-    table = read_csv(vdir / "tables/closed_loop_sensitivity.csv")
+    table = read_csv(run.sensitivity_csv)
     if table is None:
-        return missing(vdir / "tables/closed_loop_sensitivity.csv")
+        return missing(run.sensitivity_csv)
     # Imported here, as the scaling stage below: the stage modules load CasADi.
     from mixedplatoon.sensitivity import paper_distance, position_change
 

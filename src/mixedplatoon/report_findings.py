@@ -6,24 +6,24 @@ into words."""
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
 from mixedplatoon import safety_findings
 from mixedplatoon.contract import CONTROLLERS
+from mixedplatoon.layout import HUMAN_INFO, VariantLayout
 from mixedplatoon.report_format import fmt, markdown_table, missing, read_json
 
 
-def generalisation_section(vdir: Path) -> str:
+def generalisation_section(run: VariantLayout) -> str:
     """Per data split: the mean RMSE over its test logs of each model, the GP models'
     improvement over the ARX, and a sentence for each split where GP+ARX is not better
     (``generalisation/findings.json``)."""
-    for path in (vdir / "tables/generalisation.csv", vdir / "generalisation/findings.json"):
+    for path in (run.generalisation_csv, run.generalisation_findings_json):
         if not path.is_file():
             return missing(path)
-    found = read_json(vdir / "generalisation/findings.json")
+    found = read_json(run.generalisation_findings_json)
     below = found["no_transfer_below"]
     splits = {s["split"]: s for s in found["splits"]}
     rows = [(f"`{s['split']}`" + (" (main run)" if s["split"] == "paper" else ""),
@@ -159,17 +159,17 @@ def safety_other_line(cells: Mapping[tuple, Any], finding: Mapping[str, Any]) ->
             f"{fmt(g.mean_min_gap_hv)} vs {fmt(n.mean_min_gap_hv)} m.")
 
 
-def safety_section(vdir: Path, config: Mapping[str, Any]) -> str:
+def safety_section(run: VariantLayout, config: Mapping[str, Any]) -> str:
     """The Monte Carlo: every cell of ``tables/safety.csv``, then its findings in words
     (``safety/findings.json``: is the GP-MPC safer, does it keep its promise, what does it
     cost, is the p_def sweep monotone), and the loop's throughput."""
-    path = vdir / "tables/safety.csv"
+    path = run.safety_csv
     if "monte_carlo" not in config or not path.is_file():
         return missing(path)
     from mixedplatoon.config import stage_params
 
     table = pd.read_csv(path, dtype={"p_def": str})
-    mc, control = config["monte_carlo"], stage_params(config, vdir.name, "control")
+    mc, control = config["monte_carlo"], stage_params(config, run.root.name, "control")
     cells = {(r.scenario, r.controller, r.human, r.p_def): r for r in table.itertuples()}
     rows = [(f"`{r.scenario}`", r.controller, r.human, r.p_def, str(int(r.runs)),
              _below_delta(r),
@@ -191,23 +191,23 @@ def safety_section(vdir: Path, config: Mapping[str, Any]) -> str:
         markdown_table(["scenario", "controller", "human", "p_def", "runs", "below Delta",
                         "worst step", "mean min gap (m)", "5 % min gap (m)", "mean cost",
                         "failed"], rows), ""]
-    findings = read_json(vdir / "safety/findings.json")
+    findings = read_json(run.safety.findings_json)
     if findings is None:
-        parts += [missing(vdir / "safety/findings.json"), ""]
+        parts += [missing(run.safety.findings_json), ""]
     else:
         if findings["headline"] is not None:
             parts += safety_headline_lines(cells, findings["headline"])
         if findings["sweep"] is not None:
             parts += safety_sweep_lines(cells, findings["sweep"])
         parts += [safety_other_line(cells, f) for f in findings["others"]]
-    parts += ["", *safety_throughput_lines(vdir, list(dict.fromkeys(table["human"])))]
+    parts += ["", *safety_throughput_lines(run, list(dict.fromkeys(table["human"])))]
     return "\n".join(parts)
 
 
-def safety_throughput_lines(vdir: Path, humans: Sequence[str]) -> list[str]:
+def safety_throughput_lines(run: VariantLayout, humans: Sequence[str]) -> list[str]:
     """The Monte Carlo loop's runs per second per core (from the batch jobs' own timing), the
     stage's job time, and the std tables' interpolation error."""
-    speed = read_json(vdir / "safety/throughput.json")
+    speed = read_json(run.safety.throughput_json)
     lines = []
     if speed and "headline" in speed:
         h = speed["headline"]
@@ -221,8 +221,8 @@ def safety_throughput_lines(vdir: Path, humans: Sequence[str]) -> list[str]:
                      f"{speed['all']['batches']} batches); "
                      f"{fmt(speed['all'].get('runs_per_kernel'))} runs per speed-index "
                      f"kernel time (kernel {fmt(speed['all'].get('kernel_s'))} s here).")
-    jobs = sorted((vdir / "benchmarks/safety").glob("*.tsv"))
-    others = [vdir / f"benchmarks/{name}.tsv" for name in
+    jobs = sorted(run.batch_benchmarks_dir.glob("*.tsv"))
+    others = [run.benchmark(name) for name in
               [f"prepare_safety_human_{h}" for h in humans] + ["tabulate_safety"]]
     if jobs:
         batch_s = sum(float(pd.read_csv(p, sep="\t")["s"].iloc[0]) for p in jobs)
@@ -231,7 +231,7 @@ def safety_throughput_lines(vdir: Path, humans: Sequence[str]) -> list[str]:
                      f"(`benchmarks/safety/`), plus {rest:.0f} s for the humans' data and the "
                      "collection.")
     for human in humans:
-        info = read_json(vdir / f"safety/humans/{human}/human.json")
+        info = read_json(run.safety.human_file(human, HUMAN_INFO))
         if info and "interpolation_error" in info:
             e = info["interpolation_error"]
             noise = "with" if info["include_noise"] else "without"

@@ -4,22 +4,22 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 from mixedplatoon.evaluate import exact_sparse_time_ratios, improvement_over_arx
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.report_format import fmt, markdown_table, missing, read_csv, read_json, rel_diff
 
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
 
 
-def identify_section(vdir: Path, paper: Mapping[str, Any], test_logs: list[str]) -> str:
+def identify_section(run: VariantLayout, paper: Mapping[str, Any], test_logs: list[str]) -> str:
     """The transfer function's parameters, the ARX coefficients and the ARX's RMSE on the
     test logs, each beside the paper's."""
-    tf, arx = read_json(vdir / "identify/tf.json"), read_json(vdir / "identify/arx.json")
-    rmse = read_csv(vdir / "identify/arx_rmse.csv")
+    tf, arx = read_json(run.tf_json), read_json(run.arx_json)
+    rmse = read_csv(run.arx_rmse_csv)
     if tf is None or arx is None or rmse is None:
-        return missing(vdir / "identify")
+        return missing(run.stage_dir("identify"))
     parts = [
         f"Transfer function (eq. 1), source `{tf['source']}`: fit RMSE on the driver-mean "
         f"profiles {fmt(tf['fit_rmse'])} m/s; the authors' values on the same profiles "
@@ -50,13 +50,13 @@ def identify_section(vdir: Path, paper: Mapping[str, Any], test_logs: list[str])
     return "\n".join(parts)
 
 
-def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
+def gp_section(run: VariantLayout, paper: Mapping[str, Any]) -> str:
     """The models' RMSE beside the paper's, their improvement over the ARX, and the exported
     predictors' time per call (:func:`mixedplatoon.evaluate.improvement_over_arx`,
     :func:`~mixedplatoon.evaluate.exact_sparse_time_ratios`)."""
-    rmse, timing = read_csv(vdir / "tables/rmse.csv"), read_csv(vdir / "tables/gp_timing.csv")
+    rmse, timing = read_csv(run.rmse_csv), read_csv(run.gp_timing_csv)
     if rmse is None or timing is None:
-        return missing(vdir / "tables/rmse.csv")
+        return missing(run.rmse_csv)
     rows = []
     for r in rmse.itertuples():
         ref = paper["rmse"].get(r.model, {}).get(r.dataset)

@@ -3,15 +3,14 @@ the pipeline's run beside theirs (stage ``published``)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.report_format import markdown_table, read_csv, read_json, rel_diff
 
 
-def published_section(vdir: Path) -> str:
+def published_section(run: VariantLayout) -> str:
     """The plant GP recovered from the authors' runs, and the pipeline's run beside theirs."""
-    calibration = read_json(vdir / "published/plant_calibration.json")
-    comparison = read_csv(vdir / "tables/published_comparison.csv")
+    calibration = read_json(run.plant_calibration_json)
+    comparison = read_csv(run.published_comparison_csv)
     if calibration is None or comparison is None:
         return "Not run for this variant (`published.enabled` is false)."
     ml2 = calibration["ml2"]

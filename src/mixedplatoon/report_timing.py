@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon import speed_index
+from mixedplatoon.layout import BATCH_RECORD, MANIFEST, VariantLayout
 from mixedplatoon.report_format import markdown_table
 
 
@@ -21,12 +22,13 @@ def speed_indices(results: Path, variants: Sequence[str]) -> list[tuple]:
     rows, batches = [], {}
     for variant in variants:
         vdir = results / variant
-        for path in sorted(vdir.rglob("manifest.json")):
+        for path in sorted(vdir.rglob(MANIFEST)):
             index = json.loads(path.read_text()).get("speed_index")
             if index:
                 rows.append((path.parent.relative_to(vdir).as_posix(), variant,
                              index["kernel_s"], index["speed"]))
-        for path in sorted(vdir.glob("safety/*/batches/*/batch*/run.json")):
+        records = VariantLayout(vdir).safety.batch_file("*", "*", "*", BATCH_RECORD)
+        for path in sorted(vdir.glob(str(records.relative_to(vdir)))):
             index = json.loads(path.read_text()).get("timing", {}).get("speed_index")
             if index:
                 batches.setdefault(variant, []).append(index["kernel_s"])

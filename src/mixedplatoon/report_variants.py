@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from mixedplatoon.layout import VariantLayout
 from mixedplatoon.report_format import markdown_table, read_csv, read_json
 
 
@@ -36,18 +37,18 @@ def parameter_differences(config: Mapping[str, Any]) -> list[tuple[str, ...]]:
             for key in keys if len({json.dumps(per_variant[v].get(key)) for v in variants}) > 1]
 
 
-def headline_metrics(vdir: Path) -> dict[str, float | None]:
+def headline_metrics(run: VariantLayout) -> dict[str, float | None]:
     """The few numbers that tell the variants apart, read from one variant's artifacts."""
     metrics: dict[str, float | None] = {}
-    tf = read_json(vdir / "identify/tf.json")
+    tf = read_json(run.tf_json)
     if tf:
         metrics["TF fit RMSE on the mean profiles (m/s)"] = tf["fit_rmse"]
-    rmse = read_csv(vdir / "tables/rmse.csv")
+    rmse = read_csv(run.rmse_csv)
     if rmse is not None:
         for model in ("arx", "gp_arx", "sparse_gp_arx"):
             row = rmse[(rmse["model"] == model) & (rmse["dataset"] == "mean")]
             metrics[f"{model} mean RMSE (m/s)"] = float(row["rmse"].iloc[0]) if len(row) else None
-    table = read_csv(vdir / "tables/closed_loop.csv")
+    table = read_csv(run.closed_loop_csv)
     if table is not None:
         for r in table.itertuples():
             for column in ("min_gap_hv", "final_p_hv", "control_cost", "median_step_s"):
@@ -60,7 +61,7 @@ def differences_section(results: Path, config: Mapping[str, Any]) -> str:
     parts = ["Parameters on which the variants differ (everything else is shared):", ""]
     rows = parameter_differences(config)
     parts += [markdown_table(["parameter", *variants], rows) if rows else "_none_", ""]
-    metrics = {v: headline_metrics(results / v) for v in variants}
+    metrics = {v: headline_metrics(VariantLayout(results / v)) for v in variants}
     names = list(dict.fromkeys(k for v in variants for k in metrics[v]))
     parts += ["What those differences do to the headline numbers (read from the artifacts):", "",
               markdown_table(["metric", *variants],

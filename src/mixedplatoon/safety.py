@@ -35,6 +35,7 @@ import pandas as pd
 
 from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
+from mixedplatoon.layout import BATCH_RECORD, BATCH_ROWS, SafetyLayout
 from mixedplatoon.mc_cells import Cell
 from mixedplatoon.mc_loop import parse_step_ranges, write_rows
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -106,8 +107,8 @@ def cell_summary(cell: Cell, rows: pd.DataFrame) -> dict[str, Any]:
 
 
 def batch_dir(safety_dir: Path, cell: Cell, index: int) -> Path:
-    """Where batch ``index`` of a cell writes (``rows.csv``, ``run.json``, ``manifest.json``)."""
-    return safety_dir / cell.scenario / "batches" / cell.name / f"batch{index}"
+    """Where batch ``index`` of a cell writes (:data:`~mixedplatoon.layout.BATCH_FILES`)."""
+    return SafetyLayout(safety_dir).batch_dir(cell.scenario, cell.name, index)
 
 
 def collect_cell(safety_dir: Path, cell: Cell, batch_size: int, base_seed: int
@@ -117,16 +118,16 @@ def collect_cell(safety_dir: Path, cell: Cell, batch_size: int, base_seed: int
     frames, records = [], []
     for index, first, count in cell.batches(batch_size, base_seed):
         folder = batch_dir(safety_dir, cell, index)
-        frame = read_csv(folder / "rows.csv", "Monte Carlo batch table",
+        frame = read_csv(folder / BATCH_ROWS, "Monte Carlo batch table",
                          "simulate_safety_batch", SAFETY_RUN_COLUMNS, keep_default_na=False,
                          na_values={c: [""] for c in SAFETY_RUN_COLUMNS
                                     if c != "violated_steps"})
         expected = list(range(first, first + count))
         if frame["seed"].tolist() != expected:
-            raise ValueError(f"{folder / 'rows.csv'}: seeds {frame['seed'].tolist()[:3]}...; "
+            raise ValueError(f"{folder / BATCH_ROWS}: seeds {frame['seed'].tolist()[:3]}...; "
                              f"expected {first} .. {first + count - 1} (rerun the batch)")
         frames.append(frame)
-        records.append(read_json(folder / "run.json", "Monte Carlo batch record",
+        records.append(read_json(folder / BATCH_RECORD, "Monte Carlo batch record",
                                  "simulate_safety_batch"))
     return pd.concat(frames, ignore_index=True), records
 
@@ -293,9 +294,10 @@ def tabulate(cells: list[Cell], safety_dir: Path, batch_size: int, base_seed: in
     """Every cell's file, ``tables/safety.csv``, ``safety/throughput.json`` and the figures;
     returns the table and the paths written."""
     rows, records, written = {}, {}, []
+    layout = SafetyLayout(safety_dir)
     for cell in cells:
         rows[cell], records[cell] = collect_cell(safety_dir, cell, batch_size, base_seed)
-        path = safety_dir / cell.scenario / f"{cell.name}.csv"
+        path = layout.cell_csv(cell.scenario, cell.name)
         write_rows(rows[cell], path)
         written.append(path)
     table = pd.DataFrame([cell_summary(c, rows[c]) for c in cells],
@@ -305,11 +307,11 @@ def tabulate(cells: list[Cell], safety_dir: Path, batch_size: int, base_seed: in
     written.append(out)
     # Judged on the table as written (6 significant digits), the numbers the summary shows.
     shown = pd.read_csv(out, dtype={"p_def": str})
-    write_json_atomic(safety_dir / "findings.json", findings(shown, headline))
-    written.append(safety_dir / "findings.json")
+    write_json_atomic(layout.findings_json, findings(shown, headline))
+    written.append(layout.findings_json)
     speed = throughput(records, headline)
-    write_json_atomic(safety_dir / "throughput.json", speed)
-    written.append(safety_dir / "throughput.json")
+    write_json_atomic(layout.throughput_json, speed)
+    written.append(layout.throughput_json)
     head_p = str(headline["p_def"])
     for scenario in dict.fromkeys(c.scenario for c in cells):
         mine = [c for c in cells if c.scenario == scenario]
@@ -345,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     batches = [batch_dir(args.safety_dir, c, i) / name for c in cells
                for i, _, _ in c.batches(args.batch_size, args.base_seed)
-               for name in ("rows.csv", "run.json")]
+               for name in (BATCH_ROWS, BATCH_RECORD)]
     write_manifest(args.safety_dir, "monte_carlo", [*args.inputs, *batches], written,
                    {"cells": json.loads(args.cells), "headline": headline,
                     "batch_size": args.batch_size, "base_seed": args.base_seed,

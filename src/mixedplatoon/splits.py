@@ -27,7 +27,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from mixedplatoon.logs import LogValidationError, read_description, scenario_of
+from mixedplatoon.logs import LogValidationError, description_file, read_description, scenario_of
 from mixedplatoon.provenance import write_json_atomic, write_manifest
 
 #: The split that is the dataset's own train/test; its name is reserved in the config.
@@ -199,9 +199,9 @@ def write_split_description(dataset_dir: Path, split_json: Mapping[str, Any], ou
     (and a manifest beside it); return the description's path."""
     base = read_description(dataset_dir)
     split = make_split(str(split_json["name"]), list(split_json["train"]),
-                       list(split_json["test"]), base.logs, f"{dataset_dir}/dataset.json")
+                       list(split_json["test"]), base.logs, str(description_file(dataset_dir)))
     write_json_atomic(out, description(split, base.name))
-    inputs = [Path(dataset_dir) / "dataset.json"]
+    inputs = [description_file(dataset_dir)]
     write_manifest(out.parent, "split", inputs, [out], split.to_json())
     return out
 

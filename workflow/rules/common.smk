@@ -9,6 +9,8 @@ from snakemake.utils import update_config
 
 from mixedplatoon.config import stage_params
 from mixedplatoon.config_checks import validate_config
+from mixedplatoon.layout import DEFAULT_DATASET, ResultsLayout, results_root
+from mixedplatoon.logs import description_file, log_path
 
 # A run preset (`--config preset=smoke`): its overrides, then the command line's again, so an
 # explicit --config value beats the preset's.
@@ -36,17 +38,14 @@ DATASET = config["dataset"]
 DATASET_DIR = f"data/raw/{DATASET['name']}"
 LOG_IDS = sorted(set(DATASET["train"]) | set(DATASET["test"]))
 # Where this dataset's results go: results/ for the default dataset, results/<name>/ for any
-# other, so two studies live side by side (README, "Your own data"). Every rule's paths start
-# with RESULTS; the checks and the report get it as --results.
-DEFAULT_DATASET = "g1"
-# A preset's results go to results/<preset>/ (then the dataset's folder, as above).
-RESULTS = "/".join(
-    [
-        "results",
-        *([PRESET] if PRESET else []),
-        *([DATASET["name"]] if DATASET["name"] != DEFAULT_DATASET else []),
-    ]
-)
+# other, so two studies live side by side (README, "Your own data"); a preset's under
+# results/<preset>/. Every rule's paths come from the layout (mixedplatoon.layout): RES for the
+# files under the root, V for a variant's (its `{variant}` wildcard left for Snakemake); the
+# checks and the report get RESULTS as --results and build the same layout.
+RESULTS = results_root(PRESET, DATASET["name"])
+RES = ResultsLayout(RESULTS)
+V = RES.variant("{variant}")
+V_JOB = RES.variant("{wildcards.variant}")  # the same paths in a shell command
 # Top-level folders of results/ that a dataset's results/<name>/ must not land on.
 RESERVED_RESULT_DIRS = {
     *config["variants"],
@@ -120,7 +119,7 @@ def module_files(*names):
 
 
 def dataset_files():
-    return [f"{DATASET_DIR}/dataset.json"] + [f"{DATASET_DIR}/{i}.csv" for i in LOG_IDS]
+    return [str(description_file(DATASET_DIR))] + [str(log_path(DATASET_DIR, i)) for i in LOG_IDS]
 
 
 FIGURE_CAPTIONS = Path(workflow.basedir) / "workflow/report/figures"
@@ -139,15 +138,14 @@ def figure_outputs(names, category):
     """PNG (shown in the HTML report, per variant) and PDF outputs of figures ``names``."""
     outputs = []
     for name in names:
-        stem = f"{RESULTS}/{{variant}}/figures/{name}"
         png = report(
-            f"{stem}.png",
+            V.figure(name, "png"),
             caption=figure_caption(name),
             category=category,
             subcategory="{variant}",
             labels={"figure": name},
         )
-        outputs += [png, f"{stem}.pdf"]
+        outputs += [png, V.figure(name, "pdf")]
     return outputs
 
 
@@ -162,19 +160,19 @@ def table_output(path, category, caption="../report/table.rst"):
     )
 
 
-def run_dir(wildcards):
-    """Where a job's stage folders are: RESULTS/<v> for the main run, and
-    RESULTS/<v>/generalisation/<split> for a data split's job (one with a `split` wildcard)."""
-    base = f"{RESULTS}/{wildcards.variant}"
-    return f"{base}/generalisation/{wildcards.split}" if hasattr(wildcards, "split") else base
+def run_layout(wildcards):
+    """A job's stage folders: the variant's main run, or for a data split's job (one with a
+    `split` wildcard) the split's, RESULTS/<v>/generalisation/<split>."""
+    variant = RES.variant(wildcards.variant)
+    return variant.split(wildcards.split) if hasattr(wildcards, "split") else variant
 
 
 def rule_log(stage):
-    return f"{RESULTS}/{{variant}}/logs/{stage}.log"
+    return V.log(stage)
 
 
 def rule_benchmark(stage):
-    return f"{RESULTS}/{{variant}}/benchmarks/{stage}.tsv"
+    return V.benchmark(stage)
 
 
 # Each rules file appends the final artifacts of its stage; rule `all` asks for all of them.

@@ -55,9 +55,9 @@ def named_scenario_json(block):
 
 
 CONTROL_INPUTS = {
-    "arx": RESULTS + "/{variant}/identify/arx.json",
-    "gp_exact": RESULTS + "/{variant}/gp/exact.npz",
-    "gp_sparse": RESULTS + "/{variant}/gp/sparse.npz",
+    "arx": V.arx_json,
+    "gp_exact": V.gp_npz("exact"),
+    "gp_sparse": V.gp_npz("sparse"),
 }
 
 
@@ -66,15 +66,9 @@ rule simulate_platoon:
         **CONTROL_INPUTS,
         code=module_files("closed_loop"),
     output:
-        traces=expand(
-            RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.csv",
-            controller=CONTROLLERS,
-        ),
-        runs=expand(
-            RESULTS + "/{{variant}}/closed_loop/{{scenario}}/{controller}.json",
-            controller=CONTROLLERS,
-        ),
-        manifest=RESULTS + "/{variant}/closed_loop/{scenario}/manifest.json",
+        traces=[V.closed_loop_trace("{scenario}", c, "csv") for c in CONTROLLERS],
+        runs=[V.closed_loop_trace("{scenario}", c, "json") for c in CONTROLLERS],
+        manifest=V.manifest("closed_loop/{scenario}"),
     log:
         rule_log("simulate_{scenario}"),
     benchmark:
@@ -90,8 +84,7 @@ rule simulate_platoon:
         "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
         " --params {params.json:q} --scenario {params.scenario:q}"
-        " --out-dir " + RESULTS + "/{wildcards.variant}/closed_loop/{wildcards.scenario} 2>&1"
-        " | tee {log}"
+        " --out-dir " + V_JOB.closed_loop_dir("{wildcards.scenario}") + " 2>&1 | tee {log}"
 
 
 rule benchmark_mpc_solvers:
@@ -99,8 +92,8 @@ rule benchmark_mpc_solvers:
         **CONTROL_INPUTS,
         code=module_files("bench_mpc"),
     output:
-        table=table_output(RESULTS + "/{variant}/tables/mpc_solver_benchmark.csv", "4. Closed loop"),
-        manifest=RESULTS + "/{variant}/solver_benchmark/manifest.json",
+        table=table_output(V.solver_benchmark_csv, "4. Closed loop"),
+        manifest=V.manifest("solver_benchmark"),
     log:
         rule_log("benchmark_mpc_solvers"),
     benchmark:
@@ -115,20 +108,19 @@ rule benchmark_mpc_solvers:
     shell:
         "python -m mixedplatoon.bench_mpc --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --scenario {params.scenario:q}"
-        " --out {output.table} --manifest-dir " + RESULTS + "/{wildcards.variant}/solver_benchmark"
-        " 2>&1 | tee {log}"
+        " --out {output.table} --manifest-dir "
+        + V_JOB.stage_dir("solver_benchmark")
+        + " 2>&1 | tee {log}"
 
 
 rule analyse_closed_loop_sensitivity:
     input:
         **CONTROL_INPUTS,
-        residuals=RESULTS + "/{variant}/gp/residuals.npz",
+        residuals=V.gp_npz("residuals"),
         code=module_files("sensitivity"),
     output:
-        table=table_output(
-            RESULTS + "/{variant}/tables/closed_loop_sensitivity.csv", "4. Closed loop"
-        ),
-        manifest=RESULTS + "/{variant}/sensitivity/manifest.json",
+        table=table_output(V.sensitivity_csv, "4. Closed loop"),
+        manifest=V.manifest("sensitivity"),
     log:
         rule_log("analyse_closed_loop_sensitivity"),
     benchmark:
@@ -145,7 +137,7 @@ rule analyse_closed_loop_sensitivity:
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --residuals {input.residuals}"
         " --params {params.json:q} --sensitivity {params.sensitivity:q}"
         " --scenario {params.scenario:q} --out {output.table}"
-        " --manifest-dir " + RESULTS + "/{wildcards.variant}/sensitivity 2>&1 | tee {log}"
+        " --manifest-dir " + V_JOB.stage_dir("sensitivity") + " 2>&1 | tee {log}"
 
 
 rule tabulate_closed_loop:
@@ -154,8 +146,8 @@ rule tabulate_closed_loop:
         runs=expand(rules.simulate_platoon.output, scenario=SCENARIOS, allow_missing=True),
         code=module_files("closed_loop_tables"),
     output:
-        table=table_output(RESULTS + "/{variant}/tables/closed_loop.csv", "4. Closed loop"),
-        manifest=RESULTS + "/{variant}/closed_loop/manifest.json",
+        table=table_output(V.closed_loop_csv, "4. Closed loop"),
+        manifest=V.manifest("closed_loop"),
         figures=figure_outputs(
             [f"closed_loop_{s}_{c}" for s in SCENARIOS for c in CONTROLLERS]
             + [f"closed_loop_{s}_gap_overlay" for s in SCENARIOS],
@@ -174,9 +166,11 @@ rule tabulate_closed_loop:
     shell:
         "python -m mixedplatoon.closed_loop_tables --params {params.json:q}"
         " --scenarios {params.scenarios:q}"
-        " --run-dir " + RESULTS + "/{wildcards.variant}/closed_loop"
-        " --out {output.table} --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
-        " --inputs {input.arx} {input.gp_exact} {input.gp_sparse} 2>&1 | tee {log}"
+        " --run-dir "
+        + V_JOB.stage_dir("closed_loop")
+        + " --out {output.table} --fig-dir "
+        + V_JOB.figures_dir
+        + " --inputs {input.arx} {input.gp_exact} {input.gp_sparse} 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.tabulate_closed_loop.output, variant=VARIANTS)

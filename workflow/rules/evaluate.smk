@@ -6,15 +6,15 @@
 rule evaluate_models:
     input:
         data=dataset_files(),
-        arx=RESULTS + "/{variant}/identify/arx.json",
-        arx_rmse=RESULTS + "/{variant}/identify/arx_rmse.csv",
-        gp_exact=RESULTS + "/{variant}/gp/exact.npz",
-        gp_sparse=RESULTS + "/{variant}/gp/sparse.npz",
+        arx=V.arx_json,
+        arx_rmse=V.arx_rmse_csv,
+        gp_exact=V.gp_npz("exact"),
+        gp_sparse=V.gp_npz("sparse"),
         code=module_files("evaluate"),
     output:
-        rmse=table_output(RESULTS + "/{variant}/tables/rmse.csv", "3. GP evaluation"),
-        timing=table_output(RESULTS + "/{variant}/tables/gp_timing.csv", "3. GP evaluation"),
-        manifest=RESULTS + "/{variant}/evaluate/manifest.json",
+        rmse=table_output(V.rmse_csv, "3. GP evaluation"),
+        timing=table_output(V.gp_timing_csv, "3. GP evaluation"),
+        manifest=V.manifest("evaluate"),
         figures=figure_outputs(
             [f"gp_arx_{log}" for log in DATASET["test"]] + ["gp_sparse_vs_exact"],
             "3. GP evaluation",
@@ -32,9 +32,13 @@ rule evaluate_models:
     shell:
         "python -m mixedplatoon.evaluate --dataset " + DATASET_DIR + " --arx {input.arx}"
         " --arx-rmse {input.arx_rmse} --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
-        " --params {params.json:q} --tables-dir " + RESULTS + "/{wildcards.variant}/tables"
-        " --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
-        " --manifest-dir " + RESULTS + "/{wildcards.variant}/evaluate 2>&1 | tee {log}"
+        " --params {params.json:q} --tables-dir "
+        + V_JOB.tables_dir
+        + " --fig-dir "
+        + V_JOB.figures_dir
+        + " --manifest-dir "
+        + V_JOB.stage_dir("evaluate")
+        + " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.evaluate_models.output, variant=VARIANTS)

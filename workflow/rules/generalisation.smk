@@ -12,9 +12,9 @@ SPLITS = {split.name: split for split in configured_splits(config)}
 # The splits that run jobs of their own (all but the paper's).
 SPLIT_NAMES = [name for name in SPLITS if name != PAPER]
 # A split's description (shared by the variants) and a split job's stage folders.
-SPLIT_DESCRIPTION = RESULTS + "/generalisation/{split}/dataset.json"
-SPLIT_DIR = RESULTS + "/{variant}/generalisation/{split}"
-SPLIT_DIR_SHELL = RESULTS + "/{wildcards.variant}/generalisation/{wildcards.split}"
+SPLIT_DESCRIPTION = RES.split_description("{split}")
+SPLIT = V.split("{split}")
+SPLIT_JOB = V_JOB.split("{wildcards.split}")  # the same paths in a shell command
 
 
 wildcard_constraints:
@@ -46,24 +46,24 @@ def split_gp_options(wildcards, input):
 
 
 def split_log(stage):
-    return RESULTS + f"/{{variant}}/logs/{stage}_split_{{split}}.log"
+    return V.log(f"{stage}_split_{{split}}")
 
 
 def split_benchmark(stage):
-    return RESULTS + f"/{{variant}}/benchmarks/{stage}_split_{{split}}.tsv"
+    return V.benchmark(f"{stage}_split_{{split}}")
 
 
 rule write_split_description:
     input:
-        description=f"{DATASET_DIR}/dataset.json",
+        description=str(description_file(DATASET_DIR)),
         code=module_files("splits"),
     output:
         description=SPLIT_DESCRIPTION,
-        manifest=RESULTS + "/generalisation/{split}/manifest.json",
+        manifest=RES.split_description_manifest("{split}"),
     log:
-        RESULTS + "/logs/write_split_description_{split}.log",
+        RES.log("write_split_description_{split}"),
     benchmark:
-        RESULTS + "/benchmarks/write_split_description_{split}.tsv"
+        RES.benchmark("write_split_description_{split}")
     resources:
         mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
         runtime=5,  # minutes
@@ -87,21 +87,20 @@ rule fit_split_models:
         data=dataset_files(),
         code=module_files("gp"),
     output:
-        tf=SPLIT_DIR + "/identify/tf.json",
-        arx=SPLIT_DIR + "/identify/arx.json",
-        rmse=SPLIT_DIR + "/identify/arx_rmse.csv",
-        identify_manifest=SPLIT_DIR + "/identify/manifest.json",
-        figures=expand(
-            SPLIT_DIR + "/figures/{name}.{ext}",
-            ext=("png", "pdf"),
-            name=("identify_profiles", "identify_arx_test_logs"),
-            allow_missing=True,
-        ),
-        exact=SPLIT_DIR + "/gp/exact.npz",
-        sparse=SPLIT_DIR + "/gp/sparse.npz",
-        residuals=SPLIT_DIR + "/gp/residuals.npz",
-        training=SPLIT_DIR + "/gp/training.json",
-        gp_manifest=SPLIT_DIR + "/gp/manifest.json",
+        tf=SPLIT.tf_json,
+        arx=SPLIT.arx_json,
+        rmse=SPLIT.arx_rmse_csv,
+        identify_manifest=SPLIT.manifest("identify"),
+        figures=[
+            SPLIT.figure(name, ext)
+            for ext in ("png", "pdf")
+            for name in ("identify_profiles", "identify_arx_test_logs")
+        ],
+        exact=SPLIT.gp_npz("exact"),
+        sparse=SPLIT.gp_npz("sparse"),
+        residuals=SPLIT.gp_npz("residuals"),
+        training=SPLIT.gp_training_json,
+        gp_manifest=SPLIT.manifest("gp"),
     log:
         split_log("fit"),
     benchmark:
@@ -115,9 +114,10 @@ rule fit_split_models:
         gp_inputs=split_gp_options,
     shell:
         "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --description {input.description}"
-        " --identify-params {params.identify:q} --fig-dir " + SPLIT_DIR_SHELL + "/figures"
-        " --arx {output.arx} --params {params.gp:q} {params.gp_inputs}"
-        " --out-dir " + SPLIT_DIR_SHELL + "/gp 2>&1 | tee {log}"
+        " --identify-params {params.identify:q} --fig-dir "
+        + SPLIT_JOB.figures_dir
+        + " --arx {output.arx} --params {params.gp:q} {params.gp_inputs}"
+        " --out-dir " + SPLIT_JOB.stage_dir("gp") + " 2>&1 | tee {log}"
 
 
 # The evaluation is a job of its own, so a change of it reruns no model that other stages read
@@ -130,20 +130,16 @@ rule evaluate_split_models:
     input:
         description=SPLIT_DESCRIPTION,
         data=dataset_files(),
-        arx=SPLIT_DIR + "/identify/arx.json",
-        arx_rmse=SPLIT_DIR + "/identify/arx_rmse.csv",
-        gp_exact=SPLIT_DIR + "/gp/exact.npz",
-        gp_sparse=SPLIT_DIR + "/gp/sparse.npz",
+        arx=SPLIT.arx_json,
+        arx_rmse=SPLIT.arx_rmse_csv,
+        gp_exact=SPLIT.gp_npz("exact"),
+        gp_sparse=SPLIT.gp_npz("sparse"),
         code=module_files("evaluate"),
     output:
-        rmse=SPLIT_DIR + "/tables/rmse.csv",
-        timing=SPLIT_DIR + "/tables/gp_timing.csv",
-        manifest=SPLIT_DIR + "/evaluate/manifest.json",
-        figures=expand(
-            SPLIT_DIR + "/figures/evaluate/gp_sparse_vs_exact.{ext}",
-            ext=("png", "pdf"),
-            allow_missing=True,
-        ),
+        rmse=SPLIT.rmse_csv,
+        timing=SPLIT.gp_timing_csv,
+        manifest=SPLIT.manifest("evaluate"),
+        figures=[SPLIT.evaluate_figure("gp_sparse_vs_exact", ext) for ext in ("png", "pdf")],
     log:
         split_log("evaluate"),
     benchmark:
@@ -154,25 +150,29 @@ rule evaluate_split_models:
     params:
         json=split_params_json("evaluate"),
     shell:
-        "rm -rf " + SPLIT_DIR_SHELL + "/figures/evaluate && "
+        "rm -rf " + SPLIT_JOB.evaluate_figures_dir + " && "
         "python -m mixedplatoon.evaluate --dataset "
         + DATASET_DIR
         + " --description {input.description} --arx {input.arx} --arx-rmse {input.arx_rmse}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --params {params.json:q}"
-        " --tables-dir " + SPLIT_DIR_SHELL + "/tables"
-        " --fig-dir " + SPLIT_DIR_SHELL + "/figures/evaluate"
-        " --manifest-dir " + SPLIT_DIR_SHELL + "/evaluate 2>&1 | tee {log}"
+        " --tables-dir "
+        + SPLIT_JOB.tables_dir
+        + " --fig-dir "
+        + SPLIT_JOB.evaluate_figures_dir
+        + " --manifest-dir "
+        + SPLIT_JOB.stage_dir("evaluate")
+        + " 2>&1 | tee {log}"
 
 
 rule tabulate_generalisation:
     input:
-        paper=RESULTS + "/{variant}/tables/rmse.csv",
-        splits=expand(SPLIT_DIR + "/tables/rmse.csv", split=SPLIT_NAMES, allow_missing=True),
+        paper=V.rmse_csv,
+        splits=[V.split(s).rmse_csv for s in SPLIT_NAMES],
         code=module_files("generalisation"),
     output:
-        table=table_output(RESULTS + "/{variant}/tables/generalisation.csv", "5. Generalisation"),
-        manifest=RESULTS + "/{variant}/generalisation/manifest.json",
-        findings=RESULTS + "/{variant}/generalisation/findings.json",
+        table=table_output(V.generalisation_csv, "5. Generalisation"),
+        manifest=V.manifest("generalisation"),
+        findings=V.generalisation_findings_json,
         figures=figure_outputs(["generalisation_rmse"], "5. Generalisation"),
     log:
         rule_log("tabulate_generalisation"),
@@ -190,9 +190,11 @@ rule tabulate_generalisation:
         "python -m mixedplatoon.generalisation --splits {params.splits:q}"
         " --dataset " + DATASET["name"] + " --paper-rmse {input.paper}"
         " --paper-profiles-from {params.profiles_from}"
-        " --split-dir " + RESULTS + "/{wildcards.variant}/generalisation"
-        " --out {output.table} --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
-        " 2>&1 | tee {log}"
+        " --split-dir "
+        + V_JOB.generalisation_dir
+        + " --out {output.table} --fig-dir "
+        + V_JOB.figures_dir
+        + " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.tabulate_generalisation.output, variant=VARIANTS)

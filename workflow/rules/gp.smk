@@ -10,15 +10,15 @@ def gp_extra_inputs(wildcards):
     inputs = {}
     if stage_params(config, wildcards.variant, "gp")["exact"]["hyperparameters"] == "calibrated":
         # The published plant's hyperparameters, recovered from the authors' runs (published.smk)
-        inputs["calibration"] = f"{RESULTS}/{wildcards.variant}/published/plant_calibration.json"
+        inputs["calibration"] = RES.variant(wildcards.variant).plant_calibration_json
     return inputs
 
 
 def gp_stage_inputs(wildcards):
     """The main run's gp stage inputs beside the data and the code: the ARX the residuals are
-    taken from (the identify stage's of the same run, `run_dir`) and `gp_extra_inputs`. A data
+    taken from (the identify stage's of the same run, `run_layout`) and `gp_extra_inputs`. A data
     split's job identifies its own ARX (generalisation.smk)."""
-    return {"arx": f"{run_dir(wildcards)}/identify/arx.json", **gp_extra_inputs(wildcards)}
+    return {"arx": run_layout(wildcards).arx_json, **gp_extra_inputs(wildcards)}
 
 
 def gp_calibration_option(wildcards, input):
@@ -32,11 +32,11 @@ rule train_gp_models:
         data=dataset_files(),
         code=module_files("gp"),
     output:
-        exact=RESULTS + "/{variant}/gp/exact.npz",
-        sparse=RESULTS + "/{variant}/gp/sparse.npz",
-        residuals=RESULTS + "/{variant}/gp/residuals.npz",
-        training=table_output(RESULTS + "/{variant}/gp/training.json", "2. GP models"),
-        manifest=RESULTS + "/{variant}/gp/manifest.json",
+        exact=V.gp_npz("exact"),
+        sparse=V.gp_npz("sparse"),
+        residuals=V.gp_npz("residuals"),
+        training=table_output(V.gp_training_json, "2. GP models"),
+        manifest=V.manifest("gp"),
     log:
         rule_log("gp"),
     benchmark:
@@ -50,8 +50,7 @@ rule train_gp_models:
     shell:
         "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --arx {input.arx}"
         " --params {params.json:q} {params.calibration}"
-        " --out-dir " + RESULTS + "/{wildcards.variant}/gp"
-        " 2>&1 | tee {log}"
+        " --out-dir " + V_JOB.stage_dir("gp") + " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.train_gp_models.output, variant=VARIANTS)

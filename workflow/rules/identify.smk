@@ -7,10 +7,10 @@ rule identify_driver_model:
         data=dataset_files(),
         code=module_files("identify"),
     output:
-        tf=table_output(RESULTS + "/{variant}/identify/tf.json", "1. Identification"),
-        arx=table_output(RESULTS + "/{variant}/identify/arx.json", "1. Identification"),
-        rmse=table_output(RESULTS + "/{variant}/identify/arx_rmse.csv", "1. Identification"),
-        manifest=RESULTS + "/{variant}/identify/manifest.json",
+        tf=table_output(V.tf_json, "1. Identification"),
+        arx=table_output(V.arx_json, "1. Identification"),
+        rmse=table_output(V.arx_rmse_csv, "1. Identification"),
+        manifest=V.manifest("identify"),
         figures=figure_outputs(["identify_profiles", "identify_arx_test_logs"], "1. Identification"),
     log:
         rule_log("identify"),
@@ -23,8 +23,11 @@ rule identify_driver_model:
         json=stage_params_json("identify"),
     shell:
         "python -m mixedplatoon.identify --dataset " + DATASET_DIR + " --params {params.json:q}"
-        " --out-dir " + RESULTS + "/{wildcards.variant}/identify"
-        " --fig-dir " + RESULTS + "/{wildcards.variant}/figures 2>&1 | tee {log}"
+        " --out-dir "
+        + V_JOB.stage_dir("identify")
+        + " --fig-dir "
+        + V_JOB.figures_dir
+        + " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.identify_driver_model.output, variant=VARIANTS)

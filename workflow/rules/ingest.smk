@@ -11,9 +11,9 @@ if DATASET["source"] == "g1_mat":
         output:
             "data/raw/G1.mat",
         log:
-            RESULTS + "/logs/fetch_raw_data.log",
+            RES.log("fetch_raw_data"),
         benchmark:
-            RESULTS + "/benchmarks/fetch_raw_data.tsv"
+            RES.benchmark("fetch_raw_data")
         resources:
             mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
             runtime=5,  # minutes
@@ -34,9 +34,9 @@ if DATASET["source"] == "g1_mat":
         output:
             dataset_files(),
         log:
-            RESULTS + "/logs/convert_raw_data.log",
+            RES.log("convert_raw_data"),
         benchmark:
-            RESULTS + "/benchmarks/convert_raw_data.tsv"
+            RES.benchmark("convert_raw_data")
         resources:
             mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
             runtime=5,  # minutes

@@ -10,7 +10,9 @@
 
 import dataclasses
 
+from mixedplatoon.layout import BATCH_FILES, HUMAN_DATA, HUMAN_INFO, MANIFEST
 from mixedplatoon.mc_cells import (
+    CELL_NAME,
     CONTROLLER_SPLIT,
     GP_HUMANS,
     PLANT_SPLIT,
@@ -29,9 +31,15 @@ MC_CELLS = configured_cells(config)
 MC_BATCH_SIZE = run_preset(MC)["batch_size"]
 MC_CELL = {(c.scenario, c.name): c for c in MC_CELLS}
 MC_HUMANS = active_humans(config)
-SAFETY = RESULTS + "/{variant}/safety"
-SAFETY_BATCH = (
-    SAFETY + "/{scenario}/batches/{mc_controller}_{mc_human}_p{mc_p_def}" "/batch{mc_batch}"
+SAFETY, SAFETY_JOB = V.safety, V_JOB.safety
+# A cell's name as wildcards, in a rule's paths and in its shell command.
+MC_CELL_WILDCARDS = CELL_NAME.format(
+    controller="{mc_controller}", human="{mc_human}", p_def="{mc_p_def}"
+)
+MC_CELL_JOB = CELL_NAME.format(
+    controller="{wildcards.mc_controller}",
+    human="{wildcards.mc_human}",
+    p_def="{wildcards.mc_p_def}",
 )
 SAFETY_FIGURES = [
     f"safety_{kind}_{s}"
@@ -52,16 +60,16 @@ def mc_human_json(wildcards):
     return json.dumps(human_entry(config, wildcards.variant, wildcards.mc_human), sort_keys=True)
 
 
-def mc_split_dirs(wildcards):
-    """(the controller's, the plant's) model folders of a human: the main run's, or for
+def mc_split_runs(wildcards):
+    """(the controller's, the plant's) model runs (layouts) of a human: the main run's, or for
     other_driver the splits lodo_<D> (controller) and only_<D> (plant)."""
-    base = f"{RESULTS}/{wildcards.variant}"
+    variant = RES.variant(wildcards.variant)
     if wildcards.mc_human != "other_driver":
-        return base, base
+        return variant, variant
     driver = other_driver(config)
     return (
-        f"{base}/generalisation/{CONTROLLER_SPLIT.format(driver=driver)}",
-        f"{base}/generalisation/{PLANT_SPLIT.format(driver=driver)}",
+        variant.split(CONTROLLER_SPLIT.format(driver=driver)),
+        variant.split(PLANT_SPLIT.format(driver=driver)),
     )
 
 
@@ -69,10 +77,10 @@ def mc_human_inputs(wildcards):
     """A human's prepare inputs: the plant's exact GP (GP humans), or the ARX and the test
     logs (residual_replay)."""
     if wildcards.mc_human in GP_HUMANS:
-        return {"gp_exact": f"{mc_split_dirs(wildcards)[1]}/gp/exact.npz"}
+        return {"gp_exact": mc_split_runs(wildcards)[1].gp_npz("exact")}
     return {
-        "arx": f"{RESULTS}/{wildcards.variant}/identify/arx.json",
-        "logs": [f"{DATASET_DIR}/{i}.csv" for i in DATASET["test"]],
+        "arx": RES.variant(wildcards.variant).arx_json,
+        "logs": [str(log_path(DATASET_DIR, i)) for i in DATASET["test"]],
     }
 
 
@@ -92,9 +100,9 @@ rule prepare_safety_human:
         unpack(mc_human_inputs),
         code=module_files("monte_carlo"),
     output:
-        data=SAFETY + "/humans/{mc_human}/human.npz",
-        info=SAFETY + "/humans/{mc_human}/human.json",
-        manifest=SAFETY + "/humans/{mc_human}/manifest.json",
+        data=SAFETY.human_file("{mc_human}", HUMAN_DATA),
+        info=SAFETY.human_file("{mc_human}", HUMAN_INFO),
+        manifest=SAFETY.human_file("{mc_human}", MANIFEST),
     log:
         rule_log("prepare_safety_human_{mc_human}"),
     benchmark:
@@ -105,8 +113,7 @@ rule prepare_safety_human:
     shell:
         "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo prepare"
         " --human {params.human:q} {params.options}"
-        " --out-dir " + RESULTS + "/{wildcards.variant}/safety/humans/{wildcards.mc_human}"
-        " 2>&1 | tee {log}"
+        " --out-dir " + SAFETY_JOB.human_dir("{wildcards.mc_human}") + " 2>&1 | tee {log}"
 
 
 def mc_cell(wildcards):
@@ -120,17 +127,17 @@ def mc_cell(wildcards):
 
 
 def mc_batch_inputs(wildcards):
-    controller_dir, plant_dir = mc_split_dirs(wildcards)
+    controller_run, plant_run = mc_split_runs(wildcards)
+    safety = RES.variant(wildcards.variant).safety
     inputs = {
-        "arx": f"{controller_dir}/identify/arx.json",
-        "plant_arx": f"{plant_dir}/identify/arx.json",
-        "human_data": f"{RESULTS}/{wildcards.variant}/safety/humans/{wildcards.mc_human}"
-        "/human.npz",
+        "arx": controller_run.arx_json,
+        "plant_arx": plant_run.arx_json,
+        "human_data": safety.human_file(wildcards.mc_human, HUMAN_DATA),
     }
     if wildcards.mc_controller == "gpmpc":
-        inputs["gp_sparse"] = f"{controller_dir}/gp/sparse.npz"
+        inputs["gp_sparse"] = controller_run.gp_npz("sparse")
     if wildcards.mc_human in GP_HUMANS:
-        inputs["plant_gp"] = f"{plant_dir}/gp/exact.npz"
+        inputs["plant_gp"] = plant_run.gp_npz("exact")
     return inputs
 
 
@@ -164,15 +171,16 @@ rule simulate_safety_batch:
         unpack(mc_batch_inputs),
         code=module_files("monte_carlo"),
     output:
-        rows=SAFETY_BATCH + "/rows.csv",
-        run=SAFETY_BATCH + "/run.json",
-        manifest=SAFETY_BATCH + "/manifest.json",
+        **{
+            name.split(".")[0]: SAFETY.batch_file(
+                "{scenario}", MC_CELL_WILDCARDS, "{mc_batch}", name
+            )
+            for name in BATCH_FILES
+        },
     log:
-        RESULTS + "/{variant}/logs/safety/{scenario}_{mc_controller}_{mc_human}_p{mc_p_def}"
-        "_batch{mc_batch}.log",
+        V.batch_log("{scenario}", MC_CELL_WILDCARDS, "{mc_batch}"),
     benchmark:
-        RESULTS + "/{variant}/benchmarks/safety/{scenario}_{mc_controller}_{mc_human}"
-        "_p{mc_p_def}_batch{mc_batch}.tsv"
+        V.batch_benchmark("{scenario}", MC_CELL_WILDCARDS, "{mc_batch}")
     threads: 1
     params:
         control=mc_control_json,
@@ -185,9 +193,9 @@ rule simulate_safety_batch:
         " --arx {input.arx} --plant-arx {input.plant_arx} --human-data {input.human_data}"
         " {params.options} --params {params.control:q} --human {params.human:q}"
         " --scenario {params.scenario:q}"
-        " --out-dir " + RESULTS + "/{wildcards.variant}/safety/{wildcards.scenario}/batches/"
-        "{wildcards.mc_controller}_{wildcards.mc_human}_p{wildcards.mc_p_def}"
-        "/batch{wildcards.mc_batch} 2>&1 | tee {log}"
+        " --out-dir "
+        + SAFETY_JOB.batch_dir("{wildcards.scenario}", MC_CELL_JOB, "{wildcards.mc_batch}")
+        + " 2>&1 | tee {log}"
 
 
 def mc_batch_files():
@@ -210,16 +218,14 @@ def mc_batch_files():
 rule tabulate_safety:
     input:
         batches=mc_batch_files(),
-        humans=expand(
-            SAFETY + "/humans/{mc_human}/human.json", mc_human=MC_HUMANS, allow_missing=True
-        ),
+        humans=[SAFETY.human_file(h, HUMAN_INFO) for h in MC_HUMANS],
         code=module_files("safety"),
     output:
-        table=table_output(RESULTS + "/{variant}/tables/safety.csv", "6. Monte Carlo safety"),
-        cells=[f"{SAFETY}/{c.scenario}/{c.name}.csv" for c in MC_CELLS],
-        throughput=SAFETY + "/throughput.json",
-        findings=SAFETY + "/findings.json",
-        manifest=SAFETY + "/manifest.json",
+        table=table_output(V.safety_csv, "6. Monte Carlo safety"),
+        cells=[SAFETY.cell_csv(c.scenario, c.name) for c in MC_CELLS],
+        throughput=SAFETY.throughput_json,
+        findings=SAFETY.findings_json,
+        manifest=SAFETY.manifest,
         figures=figure_outputs(SAFETY_FIGURES, "6. Monte Carlo safety"),
     log:
         rule_log("tabulate_safety"),
@@ -236,10 +242,10 @@ rule tabulate_safety:
         + " --base-seed "
         + str(MC["base_seed"])
         + " --safety-dir "
-        + RESULTS
-        + "/{wildcards.variant}/safety --gap-m {params.gap_m}"
-        " --out {output.table} --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
-        " --inputs {input.humans} 2>&1 | tee {log}"
+        + SAFETY_JOB.root
+        + " --gap-m {params.gap_m} --out {output.table} --fig-dir "
+        + V_JOB.figures_dir
+        + " --inputs {input.humans} 2>&1 | tee {log}"
 
 
 # The batches too: a deleted batch folder is planned again (`snakemake -n` shows it), so its

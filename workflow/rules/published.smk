@@ -5,6 +5,8 @@
 # `published.enabled` is true.
 
 PUBLISHED_RUNS = config["published_runs"]
+# The runs are the project's, whatever the preset or dataset: their logs under results/ itself.
+PUBLISHED_LOGS = ResultsLayout("results")
 PUBLISHED_VARIANTS = [v for v in VARIANTS if stage_params(config, v, "published")["enabled"]]
 
 
@@ -24,9 +26,9 @@ rule fetch_published_run:
     output:
         "data/raw/published/{published_run}.mat",
     log:
-        "results/logs/fetch_published_run_{published_run}.log",
+        PUBLISHED_LOGS.log("fetch_published_run_{published_run}"),
     benchmark:
-        "results/benchmarks/fetch_published_run_{published_run}.tsv"
+        PUBLISHED_LOGS.benchmark("fetch_published_run_{published_run}")
     resources:
         mem_mb=500,  # MB, at least twice the peak measured in benchmarks/
         runtime=5,  # minutes
@@ -51,13 +53,11 @@ rule calibrate_plant_gp:
     input:
         **published_run_files(),
         data=dataset_files(),
-        arx=RESULTS + "/{variant}/identify/arx.json",
+        arx=V.arx_json,
         code=module_files("calibrate_plant"),
     output:
-        calibration=table_output(
-            RESULTS + "/{variant}/published/plant_calibration.json", "5. Published runs"
-        ),
-        manifest=RESULTS + "/{variant}/published/manifest.json",
+        calibration=table_output(V.plant_calibration_json, "5. Published runs"),
+        manifest=V.manifest("published"),
     log:
         rule_log("calibrate_plant_gp"),
     benchmark:
@@ -82,8 +82,9 @@ def published_scenario_runs(wildcards):
         raise ValueError(
             f"config published.scenario: {scenario!r} is not a scenario " f"(defined: {SCENARIOS})"
         )
+    runs = RES.variant(wildcards.variant)
     return {
-        f"{c}_{kind}": f"{RESULTS}/{wildcards.variant}/closed_loop/{scenario}/{c}.{kind}"
+        f"{c}_{kind}": runs.closed_loop_trace(scenario, c, kind)
         for c in CONTROLLERS
         for kind in ("csv", "json")
     }
@@ -95,10 +96,8 @@ rule compare_published_runs:
         **published_run_files(),
         code=module_files("published_comparison"),
     output:
-        table=table_output(
-            RESULTS + "/{variant}/tables/published_comparison.csv", "5. Published runs"
-        ),
-        manifest=RESULTS + "/{variant}/published_comparison/manifest.json",
+        table=table_output(V.published_comparison_csv, "5. Published runs"),
+        manifest=V.manifest("published_comparison"),
         figures=figure_outputs(
             [f"published_vs_pipeline_{c}" for c in CONTROLLERS], "5. Published runs"
         ),
@@ -119,8 +118,11 @@ rule compare_published_runs:
         "python -m mixedplatoon.published_comparison --run-dir {params.run_dir}"
         " --published {params.runs} --sha256 {params.sha256} --params {params.json:q}"
         " --gap-m {params.gap_m} --out {output.table}"
-        " --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
-        " --manifest-dir " + RESULTS + "/{wildcards.variant}/published_comparison 2>&1 | tee {log}"
+        " --fig-dir "
+        + V_JOB.figures_dir
+        + " --manifest-dir "
+        + V_JOB.stage_dir("published_comparison")
+        + " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.calibrate_plant_gp.output, variant=PUBLISHED_VARIANTS)

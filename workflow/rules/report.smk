@@ -23,11 +23,11 @@ rule check_artifacts:
         expected="workflow/expected.yaml",
         code=module_files("checks"),
     output:
-        RESULTS + "/checks.json",
+        RES.checks_json,
     log:
-        RESULTS + "/logs/check_artifacts.log",
+        RES.log("check_artifacts"),
     benchmark:
-        RESULTS + "/benchmarks/check_artifacts.tsv"
+        RES.benchmark("check_artifacts")
     resources:
         mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
         runtime=10,  # minutes
@@ -41,19 +41,19 @@ rule check_artifacts:
 rule write_summary:
     input:
         targets=STAGE_TARGETS,
-        checks=RESULTS + "/checks.json",
+        checks=RES.checks_json,
         expected="workflow/expected.yaml",
         code=module_files("report"),
     output:
         report(
-            RESULTS + "/summary.md",
+            RES.summary_md,
             caption="../report/summary.rst",
             category="Summary",
         ),
     log:
-        RESULTS + "/logs/write_summary.log",
+        RES.log("write_summary"),
     benchmark:
-        RESULTS + "/benchmarks/write_summary.tsv"
+        RES.benchmark("write_summary")
     resources:
         mem_mb=1000,  # MB, at least twice the peak measured in benchmarks/
         runtime=10,  # minutes
@@ -64,16 +64,16 @@ rule write_summary:
         " --expected {input.expected} --checks {input.checks} --out {output} 2>&1 | tee {log}"
 
 
-SUMMARY_TARGETS = [RESULTS + "/checks.json", RESULTS + "/summary.md"]
+SUMMARY_TARGETS = [RES.checks_json, RES.summary_md]
 
 
 # What the DAG builds, for `python -m mixedplatoon.provenance verify`: a deleted result that no
 # remaining manifest mentions (a whole Monte Carlo batch folder, say) is then still found.
 rule list_expected_outputs:
     output:
-        RESULTS + "/outputs.json",
+        RES.outputs_json,
     log:
-        RESULTS + "/logs/list_expected_outputs.log",
+        RES.log("list_expected_outputs"),
     resources:
         mem_mb=200,  # MB
         runtime=1,  # minutes
@@ -86,7 +86,7 @@ rule list_expected_outputs:
         Path(log[0]).write_text(f"{len(params.outputs) + 1} expected outputs\n")
 
 
-FINAL_TARGETS += SUMMARY_TARGETS + [RESULTS + "/outputs.json"]
+FINAL_TARGETS += SUMMARY_TARGETS + [RES.outputs_json]
 
 
 def print_checks_verdict(path):
@@ -122,4 +122,4 @@ def print_checks_verdict(path):
 
 
 onsuccess:
-    print_checks_verdict(RESULTS + "/checks.json")
+    print_checks_verdict(RES.checks_json)

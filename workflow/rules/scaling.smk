@@ -9,9 +9,9 @@ rule analyse_controller_scaling:
         **CONTROL_INPUTS,
         code=module_files("scaling"),
     output:
-        table=table_output(RESULTS + "/{variant}/tables/scaling.csv", "4. Closed loop"),
+        table=table_output(V.scaling_csv, "4. Closed loop"),
         figures=figure_outputs(["scaling_step_time"], "4. Closed loop"),
-        manifest=RESULTS + "/{variant}/scaling/manifest.json",
+        manifest=V.manifest("scaling"),
     log:
         rule_log("analyse_controller_scaling"),
     benchmark:
@@ -22,8 +22,11 @@ rule analyse_controller_scaling:
     shell:
         "python -m mixedplatoon.scaling --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --out {output.table}"
-        " --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
-        " --manifest-dir " + RESULTS + "/{wildcards.variant}/scaling 2>&1 | tee {log}"
+        " --fig-dir "
+        + V_JOB.figures_dir
+        + " --manifest-dir "
+        + V_JOB.stage_dir("scaling")
+        + " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.analyse_controller_scaling.output, variant=VARIANTS)

@@ -40,12 +40,12 @@ LOG_IDS = sorted(set(DATASET["train"]) | set(DATASET["test"]))
 # Where this dataset's results go: results/ for the default dataset, results/<name>/ for any
 # other, so two studies live side by side (README, "Your own data"); a preset's under
 # results/<preset>/. Every rule's paths come from the layout (mixedplatoon.layout): RES for the
-# files under the root, V for a variant's (its `{variant}` wildcard left for Snakemake); the
-# checks and the report get RESULTS as --results and build the same layout.
+# files under the root, V for a variant's (its `{variant}` wildcard left for Snakemake; a shell
+# command gets a folder as a param, which Snakemake fills in); the checks and the report get
+# RESULTS as --results and build the same layout.
 RESULTS = results_root(PRESET, DATASET["name"])
 RES = ResultsLayout(RESULTS)
 V = RES.variant("{variant}")
-V_JOB = RES.variant("{wildcards.variant}")  # the same paths in a shell command
 # Top-level folders of results/ that a dataset's results/<name>/ must not land on.
 RESERVED_RESULT_DIRS = {
     *config["variants"],
@@ -165,6 +165,17 @@ def run_layout(wildcards):
     `split` wildcard) the split's, RESULTS/<v>/generalisation/<split>."""
     variant = RES.variant(wildcards.variant)
     return variant.split(wildcards.split) if hasattr(wildcards, "split") else variant
+
+
+def folder_of(key, of="output"):
+    """A params function: the folder of the rule's `key` output (or input; its first file), so
+    a command's --out-dir, --fig-dir or --dataset is named by the files the rule declares."""
+
+    def params(wildcards, input, output):
+        files = (output if of == "output" else input)[key]
+        return str(Path(files if isinstance(files, str) else files[0]).parent)
+
+    return params
 
 
 def rule_log(stage):

@@ -80,11 +80,12 @@ rule simulate_platoon:
     params:
         json=control_params_json(),
         scenario=lambda wildcards: scenario_json(wildcards.scenario),
+        out_dir=folder_of("manifest"),
     shell:
         "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
         " --params {params.json:q} --scenario {params.scenario:q}"
-        " --out-dir " + V_JOB.closed_loop_dir("{wildcards.scenario}") + " 2>&1 | tee {log}"
+        " --out-dir {params.out_dir} 2>&1 | tee {log}"
 
 
 rule benchmark_mpc_solvers:
@@ -105,12 +106,11 @@ rule benchmark_mpc_solvers:
     params:
         json=control_params_json("benchmark"),
         scenario=named_scenario_json("benchmark"),
+        manifest_dir=folder_of("manifest"),
     shell:
         "python -m mixedplatoon.bench_mpc --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --scenario {params.scenario:q}"
-        " --out {output.table} --manifest-dir "
-        + V_JOB.stage_dir("solver_benchmark")
-        + " 2>&1 | tee {log}"
+        " --out {output.table} --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 
 
 rule analyse_closed_loop_sensitivity:
@@ -132,12 +132,13 @@ rule analyse_closed_loop_sensitivity:
         json=control_params_json(),
         sensitivity=sensitivity_json,
         scenario=named_scenario_json("sensitivity"),
+        manifest_dir=folder_of("manifest"),
     shell:
         "python -m mixedplatoon.sensitivity --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --residuals {input.residuals}"
         " --params {params.json:q} --sensitivity {params.sensitivity:q}"
         " --scenario {params.scenario:q} --out {output.table}"
-        " --manifest-dir " + V_JOB.stage_dir("sensitivity") + " 2>&1 | tee {log}"
+        " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 
 
 rule tabulate_closed_loop:
@@ -163,14 +164,13 @@ rule tabulate_closed_loop:
     params:
         json=control_params_json(),
         scenarios=lambda wildcards: json.dumps(config["scenarios"], sort_keys=True),
+        run_dir=folder_of("manifest"),
+        fig_dir=folder_of("figures"),
     shell:
         "python -m mixedplatoon.closed_loop_tables --params {params.json:q}"
-        " --scenarios {params.scenarios:q}"
-        " --run-dir "
-        + V_JOB.stage_dir("closed_loop")
-        + " --out {output.table} --fig-dir "
-        + V_JOB.figures_dir
-        + " --inputs {input.arx} {input.gp_exact} {input.gp_sparse} 2>&1 | tee {log}"
+        " --scenarios {params.scenarios:q} --run-dir {params.run_dir} --out {output.table}"
+        " --fig-dir {params.fig_dir} --inputs {input.arx} {input.gp_exact} {input.gp_sparse}"
+        " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.tabulate_closed_loop.output, variant=VARIANTS)

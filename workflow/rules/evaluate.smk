@@ -29,16 +29,15 @@ rule evaluate_models:
         runtime=15,  # minutes
     params:
         json=stage_params_json("evaluate"),
+        dataset=folder_of("data", "input"),
+        tables_dir=folder_of("rmse"),
+        fig_dir=folder_of("figures"),
+        manifest_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.evaluate --dataset " + DATASET_DIR + " --arx {input.arx}"
+        "python -m mixedplatoon.evaluate --dataset {params.dataset} --arx {input.arx}"
         " --arx-rmse {input.arx_rmse} --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
-        " --params {params.json:q} --tables-dir "
-        + V_JOB.tables_dir
-        + " --fig-dir "
-        + V_JOB.figures_dir
-        + " --manifest-dir "
-        + V_JOB.stage_dir("evaluate")
-        + " 2>&1 | tee {log}"
+        " --params {params.json:q} --tables-dir {params.tables_dir} --fig-dir {params.fig_dir}"
+        " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.evaluate_models.output, variant=VARIANTS)

@@ -14,7 +14,6 @@ SPLIT_NAMES = [name for name in SPLITS if name != PAPER]
 # A split's description (shared by the variants) and a split job's stage folders.
 SPLIT_DESCRIPTION = RES.split_description("{split}")
 SPLIT = V.split("{split}")
-SPLIT_JOB = V_JOB.split("{wildcards.split}")  # the same paths in a shell command
 
 
 wildcard_constraints:
@@ -69,10 +68,9 @@ rule write_split_description:
         runtime=5,  # minutes
     params:
         split=split_json,
+        dataset=folder_of("description", "input"),
     shell:
-        "python -m mixedplatoon.splits write --dataset "
-        + DATASET_DIR
-        + " --split {params.split:q}"
+        "python -m mixedplatoon.splits write --dataset {params.dataset} --split {params.split:q}"
         " --out {output.description} 2>&1 | tee {log}"
 
 
@@ -112,12 +110,14 @@ rule fit_split_models:
         identify=split_params_json("identify"),
         gp=split_params_json("gp"),
         gp_inputs=split_gp_options,
+        dataset=folder_of("data", "input"),
+        fig_dir=folder_of("figures"),
+        out_dir=folder_of("gp_manifest"),
     shell:
-        "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --description {input.description}"
-        " --identify-params {params.identify:q} --fig-dir "
-        + SPLIT_JOB.figures_dir
-        + " --arx {output.arx} --params {params.gp:q} {params.gp_inputs}"
-        " --out-dir " + SPLIT_JOB.stage_dir("gp") + " 2>&1 | tee {log}"
+        "python -m mixedplatoon.gp --dataset {params.dataset} --description {input.description}"
+        " --identify-params {params.identify:q} --fig-dir {params.fig_dir}"
+        " --arx {output.arx} --params {params.gp:q} {params.gp_inputs}"
+        " --out-dir {params.out_dir} 2>&1 | tee {log}"
 
 
 # The evaluation is a job of its own, so a change of it reruns no model that other stages read
@@ -149,19 +149,16 @@ rule evaluate_split_models:
         runtime=15,  # minutes
     params:
         json=split_params_json("evaluate"),
+        dataset=folder_of("data", "input"),
+        tables_dir=folder_of("rmse"),
+        fig_dir=folder_of("figures"),
+        manifest_dir=folder_of("manifest"),
     shell:
-        "rm -rf " + SPLIT_JOB.evaluate_figures_dir + " && "
-        "python -m mixedplatoon.evaluate --dataset "
-        + DATASET_DIR
-        + " --description {input.description} --arx {input.arx} --arx-rmse {input.arx_rmse}"
+        "rm -rf {params.fig_dir} && python -m mixedplatoon.evaluate --dataset {params.dataset}"
+        " --description {input.description} --arx {input.arx} --arx-rmse {input.arx_rmse}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --params {params.json:q}"
-        " --tables-dir "
-        + SPLIT_JOB.tables_dir
-        + " --fig-dir "
-        + SPLIT_JOB.evaluate_figures_dir
-        + " --manifest-dir "
-        + SPLIT_JOB.stage_dir("evaluate")
-        + " 2>&1 | tee {log}"
+        " --tables-dir {params.tables_dir} --fig-dir {params.fig_dir}"
+        " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 
 
 rule tabulate_generalisation:
@@ -186,15 +183,14 @@ rule tabulate_generalisation:
         profiles_from=lambda wildcards: stage_params(config, wildcards.variant, "identify")[
             "profiles_from"
         ],
+        dataset=DATASET["name"],
+        split_dir=folder_of("manifest"),
+        fig_dir=folder_of("figures"),
     shell:
         "python -m mixedplatoon.generalisation --splits {params.splits:q}"
-        " --dataset " + DATASET["name"] + " --paper-rmse {input.paper}"
-        " --paper-profiles-from {params.profiles_from}"
-        " --split-dir "
-        + V_JOB.generalisation_dir
-        + " --out {output.table} --fig-dir "
-        + V_JOB.figures_dir
-        + " 2>&1 | tee {log}"
+        " --dataset {params.dataset} --paper-rmse {input.paper}"
+        " --paper-profiles-from {params.profiles_from} --split-dir {params.split_dir}"
+        " --out {output.table} --fig-dir {params.fig_dir} 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.tabulate_generalisation.output, variant=VARIANTS)

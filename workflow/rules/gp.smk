@@ -47,10 +47,12 @@ rule train_gp_models:
     params:
         json=stage_params_json("gp"),
         calibration=gp_calibration_option,
+        dataset=folder_of("data", "input"),
+        out_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.gp --dataset " + DATASET_DIR + " --arx {input.arx}"
-        " --params {params.json:q} {params.calibration}"
-        " --out-dir " + V_JOB.stage_dir("gp") + " 2>&1 | tee {log}"
+        "python -m mixedplatoon.gp --dataset {params.dataset} --arx {input.arx}"
+        " --params {params.json:q} {params.calibration} --out-dir {params.out_dir}"
+        " 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.train_gp_models.output, variant=VARIANTS)

@@ -21,13 +21,12 @@ rule identify_driver_model:
         runtime=10,  # minutes
     params:
         json=stage_params_json("identify"),
+        dataset=folder_of("data", "input"),
+        out_dir=folder_of("manifest"),
+        fig_dir=folder_of("figures"),
     shell:
-        "python -m mixedplatoon.identify --dataset " + DATASET_DIR + " --params {params.json:q}"
-        " --out-dir "
-        + V_JOB.stage_dir("identify")
-        + " --fig-dir "
-        + V_JOB.figures_dir
-        + " 2>&1 | tee {log}"
+        "python -m mixedplatoon.identify --dataset {params.dataset} --params {params.json:q}"
+        " --out-dir {params.out_dir} --fig-dir {params.fig_dir} 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.identify_driver_model.output, variant=VARIANTS)

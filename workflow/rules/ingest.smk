@@ -45,8 +45,8 @@ if DATASET["source"] == "g1_mat":
             train=" ".join(DATASET["train"]),
             test=" ".join(DATASET["test"]),
             sample_limits=json.dumps(DATASET.get("sample_limits", {}), sort_keys=True),
+            out_dir=folder_of(0),
         shell:
-            "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir "
-            + DATASET_DIR
-            + " --name {params.name} --train {params.train} --test {params.test}"
+            "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir {params.out_dir}"
+            " --name {params.name} --train {params.train} --test {params.test}"
             " --sample-limits {params.sample_limits:q} 2>&1 | tee {log}"

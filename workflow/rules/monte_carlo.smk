@@ -31,15 +31,10 @@ MC_CELLS = configured_cells(config)
 MC_BATCH_SIZE = run_preset(MC)["batch_size"]
 MC_CELL = {(c.scenario, c.name): c for c in MC_CELLS}
 MC_HUMANS = active_humans(config)
-SAFETY, SAFETY_JOB = V.safety, V_JOB.safety
-# A cell's name as wildcards, in a rule's paths and in its shell command.
+SAFETY = V.safety
+# A cell's name as wildcards, in a rule's paths.
 MC_CELL_WILDCARDS = CELL_NAME.format(
     controller="{mc_controller}", human="{mc_human}", p_def="{mc_p_def}"
-)
-MC_CELL_JOB = CELL_NAME.format(
-    controller="{wildcards.mc_controller}",
-    human="{wildcards.mc_human}",
-    p_def="{wildcards.mc_p_def}",
 )
 SAFETY_FIGURES = [
     f"safety_{kind}_{s}"
@@ -110,10 +105,10 @@ rule prepare_safety_human:
     params:
         human=mc_human_json,
         options=mc_prepare_options,
+        out_dir=folder_of("manifest"),
     shell:
         "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo prepare"
-        " --human {params.human:q} {params.options}"
-        " --out-dir " + SAFETY_JOB.human_dir("{wildcards.mc_human}") + " 2>&1 | tee {log}"
+        " --human {params.human:q} {params.options} --out-dir {params.out_dir} 2>&1 | tee {log}"
 
 
 def mc_cell(wildcards):
@@ -187,15 +182,13 @@ rule simulate_safety_batch:
         human=mc_human_json,
         scenario=lambda wildcards: scenario_json(wildcards.scenario),
         options=mc_batch_options,
+        out_dir=folder_of("manifest"),
     shell:
         "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo batch"
         " --controller {wildcards.mc_controller} --p-def {wildcards.mc_p_def}"
         " --arx {input.arx} --plant-arx {input.plant_arx} --human-data {input.human_data}"
         " {params.options} --params {params.control:q} --human {params.human:q}"
-        " --scenario {params.scenario:q}"
-        " --out-dir "
-        + SAFETY_JOB.batch_dir("{wildcards.scenario}", MC_CELL_JOB, "{wildcards.mc_batch}")
-        + " 2>&1 | tee {log}"
+        " --scenario {params.scenario:q} --out-dir {params.out_dir} 2>&1 | tee {log}"
 
 
 def mc_batch_files():
@@ -235,17 +228,15 @@ rule tabulate_safety:
         cells=json.dumps([dataclasses.asdict(c) for c in MC_CELLS], sort_keys=True),
         headline=json.dumps(MC["headline"], sort_keys=True),
         gap_m=lambda wildcards: stage_params(config, wildcards.variant, "control")["gap_m"],
+        batch_size=MC_BATCH_SIZE,
+        base_seed=MC["base_seed"],
+        safety_dir=folder_of("manifest"),
+        fig_dir=folder_of("figures"),
     shell:
         "python -m mixedplatoon.safety --cells {params.cells:q} --headline {params.headline:q}"
-        " --batch-size "
-        + str(MC_BATCH_SIZE)
-        + " --base-seed "
-        + str(MC["base_seed"])
-        + " --safety-dir "
-        + SAFETY_JOB.root
-        + " --gap-m {params.gap_m} --out {output.table} --fig-dir "
-        + V_JOB.figures_dir
-        + " --inputs {input.humans} 2>&1 | tee {log}"
+        " --batch-size {params.batch_size} --base-seed {params.base_seed}"
+        " --safety-dir {params.safety_dir} --gap-m {params.gap_m} --out {output.table}"
+        " --fig-dir {params.fig_dir} --inputs {input.humans} 2>&1 | tee {log}"
 
 
 # The batches too: a deleted batch folder is planned again (`snakemake -n` shows it), so its

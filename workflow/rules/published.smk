@@ -70,9 +70,10 @@ rule calibrate_plant_gp:
         gp=stage_params_json("gp"),
         runs=lambda wildcards, input: " ".join(input[name] for name in PUBLISHED_RUNS),
         sha256=" ".join(run["sha256"] for run in PUBLISHED_RUNS.values()),
+        dataset=folder_of("data", "input"),
     shell:
         "python -m mixedplatoon.calibrate_plant --runs {params.runs} --sha256 {params.sha256}"
-        " --dataset " + DATASET_DIR + " --arx {input.arx} --gp-params {params.gp:q}"
+        " --dataset {params.dataset} --arx {input.arx} --gp-params {params.gp:q}"
         " --params {params.json:q} --out {output.calibration} 2>&1 | tee {log}"
 
 
@@ -114,15 +115,13 @@ rule compare_published_runs:
         runs=lambda wildcards, input: " ".join(f"{c}={input[c]}" for c in CONTROLLERS),
         sha256=" ".join(f"{c}={PUBLISHED_RUNS[c]['sha256']}" for c in CONTROLLERS),
         run_dir=lambda wildcards, input: str(Path(input["nominal_csv"]).parent),
+        fig_dir=folder_of("figures"),
+        manifest_dir=folder_of("manifest"),
     shell:
         "python -m mixedplatoon.published_comparison --run-dir {params.run_dir}"
         " --published {params.runs} --sha256 {params.sha256} --params {params.json:q}"
-        " --gap-m {params.gap_m} --out {output.table}"
-        " --fig-dir "
-        + V_JOB.figures_dir
-        + " --manifest-dir "
-        + V_JOB.stage_dir("published_comparison")
-        + " 2>&1 | tee {log}"
+        " --gap-m {params.gap_m} --out {output.table} --fig-dir {params.fig_dir}"
+        " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.calibrate_plant_gp.output, variant=PUBLISHED_VARIANTS)

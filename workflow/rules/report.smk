@@ -33,8 +33,9 @@ rule check_artifacts:
         runtime=10,  # minutes
     params:
         config=checked_config_json,
+        results=folder_of(0),
     shell:
-        "python -m mixedplatoon.checks --results " + RESULTS + " --config-json {params.config:q}"
+        "python -m mixedplatoon.checks --results {params.results} --config-json {params.config:q}"
         " --expected {input.expected} --out {output} 2>&1 | tee {log}"
 
 
@@ -59,8 +60,9 @@ rule write_summary:
         runtime=10,  # minutes
     params:
         config=checked_config_json,
+        results=folder_of(0),
     shell:
-        "python -m mixedplatoon.report --results " + RESULTS + " --config-json {params.config:q}"
+        "python -m mixedplatoon.report --results {params.results} --config-json {params.config:q}"
         " --expected {input.expected} --checks {input.checks} --out {output} 2>&1 | tee {log}"
 
 

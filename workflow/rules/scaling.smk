@@ -19,14 +19,12 @@ rule analyse_controller_scaling:
     threads: ALL_CORES
     params:
         json=control_params_json("scaling"),
+        fig_dir=folder_of("figures"),
+        manifest_dir=folder_of("manifest"),
     shell:
         "python -m mixedplatoon.scaling --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --out {output.table}"
-        " --fig-dir "
-        + V_JOB.figures_dir
-        + " --manifest-dir "
-        + V_JOB.stage_dir("scaling")
-        + " 2>&1 | tee {log}"
+        " --fig-dir {params.fig_dir} --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 
 
 FINAL_TARGETS += expand(rules.analyse_controller_scaling.output, variant=VARIANTS)

@@ -185,9 +185,9 @@ def test_the_schur_inverse_follows_appends_removals_and_releases(monkeypatch):
     """The inverse of S kept by the active set (bordering on append, deletion on removal,
     Sherman-Morrison on a released slack) stays the inverse, member by member (kept at
     every size here: SMALL_SCHUR 0)."""
-    from mixedplatoon.qp_active_set import _ActiveSet
+    from mixedplatoon.qp_active_set_schur import ActiveSet as _ActiveSet
 
-    monkeypatch.setattr("mixedplatoon.qp_active_set.SMALL_SCHUR", 0)
+    monkeypatch.setattr("mixedplatoon.qp_active_set_schur.SMALL_SCHUR", 0)
     rng = np.random.default_rng(0)
     L = rng.normal(size=(30, 30))
     M = L @ L.T + 30 * np.eye(30)                 # the Schur complement of 30 candidates
@@ -224,8 +224,8 @@ def test_primal_steps_by_a_solve_or_by_the_responses_agree(ratio, monkeypatch):
     SOLVE_COST_RATIO picks) give the same solutions."""
     qp = random_qp(11, n=30, p=5, m=20, slacks=4)
     expected = solve(qp)[1]
-    monkeypatch.setattr("mixedplatoon.qp_active_set.SOLVE_COST_RATIO", ratio)
-    from mixedplatoon.qp_active_set import _Solve
+    monkeypatch.setattr("mixedplatoon.qp_active_set_refine.SOLVE_COST_RATIO", ratio)
+    from mixedplatoon.qp_active_set_iterations import Solve as _Solve
 
     original = _Solve.responses_times
     compared = []
@@ -251,7 +251,8 @@ def unit_solve(lam, S_diagonal):
     the ratio tests alone."""
     import types
 
-    from mixedplatoon.qp_active_set import _ActiveSet, _Solve
+    from mixedplatoon.qp_active_set_iterations import Solve as _Solve
+    from mixedplatoon.qp_active_set_schur import ActiveSet as _ActiveSet
 
     W = _ActiveSet(rows=1, capacity=len(lam))
     for i, (value, diagonal) in enumerate(zip(lam, S_diagonal)):

@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mixedplatoon import qp_active_set
+from mixedplatoon import qp_active_set, qp_active_set_iterations, qp_active_set_schur
 from mixedplatoon.bench_mpc import RecordingController
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.human import ArxGpHuman
@@ -550,7 +550,7 @@ def test_a_singular_schur_complement_is_a_failure_not_an_exception(monkeypatch):
     def singular(self, rhs):
         raise np.linalg.LinAlgError("Singular matrix")
 
-    monkeypatch.setattr(qp_active_set._ActiveSet, "solve", singular)
+    monkeypatch.setattr(qp_active_set_schur.ActiveSet, "solve", singular)
     sol = das_solve(small_qp(1))
     assert sol.status.startswith("numerical failure: Singular matrix") and sol.x is None
 
@@ -570,14 +570,14 @@ def test_a_claimed_infeasibility_is_checked_by_phase_one(monkeypatch):
     """The thresholded step rule made to find no step at all: on a feasible problem the
     phase-one check refutes the claim and the step without thresholds solves it; on an
     infeasible one the claim stands."""
-    original = qp_active_set._Solve.step
+    original = qp_active_set_iterations.Solve.step
 
     def no_step_with_thresholds(self, p, lam_p, d, y_p_size, strict):
         if strict:
             return np.inf, "", -1, False
         return original(self, p, lam_p, d, y_p_size, strict)
 
-    monkeypatch.setattr(qp_active_set._Solve, "step", no_step_with_thresholds)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "step", no_step_with_thresholds)
     qp = small_qp(3)
     assert_solves(qp)
     qp["x_l"], qp["x_u"] = qp["x_l"].copy(), qp["x_u"].copy()
@@ -588,13 +588,13 @@ def test_a_claimed_infeasibility_is_checked_by_phase_one(monkeypatch):
 def test_a_drifted_iterate_is_refined(monkeypatch):
     """Every step spoilt by a relative 1e-6 (as cancellation does): refinement on the active
     set's KKT system still returns the solution, to the certificate's tolerances."""
-    original = qp_active_set._Solve.move
+    original = qp_active_set_iterations.Solve.move
 
     def noisy_move(self, t, d, primal, lam_p):
         original(self, t, d, primal, lam_p)
         self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(len(self.y))
 
-    monkeypatch.setattr(qp_active_set._Solve, "move", noisy_move)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "move", noisy_move)
     for seed in range(3):
         assert_solves(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed))
 
@@ -603,8 +603,9 @@ def test_after_a_drift_the_schur_complement_is_solved_by_lu(monkeypatch):
     """Beyond SMALL_SCHUR members (here 0) solves use S's kept inverse until a step leaves an
     active constraint off its bound (every step spoilt as in the test above); from then on
     they are by LU, and the answer is still right."""
-    monkeypatch.setattr(qp_active_set, "SMALL_SCHUR", 0)
-    original_move, original_solution = qp_active_set._Solve.move, qp_active_set._Solve.solution
+    monkeypatch.setattr(qp_active_set_schur, "SMALL_SCHUR", 0)
+    Solve = qp_active_set_iterations.Solve
+    original_move, original_solution = Solve.move, Solve.solution
     by_lu, drifting = [], [False]
 
     def move(self, t, d, primal, lam_p):
@@ -613,8 +614,8 @@ def test_after_a_drift_the_schur_complement_is_solved_by_lu(monkeypatch):
             self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(
                 len(self.y))
 
-    monkeypatch.setattr(qp_active_set._Solve, "move", move)
-    monkeypatch.setattr(qp_active_set._Solve, "solution",
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "move", move)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "solution",
                         lambda self, z: (by_lu.append(self.W.by_lu), original_solution(self, z))[1])
     qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)
     assert_solves(qp)
@@ -635,7 +636,7 @@ def test_a_wrong_signed_multiplier_is_repaired(monkeypatch):
     strictly, put in at the first final check of each solve, as rounding can leave one):
     refined to the active set's KKT point its multiplier has the wrong sign; the check drops
     it, refines, and goes on to the solution."""
-    original = qp_active_set._Solve.traveled_far
+    original = qp_active_set_iterations.Solve.traveled_far
     spoilt, repaired = set(), []
 
     def spoil_once(self):
@@ -649,9 +650,9 @@ def test_a_wrong_signed_multiplier_is_repaired(monkeypatch):
         self.add(int(inactive[0]))                # joins W at multiplier zero
         return True
 
-    original_repair = qp_active_set._Solve.repair
-    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
-    monkeypatch.setattr(qp_active_set._Solve, "repair",
+    original_repair = qp_active_set_iterations.Solve.repair
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "traveled_far", spoil_once)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "repair",
                         lambda self, *a: (repaired.append(a), original_repair(self, *a)))
     for seed in range(8):
         spoilt.clear()
@@ -674,9 +675,9 @@ def test_residuals_refinement_cannot_reduce_fail_the_solve(monkeypatch):
     def no_correction(self, res):
         return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
 
-    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_and_check)
-    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", no_correction)
-    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", no_correction)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "traveled_far", spoil_and_check)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "schur_correction", no_correction)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "direct_correction", no_correction)
     sol = das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0))
     assert sol.status.startswith("numerical failure: KKT residuals") and sol.x is None
 
@@ -687,8 +688,8 @@ def test_a_correction_is_checked_before_the_answer_is_returned(monkeypatch):
     returned, so the answer is either right or a failure, never a spoilt point called
     solved."""
     spoilt = set()
-    original_far = qp_active_set._Solve.traveled_far
-    original_schur = qp_active_set._Solve.schur_correction
+    original_far = qp_active_set_iterations.Solve.traveled_far
+    original_schur = qp_active_set_iterations.Solve.schur_correction
 
     def spoil_once(self):
         if id(self) in spoilt:
@@ -703,9 +704,9 @@ def test_a_correction_is_checked_before_the_answer_is_returned(monkeypatch):
     def none(self, res):
         return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
 
-    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
-    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", half)
-    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", none)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "traveled_far", spoil_once)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "schur_correction", half)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "direct_correction", none)
     for seed in range(3):
         spoilt.clear()
         qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed)
@@ -718,8 +719,8 @@ def test_a_correction_that_does_not_help_is_undone(monkeypatch):
     correction made garbage and tried first: refinement undoes it, takes the Schur
     complement's instead, and the residual falls."""
     finished = []
-    original = qp_active_set._Solve.solution
-    monkeypatch.setattr(qp_active_set._Solve, "solution",
+    original = qp_active_set_iterations.Solve.solution
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "solution",
                         lambda self, z: (finished.append(self), original(self, z))[1])
     assert das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)).status == SOLVED
     solve = finished[0]
@@ -731,7 +732,7 @@ def test_a_correction_that_does_not_help_is_undone(monkeypatch):
         return (rng.normal(size=self.y.shape), np.zeros_like(self.s),
                 rng.normal(size=self.W.size))
 
-    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", garbage)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "direct_correction", garbage)
     solve.prefer_direct = True
     assert before > 1.0 and solve.refine()
     assert solve.residuals().size < 1e-3 * before

@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 import scipy.sparse as sp
 
-from mixedplatoon.qp_active_set_schur import solve_kkt
+from mixedplatoon.qp_active_set_schur import kkt_matrix, solve_kkt
 
 #: Residuals at most this fraction of their terms' scale (and active constraints within this
 #: fraction of their tolerance) need no refinement.
@@ -163,10 +163,10 @@ class Refinement:
                              ([slack_column[int(s)] for s in W.slack[members]], members)),
                             shape=(len(released), k))
         D = sp.diags(qp.soft.hessian[released])
-        kkt = sp.bmat([[qp.H_base, None, qp.A_base.T, -N],
-                       [None, D, None, -N_s],
-                       [qp.A_base, None, None, None],
-                       [-N.T, -N_s.T, None, None]], format="csc")
+        kkt = kkt_matrix([[qp.H_base, None, qp.A_base.T, -N],
+                          [None, D, None, -N_s],
+                          [qp.A_base, None, None, None],
+                          [-N.T, -N_s.T, None, None]], [qp.n_base, len(released), qp.p, k])
         rhs = np.concatenate([res.stationarity, res.slack[released], res.equality, -res.active])
         step = solve_kkt(kkt, rhs)
         if step is None:                      # singular: keep the Schur complement's answer

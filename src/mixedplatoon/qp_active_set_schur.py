@@ -21,21 +21,40 @@ DENSE_KKT_MAX_DIMENSION = 3000
 DENSE_KKT_DENSITY = 0.05
 
 
-def solve_kkt(kkt: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
-    """``kkt^-1 rhs`` by LU: dense where the matrix is small and dense enough for that to be
-    the faster (:data:`DENSE_KKT_DENSITY`), else sparse; None where it is singular."""
+def kkt_matrix(blocks: list[list], sizes: list[int]) -> np.ndarray | sp.csc_matrix:
+    """The block matrix of ``blocks`` (sparse blocks or None; block row and column ``i`` of
+    size ``sizes[i]``): a dense array where :func:`solve_kkt` factorises it densely (small,
+    and at least :data:`DENSE_KKT_DENSITY` nonzero), written block by block (assembling it
+    sparse first costs more than the factorisation there), else sparse."""
+    dim = sum(sizes)
+    nnz = sum(block.nnz for row in blocks for block in row if block is not None)
+    if not (dim <= DENSE_KKT_MAX_DIMENSION and nnz >= DENSE_KKT_DENSITY * dim * dim):
+        return sp.bmat(blocks, format="csc")
+    K = np.zeros((dim, dim))
+    offset = np.concatenate([[0], np.cumsum(sizes)])
+    for i, row in enumerate(blocks):
+        for j, block in enumerate(row):
+            if block is not None and block.shape[0] and block.shape[1]:
+                K[offset[i]:offset[i + 1], offset[j]:offset[j + 1]] = block.toarray()
+    return K
+
+
+def solve_kkt(kkt: np.ndarray | sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
+    """``kkt^-1 rhs`` by LU: dense for a dense array or where the sparse matrix is small and
+    dense enough for that to be the faster (:data:`DENSE_KKT_DENSITY`), else sparse; None
+    where it is singular."""
     dim = kkt.shape[0]
-    if dim <= DENSE_KKT_MAX_DIMENSION and kkt.nnz >= DENSE_KKT_DENSITY * dim * dim:
+    dense = isinstance(kkt, np.ndarray)
+    if dense or (dim <= DENSE_KKT_MAX_DIMENSION and kkt.nnz >= DENSE_KKT_DENSITY * dim * dim):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", la.LinAlgWarning)
-            step = la.lu_solve(la.lu_factor(kkt.toarray(), check_finite=False), rhs,
-                               check_finite=False)
+            step = la.lu_solve(la.lu_factor(kkt if dense else kkt.toarray(), check_finite=False),
+                               rhs, check_finite=False)
         return step if np.all(np.isfinite(step)) else None
     try:
         return spl.splu(kkt, permc_spec="COLAMD").solve(rhs)
     except RuntimeError:
         return None
-
 
 
 class ActiveSet:

@@ -5,6 +5,7 @@ release a slack), the repair of a wrong-signed multiplier, and the answer."""
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 from typing import TYPE_CHECKING
 
@@ -46,6 +47,8 @@ MAX_REFINEMENTS = 5
 DUAL_RATIO = 1e-8
 #: Repairs of a wrong-signed multiplier (:meth:`Solve.repair`) before a solve fails.
 MAX_REPAIRS = 10
+#: Repairs mid-run of the same constraint's multiplier before the solve fails as cycling.
+MAX_CYCLE_REPAIRS = 3
 
 
 @dataclasses.dataclass
@@ -101,6 +104,7 @@ class Solve(Refinement):
         self.prefer_direct = False      # refine with the KKT matrix's factor first
         self.stale = False              # the iterate is off the active set's KKT point
         self.accurate, self.residual = True, 0.0     # the last refinement's check
+        self.repaired = collections.Counter()        # mid-run repairs per constraint id
 
     # --- the constraints at the iterate ------------------------------------------------------
     def values(self) -> np.ndarray:
@@ -215,6 +219,25 @@ class Solve(Refinement):
                 return self.failure(f"{NUMERICAL_FAILURE}: active constraint "
                                     f"{self.qp.describe(p)} violated by {violation[p]:.2e} "
                                     f"after {refinements} refinements")
+            if refinements:
+                # a refinement moved W's multipliers: one that it left with the wrong sign is
+                # repaired before the next step (else the steps drop it without its force)
+                wrong, worst, _ = self.wrong_sign()
+                if wrong is not None:
+                    self.iterations += 1
+                    if self.iterations > self.qp.max_iter:
+                        return self.failure(ITERATION_LIMIT)
+                    cid = int(W.ids[wrong[1]]) if wrong[0] == "member" else -1
+                    self.repaired[cid] += cid >= 0
+                    if self.repaired[cid] > MAX_CYCLE_REPAIRS:
+                        # the steps put it back each time: they cycle (rounding decides)
+                        return self.failure(
+                            f"{NUMERICAL_FAILURE}: {self.qp.describe(cid)} dropped "
+                            f"{MAX_CYCLE_REPAIRS} times for a multiplier of the wrong sign "
+                            f"({worst:.2e}) and added again: the steps cycle")
+                    refinements, self.prefer_direct = 0, False
+                    self.repair(*wrong)
+                    continue
             refinements, self.prefer_direct = 0, False
             status = self.add(p)
             if status != SOLVED:

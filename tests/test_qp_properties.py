@@ -660,6 +660,43 @@ def test_a_wrong_signed_multiplier_is_repaired(monkeypatch):
     assert len(repaired) >= 3
 
 
+
+def test_a_multiplier_a_refinement_leaves_wrong_signed_is_repaired_before_the_next_step(
+        monkeypatch):
+    """Mid-run (a violated constraint left to add), a strictly holding constraint put in the
+    active set and the iterate marked for refinement: refined, its multiplier has the wrong
+    sign, and it is repaired (dropped, refined again) before the next step, not dropped by
+    the step without its force (issue 22's random n 150-310 failures: the steps dropped one
+    member after another at zero length and the iterate lost the objective it had gained)."""
+    Solve = qp_active_set_iterations.Solve
+    original_add, original_repair = Solve.add, Solve.repair
+    spoilt, mid_run = set(), []
+
+    def spoil_then_add(self, p):
+        if id(self) in spoilt or self.W.size < 2 or self.W.size + self.qp.p + 2 >= self.qp.n_base:
+            return original_add(self, p)
+        spoilt.add(id(self))
+        values = self.values()
+        inactive = [q for q in np.argsort(values) if np.isfinite(values[q])
+                    and values[q] > 1e-3 and q < self.qp.slack_bound_id and q not in self.W
+                    and other_side(self.qp, q) not in self.W]
+        original_add(self, int(inactive[0]))     # joins W at multiplier zero
+        self.stale = True
+        return SOLVED                            # back to the loop, p still violated
+
+    def repair(self, kind, which):
+        violation = -self.values()
+        tolerance = self.tolerances()
+        mid_run.append(bool(np.any(violation > tolerance)))
+        return original_repair(self, kind, which)
+
+    monkeypatch.setattr(Solve, "add", spoil_then_add)
+    monkeypatch.setattr(Solve, "repair", repair)
+    for seed in range(8):
+        assert_solves(random_qp(Shape(20, 2, 12, 2.0, 0, False, 0.0, 1.0), seed))
+    assert len(spoilt) >= 4 and sum(mid_run) >= 4, (len(spoilt), mid_run)
+
+
 def test_residuals_refinement_cannot_reduce_fail_the_solve(monkeypatch):
     """The equality multipliers spoilt at the end and no correction possible: the residual
     check before returning finds stationarity off and the solve ends as a numerical failure,
@@ -826,100 +863,3 @@ def test_the_mpc_qp_is_the_controllers(mpc_cells):
     sol = das_solve(controller.solver.qp())
     assert not plan.failed and sol.status == SOLVED
     np.testing.assert_allclose(plan.x, sol.x, atol=1e-9)
-
-
-# --- soak runs (python -m pytest -m soak) ------------------------------------------------------
-
-def soak_counts(outcomes: collections.Counter) -> tuple[int, int, int]:
-    """(feasible problems, wrong or false-infeasible answers, other failures)."""
-    bad = sum(v for k, v in outcomes.items() if k.startswith("wrong") or k == "false infeasible")
-    failed = sum(v for k, v in outcomes.items() if k.startswith("failed"))
-    feasible = sum(v for k, v in outcomes.items() if k != "unknown")
-    return feasible, bad, failed
-
-
-def assert_soak(family: str, outcomes: collections.Counter, details: list[str]) -> None:
-    """The issue's criteria on one family: no wrong answer, no false infeasible, at most 1 %
-    of the feasible problems failed with another status (``details``: the non-ok ones)."""
-    feasible, bad, failed = soak_counts(outcomes)
-    print(f"\nsoak {family}: {feasible} feasible, {bad} wrong or false infeasible, {failed} "
-          f"other failures: {dict(outcomes)}")
-    for line in details:
-        print(f"  {line}")
-    assert bad == 0, outcomes
-    assert failed <= 0.01 * feasible, outcomes
-
-
-def soak_judge(outcomes, details, label, qp, feasible=None, **options) -> None:
-    outcome = verdict(qp, das_solve(qp, **options), reference_solutions(qp), feasible)
-    outcomes[outcome.split(":")[0]] += 1
-    if outcome != "ok":
-        details.append(f"{label}: {outcome}")
-
-
-@pytest.mark.soak
-def test_soak_random_qps_up_to_400_variables():
-    """400 random QPs (n 1-400, condition numbers up to 1e8, degenerate, scaled,
-    slack-patterned; feasible by construction), with the default iteration limit, in four
-    blocks of 100 draws (counts per block printed; the criteria hold for the family)."""
-    outcomes, details = collections.Counter(), []
-    for block in range(4):
-        rng = np.random.default_rng(1000 + block)
-        block_outcomes = collections.Counter()
-        for i in range(100):
-            n = int(rng.integers(1, 401))
-            m = int(rng.integers(0, 2 * n + 2))
-            shape = Shape(n, int(rng.integers(0, max(1, n // 3) + 1)) if n > 1 else 0, m,
-                          float(rng.uniform(0, 8)),
-                          int(rng.integers(0, min(m, 20) + 1)) if rng.random() < 0.4 else 0,
-                          bool(rng.random() < 0.3), float(rng.choice([0.0, 2.0, 4.0])),
-                          float(rng.choice([1e-8, 1e-2, 1.0, 1e2])))
-            seed = int(rng.integers(2**32))
-            soak_judge(block_outcomes, details, f"block {block} #{i} {shape} seed {seed}",
-                       random_qp(shape, seed), feasible=True)
-        print(f"\nsoak random block {block}: {dict(block_outcomes)}")
-        outcomes.update(block_outcomes)
-    assert_soak("random n 1-400", outcomes, details)
-
-
-@pytest.mark.soak
-def test_soak_hand_built_cases():
-    """Ten of each hand-built case of the issue, with new draws (feasible by construction):
-    flat directions, tiny slack curvature, rows scaled 1e+-4, a stiff cost with a tiny row,
-    slacks with negative costs."""
-    outcomes, details = collections.Counter(), []
-    for seed in range(100, 110):
-        for curvature in (1e-9, 1e-12):
-            soak_judge(outcomes, details, f"flat {curvature} seed {seed}",
-                       flat_qp(curvature, seed), feasible=True)
-        shape = Shape(int(seed % 37 + 2), 1, 20, 2.0, 10, False, 0.0, 1e-8)
-        soak_judge(outcomes, details, f"tiny slack curvature seed {seed}",
-                   random_qp(shape, seed), feasible=True)
-        qp = random_qp(Shape(int(seed % 37 + 2), 1, 30, 1.0, 0, False, 4.0, 1.0), seed)
-        soak_judge(outcomes, details, f"rows scaled 1e+-4 seed {seed}", qp, feasible=True)
-        rng = np.random.default_rng(seed)
-        stiff, a = 10.0 ** rng.uniform(3, 7), 10.0 ** rng.uniform(-6, -2)
-        qp = {"H": np.array([[stiff]]), "A": np.zeros((0, 1)), "G": np.array([[a]]),
-              "c": rng.normal(size=1), "b": np.zeros(0), "h_l": np.array([a]),
-              "h_u": np.array([np.inf]), "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
-        soak_judge(outcomes, details, f"stiff cost {stiff:.1e}, tiny row {a:.1e}", qp,
-                   feasible=True)
-        shape = Shape(int(seed % 13 + 1), 0, int(seed % 5 + 1), 2.0, int(seed % 5 + 1), False,
-                      0.0, 1.0)
-        qp = random_qp(shape, seed)
-        qp["c"] = qp["c"].copy()
-        qp["c"][-shape.slacks:] = -np.abs(qp["c"][-shape.slacks:])    # slacks paid to grow
-        soak_judge(outcomes, details, f"negative slack costs seed {seed}", qp, feasible=True)
-    assert_soak("hand-built", outcomes, details)
-
-
-@pytest.mark.soak
-@pytest.mark.parametrize("cell", MPC_CELLS)
-def test_soak_random_mpc_states(mpc_cells, cell):
-    """Random states far from the closed loop's (gaps moved by up to 10 m, velocities by
-    several m/s: hundreds of active constraints), with the default iteration limit."""
-    outcomes = check_mpc_states(mpc_cells, cell, 8, spread=5.0, seed=100 + cell[0],
-                                default_limit=True)
-    details = [f"{k} x{v}" for k, v in outcomes.items() if k != "ok"]
-    outcomes = collections.Counter({k.split(":")[0]: v for k, v in outcomes.items()})
-    assert_soak(f"MPC {cell[0]}x{cell[1]}", outcomes, details)

@@ -697,6 +697,38 @@ def test_a_multiplier_a_refinement_leaves_wrong_signed_is_repaired_before_the_ne
     assert len(spoilt) >= 4 and sum(mid_run) >= 4, (len(spoilt), mid_run)
 
 
+
+def test_a_repair_that_recurs_mid_run_fails_the_solve_as_cycling(monkeypatch):
+    """A member whose multiplier reads wrong-signed after every refinement and that every
+    repair puts back (here: the repair drops nothing): the fourth repair of the same
+    constraint ends the solve as a numerical failure naming the cycle, not a run to the
+    iteration limit."""
+    Solve = qp_active_set_iterations.Solve
+    original_add = Solve.add
+    refined = [0]
+
+    def add_and_mark(self, p):
+        status = original_add(self, p)
+        self.stale = True                     # every step is followed by a refinement
+        return status
+
+    def refine(self):                         # a correction, then converged, in turn
+        refined[0] += 1
+        return refined[0] % 2 == 1
+
+    def wrong_sign(self):
+        z = np.zeros(self.qp.n_ids)
+        return (("member", 0) if self.W.size else None), -1.0, z
+
+    monkeypatch.setattr(Solve, "add", add_and_mark)
+    monkeypatch.setattr(Solve, "refine", refine)
+    monkeypatch.setattr(Solve, "wrong_sign", wrong_sign)
+    monkeypatch.setattr(Solve, "repair", lambda self, kind, which: setattr(self, "stale", True))
+    sol = das_solve(random_qp(Shape(20, 2, 30, 2.0, 0, False, 0.0, 1.0), 0), max_iter=500)
+    assert sol.status.startswith("numerical failure") and "the steps cycle" in sol.status, \
+        sol.status
+
+
 def test_residuals_refinement_cannot_reduce_fail_the_solve(monkeypatch):
     """The equality multipliers spoilt at the end and no correction possible: the residual
     check before returning finds stationarity off and the solve ends as a numerical failure,

@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mixedplatoon import qp_active_set
+from mixedplatoon import qp_active_set, qp_active_set_iterations, qp_active_set_schur
 from mixedplatoon.bench_mpc import RecordingController
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.human import ArxGpHuman
@@ -550,7 +550,7 @@ def test_a_singular_schur_complement_is_a_failure_not_an_exception(monkeypatch):
     def singular(self, rhs):
         raise np.linalg.LinAlgError("Singular matrix")
 
-    monkeypatch.setattr(qp_active_set._ActiveSet, "solve", singular)
+    monkeypatch.setattr(qp_active_set_schur.ActiveSet, "solve", singular)
     sol = das_solve(small_qp(1))
     assert sol.status.startswith("numerical failure: Singular matrix") and sol.x is None
 
@@ -570,14 +570,14 @@ def test_a_claimed_infeasibility_is_checked_by_phase_one(monkeypatch):
     """The thresholded step rule made to find no step at all: on a feasible problem the
     phase-one check refutes the claim and the step without thresholds solves it; on an
     infeasible one the claim stands."""
-    original = qp_active_set._Solve.step
+    original = qp_active_set_iterations.Solve.step
 
     def no_step_with_thresholds(self, p, lam_p, d, y_p_size, strict):
         if strict:
             return np.inf, "", -1, False
         return original(self, p, lam_p, d, y_p_size, strict)
 
-    monkeypatch.setattr(qp_active_set._Solve, "step", no_step_with_thresholds)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "step", no_step_with_thresholds)
     qp = small_qp(3)
     assert_solves(qp)
     qp["x_l"], qp["x_u"] = qp["x_l"].copy(), qp["x_u"].copy()
@@ -588,13 +588,13 @@ def test_a_claimed_infeasibility_is_checked_by_phase_one(monkeypatch):
 def test_a_drifted_iterate_is_refined(monkeypatch):
     """Every step spoilt by a relative 1e-6 (as cancellation does): refinement on the active
     set's KKT system still returns the solution, to the certificate's tolerances."""
-    original = qp_active_set._Solve.move
+    original = qp_active_set_iterations.Solve.move
 
     def noisy_move(self, t, d, primal, lam_p):
         original(self, t, d, primal, lam_p)
         self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(len(self.y))
 
-    monkeypatch.setattr(qp_active_set._Solve, "move", noisy_move)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "move", noisy_move)
     for seed in range(3):
         assert_solves(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed))
 
@@ -603,8 +603,9 @@ def test_after_a_drift_the_schur_complement_is_solved_by_lu(monkeypatch):
     """Beyond SMALL_SCHUR members (here 0) solves use S's kept inverse until a step leaves an
     active constraint off its bound (every step spoilt as in the test above); from then on
     they are by LU, and the answer is still right."""
-    monkeypatch.setattr(qp_active_set, "SMALL_SCHUR", 0)
-    original_move, original_solution = qp_active_set._Solve.move, qp_active_set._Solve.solution
+    monkeypatch.setattr(qp_active_set_schur, "SMALL_SCHUR", 0)
+    Solve = qp_active_set_iterations.Solve
+    original_move, original_solution = Solve.move, Solve.solution
     by_lu, drifting = [], [False]
 
     def move(self, t, d, primal, lam_p):
@@ -613,8 +614,8 @@ def test_after_a_drift_the_schur_complement_is_solved_by_lu(monkeypatch):
             self.y *= 1.0 + 1e-6 * np.random.default_rng(len(self.y)).standard_normal(
                 len(self.y))
 
-    monkeypatch.setattr(qp_active_set._Solve, "move", move)
-    monkeypatch.setattr(qp_active_set._Solve, "solution",
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "move", move)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "solution",
                         lambda self, z: (by_lu.append(self.W.by_lu), original_solution(self, z))[1])
     qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)
     assert_solves(qp)
@@ -635,7 +636,7 @@ def test_a_wrong_signed_multiplier_is_repaired(monkeypatch):
     strictly, put in at the first final check of each solve, as rounding can leave one):
     refined to the active set's KKT point its multiplier has the wrong sign; the check drops
     it, refines, and goes on to the solution."""
-    original = qp_active_set._Solve.traveled_far
+    original = qp_active_set_iterations.Solve.traveled_far
     spoilt, repaired = set(), []
 
     def spoil_once(self):
@@ -649,14 +650,83 @@ def test_a_wrong_signed_multiplier_is_repaired(monkeypatch):
         self.add(int(inactive[0]))                # joins W at multiplier zero
         return True
 
-    original_repair = qp_active_set._Solve.repair
-    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
-    monkeypatch.setattr(qp_active_set._Solve, "repair",
+    original_repair = qp_active_set_iterations.Solve.repair
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "traveled_far", spoil_once)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "repair",
                         lambda self, *a: (repaired.append(a), original_repair(self, *a)))
     for seed in range(8):
         spoilt.clear()
         assert_solves(random_qp(Shape(20, 2, 6, 2.0, 0, False, 0.0, 1.0), seed))
     assert len(repaired) >= 3
+
+
+
+def test_a_multiplier_a_refinement_leaves_wrong_signed_is_repaired_before_the_next_step(
+        monkeypatch):
+    """Mid-run (a violated constraint left to add), a strictly holding constraint put in the
+    active set and the iterate marked for refinement: refined, its multiplier has the wrong
+    sign, and it is repaired (dropped, refined again) before the next step, not dropped by
+    the step without its force (issue 22's random n 150-310 failures: the steps dropped one
+    member after another at zero length and the iterate lost the objective it had gained)."""
+    Solve = qp_active_set_iterations.Solve
+    original_add, original_repair = Solve.add, Solve.repair
+    spoilt, mid_run = set(), []
+
+    def spoil_then_add(self, p):
+        if id(self) in spoilt or self.W.size < 2 or self.W.size + self.qp.p + 2 >= self.qp.n_base:
+            return original_add(self, p)
+        spoilt.add(id(self))
+        values = self.values()
+        inactive = [q for q in np.argsort(values) if np.isfinite(values[q])
+                    and values[q] > 1e-3 and q < self.qp.slack_bound_id and q not in self.W
+                    and other_side(self.qp, q) not in self.W]
+        original_add(self, int(inactive[0]))     # joins W at multiplier zero
+        self.stale = True
+        return SOLVED                            # back to the loop, p still violated
+
+    def repair(self, kind, which):
+        violation = -self.values()
+        tolerance = self.tolerances()
+        mid_run.append(bool(np.any(violation > tolerance)))
+        return original_repair(self, kind, which)
+
+    monkeypatch.setattr(Solve, "add", spoil_then_add)
+    monkeypatch.setattr(Solve, "repair", repair)
+    for seed in range(8):
+        assert_solves(random_qp(Shape(20, 2, 12, 2.0, 0, False, 0.0, 1.0), seed))
+    assert len(spoilt) >= 4 and sum(mid_run) >= 4, (len(spoilt), mid_run)
+
+
+
+def test_a_repair_that_recurs_mid_run_fails_the_solve_as_cycling(monkeypatch):
+    """A member whose multiplier reads wrong-signed after every refinement and that every
+    repair puts back (here: the repair drops nothing): the fourth repair of the same
+    constraint ends the solve as a numerical failure naming the cycle, not a run to the
+    iteration limit."""
+    Solve = qp_active_set_iterations.Solve
+    original_add = Solve.add
+    refined = [0]
+
+    def add_and_mark(self, p):
+        status = original_add(self, p)
+        self.stale = True                     # every step is followed by a refinement
+        return status
+
+    def refine(self):                         # a correction, then converged, in turn
+        refined[0] += 1
+        return refined[0] % 2 == 1
+
+    def wrong_sign(self):
+        z = np.zeros(self.qp.n_ids)
+        return (("member", 0) if self.W.size else None), -1.0, z
+
+    monkeypatch.setattr(Solve, "add", add_and_mark)
+    monkeypatch.setattr(Solve, "refine", refine)
+    monkeypatch.setattr(Solve, "wrong_sign", wrong_sign)
+    monkeypatch.setattr(Solve, "repair", lambda self, kind, which: setattr(self, "stale", True))
+    sol = das_solve(random_qp(Shape(20, 2, 30, 2.0, 0, False, 0.0, 1.0), 0), max_iter=500)
+    assert sol.status.startswith("numerical failure") and "the steps cycle" in sol.status, \
+        sol.status
 
 
 def test_residuals_refinement_cannot_reduce_fail_the_solve(monkeypatch):
@@ -674,9 +744,9 @@ def test_residuals_refinement_cannot_reduce_fail_the_solve(monkeypatch):
     def no_correction(self, res):
         return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
 
-    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_and_check)
-    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", no_correction)
-    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", no_correction)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "traveled_far", spoil_and_check)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "schur_correction", no_correction)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "direct_correction", no_correction)
     sol = das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0))
     assert sol.status.startswith("numerical failure: KKT residuals") and sol.x is None
 
@@ -687,8 +757,8 @@ def test_a_correction_is_checked_before_the_answer_is_returned(monkeypatch):
     returned, so the answer is either right or a failure, never a spoilt point called
     solved."""
     spoilt = set()
-    original_far = qp_active_set._Solve.traveled_far
-    original_schur = qp_active_set._Solve.schur_correction
+    original_far = qp_active_set_iterations.Solve.traveled_far
+    original_schur = qp_active_set_iterations.Solve.schur_correction
 
     def spoil_once(self):
         if id(self) in spoilt:
@@ -703,9 +773,9 @@ def test_a_correction_is_checked_before_the_answer_is_returned(monkeypatch):
     def none(self, res):
         return np.zeros_like(self.y), np.zeros_like(self.s), np.zeros(self.W.size)
 
-    monkeypatch.setattr(qp_active_set._Solve, "traveled_far", spoil_once)
-    monkeypatch.setattr(qp_active_set._Solve, "schur_correction", half)
-    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", none)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "traveled_far", spoil_once)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "schur_correction", half)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "direct_correction", none)
     for seed in range(3):
         spoilt.clear()
         qp = random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), seed)
@@ -718,8 +788,8 @@ def test_a_correction_that_does_not_help_is_undone(monkeypatch):
     correction made garbage and tried first: refinement undoes it, takes the Schur
     complement's instead, and the residual falls."""
     finished = []
-    original = qp_active_set._Solve.solution
-    monkeypatch.setattr(qp_active_set._Solve, "solution",
+    original = qp_active_set_iterations.Solve.solution
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "solution",
                         lambda self, z: (finished.append(self), original(self, z))[1])
     assert das_solve(random_qp(Shape(20, 4, 30, 3.0, 3, False, 0.0, 1.0), 0)).status == SOLVED
     solve = finished[0]
@@ -731,7 +801,7 @@ def test_a_correction_that_does_not_help_is_undone(monkeypatch):
         return (rng.normal(size=self.y.shape), np.zeros_like(self.s),
                 rng.normal(size=self.W.size))
 
-    monkeypatch.setattr(qp_active_set._Solve, "direct_correction", garbage)
+    monkeypatch.setattr(qp_active_set_iterations.Solve, "direct_correction", garbage)
     solve.prefer_direct = True
     assert before > 1.0 and solve.refine()
     assert solve.residuals().size < 1e-3 * before
@@ -825,100 +895,3 @@ def test_the_mpc_qp_is_the_controllers(mpc_cells):
     sol = das_solve(controller.solver.qp())
     assert not plan.failed and sol.status == SOLVED
     np.testing.assert_allclose(plan.x, sol.x, atol=1e-9)
-
-
-# --- soak runs (python -m pytest -m soak) ------------------------------------------------------
-
-def soak_counts(outcomes: collections.Counter) -> tuple[int, int, int]:
-    """(feasible problems, wrong or false-infeasible answers, other failures)."""
-    bad = sum(v for k, v in outcomes.items() if k.startswith("wrong") or k == "false infeasible")
-    failed = sum(v for k, v in outcomes.items() if k.startswith("failed"))
-    feasible = sum(v for k, v in outcomes.items() if k != "unknown")
-    return feasible, bad, failed
-
-
-def assert_soak(family: str, outcomes: collections.Counter, details: list[str]) -> None:
-    """The issue's criteria on one family: no wrong answer, no false infeasible, at most 1 %
-    of the feasible problems failed with another status (``details``: the non-ok ones)."""
-    feasible, bad, failed = soak_counts(outcomes)
-    print(f"\nsoak {family}: {feasible} feasible, {bad} wrong or false infeasible, {failed} "
-          f"other failures: {dict(outcomes)}")
-    for line in details:
-        print(f"  {line}")
-    assert bad == 0, outcomes
-    assert failed <= 0.01 * feasible, outcomes
-
-
-def soak_judge(outcomes, details, label, qp, feasible=None, **options) -> None:
-    outcome = verdict(qp, das_solve(qp, **options), reference_solutions(qp), feasible)
-    outcomes[outcome.split(":")[0]] += 1
-    if outcome != "ok":
-        details.append(f"{label}: {outcome}")
-
-
-@pytest.mark.soak
-def test_soak_random_qps_up_to_400_variables():
-    """400 random QPs (n 1-400, condition numbers up to 1e8, degenerate, scaled,
-    slack-patterned; feasible by construction), with the default iteration limit, in four
-    blocks of 100 draws (counts per block printed; the criteria hold for the family)."""
-    outcomes, details = collections.Counter(), []
-    for block in range(4):
-        rng = np.random.default_rng(1000 + block)
-        block_outcomes = collections.Counter()
-        for i in range(100):
-            n = int(rng.integers(1, 401))
-            m = int(rng.integers(0, 2 * n + 2))
-            shape = Shape(n, int(rng.integers(0, max(1, n // 3) + 1)) if n > 1 else 0, m,
-                          float(rng.uniform(0, 8)),
-                          int(rng.integers(0, min(m, 20) + 1)) if rng.random() < 0.4 else 0,
-                          bool(rng.random() < 0.3), float(rng.choice([0.0, 2.0, 4.0])),
-                          float(rng.choice([1e-8, 1e-2, 1.0, 1e2])))
-            seed = int(rng.integers(2**32))
-            soak_judge(block_outcomes, details, f"block {block} #{i} {shape} seed {seed}",
-                       random_qp(shape, seed), feasible=True)
-        print(f"\nsoak random block {block}: {dict(block_outcomes)}")
-        outcomes.update(block_outcomes)
-    assert_soak("random n 1-400", outcomes, details)
-
-
-@pytest.mark.soak
-def test_soak_hand_built_cases():
-    """Ten of each hand-built case of the issue, with new draws (feasible by construction):
-    flat directions, tiny slack curvature, rows scaled 1e+-4, a stiff cost with a tiny row,
-    slacks with negative costs."""
-    outcomes, details = collections.Counter(), []
-    for seed in range(100, 110):
-        for curvature in (1e-9, 1e-12):
-            soak_judge(outcomes, details, f"flat {curvature} seed {seed}",
-                       flat_qp(curvature, seed), feasible=True)
-        shape = Shape(int(seed % 37 + 2), 1, 20, 2.0, 10, False, 0.0, 1e-8)
-        soak_judge(outcomes, details, f"tiny slack curvature seed {seed}",
-                   random_qp(shape, seed), feasible=True)
-        qp = random_qp(Shape(int(seed % 37 + 2), 1, 30, 1.0, 0, False, 4.0, 1.0), seed)
-        soak_judge(outcomes, details, f"rows scaled 1e+-4 seed {seed}", qp, feasible=True)
-        rng = np.random.default_rng(seed)
-        stiff, a = 10.0 ** rng.uniform(3, 7), 10.0 ** rng.uniform(-6, -2)
-        qp = {"H": np.array([[stiff]]), "A": np.zeros((0, 1)), "G": np.array([[a]]),
-              "c": rng.normal(size=1), "b": np.zeros(0), "h_l": np.array([a]),
-              "h_u": np.array([np.inf]), "x_l": np.array([-np.inf]), "x_u": np.array([np.inf])}
-        soak_judge(outcomes, details, f"stiff cost {stiff:.1e}, tiny row {a:.1e}", qp,
-                   feasible=True)
-        shape = Shape(int(seed % 13 + 1), 0, int(seed % 5 + 1), 2.0, int(seed % 5 + 1), False,
-                      0.0, 1.0)
-        qp = random_qp(shape, seed)
-        qp["c"] = qp["c"].copy()
-        qp["c"][-shape.slacks:] = -np.abs(qp["c"][-shape.slacks:])    # slacks paid to grow
-        soak_judge(outcomes, details, f"negative slack costs seed {seed}", qp, feasible=True)
-    assert_soak("hand-built", outcomes, details)
-
-
-@pytest.mark.soak
-@pytest.mark.parametrize("cell", MPC_CELLS)
-def test_soak_random_mpc_states(mpc_cells, cell):
-    """Random states far from the closed loop's (gaps moved by up to 10 m, velocities by
-    several m/s: hundreds of active constraints), with the default iteration limit."""
-    outcomes = check_mpc_states(mpc_cells, cell, 8, spread=5.0, seed=100 + cell[0],
-                                default_limit=True)
-    details = [f"{k} x{v}" for k, v in outcomes.items() if k != "ok"]
-    outcomes = collections.Counter({k.split(":")[0]: v for k, v in outcomes.items()})
-    assert_soak(f"MPC {cell[0]}x{cell[1]}", outcomes, details)

@@ -25,7 +25,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
                "gp_exact", "gp_sparse", "gp_reference", "gp_export", "gp_predict",
                "constant_mean_gp", "car_following", "conformal", "evaluate"),
     "control": ("mpc", "mpc_problem", "mpc_records", "mpc_lanes", "qp_condensed", "qp_sparse",
-                "qp_native", "qp_active_set"),
+                "qp_native", "qp_active_set", "qp_active_set_form", "qp_active_set_schur",
+                "qp_active_set_iterations", "qp_active_set_refine", "qp_active_set_phase_one"),
     "sim": ("platoon", "human", "simulation", "metrics", "timing", "mc_loop"),
     "studies": ("closed_loop", "closed_loop_tables", "closed_loop_plots", "bench_mpc",
                 "sensitivity", "scaling", "calibration", "calibrate_plant",
@@ -63,7 +64,7 @@ def package_imports(path: Path) -> list[tuple[str, int]]:
 def upward_imports(level: dict[str, int]) -> list[str]:
     """Every import from a higher layer than the importing module's, as a sentence."""
     problems = []
-    for module in package_modules():
+    for module in (m for m in package_modules() if m in level):   # unmapped: the test above
         for imported, line in package_imports(PACKAGE / f"{module}.py"):
             if imported in level and level[imported] > level[module]:
                 problems.append(f"src/mixedplatoon/{module}.py:{line} ({NAMES[level[module]]}) "

@@ -80,7 +80,7 @@ def test_plant_is_arx_plus_gp_mean_on_its_own_arx_history(gps):
     v_last = np.concatenate([np.full(4, 5.0), np.random.default_rng(0).uniform(0, 20, 30)])
     v_arx, v_hv = np.full(34, 3.0), np.full(34, 3.0)
     for k in range(3, 33):
-        v_hv[k + 1] = plant.advance(v_last[k])
+        v_hv[k + 1] = plant.advance(v_last[k], 30.0)
         v_arx[k + 1] = (-np.dot(ARX.c, v_arx[k - 3:k + 1][::-1])
                         + np.dot(ARX.b, v_last[k - 3:k + 1][::-1]))
         mean, _ = exact.predict(np.array([[v_hv[k], v_last[k]]]))
@@ -249,8 +249,8 @@ class NoisyPlant:
     rng: np.random.Generator
     v_mps: float = 0.0
 
-    def advance(self, v_last_mps):
-        self.v_mps = self.arx_plant.advance(v_last_mps) + 0.3 * self.rng.standard_normal()
+    def advance(self, v_last_mps, gap_m):
+        self.v_mps = self.arx_plant.advance(v_last_mps, gap_m) + 0.3 * self.rng.standard_normal()
         return self.v_mps
 
 

@@ -110,7 +110,7 @@ def test_a_plant_draws_the_same_numbers_whatever_the_loop_does(gps, grid):
             rng = np.random.default_rng(11)
             plant = human.start(10.0, 10.0, rng)
             for v in v_last:
-                plant.advance(float(v))
+                plant.advance(float(v), 30.0)
             states.append(rng.bit_generator.state["state"]["state"])
         assert states[0] == states[1]
 
@@ -122,7 +122,7 @@ def test_residual_replay_adds_whole_blocks_of_the_residuals():
     seqs = (100.0 + np.arange(10.0), 200.0 + np.arange(4.0))
     human = ResidualReplayHuman(zero_arx, seqs, 3, None)
     plant = human.start(0.0, 0.0, np.random.default_rng(2))
-    v = np.array([plant.advance(0.0) for _ in range(300)]).reshape(-1, 3)
+    v = np.array([plant.advance(0.0, 30.0) for _ in range(300)]).reshape(-1, 3)
     assert np.all(np.diff(v, axis=1) == 1.0)
     starts = set(v[:, 0])
     assert starts <= {100.0 + i for i in range(8)} | {200.0, 201.0}

@@ -3,7 +3,10 @@
 A :class:`HumanModel` makes the :class:`Plant` of one run: the plant owns its state (its
 velocity and the ARX's own history) and the random generator it is given, so a run is
 reproducible from its seed and the loop knows nothing of how the human works. The closed loop
-calls :meth:`Plant.advance` once per loop step with the last AV's velocity. The Monte Carlo
+calls :meth:`Plant.advance` once per loop step with the last AV's velocity and the HV gap (the
+last AV's position minus the HV's) at that step: the humans of this module use the velocity
+only, a car-following human (:mod:`mixedplatoon.idm_human`, :mod:`mixedplatoon.sumo_human`)
+both. The Monte Carlo
 steps many runs together: :func:`start_lanes` makes their plants as one :class:`PlantLanes`
 (the humans of this module vectorise their lanes; any other human gets one plant per lane).
 Every plant of this module is its human's lanes, a single run being one lane
@@ -39,9 +42,9 @@ class Plant(Protocol):
     v_mps: float
     """The HV's velocity at the current step (m/s)."""
 
-    def advance(self, v_last_mps: float) -> float:
-        """One loop step: given the last AV's velocity at step k, the HV's velocity at k+1
-        (which becomes :attr:`v_mps`)."""
+    def advance(self, v_last_mps: float, gap_m: float) -> float:
+        """One loop step: given the last AV's velocity and the HV gap (m) at step k, the HV's
+        velocity at k+1 (which becomes :attr:`v_mps`)."""
 
 
 class PlantLanes(Protocol):
@@ -50,9 +53,10 @@ class PlantLanes(Protocol):
     v_mps: np.ndarray
     """The HVs' velocities at the current step (m/s), one per lane."""
 
-    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
-        """One loop step of every lane: given the last AVs' velocities at step k (one per
-        lane), write the HVs' velocities at k+1 into ``out`` (they become :attr:`v_mps`)."""
+    def advance(self, v_last_mps: np.ndarray, gap_m: np.ndarray, out: np.ndarray) -> None:
+        """One loop step of every lane: given the last AVs' velocities and the HV gaps (m) at
+        step k (one per lane), write the HVs' velocities at k+1 into ``out`` (they become
+        :attr:`v_mps`)."""
 
 
 class HumanModel(Protocol):
@@ -84,9 +88,10 @@ class EachPlant:
     def v_mps(self) -> np.ndarray:
         return np.array([plant.v_mps for plant in self.plants], dtype=np.float64)
 
-    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
-        for lane, (plant, v_last) in enumerate(zip(self.plants, v_last_mps.tolist())):
-            out[lane] = plant.advance(v_last)
+    def advance(self, v_last_mps: np.ndarray, gap_m: np.ndarray, out: np.ndarray) -> None:
+        for lane, (plant, v_last, gap) in enumerate(zip(self.plants, v_last_mps.tolist(),
+                                                         gap_m.tolist())):
+            out[lane] = plant.advance(v_last, gap)
 
 
 class OneLane:
@@ -94,15 +99,15 @@ class OneLane:
 
     def __init__(self, lanes: PlantLanes):
         self.lanes = lanes
-        self._v_last, self._out = np.zeros(1), np.zeros(1)
+        self._v_last, self._gap, self._out = np.zeros(1), np.zeros(1), np.zeros(1)
 
     @property
     def v_mps(self) -> float:
         return float(self.lanes.v_mps[0])
 
-    def advance(self, v_last_mps: float) -> float:
-        self._v_last[0] = v_last_mps
-        self.lanes.advance(self._v_last, self._out)
+    def advance(self, v_last_mps: float, gap_m: float) -> float:
+        self._v_last[0], self._gap[0] = v_last_mps, gap_m
+        self.lanes.advance(self._v_last, self._gap, self._out)
         return float(self._out[0])
 
 
@@ -182,7 +187,7 @@ class ArxGpLanes(ArxLanes):
         super().__init__(model.arx, n, v0_hv_mps, v0_last_mps)
         self.model, self._mean = model, np.empty(n)
 
-    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+    def advance(self, v_last_mps: np.ndarray, gap_m: np.ndarray, out: np.ndarray) -> None:
         v_arx = self.arx_step(v_last_mps)
         for lane, (v, v_last) in enumerate(zip(self.v_mps.tolist(), v_last_mps.tolist())):
             self._mean[lane] = self.model.gp_mean(v, v_last)
@@ -396,7 +401,7 @@ class GpSampleLanes(ArxLanes):
         self.model, self.rngs = model, rngs
         self._z, self._std = np.empty(len(rngs)), np.empty(len(rngs))
 
-    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+    def advance(self, v_last_mps: np.ndarray, gap_m: np.ndarray, out: np.ndarray) -> None:
         m, z, std = self.model, self._z, self._std
         for lane, rng in enumerate(self.rngs):
             z[lane] = rng.standard_normal()
@@ -473,7 +478,7 @@ class ResidualReplayLanes(ArxLanes):
         self.positions = [0] * len(rngs)
         self._residual = np.empty(len(rngs))
 
-    def advance(self, v_last_mps: np.ndarray, out: np.ndarray) -> None:
+    def advance(self, v_last_mps: np.ndarray, gap_m: np.ndarray, out: np.ndarray) -> None:
         m, blocks, positions = self.model, self.blocks, self.positions
         for lane, rng in enumerate(self.rngs):
             if positions[lane] == len(blocks[lane]):

@@ -5,11 +5,11 @@ side by side, :func:`simulate_lockstep`); :func:`simulate` runs one. Per step k 
 measures every position and AV velocity at k, and the HV velocity ``hv_velocity_delay_steps``
 steps late (the published loop hands its MPC the HV velocity of the previous step); the first
 planned acceleration is applied to the AVs (double integrators, eq. 9), and the human plant
-(:mod:`mixedplatoon.human`) advances on the last AV's velocity. Before ``t = 0`` every vehicle
-is taken to have held its initial velocity. Step time (``step_s``) is the controller's work per
-step measured with ``time.perf_counter``: the solve, then the plan's rollout, checks and
-(GP-MPC) the sparse GP at the plan's points, whose mean and spread are the next step's GP
-parameters.
+(:mod:`mixedplatoon.human`) advances on the last AV's velocity and the HV gap. Before ``t = 0``
+every vehicle is taken to have held its initial velocity. Step time (``step_s``) is the
+controller's work per step measured with ``time.perf_counter``: the solve, then the plan's
+rollout, checks and (GP-MPC) the sparse GP at the plan's points, whose mean and spread are the
+next step's GP parameters.
 
 The loop's states, the measurement (:func:`measurement` defines it; the loop reads it as
 views) and the step's dynamics are :class:`PlatoonLanes`, for one run or for many stepped
@@ -144,7 +144,7 @@ class PlatoonLanes:
     :attr:`pad` samples of the values before t = 0, so that every history the controller
     measures is a view (:meth:`measurement`, :meth:`measured`). :meth:`advance` applies a
     step: the AVs are double integrators (eq. 9), the human plant advances on the last AV's
-    velocity. A single run is one lane (:func:`closed_loop_steps`).
+    velocity and the HV gap at step k. A single run is one lane (:func:`closed_loop_steps`).
     """
 
     def __init__(self, scenario: Scenario, settings: MpcSettings, loop: LoopSettings, n: int):
@@ -161,7 +161,7 @@ class PlatoonLanes:
         self.p_av, self.v_av = np.empty((K + 1, n, M)), np.empty((K + 1, n, M))
         self.a_av, self.p_hv = np.empty((K, n, M)), np.empty((K + 1, n))
         self.v_hv_pad, self.v_last_pad = np.empty((K + 1 + pad, n)), np.empty((K + 1 + pad, n))
-        self._scratch = np.empty((n, M))
+        self._scratch, self._gap = np.empty((n, M)), np.empty(n)
 
     def start(self) -> None:
         """Every lane at the scenario's initial state, having held it before t = 0."""
@@ -197,7 +197,8 @@ class PlatoonLanes:
         np.add(p_av[k], np.multiply(T, v_av[k], out=tmp), out=p_av[k + 1])
         np.add(self.p_hv[k], np.multiply(T, hv[k + pad], out=tmp[:, 0]), out=self.p_hv[k + 1])
         self.v_last_pad[k + pad] = v_av[k, :, -1]
-        plants.advance(self.v_last_pad[k + pad], hv[k + 1 + pad])
+        np.subtract(p_av[k, :, -1], self.p_hv[k], out=self._gap)
+        plants.advance(self.v_last_pad[k + pad], self._gap, hv[k + 1 + pad])
 
     def lane(self, name: str, lane: int) -> np.ndarray:
         """Lane ``lane``'s samples of array ``name`` (``p_av``, ``v_av``, ``a_av``, ``p_hv``,

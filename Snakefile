@@ -26,6 +26,7 @@ include: "workflow/rules/generalisation.smk"
 include: "workflow/rules/published.smk"
 include: "workflow/rules/scaling.smk"
 include: "workflow/rules/monte_carlo.smk"
+include: "workflow/rules/sumo.smk"
 # Stage rule files go above this line; report.smk reads their targets and stays last.
 include: "workflow/rules/report.smk"
 

@@ -413,3 +413,18 @@ monte_carlo:
       drivers: {g1: YN}             # per dataset; a dataset without one does not run it
       include_noise: controller
       grid: *std_grid
+    sumo_idm: {}                    # SUMO's IDM, the pooled fit of identify/car_following.json
+    sumo_krauss:                    # SUMO's default Krauss model (accel 2.6, decel 4.5, tau 1)
+      sigma: 0.5                    # driver imperfection, 0 .. 1 (SUMO's default 0.5)
+      max_speed_mps: 36.0           # its maxSpeed (desired speed on the free road)
+
+# --- SUMO as the simulated human (issue 23; docs/sumo.md) -------------------------------------
+# The humans sumo_idm and sumo_krauss: the HV is a SUMO vehicle (libsumo in process), the last AV
+# a SUMO vehicle put at the loop's gap ahead of it every step; one straight single-lane road
+# per job; SUMO's step = control.dt_s, --seed = the run's seed, --step-method.ballistic.
+sumo:
+  road_length_m: 50000.0            # the road (netconvert); longer than any run drives
+  speed_limit_mps: 50.0             # its speed limit, above every desired speed
+  leader_length_m: 0.0              # taken off the loop's gap: the net gap SUMO's HV sees
+  emergency_decel_mps2: 9.0         # the IDM HV's emergencyDecel (SUMO's default)
+  check: {scenario: stress_braking, controller: gpmpc}   # the cross-check's AV trajectory

@@ -20,7 +20,9 @@ from mixedplatoon.mc_residuals import residual_lengths
 from mixedplatoon.mpc_problem import P_DEF_EXPECTED, valid_p_def
 
 #: The Monte Carlo's humans (config ``monte_carlo.humans``).
-HUMANS = ("gp_sample", "residual_replay", "other_driver")
+HUMANS = ("gp_sample", "residual_replay", "other_driver", "sumo_idm", "sumo_krauss")
+#: Humans simulated by SUMO (:mod:`mixedplatoon.sumo_human`; their entries get config ``sumo``).
+SUMO_HUMANS = ("sumo_idm", "sumo_krauss")
 #: Humans that draw from a GP's predictive distribution (they need a std table).
 GP_HUMANS = ("gp_sample", "other_driver")
 #: What a cell is for: the headline cells, the rest of the p_def sweep, the other humans on the
@@ -129,6 +131,8 @@ def human_entry(config: Mapping[str, Any], variant: str, name: str) -> dict[str,
     ``include_noise: controller`` becomes the variant's ``control.gp_include_noise`` (the
     human then draws from the predictive distribution the controller assumes)."""
     entry = {"name": name, **config["monte_carlo"]["humans"][name]}
+    if name in SUMO_HUMANS:
+        entry["sumo"] = {k: v for k, v in config["sumo"].items() if k != "check"}
     if entry.get("include_noise") == "controller":
         from mixedplatoon.config import stage_params
 

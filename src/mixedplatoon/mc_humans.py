@@ -9,11 +9,17 @@
   (trained on driver D's logs only) as the plant, while the controller has the ARX and sparse GP
   of split ``lodo_<D>`` (trained on the other drivers' logs); D per dataset
   (``drivers.<dataset>``, :func:`mixedplatoon.mc_cells.other_driver`), a dataset without one
-  does not run it.
+  does not run it;
+- ``sumo_idm``, ``sumo_krauss``: SUMO's IDM (the pooled fit of ``identify/car_following.json``)
+  and SUMO's Krauss model with driver imperfection ``sigma``
+  (:class:`~mixedplatoon.sumo_human.SumoHuman`); the ``prepare`` job writes the HV's vType and
+  the road (:func:`sumo_record`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -21,7 +27,7 @@ from typing import Any
 from mixedplatoon.artifacts import open_npz
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.human import GpSampleHuman, PredictiveStdGrid, ResidualReplayHuman
-from mixedplatoon.mc_cells import GP_HUMANS, HUMANS
+from mixedplatoon.mc_cells import GP_HUMANS, HUMANS, SUMO_HUMANS
 
 
 def make_human(human: Mapping[str, Any], plant_arx: ArxModel, plant_gp, human_data: Path,
@@ -44,5 +50,34 @@ def make_human(human: Mapping[str, Any], plant_arx: ArxModel, plant_gp, human_da
             ids = [str(i) for i in data["log_ids"]]
             residuals = tuple(data[f"residual_{i}"] for i in range(len(ids)))
         return ResidualReplayHuman(plant_arx, residuals, int(human["block_steps"]), v_min_mps)
+    if name in SUMO_HUMANS:
+        from mixedplatoon.sumo_human import SumoHuman
+
+        with open_npz(human_data, "SUMO human (.npz)", "prepare_safety_human",
+                      ["record"]) as data:
+            record = json.loads(str(data["record"]))
+        road = record["sumo"]
+        return SumoHuman(name, record["vtype"], float(record["dt_s"]),
+                         float(road["road_length_m"]), float(road["speed_limit_mps"]),
+                         float(road["leader_length_m"]))
     raise ValueError(f"human {name!r}: expected one of {HUMANS}")
+
+
+def sumo_record(human: Mapping[str, Any], dt_s: float, car_following: Path | None) -> dict:
+    """What a SUMO human's ``prepare`` job writes: the HV's vType attributes (``sumo_idm``: the
+    pooled IDM fit read from ``car_following``), the step and the road (config ``sumo``)."""
+    from mixedplatoon.sumo_human import idm_vtype, krauss_vtype, read_idm_parameters
+
+    road = human["sumo"]
+    if human["name"] == "sumo_idm":
+        if car_following is None:
+            raise ValueError("human 'sumo_idm' needs identify/car_following.json "
+                             "(--car-following)")
+        idm = read_idm_parameters(car_following)
+        vtype = idm_vtype(idm, dt_s, float(road["emergency_decel_mps2"]))
+        extra = {"idm": dataclasses.asdict(idm)}
+    else:
+        vtype = krauss_vtype(float(human["sigma"]), float(human["max_speed_mps"]))
+        extra = {}
+    return {"vtype": vtype, "dt_s": float(dt_s), "sumo": dict(road), **extra}
 

@@ -102,10 +102,12 @@ class LeanLoop:
         return self.run_lanes(human, [seed])[0]
 
     def run_many(self, human, seeds: Sequence[int]) -> list[dict[str, Any]]:
-        """The rows of ``seeds`` (in order), :attr:`lanes` runs at a time."""
+        """The rows of ``seeds`` (in order), :attr:`lanes` runs at a time (at most the
+        human's ``max_lanes``: a SUMO human runs one at a time)."""
         seeds = [int(seed) for seed in seeds]
-        return [row for first in range(0, len(seeds), self.lanes)
-                for row in self.run_lanes(human, seeds[first:first + self.lanes])]
+        width = min(self.lanes, getattr(human, "max_lanes", self.lanes))
+        return [row for first in range(0, len(seeds), width)
+                for row in self.run_lanes(human, seeds[first:first + width])]
 
     def run_lanes(self, human, seeds: Sequence[int]) -> list[dict[str, Any]]:
         """The runs of ``seeds`` stepped together (one lane each, at most :attr:`lanes`), each

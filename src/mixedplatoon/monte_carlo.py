@@ -47,8 +47,8 @@ from mixedplatoon.artifacts import read_csv, read_json
 from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.human import PredictiveStdGrid
-from mixedplatoon.mc_cells import GP_HUMANS, HUMANS
-from mixedplatoon.mc_humans import make_human
+from mixedplatoon.mc_cells import GP_HUMANS, HUMANS, SUMO_HUMANS
+from mixedplatoon.mc_humans import make_human, sumo_record
 from mixedplatoon.mc_loop import LeanLoop, run_seeds, write_rows
 from mixedplatoon.mc_residuals import replay_residuals
 from mixedplatoon.platoon import Scenario
@@ -58,8 +58,9 @@ from mixedplatoon.speed_index import measure as measure_speed_index
 
 
 def prepare(args) -> int:
-    """A human's data, once per variant: the std table of the plant's exact GP (GP humans), or
-    the residual sequences of the test logs (``residual_replay``)."""
+    """A human's data, once per variant: the std table of the plant's exact GP (GP humans), the
+    residual sequences of the test logs (``residual_replay``), or a SUMO human's vType and road
+    (SUMO humans; SUMO is started once here, so a failed start fails this job)."""
     human = json.loads(args.human)
     name = human["name"]
     out_dir = Path(args.out_dir)
@@ -107,6 +108,20 @@ def prepare(args) -> int:
                 "logs": {k: {"samples": len(r), "mean_mps": float(np.mean(r)),
                              "std_mps": float(np.std(r))} for k, r in residuals.items()}}
         inputs = [args.arx, *(Path(args.dataset) / f"{i}.csv" for i in args.logs)]
+    elif name in SUMO_HUMANS:
+        from mixedplatoon.sumo_human import SUMO_VERSION, SumoHuman, SumoSession
+
+        dt = float(json.loads(args.params)["dt_s"])
+        record = sumo_record(human, dt, args.car_following)
+        road = record["sumo"]
+        plant = SumoHuman(name, record["vtype"], dt, float(road["road_length_m"]),
+                          float(road["speed_limit_mps"]), float(road["leader_length_m"]))
+        plant.start(10.0, 10.0, np.random.default_rng(0))     # a failed start fails here
+        SumoSession.close()
+        with atomic_outputs(npz) as (tmp,), open(tmp, "wb") as handle:
+            np.savez(handle, record=np.array(json.dumps(record, sort_keys=True)))
+        info = {"human": name, "kind": "sumo", "sumo_version": SUMO_VERSION, **record}
+        inputs = [args.car_following] if args.car_following else []
     else:
         raise ValueError(f"human {name!r}: expected one of {HUMANS}")
     info["seconds"] = time.perf_counter() - started
@@ -148,7 +163,18 @@ def build_job(args) -> Job:
     plant_gp = GPPredictor.from_npz(args.plant_gp) if args.plant_gp else None
     human = make_human(json.loads(args.human), plant_arx, plant_gp, Path(args.human_data),
                        loop.plant_v_hv_min_mps)
+    human_dt = getattr(human, "dt_s", None)
+    if human_dt is not None and human_dt != float(params["dt_s"]):
+        raise ValueError(f"{args.human_data}: a SUMO human of step {human_dt} s, the loop's "
+                         f"dt_s is {params['dt_s']} s (rerun prepare)")
     return Job(LeanLoop(scenario, controller, loop), human, time.perf_counter() - started)
+
+
+def close_sumo() -> None:
+    """End this process's SUMO simulation, if a SUMO human started one."""
+    module = sys.modules.get("mixedplatoon.sumo_human")
+    if module is not None:
+        module.SumoSession.close()
 
 
 def batch(args) -> int:
@@ -161,6 +187,7 @@ def batch(args) -> int:
     gc.collect()
     gc.freeze()          # the objects of the build are never collected; runs make little cycles
     frame, seconds = run_seeds(job.loop, job.human, seeds)
+    close_sumo()
     out_dir = Path(args.out_dir)
     rows, run_json = out_dir / "rows.csv", out_dir / "run.json"
     write_rows(frame, rows)
@@ -226,7 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     prep.add_argument("--human", required=True, help='{"name": ..., <entry>} as JSON')
     prep.add_argument("--gp-exact", type=Path, help="GP humans: the plant's exact GP")
     prep.add_argument("--arx", type=Path, help="residual_replay: the variant's ARX")
-    prep.add_argument("--params", help="residual_replay: control parameters (JSON)")
+    prep.add_argument("--params", help="residual_replay, SUMO humans: control parameters (JSON)")
+    prep.add_argument("--car-following", type=Path, default=None,
+                      help="sumo_idm: identify/car_following.json (the pooled IDM fit)")
     prep.add_argument("--dataset", type=Path, help="residual_replay: the dataset folder")
     prep.add_argument("--logs", nargs="+", help="residual_replay: the test logs")
     prep.add_argument("--scoring", help="residual_replay: the GP stage's scoring")

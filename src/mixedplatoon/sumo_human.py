@@ -35,8 +35,11 @@ from __future__ import annotations
 import atexit
 import dataclasses
 import os
+import shutil
 import subprocess
+import sys
 import tempfile
+import weakref
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -51,6 +54,25 @@ EDGE, LANE, ROUTE = "road", "road_0", "straight"
 AV_ID, HV_ID = "av", "hv"
 AV_LENGTH_M = HV_LENGTH_M = 5.0      # SUMO needs a length; the loop's gap sets the distance
 START_M = 100.0                      # the HV's departure position on the road
+
+
+def read_idm_parameters(path: str | Path) -> IdmParameters:
+    """The pooled IDM fit of ``identify/car_following.json``: by
+    ``car_following.read_car_following(path, "idm")`` where the module has it, else from
+    ``record["pooled"]["idm"]`` (the fields of :class:`IdmParameters`)."""
+    from mixedplatoon import car_following
+    from mixedplatoon.artifacts import read_json
+
+    reader = getattr(car_following, "read_car_following", None)
+    if reader is not None:
+        return reader(path, "idm")
+    record = read_json(path, "car-following fits", "the car-following fit", ["pooled"])
+    fields = [f.name for f in dataclasses.fields(IdmParameters)]
+    entry = record["pooled"].get("idm") if isinstance(record["pooled"], dict) else None
+    if not isinstance(entry, dict) or any(f not in entry for f in fields[:-1]):
+        raise ValueError(f"{path}: pooled.idm must hold the IDM parameters {fields}; "
+                         f"got {entry!r}")
+    return IdmParameters(**{f: float(entry[f]) for f in fields if f in entry})
 
 
 class SumoStartError(RuntimeError):
@@ -129,23 +151,37 @@ class SumoSession:
 
     @classmethod
     def load(cls, args: Sequence[str], error_log: Path) -> None:
-        """(Re)start the simulation with ``args``; SUMO's errors go to ``error_log`` and into
-        the :class:`SumoStartError` raised when it fails."""
+        """(Re)start the simulation with ``args``. What SUMO prints meanwhile (on the process's
+        standard error, file descriptor 2) is caught in ``error_log``: passed on when the start
+        succeeds, the text of the :class:`SumoStartError` raised when it fails."""
         import libsumo
 
-        full = [*args, "--error-log", str(error_log)]
+        sys.stderr.flush()
+        saved = os.dup(2)
         try:
-            if cls._started:
-                libsumo.load(full)
-            else:
-                libsumo.start(["sumo", *full])
-                cls._started = True
-                atexit.register(cls.close)
-        except Exception as err:   # libsumo's TraCIException carries no text: SUMO's log has it
-            text = error_log.read_text().strip() if error_log.exists() else repr(err)
-            cls._started = False
-            raise SumoStartError(f"SUMO {SUMO_VERSION} did not start: sumo {' '.join(full)}"
-                                 f"\n{text}") from None
+            with open(error_log, "w+b") as log:
+                os.dup2(log.fileno(), 2)
+                try:
+                    if cls._started:
+                        libsumo.load(list(args))
+                    else:
+                        libsumo.start(["sumo", *args])
+                        cls._started = True
+                        atexit.register(cls.close)
+                    failed = None
+                except Exception as err:   # libsumo's exception has no text: stderr has it
+                    failed, cls._started = repr(err), False
+                finally:
+                    os.dup2(saved, 2)
+                log.seek(0)
+                text = log.read().decode(errors="replace").strip()
+        finally:
+            os.close(saved)
+        if failed is not None:
+            raise SumoStartError(f"SUMO {SUMO_VERSION} did not start: sumo {' '.join(args)}"
+                                 f"\n{text or failed}")
+        if text:
+            print(text, file=sys.stderr)
 
     @classmethod
     def close(cls) -> None:
@@ -183,6 +219,7 @@ class SumoHuman:
 
     def __post_init__(self):
         self.folder = Path(tempfile.mkdtemp(prefix="mixedplatoon_sumo_"))
+        weakref.finalize(self, shutil.rmtree, self.folder, True)      # the job's road, removed
         self.net = write_network(self.folder, self.road_length_m, self.speed_limit_mps)
         self._routes: dict[tuple[float, float], Path] = {}
 

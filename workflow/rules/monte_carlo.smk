@@ -14,6 +14,7 @@ from mixedplatoon.mc_cells import (
     CONTROLLER_SPLIT,
     GP_HUMANS,
     PLANT_SPLIT,
+    SUMO_HUMANS,
     active_humans,
     check_config,
     configured_cells,
@@ -33,6 +34,7 @@ SAFETY = RESULTS + "/{variant}/safety"
 SAFETY_BATCH = (
     SAFETY + "/{scenario}/batches/{mc_controller}_{mc_human}_p{mc_p_def}" "/batch{mc_batch}"
 )
+CAR_FOLLOWING = RESULTS + "/{variant}/identify/car_following.json"
 SAFETY_FIGURES = [
     f"safety_{kind}_{s}"
     for s in MC["scenarios"]
@@ -70,6 +72,10 @@ def mc_human_inputs(wildcards):
     logs (residual_replay)."""
     if wildcards.mc_human in GP_HUMANS:
         return {"gp_exact": f"{mc_split_dirs(wildcards)[1]}/gp/exact.npz"}
+    if wildcards.mc_human == "sumo_idm":
+        return {"car_following": CAR_FOLLOWING}
+    if wildcards.mc_human in SUMO_HUMANS:
+        return {}
     return {
         "arx": f"{RESULTS}/{wildcards.variant}/identify/arx.json",
         "logs": [f"{DATASET_DIR}/{i}.csv" for i in DATASET["test"]],
@@ -79,6 +85,10 @@ def mc_human_inputs(wildcards):
 def mc_prepare_options(wildcards, input):
     if wildcards.mc_human in GP_HUMANS:
         return f"--gp-exact {input.gp_exact}"
+    if wildcards.mc_human in SUMO_HUMANS:
+        dt = {"dt_s": stage_params(config, wildcards.variant, "control")["dt_s"]}
+        cf = f" --car-following {input.car_following}" if "car_following" in input.keys() else ""
+        return f"--params '{json.dumps(dt)}'" + cf
     loop = {k: stage_params(config, wildcards.variant, "control")[k] for k in LOOP_KEYS}
     scoring = stage_params(config, wildcards.variant, "gp")["scoring"]
     return (

@@ -85,6 +85,7 @@ properties:
     propertyNames: {pattern: "^[A-Za-z0-9_]+$"}
     additionalProperties: {$ref: "#/$defs/scenario"}
   monte_carlo: {$ref: "#/$defs/monte_carlo"}
+  sumo: {$ref: "#/$defs/sumo"}
   preset:
     description: a run preset of `presets` (e.g. smoke), merged into this config at start
     type: [string, "null"]
@@ -158,8 +159,36 @@ $defs:
               include_noise: {enum: [controller, true, false]}
               grid: {$ref: "#/$defs/mc_std_grid"}
             additionalProperties: false
+          sumo_idm:
+            description: SUMO's IDM with the pooled fit of identify/car_following.json
+            type: object
+            additionalProperties: false
+          sumo_krauss:
+            type: object
+            required: [sigma, max_speed_mps]
+            properties:
+              sigma: {type: number, minimum: 0, maximum: 1}
+              max_speed_mps: {type: number, exclusiveMinimum: 0}
+            additionalProperties: false
     additionalProperties: false
-  mc_human_name: {enum: [gp_sample, residual_replay, other_driver]}
+  sumo:
+    description: SUMO as the simulated human (mixedplatoon.sumo_human; docs/sumo.md)
+    type: object
+    required: [road_length_m, speed_limit_mps, leader_length_m, emergency_decel_mps2, check]
+    properties:
+      road_length_m: {type: number, exclusiveMinimum: 100}
+      speed_limit_mps: {type: number, exclusiveMinimum: 0}
+      leader_length_m: {type: number, minimum: 0}
+      emergency_decel_mps2: {type: number, exclusiveMinimum: 0}
+      check:
+        type: object
+        required: [scenario, controller]
+        properties:
+          scenario: {type: string}
+          controller: {enum: [nominal, gpmpc]}
+        additionalProperties: false
+    additionalProperties: false
+  mc_human_name: {enum: [gp_sample, residual_replay, other_driver, sumo_idm, sumo_krauss]}
   mc_p_def:
     description: the chance constraint's probability; 0.5 (no tightening, the GP mean only) is allowed, as the controller allows it
     type: number

@@ -1,0 +1,52 @@
+# SUMO as the simulated human (issue 23; docs/sumo.md): the cross-check of SUMO's IDM against
+# this project's own IDM plant on the same trajectory of the last AV (a closed-loop trace), both
+# with the pooled IDM fit of identify/car_following.json and SUMO's ballistic scheme. The SUMO
+# humans' Monte Carlo cells are in monte_carlo.smk (humans sumo_idm, sumo_krauss).
+
+SUMO_CHECK = config["sumo"]["check"]
+
+
+# Until the car-following fit (issue 23 item 1) has a rule that writes
+# identify/car_following.json, a hand-written stand-in (tests/data/car_following_fixture.json,
+# marked "stand_in") takes its place; the rule exists only while no other rule writes the file.
+if not any(
+    str(path).endswith("identify/car_following.json")
+    for rule_ in workflow.rules
+    if rule_.name != "car_following_stand_in"
+    for path in rule_.output
+):
+
+    rule car_following_stand_in:
+        input:
+            "tests/data/car_following_fixture.json",
+        output:
+            CAR_FOLLOWING,
+        shell:
+            "cp {input} {output}"
+
+
+rule check_sumo_idm:
+    input:
+        trace=RESULTS
+        + f"/{{variant}}/closed_loop/{SUMO_CHECK['scenario']}/{SUMO_CHECK['controller']}.csv",
+        car_following=CAR_FOLLOWING,
+        code=module_files("sumo_check"),
+    output:
+        check=RESULTS + "/{variant}/sumo/check_idm.json",
+        manifest=RESULTS + "/{variant}/sumo/manifest.json",
+    log:
+        rule_log("check_sumo_idm"),
+    benchmark:
+        rule_benchmark("check_sumo_idm")
+    params:
+        control=lambda wildcards: json.dumps(
+            {"dt_s": stage_params(config, wildcards.variant, "control")["dt_s"]}
+        ),
+        sumo=json.dumps(config["sumo"], sort_keys=True),
+    shell:
+        "python -m mixedplatoon.sumo_check --trace {input.trace}"
+        " --car-following {input.car_following} --params {params.control:q}"
+        " --sumo {params.sumo:q} --out {output.check} 2>&1 | tee {log}"
+
+
+FINAL_TARGETS += expand(rules.check_sumo_idm.output, variant=VARIANTS)

@@ -360,6 +360,24 @@ scenarios:
     initial_gaps_m: 24.0
     initial_velocities_mps: 20.0
     timing_repeats: 3               # about 4.5 s a timing run here: 3, not 5 (control.timing_repeats)
+  # Issue 23: the paper's case study with the HV simulated by SUMO (docs/sumo.md): SUMO's IDM
+  # with the pooled fit of identify/car_following.json, and SUMO's Krauss model (sigma of
+  # monte_carlo.humans.sumo_krauss, SUMO's --seed 0); the controllers still model the HV as ARX
+  # (+ GP). Run one controller after the other (one SUMO simulation per process).
+  emergency_braking_sumo_idm:
+    n_av: 2
+    duration_s: 60.0
+    reference_mps: [[0.0, 20.0], [30.0, 10.0]]
+    initial_positions_m: [0.0, -24.0, -48.0]
+    initial_velocities_mps: 0.0
+    human: sumo_idm
+  emergency_braking_sumo_krauss:
+    n_av: 2
+    duration_s: 60.0
+    reference_mps: [[0.0, 20.0], [30.0, 10.0]]
+    initial_positions_m: [0.0, -24.0, -48.0]
+    initial_velocities_mps: 0.0
+    human: sumo_krauss
   # Issue 10's stress case: at 15 m/s the lead stops (reference 0 from t = 5 s) while the HV,
   # 23 m behind the last AV, drives 1 m/s faster. The HV does not stop (the plant's HV, ARX +
   # GP mean, keeps rolling), so the AVs are squeezed between the lead and the HV and the HV

@@ -271,3 +271,15 @@ bands:
     metric: "safety/throughput.json:headline.min_runs_per_kernel"
     min: 1.5
     severity: warn
+
+  # --- SUMO as the simulated human (issue 23; docs/sumo.md) ----------------------------------
+  # SUMO's IDM and this project's IDM plant (the same parameters, the same ballistic scheme,
+  # one IDM update per step) behind the same trajectory of the last AV: the HVs agree to
+  # rounding (measured: 3e-13 m, 5e-14 m/s over the 240 steps of stress_braking). A band of
+  # 1 micrometre (per m/s) leaves room for summation order, and none for a model difference.
+  - name: SUMO's IDM HV agrees with this project's IDM plant (positions, m)
+    metric: "sumo/check_idm.json:max_abs_position_error_m"
+    max: 1.0e-6
+  - name: SUMO's IDM HV agrees with this project's IDM plant (velocities, m/s)
+    metric: "sumo/check_idm.json:max_abs_velocity_error_mps"
+    max: 1.0e-6

@@ -382,6 +382,21 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
             problems.append(f"{vdir / 'safety' / name}: missing")
 
 
+def check_sumo(vdir: Path, problems: list[str]) -> None:
+    """The SUMO cross-check's record (keys of the contract, finite errors) and manifest."""
+    from mixedplatoon.contract import SUMO_CHECK_KEYS
+
+    path = vdir / "sumo/check_idm.json"
+    record = _read_json(path, problems)
+    if record is not None:
+        missing = [k for k in SUMO_CHECK_KEYS if k not in record]
+        bad = [k for k in SUMO_CHECK_KEYS[4:] if k in record and not np.isfinite(record[k])]
+        if missing or bad:
+            problems.append(f"{path}: missing key(s) {missing}, non-finite {bad}")
+    if not (vdir / "sumo/manifest.json").is_file():
+        problems.append(f"{vdir / 'sumo/manifest.json'}: missing")
+
+
 def variant_checks(vdir: Path, variant: str, config: Mapping[str, Any]) -> list[tuple]:
     """The contract checks of one variant, as (name, function, arguments) in report order."""
     test_logs = list(config["dataset"]["test"])
@@ -404,6 +419,8 @@ def variant_checks(vdir: Path, variant: str, config: Mapping[str, Any]) -> list[
         checks.append(("published", check_published, (vdir,)))
     if "monte_carlo" in config:
         checks.append(("safety", check_safety, (vdir, config)))
+    if "sumo" in config:
+        checks.append(("sumo", check_sumo, (vdir,)))
     return checks
 
 

@@ -9,7 +9,9 @@ Command line (Snakemake rule ``simulate_platoon``)::
         --out-dir results/<v>/closed_loop/<scenario>
 
 Runs the scenario with both controllers in lockstep, timed (:mod:`mixedplatoon.timing`), the
-simulated human (:mod:`mixedplatoon.human`) being ARX + the exact GP's mean; writes
+simulated human (:mod:`mixedplatoon.human`) being ARX + the exact GP's mean, or the SUMO
+human the scenario names (``human: sumo_idm | sumo_krauss``; run one controller after the
+other, SUMO being one simulation per process; :mod:`mixedplatoon.sumo_human`); writes
 ``<controller>.csv`` (the per-step trace), ``<controller>.json`` (run metadata) and the job's
 ``manifest.json``. The table and the figures are drawn from these files by
 :mod:`mixedplatoon.closed_loop_tables`, so a figure's change reruns no timed simulation.
@@ -37,10 +39,20 @@ def simulate_scenario(args) -> int:
     entry = json.loads(args.scenario)
     if "timing_repeats" in entry:       # the scenario's own, e.g. fewer for a long one
         params = {**params, "timing_repeats": int(entry.pop("timing_repeats"))}
+    human_name = entry.pop("human", None)
     scenario = Scenario.from_config(entry.pop("name"), entry)
     arx = ArxModel.read(args.arx)
+    human = None
+    if human_name is not None:                 # a SUMO human (docs/sumo.md)
+        from mixedplatoon.mc_humans import sumo_human, sumo_record
+
+        if args.human is None:
+            raise ValueError(f"scenario {scenario.name!r}: human {human_name!r} needs its "
+                             "entry (--human)")
+        record = sumo_record(json.loads(args.human), float(params["dt_s"]), args.car_following)
+        human = sumo_human(human_name, record)
     runs = run_controllers(arx, GPPredictor.from_npz(args.gp_exact),
-                           GPPredictor.from_npz(args.gp_sparse), params, scenario)
+                           GPPredictor.from_npz(args.gp_sparse), params, scenario, human=human)
     out_dir = Path(args.out_dir)
     outputs = []
     for name, (frame, meta) in runs.items():
@@ -52,8 +64,11 @@ def simulate_scenario(args) -> int:
               f"of {meta['loop_dt_s']} s; statuses {meta['status_counts']}")
     summary = pd.DataFrame([meta["summary"] for _, meta in runs.values()])
     print(summary.T.to_string(header=False))
-    write_manifest(out_dir, "closed_loop", [args.arx, args.gp_exact, args.gp_sparse], outputs,
-                   {"control": params, "scenario": {"name": scenario.name, **entry}},
+    inputs = [args.arx, args.gp_exact, args.gp_sparse, *([args.car_following]
+                                                          if args.car_following else [])]
+    write_manifest(out_dir, "closed_loop", inputs, outputs,
+                   {"control": params, "scenario": {"name": scenario.name, **entry},
+                    "human": json.loads(args.human) if args.human else None},
                    speed_index=measure())
     return 0
 
@@ -68,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params", required=True, help="control parameters as JSON")
     parser.add_argument("--scenario", required=True,
                         help='{"name": ..., <scenario entry>} as JSON')
+    parser.add_argument("--human", default=None,
+                        help="a scenario with a SUMO human: its entry as JSON (with `sumo`)")
+    parser.add_argument("--car-following", type=Path, default=None,
+                        help="human sumo_idm: identify/car_following.json")
     parser.add_argument("--out-dir", type=Path, required=True,
                         help="writes <controller>.csv (trace) and <controller>.json per "
                              "controller, and manifest.json")

@@ -99,3 +99,8 @@ SAFETY_COLUMNS = ("scenario", "controller", "human", "p_def", "runs", "p_any_vio
                   "failed_steps", "worst_step", "mean_violation_steps",
                   "mean_control_cost_ci_low", "mean_control_cost_ci_high", "min_min_gap_av",
                   "role", "first_seed", "last_seed")
+
+#: Keys of ``sumo/check_idm.json`` (stage ``check_sumo_idm``, :mod:`mixedplatoon.sumo_check`):
+#: SUMO's IDM against this project's IDM plant behind the same AV trajectory.
+SUMO_CHECK_KEYS = ("sumo_version", "scheme", "dt_s", "steps", "max_abs_position_error_m",
+                   "max_abs_velocity_error_mps", "min_gap_sumo_m", "min_gap_own_m")

@@ -51,16 +51,21 @@ def make_human(human: Mapping[str, Any], plant_arx: ArxModel, plant_gp, human_da
             residuals = tuple(data[f"residual_{i}"] for i in range(len(ids)))
         return ResidualReplayHuman(plant_arx, residuals, int(human["block_steps"]), v_min_mps)
     if name in SUMO_HUMANS:
-        from mixedplatoon.sumo_human import SumoHuman
-
         with open_npz(human_data, "SUMO human (.npz)", "prepare_safety_human",
                       ["record"]) as data:
             record = json.loads(str(data["record"]))
-        road = record["sumo"]
-        return SumoHuman(name, record["vtype"], float(record["dt_s"]),
-                         float(road["road_length_m"]), float(road["speed_limit_mps"]),
-                         float(road["leader_length_m"]))
+        return sumo_human(name, record)
     raise ValueError(f"human {name!r}: expected one of {HUMANS}")
+
+
+def sumo_human(name: str, record: Mapping[str, Any]):
+    """The :class:`~mixedplatoon.sumo_human.SumoHuman` of a :func:`sumo_record`."""
+    from mixedplatoon.sumo_human import SumoHuman
+
+    road = record["sumo"]
+    return SumoHuman(name, dict(record["vtype"]), float(record["dt_s"]),
+                     float(road["road_length_m"]), float(road["speed_limit_mps"]),
+                     float(road["leader_length_m"]))
 
 
 def sumo_record(human: Mapping[str, Any], dt_s: float, car_following: Path | None) -> dict:

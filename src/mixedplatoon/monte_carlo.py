@@ -48,7 +48,7 @@ from mixedplatoon.arx import ArxModel
 from mixedplatoon.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.human import PredictiveStdGrid
 from mixedplatoon.mc_cells import GP_HUMANS, HUMANS, SUMO_HUMANS
-from mixedplatoon.mc_humans import make_human, sumo_record
+from mixedplatoon.mc_humans import make_human, sumo_human, sumo_record
 from mixedplatoon.mc_loop import LeanLoop, run_seeds, write_rows
 from mixedplatoon.mc_residuals import replay_residuals
 from mixedplatoon.platoon import Scenario
@@ -109,13 +109,10 @@ def prepare(args) -> int:
                              "std_mps": float(np.std(r))} for k, r in residuals.items()}}
         inputs = [args.arx, *(Path(args.dataset) / f"{i}.csv" for i in args.logs)]
     elif name in SUMO_HUMANS:
-        from mixedplatoon.sumo_human import SUMO_VERSION, SumoHuman, SumoSession
+        from mixedplatoon.sumo_human import SUMO_VERSION, SumoSession
 
-        dt = float(json.loads(args.params)["dt_s"])
-        record = sumo_record(human, dt, args.car_following)
-        road = record["sumo"]
-        plant = SumoHuman(name, record["vtype"], dt, float(road["road_length_m"]),
-                          float(road["speed_limit_mps"]), float(road["leader_length_m"]))
+        record = sumo_record(human, float(json.loads(args.params)["dt_s"]), args.car_following)
+        plant = sumo_human(name, record)
         plant.start(10.0, 10.0, np.random.default_rng(0))     # a failed start fails here
         SumoSession.close()
         with atomic_outputs(npz) as (tmp,), open(tmp, "wb") as handle:
@@ -198,7 +195,8 @@ def batch(args) -> int:
         "seeds": [seeds[0], seeds[-1]],
         "timing": {"runs": len(seeds), "run_s": seconds, "build_s": job.build_s,
                    "runs_per_s": len(seeds) / seconds, "threads": 1,
-                   "steps_per_run": job.loop.K, "n_av": job.loop.M, "lanes": job.loop.lanes,
+                   "steps_per_run": job.loop.K, "n_av": job.loop.M,
+                   "lanes": min(job.loop.lanes, getattr(job.human, "max_lanes", job.loop.lanes)),
                    "speed_index": speed},
         "controller": {"name": job.loop.controller.name, "build_s": job.loop.controller.build_s,
                        "plan_function": job.loop.controller.plan_function_kind},

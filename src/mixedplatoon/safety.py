@@ -172,8 +172,10 @@ def throughput(records: Mapping[Cell, list[dict]], headline: Mapping[str, Any]) 
 
 CONTROLLER_STYLE = {"nominal": {"color": "tab:red", "label": "nominal MPC"},
                     "gpmpc": {"color": "tab:blue", "label": "GP-MPC"}}
-HUMAN_MARKERS = {"gp_sample": "o", "residual_replay": "s", "other_driver": "^"}
-HUMAN_LINES = {"gp_sample": "--", "residual_replay": ":", "other_driver": "-."}
+HUMAN_MARKERS = {"gp_sample": "o", "residual_replay": "s", "other_driver": "^", "sumo_idm": "D",
+                 "sumo_krauss": "v"}
+HUMAN_LINES = {"gp_sample": "--", "residual_replay": ":", "other_driver": "-.",
+               "sumo_idm": (0, (5, 1)), "sumo_krauss": (0, (1, 2))}
 
 
 def plot_min_gap(scenario: str, cells: list[Cell], rows: Mapping[Cell, pd.DataFrame],

@@ -34,7 +34,9 @@ def simulate_timed(scenario: Scenario, controllers: Mapping[str, MpcController],
 
     Every run starts from freshly reset solvers and gives each controller's human a generator
     seeded with ``seed`` (the same draws for every controller and every run), so every run
-    takes the same decisions and only its timings differ; a run that does not is an error. Each
+    takes the same decisions and only its timings differ; a run that does not is an error. A
+    human that runs one lane at a time (``max_lanes`` 1: SUMO, one simulation per process) has
+    its controllers run one after the other, not in lockstep. Each
     step's time is the median over the runs, which keeps a step that the machine's scheduler
     happened to interrupt once from moving the table's means. Returns the traces (those of the
     first run, with the median step times) and, per controller, the raw timings:
@@ -44,9 +46,13 @@ def simulate_timed(scenario: Scenario, controllers: Mapping[str, MpcController],
     for repeat in range(loop.timing_repeats):
         for controller in controllers.values():
             controller.reset_solver()
-        runs.append(simulate_lockstep({
-            name: closed_loop_steps(scenario, c, human, loop, np.random.default_rng(seed))
-            for name, c in controllers.items()}))
+        loops = {name: closed_loop_steps(scenario, c, human, loop, np.random.default_rng(seed))
+                 for name, c in controllers.items()}
+        if getattr(human, "max_lanes", None) == 1:    # one SUMO a process: one loop at a time
+            runs.append({name: simulate_lockstep({name: steps})[name]
+                         for name, steps in loops.items()})
+        else:
+            runs.append(simulate_lockstep(loops))
         for name, trace in runs[-1].items():
             first = runs[0][name]
             if not (np.array_equal(trace.a_av_mps2, first.a_av_mps2, equal_nan=True)
@@ -105,21 +111,24 @@ class ControllerCache:
 
 def run_controllers(arx: ArxModel, plant_gp, sparse_gp, params: Mapping[str, object],
                     scenario: Scenario, controllers: tuple[str, ...] = CONTROLLERS,
-                    cache: ControllerCache | None = None
+                    cache: ControllerCache | None = None, human: HumanModel | None = None
                     ) -> dict[str, tuple[pd.DataFrame, dict]]:
     """Build the controllers (or take them from ``cache``) and run the scenario with all of
     them in lockstep, timed.
 
-    The human is ARX + ``plant_gp``'s mean (``None``: ARX alone). Returns controller name ->
+    The human is ``human``, by default ARX + ``plant_gp``'s mean (``None``: ARX alone).
+    Returns controller name ->
     (trace frame, run metadata with its summary row).
     """
     loop = LoopSettings.from_params(params)
     arx = loop.loop_arx(arx)
-    human = ArxGpHuman(arx, plant_gp, loop.plant_v_hv_min_mps)
+    if human is None:
+        human = ArxGpHuman(arx, plant_gp, loop.plant_v_hv_min_mps)
     cache = ControllerCache() if cache is None else cache
     built = {name: cache.get(params, name, scenario.n_av, arx, sparse_gp)
              for name in controllers}
     traces, timing = simulate_timed(scenario, built, human, loop)
+    sumo = getattr(human, "max_lanes", None) == 1
     out = {}
     for name, controller in built.items():
         frame, final = traces[name].to_frame(), traces[name].final_state()
@@ -132,7 +141,8 @@ def run_controllers(arx: ArxModel, plant_gp, sparse_gp, params: Mapping[str, obj
             "loop_dt_s": controller.settings.dt_s, "arx_dt_s": arx.dt_s,
             "arx_steps_per_loop_step": 1, "arx": arx.to_json(),
             "hv_velocity_delay_steps": loop.hv_velocity_delay_steps,
-            "timed_in_lockstep_with": [n for n in built if n != name],
+            "timed_in_lockstep_with": [] if sumo else [n for n in built if n != name],
+            **({"human": human.name} if sumo else {}),
             "status_counts": {s: int(n) for s, n in frame["status"].value_counts().items()},
             "final_state": final,
             "timing": timing[name],

@@ -6,6 +6,7 @@
 # config it reads and writes its own manifest.
 
 from mixedplatoon.contract import CONTROLLERS
+from mixedplatoon.mc_cells import human_entry
 
 SCENARIOS = list(config["scenarios"])
 
@@ -61,8 +62,32 @@ CONTROL_INPUTS = {
 }
 
 
+def closed_loop_human(wildcards):
+    """A scenario's SUMO human (its `human` key), or None: ARX + the exact GP's mean."""
+    return config["scenarios"][wildcards.scenario].get("human")
+
+
+def closed_loop_human_inputs(wildcards):
+    if closed_loop_human(wildcards) == "sumo_idm":
+        return {"car_following": RESULTS + f"/{wildcards.variant}/identify/car_following.json"}
+    return {}
+
+
+def closed_loop_human_options(wildcards, input):
+    """--human (and --car-following) of a scenario with a SUMO human."""
+    name = closed_loop_human(wildcards)
+    if name is None:
+        return ""
+    entry = json.dumps(human_entry(config, wildcards.variant, name), sort_keys=True)
+    options = f"--human '{entry}'"
+    if "car_following" in input.keys():
+        options += f" --car-following {input.car_following}"
+    return options
+
+
 rule simulate_platoon:
     input:
+        unpack(closed_loop_human_inputs),
         **CONTROL_INPUTS,
         code=module_files("closed_loop"),
     output:
@@ -86,10 +111,11 @@ rule simulate_platoon:
     params:
         json=control_params_json(),
         scenario=lambda wildcards: scenario_json(wildcards.scenario),
+        human=closed_loop_human_options,
     shell:
         "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
-        " --params {params.json:q} --scenario {params.scenario:q}"
+        " --params {params.json:q} --scenario {params.scenario:q} {params.human}"
         " --out-dir " + RESULTS + "/{wildcards.variant}/closed_loop/{wildcards.scenario} 2>&1"
         " | tee {log}"
 

@@ -448,6 +448,9 @@ $defs:
         description: this scenario's control.timing_repeats (a long scenario times fewer runs)
         type: integer
         minimum: 1
+      human:
+        description: the closed loop's HV, a SUMO human (docs/sumo.md); none - ARX + exact GP
+        enum: [sumo_idm, sumo_krauss]
     oneOf:
       - {required: [initial_positions_m]}
       - {required: [initial_gaps_m]}

@@ -6,8 +6,8 @@
 #
 # Checks, and fails on the first that does not hold:
 #   1. every job of the subset runs as a SLURM job and succeeds;
-#   2. its artifacts (tables, exported predictors, Monte Carlo batches) are byte-identical to
-#      the same targets of the local run;
+#   2. its artifacts (tables, exported predictors, Monte Carlo batches, a SUMO one among them)
+#      are byte-identical to the same targets of the local run, and no SUMO process is left;
 #   3. `snakemake -n` through the profile then has nothing to do;
 #   4. a Monte Carlo batch cancelled mid-run (scancel) leaves no partial output, and a rerun
 #      completes only what is missing.
@@ -30,6 +30,10 @@ COMPARED=(
 )
 CELL="results/$VARIANT/safety/stress_braking/batches/nominal_gp_sample_p0.95"
 COMPARED+=("$CELL/batch0/rows.csv" "$CELL/batch1/rows.csv")
+# One SUMO batch (issue 23): SUMO's Krauss HV, its noise seeded by the runs' seeds, must give the
+# same bytes on a SLURM node as locally; no SUMO process may outlive it.
+SUMO_CELL="results/$VARIANT/safety/stress_braking/batches/nominal_sumo_krauss_p0.95"
+COMPARED+=("$SUMO_CELL/batch0/rows.csv")
 CANCELLED="$CELL/batch1/rows.csv"        # cancelled mid-run in step 4, then rerun
 
 trap '"$here/.ci/local_slurm.sh" stop' EXIT
@@ -49,6 +53,9 @@ run "${COMPARED[@]}" 2>&1 | tee subset.log
 submitted=$(grep -c "submitted with SLURM jobid" subset.log || true)
 [[ $submitted -gt 0 ]] || { say "no job went through SLURM"; exit 1; }
 say "subset done in $(( SECONDS - start )) s: $submitted SLURM job(s)"
+if pgrep -x sumo >/dev/null || pgrep -x netconvert >/dev/null; then
+    say "a SUMO process (sumo, netconvert) is still running after the subset"; exit 1
+fi
 
 say "2. byte-identical to the local run"
 for target in "${COMPARED[@]}"; do

@@ -182,3 +182,23 @@ def test_sumo_idm_reads_the_pooled_fit():
     assert record["vtype"]["stepping"] == DT
     with pytest.raises(ValueError, match=r"car_following\.json"):
         sumo_record({"name": "sumo_idm", "sumo": ROAD}, DT, None)
+
+
+def test_sumo_idm_in_the_closed_loop_is_the_project_idm(sumo_idm):
+    """The timed closed loop with SUMO's IDM HV (controllers one after the other) and with this
+    project's IDM plant: the same HV (to rounding), so the same decisions."""
+    from mixedplatoon.platoon import Scenario
+    from mixedplatoon.timing import run_controllers
+    from test_closed_loop import SCENARIO
+    from test_mpc import ARX, CONTROL, synthetic_gp
+
+    scenario = Scenario.from_config("t", {**SCENARIO, "duration_s": 10.0})
+    params, sparse = {**CONTROL, "timing_repeats": 2}, synthetic_gp("sparse", n=150, seed=1)
+    runs = {name: run_controllers(ARX, None, sparse, params, scenario, human=h)
+            for name, h in (("sumo", sumo_idm), ("own", IdmHuman(IDM, DT)))}
+    for controller in ("nominal", "gpmpc"):
+        sumo, own = runs["sumo"][controller][0], runs["own"][controller][0]
+        assert runs["sumo"][controller][1]["human"] == "sumo_idm"
+        assert np.max(np.abs(sumo["v_hv"] - own["v_hv"])) < 1e-9
+        assert np.max(np.abs(sumo["a_av2"] - own["a_av2"])) < 1e-6
+        assert sumo["v_hv"].iloc[-1] > 5.0                  # the HV followed, it did not stall

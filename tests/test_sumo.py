@@ -202,3 +202,19 @@ def test_sumo_idm_in_the_closed_loop_is_the_project_idm(sumo_idm):
         assert np.max(np.abs(sumo["v_hv"] - own["v_hv"])) < 1e-9
         assert np.max(np.abs(sumo["a_av2"] - own["a_av2"])) < 1e-6
         assert sumo["v_hv"].iloc[-1] > 5.0                  # the HV followed, it did not stall
+
+
+def test_both_sumo_humans_run_in_both_scenarios_and_the_closed_loop():
+    """The config's Monte Carlo has a cell per SUMO human, scenario and controller, and the
+    closed-loop table a scenario per SUMO human."""
+    import yaml
+
+    from mixedplatoon.mc_cells import SUMO_HUMANS, configured_cells
+
+    config = yaml.safe_load((SRC.parent / "workflow" / "config.yaml").read_text())
+    cells = {(c.scenario, c.controller, c.human) for c in configured_cells(config)}
+    for scenario in config["monte_carlo"]["scenarios"]:
+        for controller in ("nominal", "gpmpc"):
+            assert {(scenario, controller, h) for h in SUMO_HUMANS} <= cells
+    humans = {entry.get("human") for entry in config["scenarios"].values()}
+    assert set(SUMO_HUMANS) <= humans

@@ -14,6 +14,7 @@ the stages they read: :mod:`~mixedplatoon.report_models` (identify, GP),
 :mod:`~mixedplatoon.report_control` (closed loop, sensitivity, solvers, scaling),
 :mod:`~mixedplatoon.report_published` (the authors' runs),
 :mod:`~mixedplatoon.report_findings` (generalisation, Monte Carlo safety),
+:mod:`~mixedplatoon.report_sumo` (the SUMO cross-check),
 :mod:`~mixedplatoon.report_variants` (where the variants differ) and
 :mod:`~mixedplatoon.report_timing` (the jobs' cost); numbers and tables are written by
 :mod:`~mixedplatoon.report_format`.
@@ -40,6 +41,7 @@ from mixedplatoon.report_findings import generalisation_section, safety_section
 from mixedplatoon.report_format import fmt
 from mixedplatoon.report_models import gp_section, identify_section
 from mixedplatoon.report_published import published_section
+from mixedplatoon.report_sumo import sumo_section
 from mixedplatoon.report_timing import timing_section
 from mixedplatoon.report_variants import differences_section
 
@@ -92,6 +94,7 @@ def variant_sections(vdir: Path, config: Mapping[str, Any], paper: Mapping[str, 
         ("### The authors' published runs", published_section, (vdir,)),
         ("### Generalisation across drivers", generalisation_section, (vdir,)),
         ("### Monte Carlo safety", safety_section, (vdir, config)),
+        ("### SUMO as the simulated human", sumo_section, (vdir,)),
     ]
 
 

@@ -218,3 +218,15 @@ def test_both_sumo_humans_run_in_both_scenarios_and_the_closed_loop():
             assert {(scenario, controller, h) for h in SUMO_HUMANS} <= cells
     humans = {entry.get("human") for entry in config["scenarios"].values()}
     assert set(SUMO_HUMANS) <= humans
+
+
+def test_the_gp_mpc_hv_gap_band_skips_the_sumo_scenarios():
+    """The GP-MPC's HV-gap band holds it to its promise with the human its GP models; a
+    scenario with a SUMO human is reported by a warning band instead."""
+    from mixedplatoon.bands import expand_band
+
+    config = {"scenarios": {"a": {"n_av": 2}, "b": {"n_av": 2, "human": "sumo_idm"}}}
+    band = {"name": "gap in {s}", "for_each": {"s": "@model_scenarios"}, "metric": "x:{s}",
+            "min": 1.0}
+    assert [b["name"] for b in expand_band(band, config)] == ["gap in a"]
+    assert len(expand_band({**band, "for_each": {"s": "@scenarios"}}, config)) == 2

@@ -6,8 +6,9 @@
 #   "<path under results/<variant>/>[col=value,...]:<column>"   CSV: rows where each col == value
 #   "<path under results/<variant>/>:<key>.<key>.<index>"       JSON: a dotted key path
 # "{name}" placeholders are filled from `for_each` (a list, or @test_logs / @scenarios from the
-# config). Band kinds: max / min (a number), target + rel_tol or abs_tol (a number or @paper.x.y),
-# max_metric / min_metric (another metric, times `factor`), eq (a number).
+# config; @model_scenarios: the scenarios without a SUMO `human`). Band kinds: max / min (a
+# number), target + rel_tol or abs_tol (a number or @paper.x.y), max_metric / min_metric
+# (another metric, times `factor`), eq (a number).
 # severity: fail (default) fails the gate (python -m mixedplatoon.checks --strict, which CI runs);
 # warn is reported only. No band is an absolute time: a timing band is a ratio of two figures
 # measured in the same job (GP-MPC over nominal step, one solver over another on the same
@@ -124,9 +125,16 @@ bands:
     target: "@paper.closed_loop.emergency_braking.nominal.min_gap_hv"
     abs_tol: 0.5
   - name: GP-MPC keeps the HV gap at least Delta - 0.05 m in {scenario}
-    for_each: {scenario: "@scenarios"}
+    for_each: {scenario: "@model_scenarios"}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv"
     min: 19.95
+  # With a SUMO human (a scenario's `human` key) the GP-MPC's GP describes another driver than
+  # the one behind it, so its promise does not cover the run: reported, not gated (docs/sumo.md).
+  - name: GP-MPC's HV gap with a SUMO human in {scenario} (not the human its GP models)
+    for_each: {scenario: [emergency_braking_sumo_idm, emergency_braking_sumo_krauss]}
+    metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv"
+    min: 19.95
+    severity: warn
   - name: GP-MPC keeps every AV-AV gap at least Delta - 0.05 m in {scenario}
     for_each: {scenario: "@scenarios"}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_av"

@@ -124,6 +124,9 @@ def expand_band(band: Mapping[str, Any], config: Mapping[str, Any]) -> list[dict
             values = list(config["dataset"]["test"])
         elif values == "@scenarios":
             values = list(config.get("scenarios", {}))
+        elif values == "@model_scenarios":       # the HV is the model's own (no SUMO human)
+            values = [name for name, entry in config.get("scenarios", {}).items()
+                      if "human" not in entry]
         lists[key] = values
     expanded = []
     for combo in itertools.product(*lists.values()):

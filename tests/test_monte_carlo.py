@@ -339,7 +339,7 @@ def schema_error(config) -> str:
 
 @pytest.mark.parametrize(("edit", "expected"), [
     (lambda mc: mc["humans"].update(angry_driver={}),
-     ["'angry_driver' is not one of ['gp_sample', 'residual_replay', 'other_driver']",
+     ["'angry_driver' is not one of ['gp_sample', 'residual_replay', 'other_driver', ",
       "['monte_carlo']['humans']"]),
     (lambda mc: mc["headline"].update(human="angry_driver"),
      ["is not one of", "['monte_carlo']['headline']['human']"]),

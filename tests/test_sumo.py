@@ -24,7 +24,6 @@ from mixedplatoon.sumo_human import (
     follow_trajectory,
     idm_vtype,
     krauss_vtype,
-    os_children,
     read_idm_parameters,
     run_seed,
     write_network,
@@ -47,6 +46,15 @@ ROAD = {"road_length_m": 5000.0, "speed_limit_mps": 50.0, "leader_length_m": 0.0
 #   a  = 1.5 (1 - 0.0797957 - 1.0600178) = -0.2097203;  v2 = 15.9446929 + 0.25 a = 15.8922629
 HAND_V = (15.9446929, 15.8922629)
 HAND_DX1 = 3.9930866
+
+
+def os_children(pid: int | None = None) -> list[int]:
+    """The live child processes of ``pid`` (default: this process), from /proc (Linux)."""
+    pid = os.getpid() if pid is None else pid
+    found = []
+    for task in Path(f"/proc/{pid}/task").glob("*/children"):
+        found += [int(c) for c in task.read_text().split()]
+    return sorted(found)
 
 
 @pytest.fixture(scope="module")

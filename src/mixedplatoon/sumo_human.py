@@ -321,12 +321,3 @@ def follow_trajectory(human: SumoHuman, p_av_m: np.ndarray, v_av_mps: np.ndarray
         v_hv[k + 1] = lanes.step_behind(p_av[k] + offset + AV_LENGTH_M, v_av[k])
         p_hv[k + 1] = lanes.hv_position_m() - START_M + float(p0_hv_m)
     return p_hv, v_hv
-
-
-def os_children(pid: int | None = None) -> list[int]:
-    """The live child processes of ``pid`` (default: this process), from /proc (Linux)."""
-    pid = os.getpid() if pid is None else pid
-    found = []
-    for task in Path(f"/proc/{pid}/task").glob("*/children"):
-        found += [int(c) for c in task.read_text().split()]
-    return sorted(found)

@@ -73,7 +73,7 @@ def mc_human_inputs(wildcards):
     if wildcards.mc_human in GP_HUMANS:
         return {"gp_exact": f"{mc_split_dirs(wildcards)[1]}/gp/exact.npz"}
     if wildcards.mc_human == "sumo_idm":
-        return {"car_following": CAR_FOLLOWING}
+        return {"car_following": CAR_FOLLOWING.format(variant=wildcards.variant)}
     if wildcards.mc_human in SUMO_HUMANS:
         return {}
     return {

@@ -27,14 +27,15 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "control": ("mpc", "mpc_problem", "mpc_records", "mpc_lanes", "qp_condensed", "qp_sparse",
                 "qp_native", "qp_active_set", "qp_active_set_form", "qp_active_set_schur",
                 "qp_active_set_iterations", "qp_active_set_refine", "qp_active_set_phase_one"),
-    "sim": ("platoon", "human", "simulation", "metrics", "timing", "mc_loop"),
+    "sim": ("platoon", "human", "idm_human", "sumo_human", "simulation", "metrics", "timing",
+            "mc_loop"),
     "studies": ("closed_loop", "closed_loop_tables", "closed_loop_plots", "bench_mpc",
                 "sensitivity", "scaling", "calibration", "calibrate_plant",
                 "published_comparison", "generalisation", "monte_carlo", "mc_cells",
-                "mc_humans", "mc_residuals", "safety", "safety_findings"),
+                "mc_humans", "mc_residuals", "safety", "safety_findings", "sumo_check"),
     "report": ("config_checks", "bands", "checks", "report", "report_format", "report_models",
                "report_control", "report_published", "report_findings", "report_variants",
-               "report_timing"),
+               "report_timing", "report_sumo"),
 }
 LEVEL = {module: level for level, modules in enumerate(LAYERS.values()) for module in modules}
 NAMES = list(LAYERS)

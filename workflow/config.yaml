@@ -360,6 +360,24 @@ scenarios:
     initial_gaps_m: 24.0
     initial_velocities_mps: 20.0
     timing_repeats: 3               # about 4.5 s a timing run here: 3, not 5 (control.timing_repeats)
+  # Issue 23: the paper's case study with the HV simulated by SUMO (docs/sumo.md): SUMO's IDM
+  # with the pooled fit of identify/car_following.json, and SUMO's Krauss model (sigma of
+  # monte_carlo.humans.sumo_krauss, SUMO's --seed 0); the controllers still model the HV as ARX
+  # (+ GP). Run one controller after the other (one SUMO simulation per process).
+  emergency_braking_sumo_idm:
+    n_av: 2
+    duration_s: 60.0
+    reference_mps: [[0.0, 20.0], [30.0, 10.0]]
+    initial_positions_m: [0.0, -24.0, -48.0]
+    initial_velocities_mps: 0.0
+    human: sumo_idm
+  emergency_braking_sumo_krauss:
+    n_av: 2
+    duration_s: 60.0
+    reference_mps: [[0.0, 20.0], [30.0, 10.0]]
+    initial_positions_m: [0.0, -24.0, -48.0]
+    initial_velocities_mps: 0.0
+    human: sumo_krauss
   # Issue 10's stress case: at 15 m/s the lead stops (reference 0 from t = 5 s) while the HV,
   # 23 m behind the last AV, drives 1 m/s faster. The HV does not stop (the plant's HV, ARX +
   # GP mean, keeps rolling), so the AVs are squeezed between the lead and the HV and the HV
@@ -413,3 +431,18 @@ monte_carlo:
       drivers: {g1: YN}             # per dataset; a dataset without one does not run it
       include_noise: controller
       grid: *std_grid
+    sumo_idm: {}                    # SUMO's IDM, the pooled fit of identify/car_following.json
+    sumo_krauss:                    # SUMO's default Krauss model (accel 2.6, decel 4.5, tau 1)
+      sigma: 0.5                    # driver imperfection, 0 .. 1 (SUMO's default 0.5)
+      max_speed_mps: 36.0           # its maxSpeed (desired speed on the free road)
+
+# --- SUMO as the simulated human (issue 23; docs/sumo.md) -------------------------------------
+# The humans sumo_idm and sumo_krauss: the HV is a SUMO vehicle (libsumo in process), the last AV
+# a SUMO vehicle put at the loop's gap ahead of it every step; one straight single-lane road
+# per job; SUMO's step = control.dt_s, --seed = the run's seed, --step-method.ballistic.
+sumo:
+  road_length_m: 50000.0            # the road (netconvert); longer than any run drives
+  speed_limit_mps: 50.0             # its speed limit, above every desired speed
+  leader_length_m: 0.0              # taken off the loop's gap: the net gap SUMO's HV sees
+  emergency_decel_mps2: 9.0         # the IDM HV's emergencyDecel (SUMO's default)
+  check: {scenario: stress_braking, controller: gpmpc}   # the cross-check's AV trajectory

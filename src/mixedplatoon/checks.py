@@ -386,6 +386,21 @@ def check_safety(run: VariantLayout, config: Mapping[str, Any], problems: list[s
             problems.append(f"{path}: missing")
 
 
+def check_sumo(run: VariantLayout, problems: list[str]) -> None:
+    """The SUMO cross-check's record (keys of the contract, finite errors) and manifest."""
+    from mixedplatoon.contract import SUMO_CHECK_KEYS
+
+    path = run.sumo_check_json
+    record = _read_json(path, problems)
+    if record is not None:
+        missing = [k for k in SUMO_CHECK_KEYS if k not in record]
+        bad = [k for k in SUMO_CHECK_KEYS[4:] if k in record and not np.isfinite(record[k])]
+        if missing or bad:
+            problems.append(f"{path}: missing key(s) {missing}, non-finite {bad}")
+    if not run.manifest("sumo").is_file():
+        problems.append(f"{run.manifest('sumo')}: missing")
+
+
 def variant_checks(run: VariantLayout, variant: str, config: Mapping[str, Any]) -> list[tuple]:
     """The contract checks of one variant, as (name, function, arguments) in report order."""
     test_logs = list(config["dataset"]["test"])
@@ -408,6 +423,8 @@ def variant_checks(run: VariantLayout, variant: str, config: Mapping[str, Any]) 
         checks.append(("published", check_published, (run,)))
     if "monte_carlo" in config:
         checks.append(("safety", check_safety, (run, config)))
+    if "sumo" in config:
+        checks.append(("sumo", check_sumo, (run,)))
     return checks
 
 

@@ -143,6 +143,11 @@ class RunLayout(_Layout):
     def arx_rmse_csv(self) -> str | Path:
         return self._at(f"identify/{ARX_RMSE_CSV}")
 
+    @property
+    def car_following_json(self) -> str | Path:
+        """The IDM and Gipps parameters fitted on the logs."""
+        return self._at("identify/car_following.json")
+
     # --- gp ---
     def gp_npz(self, kind: str) -> str | Path:
         """The exported predictors and training data: ``kind`` exact | sparse | residuals."""
@@ -223,6 +228,11 @@ class VariantLayout(RunLayout):
 
     def batch_benchmark(self, scenario: str, cell: str, batch: int | str) -> str | Path:
         return self._at(f"benchmarks/safety/{scenario}_{cell}_batch{batch}.tsv")
+
+    @property
+    def sumo_check_json(self) -> str | Path:
+        """SUMO's IDM against the project's IDM plant (rule check_sumo_idm)."""
+        return self._at("sumo/check_idm.json")
 
     # --- closed loop ---
     def closed_loop_dir(self, scenario: str) -> str | Path:

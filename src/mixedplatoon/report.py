@@ -14,6 +14,7 @@ the stages they read: :mod:`~mixedplatoon.report_models` (identify, GP),
 :mod:`~mixedplatoon.report_control` (closed loop, sensitivity, solvers, scaling),
 :mod:`~mixedplatoon.report_published` (the authors' runs),
 :mod:`~mixedplatoon.report_findings` (generalisation, Monte Carlo safety),
+:mod:`~mixedplatoon.report_sumo` (the SUMO cross-check),
 :mod:`~mixedplatoon.report_variants` (where the variants differ) and
 :mod:`~mixedplatoon.report_timing` (the jobs' cost); numbers and tables are written by
 :mod:`~mixedplatoon.report_format`.
@@ -41,6 +42,7 @@ from mixedplatoon.report_findings import generalisation_section, safety_section
 from mixedplatoon.report_format import fmt
 from mixedplatoon.report_models import gp_section, identify_section
 from mixedplatoon.report_published import published_section
+from mixedplatoon.report_sumo import sumo_section
 from mixedplatoon.report_timing import timing_section
 from mixedplatoon.report_variants import differences_section
 
@@ -93,6 +95,7 @@ def variant_sections(run: VariantLayout, config: Mapping[str, Any], paper: Mappi
         ("### The authors' published runs", published_section, (run,)),
         ("### Generalisation across drivers", generalisation_section, (run,)),
         ("### Monte Carlo safety", safety_section, (run, config)),
+        ("### SUMO as the simulated human", sumo_section, (run,)),
     ]
 
 

@@ -16,6 +16,7 @@ from mixedplatoon.mc_cells import (
     CONTROLLER_SPLIT,
     GP_HUMANS,
     PLANT_SPLIT,
+    SUMO_HUMANS,
     active_humans,
     check_config,
     configured_cells,
@@ -73,6 +74,10 @@ def mc_human_inputs(wildcards):
     logs (residual_replay)."""
     if wildcards.mc_human in GP_HUMANS:
         return {"gp_exact": mc_split_runs(wildcards)[1].gp_npz("exact")}
+    if wildcards.mc_human == "sumo_idm":
+        return {"car_following": RES.variant(wildcards.variant).car_following_json}
+    if wildcards.mc_human in SUMO_HUMANS:
+        return {}
     return {
         "arx": RES.variant(wildcards.variant).arx_json,
         "logs": [str(log_path(DATASET_DIR, i)) for i in DATASET["test"]],
@@ -82,6 +87,10 @@ def mc_human_inputs(wildcards):
 def mc_prepare_options(wildcards, input):
     if wildcards.mc_human in GP_HUMANS:
         return f"--gp-exact {input.gp_exact}"
+    if wildcards.mc_human in SUMO_HUMANS:
+        dt = {"dt_s": stage_params(config, wildcards.variant, "control")["dt_s"]}
+        cf = f" --car-following {input.car_following}" if "car_following" in input.keys() else ""
+        return f"--params '{json.dumps(dt)}'" + cf
     loop = {k: stage_params(config, wildcards.variant, "control")[k] for k in LOOP_KEYS}
     scoring = stage_params(config, wildcards.variant, "gp")["scoring"]
     return (

@@ -476,6 +476,15 @@ def test_variants_filter_applies_to_every_expanded_band(results):
         "HV gap in brake", "HV gap in solo"]
 
 
+def test_except_leaves_a_for_each_value_out(results):
+    raw = {"name": "HV gap in {scenario}", "for_each": {"scenario": "@scenarios"},
+           "except": {"scenario": ["brake"]},
+           "metric": "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv",
+           "min": 19.95}
+    (band,) = bands.expand_band(raw, small_config())
+    assert band["name"] == "HV gap in solo" and "except" not in band
+
+
 def test_repository_bands_are_well_formed():
     """Every band in workflow/expected.yaml has a kind and expands against the real config."""
     expected = yaml.safe_load((ROOT / "workflow/expected.yaml").read_text())

@@ -90,6 +90,7 @@ presets:
     scenarios:
       twenty_av_braking: {timing_repeats: 1, duration_s: 10.0}
       five_av_hard_braking: {duration_s: 10.0}
+      wltc_class3: {timing_repeats: 1, duration_s: 120.0}   # the cycle's first 120 s
     monte_carlo:
       runs: smoke
       run_presets:
@@ -335,8 +336,10 @@ variants:
       tf_source: fitted
 
 # --- closed-loop scenarios -------------------------------------------------------------------
-# name -> n_av AVs followed by one HV. reference_mps: [t_s, v] steps of the lead AV's reference
-# (each value from its time on). Initial state: initial_positions_m (AV 1..n_av, then the HV) or
+# name -> n_av AVs followed by one HV. The lead AV's reference is one of reference_mps: [t_s, v]
+# steps (each value from its time on), or reference_profile: {file, sha256, units} a pinned
+# speed profile (CSV t_s and v_kmh or v_mps, relative to the project root, its sha256 checked
+# whenever it is read; linear between the samples). Initial state: initial_positions_m (AV 1..n_av, then the HV) or
 # initial_gaps_m (one value or n_av: AV-AV gaps, then the HV gap; AV 1 at 0 m), and
 # initial_velocities_mps (one value or n_av + 1). Every scenario runs for every variant and
 # both controllers.
@@ -374,6 +377,20 @@ scenarios:
     reference_mps: [[0.0, 15.0], [5.0, 0.0]]
     initial_gaps_m: [22.0, 23.0]
     initial_velocities_mps: [15.0, 15.0, 16.0]
+  # Issue 23: the lead follows the WLTC class 3b drive cycle (UN GTR No. 15; 1800 s at 1 Hz, up
+  # to 131.3 km/h = 36.47 m/s; provenance in the file's header, docs/scenarios.md), linear
+  # between its samples, from rest at emergency_braking's gaps. For 55.75 s of the extra-high
+  # phase (t = 1668.25-1729 s) the reference is above control.v_max_mps (35 m/s): the MPC
+  # bounds the lead at v_max there and the tracking cost counts the difference.
+  wltc_class3:
+    n_av: 2
+    duration_s: 1800.0
+    reference_profile:
+      file: workflow/data/wltc_class3.csv
+      sha256: 7d932227532d33ca7e648e463c932e49e6909b05d27d45ccbef697cfe4afd9be
+      units: km/h
+    initial_positions_m: [0.0, -24.0, -48.0]
+    initial_velocities_mps: 0.0
 
 # --- Monte Carlo safety (issue 10; README "Monte Carlo safety") ------------------------------
 # Cells: per scenario, human and controller, one at headline.p_def (the nominal MPC has no
@@ -386,12 +403,13 @@ scenarios:
 monte_carlo:
   runs: default
   run_presets:
-    default: {headline: 1000, p_def_sweep: 200, humans: 200, scenarios: 100}
+    default: {headline: 1000, p_def_sweep: 200, humans: 200, scenarios: 100,
+              scenario_runs: {wltc_class3: 4}}
     full: {headline: 10000, p_def_sweep: 10000, humans: 10000, scenarios: 10000,
-           batch_size: 1000}
+           batch_size: 1000, scenario_runs: {wltc_class3: 1000}}
   batch_size: 500                   # seeds per job (a preset may set its own)
   base_seed: 0
-  scenarios: [stress_braking, emergency_braking]
+  scenarios: [stress_braking, emergency_braking, wltc_class3]
   headline: {scenario: stress_braking, human: gp_sample, p_def: 0.95}
   p_def_sweep: [0.5, 0.8, 0.9, 0.95, 0.99]      # the GP-MPC's, headline scenario and human
   humans:                           # one entry each; every entry runs

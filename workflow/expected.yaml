@@ -6,7 +6,7 @@
 #   "<path under results/<variant>/>[col=value,...]:<column>"   CSV: rows where each col == value
 #   "<path under results/<variant>/>:<key>.<key>.<index>"       JSON: a dotted key path
 # "{name}" placeholders are filled from `for_each` (a list, or @test_logs / @scenarios from the
-# config). Band kinds: max / min (a number), target + rel_tol or abs_tol (a number or @paper.x.y),
+# config); `except: {name: [values]}` leaves those values out. Band kinds: max / min (a number), target + rel_tol or abs_tol (a number or @paper.x.y),
 # max_metric / min_metric (another metric, times `factor`), eq (a number).
 # severity: fail (default) fails the gate (python -m mixedplatoon.checks --strict, which CI runs);
 # warn is reported only. No band is an absolute time: a timing band is a ratio of two figures
@@ -125,8 +125,17 @@ bands:
     abs_tol: 0.5
   - name: GP-MPC keeps the HV gap at least Delta - 0.05 m in {scenario}
     for_each: {scenario: "@scenarios"}
+    except: {scenario: [wltc_class3]}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_hv"
     min: 19.95
+  # Issue 23's drive cycle: over 1800 s the simulated HV (ARX + GP mean, no spacing feedback)
+  # drifts faster than the platoon may drive (it settles up to 1.2 m/s above an AV at the 35 m/s
+  # bound) and runs through it: no controller keeps the HV gap there (docs/scenarios.md). Kept
+  # as a warning, so the summary lists the miss each run; the solver must still never fail.
+  - name: GP-MPC keeps the HV gap at least Delta - 0.05 m in wltc_class3
+    metric: "tables/closed_loop.csv[scenario=wltc_class3,controller=gpmpc]:min_gap_hv"
+    min: 19.95
+    severity: warn
   - name: GP-MPC keeps every AV-AV gap at least Delta - 0.05 m in {scenario}
     for_each: {scenario: "@scenarios"}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:min_gap_av"
@@ -230,6 +239,11 @@ bands:
     for_each: {human: [gp_sample, residual_replay, other_driver]}
     metric: "tables/safety.csv[scenario=stress_braking,controller=nominal,human={human}]:p_any_violation"
     min: 1.0e-9
+  # The drive cycle (issue 23): no solver step fails over 1800 s under any random human.
+  - name: no failed solver steps in the wltc_class3 Monte Carlo cells ({controller})
+    for_each: {controller: [nominal, gpmpc]}
+    metric: "tables/safety.csv[scenario=wltc_class3,controller={controller}]:failed_steps"
+    eq: 0
   - name: p_def sweep, p_def 0.8 no more runs below Delta than p_def 0.5 (within its interval)
     metric: "tables/safety.csv[scenario=stress_braking,controller=gpmpc,human=gp_sample,p_def=0.8]:p_any_violation"
     max_metric: "tables/safety.csv[scenario=stress_braking,controller=gpmpc,human=gp_sample,p_def=0.5]:ci_high"

@@ -117,7 +117,9 @@ def paper_value(paper: Mapping[str, Any], reference: str) -> float:
 
 
 def expand_band(band: Mapping[str, Any], config: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """One band per combination of its ``for_each`` values, placeholders filled in."""
+    """One band per combination of its ``for_each`` values, placeholders filled in; a
+    combination with a value that ``except`` lists for its name (``{scenario: [a, b]}``) is
+    left out (a scenario that another band covers instead)."""
     lists = {}
     for key, values in band.get("for_each", {}).items():
         if values == "@test_logs":
@@ -125,11 +127,14 @@ def expand_band(band: Mapping[str, Any], config: Mapping[str, Any]) -> list[dict
         elif values == "@scenarios":
             values = list(config.get("scenarios", {}))
         lists[key] = values
+    left_out = {key: {str(v) for v in values} for key, values in band.get("except", {}).items()}
     expanded = []
     for combo in itertools.product(*lists.values()):
         fill = dict(zip(lists, (str(v) for v in combo)))
+        if any(fill.get(key) in values for key, values in left_out.items()):
+            continue
         expanded.append({key: value.format(**fill) if isinstance(value, str) else value
-                         for key, value in band.items() if key != "for_each"})
+                         for key, value in band.items() if key not in ("for_each", "except")})
     return expanded
 
 

@@ -84,6 +84,7 @@ def run_preset(mc: Mapping[str, Any]) -> dict[str, int]:
         raise ValueError(f"config monte_carlo.runs: {name!r} is not a preset; expected one of "
                          f"{sorted(presets)} (monte_carlo.run_presets)")
     preset = dict(presets[name])
+    preset.pop("scenario_runs", None)
     missing = [role for role in ROLES if role not in preset]
     if missing:
         raise ValueError(f"config monte_carlo.run_presets.{name}: missing run counts {missing}")
@@ -95,6 +96,19 @@ def run_preset(mc: Mapping[str, Any]) -> dict[str, int]:
     return {key: int(value) for key, value in preset.items()}
 
 
+def scenario_runs(mc: Mapping[str, Any]) -> dict[str, int]:
+    """The selected preset's per-scenario run counts (``run_presets.<preset>.scenario_runs``):
+    every cell of a scenario named there runs that many seeds, whatever its role (a long
+    scenario, such as the 1800-s ``wltc_class3``, runs fewer). Each must be an integer >= 1."""
+    name = mc["runs"]
+    overrides = dict((mc["run_presets"].get(name) or {}).get("scenario_runs") or {})
+    for scenario, value in overrides.items():
+        if int(value) < 1:
+            raise ValueError(f"config monte_carlo.run_presets.{name}.scenario_runs.{scenario} = "
+                             f"{value}: expected an integer >= 1")
+    return {scenario: int(value) for scenario, value in overrides.items()}
+
+
 def configured_cells(config: Mapping[str, Any]) -> list[Cell]:
     """Every cell of the Monte Carlo, the same for every variant.
 
@@ -102,10 +116,11 @@ def configured_cells(config: Mapping[str, Any]) -> list[Cell]:
     one cell at the headline p_def (the nominal MPC has no p_def: its cells carry the p_def
     they are compared with). On the headline scenario with the headline human, the GP-MPC also
     runs every other p_def of ``monte_carlo.p_def_sweep``. Run counts by role
-    (:func:`run_preset`).
+    (:func:`run_preset`), or the scenario's own (:func:`scenario_runs`).
     """
     mc = config["monte_carlo"]
     counts = run_preset(mc)
+    overrides = scenario_runs(mc)
     head = mc["headline"]
     head_p = p_def_text(head["p_def"])
     cells = []
@@ -116,11 +131,13 @@ def configured_cells(config: Mapping[str, Any]) -> list[Cell]:
             else:
                 role = "scenarios"
             for controller in CONTROLLERS:
-                cells.append(Cell(scenario, controller, human, head_p, counts[role], role))
+                cells.append(Cell(scenario, controller, human, head_p,
+                                  overrides.get(scenario, counts[role]), role))
     for p_def in mc["p_def_sweep"]:
         if p_def_text(p_def) != head_p:
             cells.append(Cell(head["scenario"], "gpmpc", head["human"], p_def_text(p_def),
-                              counts["p_def_sweep"], "p_def_sweep"))
+                              overrides.get(head["scenario"], counts["p_def_sweep"]),
+                              "p_def_sweep"))
     return cells
 
 
@@ -154,6 +171,10 @@ def check_config(config: Mapping[str, Any], dataset_dir: str | Path | None = Non
         if name not in scenarios:
             raise ValueError(f"config monte_carlo.scenarios[{i}]: {name!r} is not a scenario; "
                              f"expected one of {sorted(scenarios)}")
+    for name in scenario_runs(mc):
+        if name not in mc["scenarios"]:
+            raise ValueError(f"config monte_carlo.run_presets.{mc['runs']}.scenario_runs: "
+                             f"{name!r} is not in monte_carlo.scenarios {list(mc['scenarios'])}")
     head = mc["headline"]
     if head["scenario"] not in mc["scenarios"]:
         raise ValueError(f"config monte_carlo.headline.scenario: {head['scenario']!r} is not in "

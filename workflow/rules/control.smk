@@ -39,6 +39,23 @@ def scenario_json(name):
     return json.dumps({"name": name, **config["scenarios"][name]}, sort_keys=True)
 
 
+def scenario_files(*names):
+    """The data files the named scenarios read (a ``reference_profile``'s file), as inputs:
+    editing one reruns the jobs that read it."""
+    entries = [config["scenarios"][name] for name in names if name in config["scenarios"]]
+    return [e["reference_profile"]["file"] for e in entries if "reference_profile" in e]
+
+
+def named_scenario_files(block):
+    """An input function: the data files of the scenario that ``control.<block>.scenario``
+    names."""
+
+    def files(wildcards):
+        return scenario_files(stage_params(config, wildcards.variant, "control")[block]["scenario"])
+
+    return files
+
+
 def named_scenario_json(block):
     """A params function: the scenario that ``control.<block>.scenario`` names, as JSON."""
 
@@ -64,6 +81,7 @@ CONTROL_INPUTS = {
 rule simulate_platoon:
     input:
         **CONTROL_INPUTS,
+        profile=lambda wildcards: scenario_files(wildcards.scenario),
         code=module_files("closed_loop"),
     output:
         traces=expand(
@@ -97,6 +115,7 @@ rule simulate_platoon:
 rule benchmark_mpc_solvers:
     input:
         **CONTROL_INPUTS,
+        profile=named_scenario_files("benchmark"),
         code=module_files("bench_mpc"),
     output:
         table=table_output(RESULTS + "/{variant}/tables/mpc_solver_benchmark.csv", "4. Closed loop"),
@@ -123,6 +142,7 @@ rule analyse_closed_loop_sensitivity:
     input:
         **CONTROL_INPUTS,
         residuals=RESULTS + "/{variant}/gp/residuals.npz",
+        profile=named_scenario_files("sensitivity"),
         code=module_files("sensitivity"),
     output:
         table=table_output(
@@ -152,6 +172,7 @@ rule tabulate_closed_loop:
     input:
         **CONTROL_INPUTS,
         runs=expand(rules.simulate_platoon.output, scenario=SCENARIOS, allow_missing=True),
+        profile=scenario_files(*SCENARIOS),
         code=module_files("closed_loop_tables"),
     output:
         table=table_output(RESULTS + "/{variant}/tables/closed_loop.csv", "4. Closed loop"),

@@ -131,6 +131,7 @@ def mc_batch_inputs(wildcards):
         inputs["gp_sparse"] = f"{controller_dir}/gp/sparse.npz"
     if wildcards.mc_human in GP_HUMANS:
         inputs["plant_gp"] = f"{plant_dir}/gp/exact.npz"
+    inputs["profile"] = scenario_files(wildcards.scenario)
     return inputs
 
 

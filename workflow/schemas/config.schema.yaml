@@ -116,6 +116,10 @@ $defs:
             humans: {type: integer, minimum: 1}
             scenarios: {type: integer, minimum: 1}
             batch_size: {type: integer, minimum: 1}
+            scenario_runs:
+              description: per scenario, the runs of each of its cells (whatever their role)
+              type: object
+              additionalProperties: {type: integer, minimum: 1}
           additionalProperties: false
       batch_size: {type: integer, minimum: 1}
       base_seed: {type: integer, minimum: 0}
@@ -398,7 +402,7 @@ $defs:
     additionalProperties: false
   scenario:
     type: object
-    required: [n_av, duration_s, reference_mps]
+    required: [n_av, duration_s]
     properties:
       n_av: {type: integer, minimum: 1}
       duration_s: {type: number, exclusiveMinimum: 0}
@@ -406,6 +410,15 @@ $defs:
         type: array
         minItems: 1
         items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+      reference_profile:
+        description: a pinned speed profile (mixedplatoon.profiles), linear between samples
+        type: object
+        required: [file, sha256, units]
+        properties:
+          file: {type: string, minLength: 1}
+          sha256: {type: string, pattern: "^[0-9a-fA-F]{64}$"}
+          units: {enum: [km/h, m/s]}
+        additionalProperties: false
       initial_positions_m: {type: array, items: {type: number}, minItems: 2}
       initial_gaps_m:
         oneOf:
@@ -419,9 +432,13 @@ $defs:
         description: this scenario's control.timing_repeats (a long scenario times fewer runs)
         type: integer
         minimum: 1
-    oneOf:
-      - {required: [initial_positions_m]}
-      - {required: [initial_gaps_m]}
+    allOf:
+      - oneOf:
+          - {required: [initial_positions_m]}
+          - {required: [initial_gaps_m]}
+      - oneOf:
+          - {required: [reference_mps]}
+          - {required: [reference_profile]}
     additionalProperties: false
   published:
     type: object

@@ -7,6 +7,7 @@ has recorded as up to date (``--touch``), so the planning is tested without runn
 
 from __future__ import annotations
 
+import hashlib
 import re
 import subprocess
 from pathlib import Path
@@ -63,8 +64,8 @@ def test_touching_a_module_is_not_a_change(project):
     assert planned_jobs(project) == {}
 
 
-#: Job counts of everything downstream of the GP models, both variants, four scenarios.
-AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 8, "benchmark_mpc_solvers": 2,
+#: Job counts of everything downstream of the GP models, both variants, five scenarios.
+AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 10, "benchmark_mpc_solvers": 2,
             "analyse_closed_loop_sensitivity": 2, "analyse_controller_scaling": 2,
             "tabulate_closed_loop": 2}
 REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
@@ -72,11 +73,11 @@ REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
 #: job, the evaluation in another) and their collection.
 SPLIT_JOBS = {"fit_split_models": 14, "evaluate_split_models": 14,
               "tabulate_generalisation": 2}
-#: Every Monte Carlo job (3 humans, 18 batches and the collection per variant) ...
-MC_ALL = {"prepare_safety_human": 6, "simulate_safety_batch": 36, "tabulate_safety": 2}
+#: Every Monte Carlo job (3 humans, 24 batches and the collection per variant) ...
+MC_ALL = {"prepare_safety_human": 6, "simulate_safety_batch": 48, "tabulate_safety": 2}
 #: ... and those that read a GP: not the residual_replay human's data, nor its nominal MPC's
-#: batches (2 per variant).
-MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 32, "tabulate_safety": 2}
+#: batches (3 per variant).
+MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 42, "tabulate_safety": 2}
 #: The reference variant's plant calibration (it reads the identified ARX and builds the gp
 #: stage's training set with mixedplatoon.scoring, not the gp module) and the comparison with
 #: the published runs (it reads the closed loop).
@@ -124,6 +125,25 @@ def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(projec
     edit_config(project, lambda c: c["scenarios"]["five_av_hard_braking"].update(
         duration_s=50.0))
     assert planned_jobs(project) == {"simulate_platoon": 2, "tabulate_closed_loop": 2,
+                                     **REPORT_JOBS}
+
+
+def test_the_drive_cycles_table_is_checked_and_replans_its_scenario_only(project):
+    """An edited WLTC table is refused at parse time (its sha256 is pinned); with the new
+    sha256 pinned, the drive cycle's closed loops and Monte Carlo batches (3 humans x 2
+    controllers, one batch each) rerun, and their collections."""
+    table = project / "workflow/data/wltc_class3.csv"
+    table.write_text(table.read_text().replace("\n13,1.7,low\n", "\n13,1.8,low\n"))
+    result = subprocess.run(["snakemake", "--cores", "1", "-n"], cwd=project,
+                            capture_output=True, text=True, check=False)
+    assert result.returncode != 0
+    assert (f"config scenario 'wltc_class3': reference_profile.file workflow/data/"
+            f"wltc_class3.csv: sha256 {hashlib.sha256(table.read_bytes()).hexdigest()}"
+            ) in result.stdout + result.stderr
+    edit_config(project, lambda c: c["scenarios"]["wltc_class3"]["reference_profile"].update(
+        sha256=hashlib.sha256(table.read_bytes()).hexdigest()))
+    assert planned_jobs(project) == {"simulate_platoon": 2, "tabulate_closed_loop": 2,
+                                     "simulate_safety_batch": 12, "tabulate_safety": 2,
                                      **REPORT_JOBS}
 
 

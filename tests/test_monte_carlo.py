@@ -326,7 +326,8 @@ def test_cells_and_their_run_counts(config):
     batches = head[0].batches(300, 7)
     assert [b[1] for b in batches] == [7, 307, 607, 907] and sum(b[2] for b in batches) == 1000
     config["monte_carlo"]["runs"] = "full"
-    assert all(c.runs == 10000 for c in configured_cells(config))
+    own = mc["run_presets"]["full"].get("scenario_runs", {})    # a long scenario's own count
+    assert all(c.runs == own.get(c.scenario, 10000) for c in configured_cells(config))
 
 
 def schema_error(config) -> str:

@@ -398,5 +398,6 @@ def test_other_driver_needs_its_splits_and_the_headline_its_lists(config):
         mc_cells.check_config(bad, None, splits)
     bad = copy.deepcopy(config)
     bad["monte_carlo"]["scenarios"].append("nowhere")
-    with pytest.raises(ValueError, match=r"monte_carlo\.scenarios\[2\]: 'nowhere'"):
+    last = len(bad["monte_carlo"]["scenarios"]) - 1
+    with pytest.raises(ValueError, match=rf"monte_carlo\.scenarios\[{last}\]: 'nowhere'"):
         mc_cells.check_config(bad, None, splits)

@@ -20,7 +20,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "mixedplatoon"
 LAYERS: dict[str, tuple[str, ...]] = {
     "core": ("contract", "layout", "config", "provenance", "artifacts", "speed_index", "plotting",
              "casadi_util", "kernels"),
-    "data": ("logs", "ingest", "splits"),
+    "data": ("logs", "ingest", "splits", "profiles"),
     "models": ("scoring", "arx", "identify", "gp", "gp_stage", "gp_settings", "gp_data",
                "gp_exact", "gp_sparse", "gp_reference", "gp_export", "gp_predict",
                "constant_mean_gp", "car_following", "conformal", "evaluate"),

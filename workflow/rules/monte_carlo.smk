@@ -142,6 +142,7 @@ def mc_batch_inputs(wildcards):
         inputs["gp_sparse"] = controller_run.gp_npz("sparse")
     if wildcards.mc_human in GP_HUMANS:
         inputs["plant_gp"] = plant_run.gp_npz("exact")
+    inputs["profile"] = scenario_files(wildcards.scenario)
     return inputs
 
 

@@ -143,6 +143,37 @@ defaults:
       refit_hyperparameters: true   # false: keep the exact GP's (the authors' FITC recipe)
       restarts: 4                   # k-means++ initial inducing points; the best objective is kept
       max_iterations: 300           # per L-BFGS-B run
+  car_following:                    # IDM and Gipps fitted on the training logs (issue 23)
+    # G1's positions are one reference point per vehicle (spacing = p_av2 - p_hv, 40.00 m at
+    # standstill in every log); the logs hold no length. Net gap = spacing - vehicle_length_m;
+    # the smallest logged spacing (4.88 m, 3_RZ) bounds it.
+    vehicle_length_m: 4.5           # the leader's length in the net gap (m)
+    min_gap_m: 0.01                 # floor of the IDM's net gap (m; the formula is singular at 0)
+    max_nfev: 100                   # function evaluations per least-squares start
+    idm:
+      dt_s: 0.1                     # ballistic step (s): the logs' own rate
+      delta: 4.0                    # acceleration exponent, fixed (Treiber et al.)
+      bounds:                       # boxes of the calibrated parameters (SI units)
+        v0_mps: [10.0, 45.0]        # desired speed
+        time_headway_s: [0.2, 3.0]  # T
+        s0_m: [0.5, 15.0]           # jam distance
+        a_max_mps2: [0.2, 5.0]      # maximum acceleration
+        b_comf_mps2: [0.2, 6.0]     # comfortable deceleration
+      starts:                       # deterministic starts; the lowest cost is kept
+        - {v0_mps: 30.0, time_headway_s: 1.5, s0_m: 2.0, a_max_mps2: 1.0, b_comf_mps2: 1.5}
+        - {v0_mps: 25.0, time_headway_s: 0.8, s0_m: 5.0, a_max_mps2: 2.0, b_comf_mps2: 3.0}
+        - {v0_mps: 40.0, time_headway_s: 2.5, s0_m: 1.0, a_max_mps2: 0.5, b_comf_mps2: 0.8}
+    gipps:
+      tau_s: 0.5                    # reaction time = update step (s); the authors' TF delay is 0.512 s
+      bounds:
+        a_max_mps2: [0.2, 5.0]      # maximum acceleration
+        b_mps2: [0.5, 8.0]          # the follower's most severe braking (> 0)
+        b_lead_mps2: [0.5, 8.0]     # its estimate of the leader's
+        v_desired_mps: [10.0, 45.0] # V
+        s0_m: [0.5, 15.0]           # margin kept at standstill beyond the length
+      starts:
+        - {a_max_mps2: 1.5, b_mps2: 3.0, b_lead_mps2: 3.0, v_desired_mps: 30.0, s0_m: 2.0}
+        - {a_max_mps2: 3.0, b_mps2: 5.0, b_lead_mps2: 4.0, v_desired_mps: 25.0, s0_m: 5.0}
   evaluate:                         # RMSE table, predictor timing, figures
     timing:
       points: [1, 7]                # 1 and N + 1 (control horizon N = 6)

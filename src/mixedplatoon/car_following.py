@@ -12,6 +12,18 @@ the leader's length). The formulas are numpy and vectorised over any broadcastab
   ``-b tau + sqrt(b^2 tau^2 + b (2 (s - s0) - v tau + v_lead^2 / b_hat))`` (``b``, ``b_hat``
   the follower's and its estimate of the leader's deceleration, both > 0 here; Gipps writes
   them negative), floored at 0.
+
+Simulation along a log (:func:`simulate_idm`, :func:`simulate_gipps`): the follower starts
+from a given state and its leader's position and velocity are given on a uniform grid (one
+column per lane: several logs, or several parameter sets, run side by side). Schemes:
+
+- IDM, ballistic with step ``dt_s``: ``p += v dt + a dt^2 / 2``, ``v += a dt``, the
+  acceleration held over the step; a step whose velocity would turn negative stops the follower
+  where it reaches 0 (``p += v^2 / (2 |a|)``, ``v = 0``), so ``v >= 0``. The net gap handed to
+  the formula is floored at ``min_gap_m`` (> 0; the formula is singular at 0), so a simulated
+  collision shows as a large spacing error, not an exception.
+- Gipps, its own update: the velocity one reaction time later, ``v[i+1] = gipps_velocity(...)``,
+  the position by the trapezoid ``p += (v[i] + v[i+1]) tau / 2``; the grid step is ``tau``.
 """
 
 from __future__ import annotations
@@ -84,3 +96,79 @@ def gipps_velocity(v_mps, v_lead_mps, gap_m, p: GippsParameters, tau_s: float) -
                                        + v_lead**2 / p.b_lead_mps2)
     safe = -b * tau_s + np.sqrt(np.maximum(radicand, 0.0))
     return np.maximum(0.0, np.minimum(free, safe))
+
+
+@dataclasses.dataclass(frozen=True)
+class FollowerTrace:
+    """A simulated follower on the simulation grid: ``p_m`` and ``v_mps`` of shape
+    ``(n_steps + 1, lanes)``, row i at time ``i * dt_s`` after the start."""
+
+    dt_s: float
+    p_m: np.ndarray
+    v_mps: np.ndarray
+
+
+def _lanes(p_lead_m, v_lead_mps, p0_m, v0_mps):
+    p_lead = np.atleast_2d(np.asarray(p_lead_m, dtype=float).T).T
+    v_lead = np.atleast_2d(np.asarray(v_lead_mps, dtype=float).T).T
+    if p_lead.shape != v_lead.shape:
+        raise ValueError(f"leader positions {p_lead.shape} and velocities {v_lead.shape}: "
+                         "expected the same shape (steps + 1, lanes)")
+    lanes = p_lead.shape[1]
+    p = np.broadcast_to(np.asarray(p0_m, dtype=float), (lanes,)).copy()
+    v = np.broadcast_to(np.asarray(v0_mps, dtype=float), (lanes,)).copy()
+    return p_lead, v_lead, p, v
+
+
+def simulate_idm(p_lead_m, v_lead_mps, p0_m, v0_mps, p: IdmParameters, dt_s: float,
+                 length_m: float, min_gap_m: float = 0.01) -> FollowerTrace:
+    """The IDM follower along a leader, ballistic (module docstring).
+
+    Parameters
+    ----------
+    p_lead_m, v_lead_mps : array-like, shape (n_steps + 1,) or (n_steps + 1, lanes)
+        the leader's position (m) and velocity (m/s) at the grid times ``i * dt_s``.
+    p0_m, v0_mps : float or array-like (lanes,)
+        the follower's position (m, same reference point as the leader's) and velocity at 0.
+    p : IdmParameters
+        fields may be arrays of shape (lanes,) (one parameter set per lane).
+    dt_s : float
+        grid step (s, > 0).
+    length_m : float
+        the leader's length: net gap = leader's position - follower's - ``length_m``.
+    min_gap_m : float
+        floor of the net gap handed to the formula (m, > 0).
+    """
+    if dt_s <= 0.0 or min_gap_m <= 0.0:
+        raise ValueError(f"simulate_idm: dt_s = {dt_s}, min_gap_m = {min_gap_m}: expected > 0")
+    p_lead, v_lead, pos, vel = _lanes(p_lead_m, v_lead_mps, p0_m, v0_mps)
+    out_p, out_v = np.empty_like(p_lead), np.empty_like(p_lead)
+    out_p[0], out_v[0] = pos, vel
+    for i in range(len(p_lead) - 1):
+        gap = np.maximum(p_lead[i] - pos - length_m, min_gap_m)
+        acc = idm_acceleration(vel, v_lead[i], gap, p)
+        new_v = vel + acc * dt_s
+        stops = new_v < 0.0
+        moved = vel * dt_s + 0.5 * acc * dt_s**2
+        if stops.any():
+            braking = np.where(stops, -acc, 1.0)
+            moved = np.where(stops, vel**2 / (2.0 * braking), moved)
+        pos = pos + moved
+        vel = np.maximum(new_v, 0.0)
+        out_p[i + 1], out_v[i + 1] = pos, vel
+    return FollowerTrace(float(dt_s), out_p, out_v)
+
+
+def simulate_gipps(p_lead_m, v_lead_mps, p0_m, v0_mps, p: GippsParameters, tau_s: float,
+                   length_m: float) -> FollowerTrace:
+    """The Gipps follower along a leader given at the grid times ``i * tau_s`` (module
+    docstring); arguments as :func:`simulate_idm`'s, the grid step being the reaction time."""
+    p_lead, v_lead, pos, vel = _lanes(p_lead_m, v_lead_mps, p0_m, v0_mps)
+    out_p, out_v = np.empty_like(p_lead), np.empty_like(p_lead)
+    out_p[0], out_v[0] = pos, vel
+    for i in range(len(p_lead) - 1):
+        new_v = gipps_velocity(vel, v_lead[i], p_lead[i] - pos - length_m, p, tau_s)
+        pos = pos + 0.5 * (vel + new_v) * tau_s
+        vel = new_v
+        out_p[i + 1], out_v[i + 1] = pos, vel
+    return FollowerTrace(float(tau_s), out_p, out_v)

@@ -11,8 +11,14 @@ from collections.abc import Mapping
 
 #: Closed-loop controllers, in table order: the nominal MPC and the chance-constrained GP-MPC.
 CONTROLLERS = ("nominal", "gpmpc")
-#: Models of the RMSE table.
-RMSE_MODELS = ("arx", "gp_arx", "sparse_gp_arx")
+#: Models of the RMSE table: the ARX and its GP corrections, then the car-following models
+#: fitted on the same logs and the IDM's GP correction (issue 23).
+RMSE_MODELS = ("arx", "gp_arx", "sparse_gp_arx", "idm", "gipps", "idm_gp")
+#: Columns of ``tables/spacing_rmse.csv``: the free-running models' AV 2 - HV spacing RMSE (m).
+SPACING_RMSE_COLUMNS = ("model", "dataset", "rmse_m")
+#: Keys of ``identify/car_following.json`` (the SUMO human reads ``pooled``).
+CAR_FOLLOWING_KEYS = ("pooled", "per_driver", "spacing", "simulation", "fit", "settings",
+                      "idm_gp")
 
 CLOSED_LOOP_HEAD = ("scenario", "controller", "n_av")
 CLOSED_LOOP_TAIL = ("final_p_hv", "min_gap_av", "min_gap_hv", "mean_step_s", "median_step_s",

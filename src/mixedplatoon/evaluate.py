@@ -1,5 +1,6 @@
 """Stage ``evaluate``: RMSE of ARX, ARX + exact GP and ARX + sparse GP on the test logs (eq. 8),
-seconds per call of the exported GP predictors, and the evaluation figures.
+and of the car-following models IDM, Gipps and IDM + GP (:mod:`mixedplatoon.evaluate_following`,
+with their spacing RMSE), seconds per call of the exported GP predictors, and the figures.
 
 The prediction at step k is ``ARX[k] + mu(a_{k-1})`` with ``a_{k-1} = (v_H[k-1], v_AV2[k-1])``
 measured (REFERENCE.md section 2); the ARX runs free from a zero history on the measured AV 2
@@ -12,6 +13,8 @@ Command line (Snakemake rule ``evaluate_models``)::
     python -m mixedplatoon.evaluate --dataset data/raw/g1 --arx results/<v>/identify/arx.json \\
         --arx-rmse results/<v>/identify/arx_rmse.csv --gp-exact results/<v>/gp/exact.npz \\
         --gp-sparse results/<v>/gp/sparse.npz --params '<json>' \\
+        --car-following results/<v>/identify/car_following.json \\
+        --idm-gp results/<v>/gp/idm_exact.npz \\
         --tables-dir results/<v>/tables --fig-dir results/<v>/figures \\
         --manifest-dir results/<v>/evaluate
 
@@ -37,9 +40,18 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon import arx as arx_model
-from mixedplatoon.artifacts import read_csv
+from mixedplatoon.artifacts import ArtifactError, read_csv
 from mixedplatoon.arx import ArxModel
+from mixedplatoon.car_following_fit import CarFollowingError
 from mixedplatoon.contract import GP_TIMING_COLUMNS
+from mixedplatoon.evaluate_following import (
+    FOLLOWING_MODELS,
+    FollowingModels,
+    FollowingPrediction,
+    plot_following,
+    predict_following,
+    spacing_table,
+)
 from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
 from mixedplatoon.logs import DriverLog, LogValidationError, read_dataset
 from mixedplatoon.provenance import atomic_outputs, write_manifest
@@ -66,7 +78,7 @@ class LogPrediction:
 
     ``inputs`` are the GP inputs ``a_{k-1}`` (n, 2); ``gp_mean_mps[kind]`` is the GP mean added
     to the ARX; ``gp_var_m2ps2[kind]`` the predictive variance of a new observation (noise
-    included).
+    included); ``following`` the car-following models on the same samples (None: not scored).
     """
 
     log_id: str
@@ -76,28 +88,37 @@ class LogPrediction:
     arx_mps: np.ndarray
     gp_mean_mps: dict[str, np.ndarray]
     gp_var_m2ps2: dict[str, np.ndarray]
+    following: FollowingPrediction | None = None
 
     def prediction(self, model: str) -> np.ndarray:
-        """The HV velocity model ``model`` (a key of :data:`MODELS`) predicts (m/s)."""
+        """The HV velocity model ``model`` (a key of :data:`MODELS` or one of
+        :data:`~mixedplatoon.evaluate_following.FOLLOWING_MODELS`) predicts (m/s)."""
+        if model in FOLLOWING_MODELS:
+            return self.following.v_mps[model]
         kind = MODELS[model]
         return self.arx_mps if kind is None else self.arx_mps + self.gp_mean_mps[kind]
 
 
 def predict_log(model: ArxModel, predictors: dict[str, GPPredictor], log: DriverLog,
-                scoring: str = "pipeline") -> LogPrediction:
+                scoring: str = "pipeline", following: FollowingModels | None = None
+                ) -> LogPrediction:
     """ARX and ARX + GP predictions on the samples of one log that ``scoring`` scores
-    (:mod:`mixedplatoon.scoring`)."""
+    (:mod:`mixedplatoon.scoring`), and the car-following models' when given."""
     s = scored_log(model, log, scoring)
     means, variances = {}, {}
     for kind, predictor in predictors.items():
         means[kind], variances[kind] = predictor.predict(s.inputs, include_noise=True)
-    return LogPrediction(log.log_id, s.t_s, s.inputs, s.v_hv_mps, s.arx_mps, means, variances)
+    cf = None if following is None else predict_following(following, log, s, scoring)
+    return LogPrediction(log.log_id, s.t_s, s.inputs, s.v_hv_mps, s.arx_mps, means, variances,
+                         cf)
 
 
 def rmse_table(predictions: list[LogPrediction]) -> pd.DataFrame:
-    """Columns ``model, dataset, rmse``: each model on each log, then the mean over the logs."""
+    """Columns ``model, dataset, rmse``: each model on each log, then the mean over the logs
+    (the car-following models after the ARX ones, when the predictions hold them)."""
     rows = []
-    for model in MODELS:
+    scored_following = all(p.following is not None for p in predictions)
+    for model in [*MODELS, *(FOLLOWING_MODELS if scored_following else ())]:
         values = [arx_model.rmse(p.prediction(model), p.v_hv_mps) for p in predictions]
         rows += [{"model": model, "dataset": p.log_id, "rmse": v}
                  for p, v in zip(predictions, values)]
@@ -339,7 +360,8 @@ def _load_predictor(path: Path, kind: str) -> GPPredictor:
 
 def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[str, Path],
         params: dict, tables_dir: Path, fig_dir: Path, manifest_dir: Path,
-        description_path: Path | None = None) -> list[Path]:
+        description_path: Path | None = None, following_paths: tuple[Path, Path] | None = None
+        ) -> list[Path]:
     """Score, time and plot the GP models of one variant (on the test logs of
     ``description_path`` when given, else of the folder's ``dataset.json``); return the paths
     written."""
@@ -355,7 +377,8 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     if params["comparison_log"] not in description.test:
         raise EvaluationError(f"params key 'comparison_log': {params['comparison_log']!r} is not "
                               f"a test log of {dataset_dir} (test logs {list(description.test)})")
-    predictions = [predict_log(model, predictors, logs[i], params["scoring"])
+    following = None if following_paths is None else FollowingModels.read(*following_paths)
+    predictions = [predict_log(model, predictors, logs[i], params["scoring"], following)
                    for i in description.test]
     table = rmse_table(predictions)
     check_arx_rows(table, read_csv(arx_rmse_path, "ARX RMSE table", "the identify stage"),
@@ -379,6 +402,8 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
         table.to_csv(tmp_rmse, index=False, float_format="%.6f")
         timing.to_csv(tmp_timing, index=False, float_format="%.6e")
     outputs = list(paths)
+    if following is not None:
+        outputs += write_following(predictions, table, tables_dir, fig_dir)
     band = float(params["band_sigma"])
     for p in predictions:
         outputs += plot_log(p, table, band, fig_dir / f"gp_arx_{p.log_id}")
@@ -386,10 +411,30 @@ def run(dataset_dir: Path, arx_path: Path, arx_rmse_path: Path, gp_paths: dict[s
     outputs += plot_sparse_vs_exact(compared, table, predictors, band,
                                     fig_dir / "gp_sparse_vs_exact")
     inputs = [Path(arx_path), Path(arx_rmse_path), *(Path(gp_paths[k]) for k in KINDS),
+              *map(Path, following_paths or ()),
               description_path or Path(dataset_dir) / "dataset.json"]
     inputs += [Path(dataset_dir) / f"{i}.csv" for i in description.test]
     write_manifest(manifest_dir, "evaluate", inputs, outputs, params, speed_index=measure())
     return outputs
+
+
+def write_following(predictions: list[LogPrediction], table: pd.DataFrame, tables_dir: Path,
+                    fig_dir: Path) -> list[Path]:
+    """``tables/spacing_rmse.csv`` and the figure of every model on the test logs
+    (``car_following_test_logs``); return their paths."""
+    log_ids = [p.log_id for p in predictions]
+    spacing = spacing_table(log_ids, [p.following for p in predictions])
+    print("evaluate: spacing RMSE of the free-running models (m):")
+    print(spacing.to_string(index=False, float_format="%.3f"))
+    path = tables_dir / "spacing_rmse.csv"
+    with atomic_outputs(path) as (tmp,):
+        spacing.to_csv(tmp, index=False, float_format="%.6f")
+    models = ("arx", "gp_arx", *FOLLOWING_MODELS)
+    figure = plot_following(log_ids, [{m: p.prediction(m) for m in models} for p in predictions],
+                            [p.v_hv_mps for p in predictions], [p.t_s for p in predictions],
+                            [p.following for p in predictions], table,
+                            fig_dir / "car_following_test_logs")
+    return [path, *figure]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -407,12 +452,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--manifest-dir", type=Path, required=True)
     parser.add_argument("--description", type=Path,
                         help="a dataset.json naming train/test logs of --dataset (a data split)")
+    parser.add_argument("--car-following", type=Path,
+                        help="car_following.json of the car-following stage (with --idm-gp)")
+    parser.add_argument("--idm-gp", type=Path, help="idm_exact.npz: the IDM's exported GP")
     args = parser.parse_args(argv)
+    if (args.car_following is None) != (args.idm_gp is None):
+        parser.error("--car-following and --idm-gp go together")
     try:
         run(args.dataset, args.arx, args.arx_rmse,
             {"exact": args.gp_exact, "sparse": args.gp_sparse}, json.loads(args.params),
-            args.tables_dir, args.fig_dir, args.manifest_dir, args.description)
-    except (LogValidationError, EvaluationError) as err:
+            args.tables_dir, args.fig_dir, args.manifest_dir, args.description,
+            None if args.car_following is None else (args.car_following, args.idm_gp))
+    except (LogValidationError, EvaluationError, CarFollowingError, ArtifactError) as err:
         print(f"evaluate: invalid input: {err}", file=sys.stderr)
         return 2
     return 0

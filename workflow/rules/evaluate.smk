@@ -10,13 +10,17 @@ rule evaluate_models:
         arx_rmse=RESULTS + "/{variant}/identify/arx_rmse.csv",
         gp_exact=RESULTS + "/{variant}/gp/exact.npz",
         gp_sparse=RESULTS + "/{variant}/gp/sparse.npz",
+        car_following=RESULTS + "/{variant}/identify/car_following.json",
+        idm_gp=RESULTS + "/{variant}/gp/idm_exact.npz",
         code=module_files("evaluate"),
     output:
         rmse=table_output(RESULTS + "/{variant}/tables/rmse.csv", "3. GP evaluation"),
         timing=table_output(RESULTS + "/{variant}/tables/gp_timing.csv", "3. GP evaluation"),
+        spacing=table_output(RESULTS + "/{variant}/tables/spacing_rmse.csv", "3. GP evaluation"),
         manifest=RESULTS + "/{variant}/evaluate/manifest.json",
         figures=figure_outputs(
-            [f"gp_arx_{log}" for log in DATASET["test"]] + ["gp_sparse_vs_exact"],
+            [f"gp_arx_{log}" for log in DATASET["test"]]
+            + ["gp_sparse_vs_exact", "car_following_test_logs"],
             "3. GP evaluation",
         ),
     log:
@@ -32,6 +36,7 @@ rule evaluate_models:
     shell:
         "python -m mixedplatoon.evaluate --dataset " + DATASET_DIR + " --arx {input.arx}"
         " --arx-rmse {input.arx_rmse} --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
+        " --car-following {input.car_following} --idm-gp {input.idm_gp}"
         " --params {params.json:q} --tables-dir " + RESULTS + "/{wildcards.variant}/tables"
         " --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
         " --manifest-dir " + RESULTS + "/{wildcards.variant}/evaluate 2>&1 | tee {log}"

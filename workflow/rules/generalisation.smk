@@ -134,14 +134,18 @@ rule evaluate_split_models:
         arx_rmse=SPLIT_DIR + "/identify/arx_rmse.csv",
         gp_exact=SPLIT_DIR + "/gp/exact.npz",
         gp_sparse=SPLIT_DIR + "/gp/sparse.npz",
+        car_following=SPLIT_DIR + "/identify/car_following.json",
+        idm_gp=SPLIT_DIR + "/gp/idm_exact.npz",
         code=module_files("evaluate"),
     output:
         rmse=SPLIT_DIR + "/tables/rmse.csv",
         timing=SPLIT_DIR + "/tables/gp_timing.csv",
+        spacing=SPLIT_DIR + "/tables/spacing_rmse.csv",
         manifest=SPLIT_DIR + "/evaluate/manifest.json",
         figures=expand(
-            SPLIT_DIR + "/figures/evaluate/gp_sparse_vs_exact.{ext}",
+            SPLIT_DIR + "/figures/evaluate/{name}.{ext}",
             ext=("png", "pdf"),
+            name=("gp_sparse_vs_exact", "car_following_test_logs"),
             allow_missing=True,
         ),
     log:
@@ -159,6 +163,7 @@ rule evaluate_split_models:
         + DATASET_DIR
         + " --description {input.description} --arx {input.arx} --arx-rmse {input.arx_rmse}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --params {params.json:q}"
+        " --car-following {input.car_following} --idm-gp {input.idm_gp}"
         " --tables-dir " + SPLIT_DIR_SHELL + "/tables"
         " --fig-dir " + SPLIT_DIR_SHELL + "/figures/evaluate"
         " --manifest-dir " + SPLIT_DIR_SHELL + "/evaluate 2>&1 | tee {log}"

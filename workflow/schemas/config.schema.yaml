@@ -65,6 +65,7 @@ properties:
     properties:
       identify: {$ref: "#/$defs/identify"}
       gp: {$ref: "#/$defs/gp"}
+      car_following: {$ref: "#/$defs/car_following"}
       evaluate: {$ref: "#/$defs/evaluate"}
       control: {$ref: "#/$defs/control"}
       published: {$ref: "#/$defs/published"}
@@ -75,6 +76,7 @@ properties:
       properties:
         identify: {type: object}
         gp: {type: object}
+        car_following: {type: object}
         evaluate: {type: object}
         control: {type: object}
         published: {type: object}
@@ -267,6 +269,38 @@ $defs:
           refit_hyperparameters: {type: boolean}
           restarts: {type: integer, minimum: 1}
           max_iterations: {type: integer, minimum: 1}
+        additionalProperties: false
+    additionalProperties: false
+  cf_box: {type: array, minItems: 2, maxItems: 2, items: {type: number}}
+  car_following:                    # mixedplatoon.car_following_fit.CarFollowingSettings
+    type: object
+    required: [vehicle_length_m, min_gap_m, max_nfev, idm, gipps]
+    properties:
+      vehicle_length_m: {type: number, exclusiveMinimum: 0}
+      min_gap_m: {type: number, exclusiveMinimum: 0}
+      max_nfev: {type: integer, minimum: 1}
+      idm:
+        type: object
+        required: [dt_s, delta, bounds, starts]
+        properties:
+          dt_s: {type: number, exclusiveMinimum: 0}
+          delta: {type: number, exclusiveMinimum: 0}
+          bounds:
+            type: object
+            required: [v0_mps, time_headway_s, s0_m, a_max_mps2, b_comf_mps2]
+            additionalProperties: {$ref: "#/$defs/cf_box"}
+          starts: {type: array, minItems: 1, items: {type: object, additionalProperties: {type: number}}}
+        additionalProperties: false
+      gipps:
+        type: object
+        required: [tau_s, bounds, starts]
+        properties:
+          tau_s: {type: number, exclusiveMinimum: 0}
+          bounds:
+            type: object
+            required: [a_max_mps2, b_mps2, b_lead_mps2, v_desired_mps, s0_m]
+            additionalProperties: {$ref: "#/$defs/cf_box"}
+          starts: {type: array, minItems: 1, items: {type: object, additionalProperties: {type: number}}}
         additionalProperties: false
     additionalProperties: false
   evaluate:

@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from mixedplatoon import bands, checks, report, report_control
+from mixedplatoon.contract import CAR_FOLLOWING_KEYS, SPACING_RMSE_COLUMNS, SPACING_RMSE_MODELS
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.provenance import verify_manifests, write_manifest
 
@@ -52,6 +53,19 @@ def small_expected() -> dict:
     }
 
 
+def write_car_following(vdir: Path) -> None:
+    """The car-following stage's record and the evaluation's spacing table (issue 23)."""
+    idm = {"v0_mps": 30.0, "time_headway_s": 1.0, "s0_m": 2.0, "a_max_mps2": 1.0,
+           "b_comf_mps2": 1.5, "delta": 4.0}
+    gipps = {"a_max_mps2": 2.0, "b_mps2": 3.0, "b_lead_mps2": 3.0, "v_desired_mps": 30.0,
+             "s0_m": 2.0}
+    record = {key: {} for key in CAR_FOLLOWING_KEYS} | {"pooled": {"idm": idm, "gipps": gipps}}
+    (vdir / "identify/car_following.json").write_text(json.dumps(record))
+    pd.DataFrame([(m, d, 10.0) for m in SPACING_RMSE_MODELS for d in TEST_LOGS + ["mean"]],
+                 columns=list(SPACING_RMSE_COLUMNS)).to_csv(vdir / "tables/spacing_rmse.csv",
+                                                            index=False)
+
+
 def write_results(root: Path) -> Path:
     """A results tree for variant ``v`` that meets the contract and the small bands."""
     vdir = root / "v"
@@ -69,8 +83,12 @@ def write_results(root: Path) -> Path:
         m = 5
         GPPredictor(kind, rng.normal(size=(m, 2)), np.ones(2), 1.0, 0.1, rng.normal(size=m),
                     np.eye(m), np.zeros((0, m))).to_npz(vdir / f"gp/{kind}.npz")
-    rows = [(model, d, r) for model, base in (("arx", 2.0), ("gp_arx", 1.2), ("sparse_gp_arx", 1.4))
+    GPPredictor("exact", rng.normal(size=(5, 2)), np.ones(2), 1.0, 0.1, rng.normal(size=5),
+                np.eye(5), np.zeros((0, 5))).to_npz(vdir / "gp/idm_exact.npz")
+    rows = [(model, d, r) for model, base in (("arx", 2.0), ("gp_arx", 1.2), ("sparse_gp_arx", 1.4),
+                                              ("idm", 1.8), ("gipps", 1.9), ("idm_gp", 1.1))
             for d, r in zip(TEST_LOGS + ["mean"], [base + 0.01 * i for i in range(4)])]
+    write_car_following(vdir)
     pd.DataFrame(rows, columns=["model", "dataset", "rmse"]).to_csv(vdir / "tables/rmse.csv",
                                                                    index=False)
     pd.DataFrame({"model": ["exact", "exact", "sparse", "sparse"], "points": [1, 7, 1, 7],

@@ -208,9 +208,10 @@ def test_writing_a_split_of_logs_the_folder_lacks_is_refused(tmp_path, capsys):
 
 # --- the collection and the summary -------------------------------------------------------------
 
-def _rmse(test, arx=2.0, gp=1.5, sparse=1.6):
+def _rmse(test, arx=2.0, gp=1.5, sparse=1.6, idm=1.8, idm_gp=1.2):
     rows = [(m, d, base + 0.01 * i) for m, base in (("arx", arx), ("gp_arx", gp),
-                                                     ("sparse_gp_arx", sparse))
+                                                     ("sparse_gp_arx", sparse), ("idm", idm),
+                                                     ("gipps", 1.9), ("idm_gp", idm_gp))
             for i, d in enumerate([*test, "mean"])]
     return pd.DataFrame(rows, columns=["model", "dataset", "rmse"])
 
@@ -239,7 +240,7 @@ def test_collection_has_every_split_model_and_test_log(tmp_path):
     vdir, _ = _collect(tmp_path)
     table = pd.read_csv(vdir / "tables/generalisation.csv")
     assert list(table.columns) == list(generalisation.GENERALISATION_COLUMNS)
-    assert len(table) == 3 * 2 + 3 * 3
+    assert len(table) == 6 * 2 + 6 * 3
     paper = table[table["split"] == PAPER]
     assert set(paper["profiles_from"]) == {"all"} and set(paper["held_out"]) == {"2_YN"}
     lodo = table[table["split"] == "lodo_YN"]
@@ -282,10 +283,18 @@ def test_summary_counts_a_marginal_improvement_as_no_transfer(tmp_path):
     assert "does not transfer in split `lodo_YN`" in text and "is within 5 % of" in text
 
 
-def _generalisation_table(mean_and_log: dict[str, dict[str, tuple[float, float]]]):
+#: The rows a table gets unless a test gives its own: the car-following models' (issue 23).
+FOLLOWING = {"sparse_gp_arx": (1.5, 1.5), "idm": (1.8, 1.8), "gipps": (1.9, 1.9),
+             "idm_gp": (1.2, 1.2)}
+
+
+def _generalisation_table(mean_and_log: dict[str, dict[str, tuple[float, float]]],
+                          held_out: dict[str, str] | None = None):
     """A ``tables/generalisation.csv``: per split, per model (mean RMSE, RMSE on test log x)."""
-    rows = [(split, f"held {split}", model, dataset, rmse, "train", "t")
-            for split, models in mean_and_log.items() for model, values in models.items()
+    held_out = held_out or {}
+    rows = [(split, held_out.get(split, f"held {split}"), model, dataset, rmse, "train", "t")
+            for split, models in mean_and_log.items()
+            for model, values in (FOLLOWING | models).items()
             for dataset, rmse in zip(("mean", "x"), values)]
     return pd.DataFrame(rows, columns=list(generalisation.GENERALISATION_COLUMNS))
 
@@ -304,6 +313,32 @@ def test_findings_say_where_the_gp_transfers_and_where_a_test_log_is_worse():
     # b's worse log is not repeated: the split does not transfer as a whole
     assert found["worse_logs"] == [{"split": "a", "dataset": "x", "gp_arx": 2.0, "arx": 2.0}]
     assert found["smallest_improvement"] == {"split": "c", "gp_arx_improvement": 0.0}
+    assert json.loads(json.dumps(found)) == found
+
+
+def test_car_following_findings_compare_the_corrections_and_the_transfer():
+    """paper: the GP takes 40 % off the ARX, 50 % off the IDM; lodo_YN (a driver): IDM below
+    the ARX; lodo_ZH: above it; loso_1 holds out a scenario (not a driver)."""
+    table = _generalisation_table({
+        "paper": {"arx": (2.0, 2.0), "gp_arx": (1.2, 1.2), "idm": (1.6, 1.6),
+                  "idm_gp": (0.8, 0.8)},
+        "lodo_YN": {"arx": (2.5, 2.5), "gp_arx": (1.5, 1.5), "idm": (2.0, 2.0),
+                    "idm_gp": (1.5, 1.5)},
+        "lodo_ZH": {"arx": (2.2, 2.2), "gp_arx": (1.5, 1.5), "idm": (2.4, 2.4)},
+        "loso_1": {"arx": (3.0, 3.0), "gp_arx": (2.0, 2.0), "idm": (1.0, 1.0)}},
+        held_out={"paper": "1_RZ 2_YN", "lodo_YN": "YN", "lodo_ZH": "ZH",
+                  "loso_1": "1_RZ 1_YN 1_ZH"})
+    found = generalisation.findings(table)["car_following"]
+    paper = found["splits"][0]
+    assert (paper["gain_on_arx"], paper["gain_on_idm"]) == pytest.approx((0.4, 0.5))
+    assert found["correction"]["larger_on"] == "idm"
+    assert found["correction"]["idm_gains_more_in"] == ["paper", "lodo_ZH"]   # 1.2 / 2.4
+    transfer = found["transfer"]
+    assert transfer["splits"] == ["lodo_YN", "lodo_ZH"]
+    assert transfer["mean_rmse"] == pytest.approx({"arx": 2.35, "idm": 2.2})
+    assert transfer["increase_over_paper"] == pytest.approx({"arx": 0.175, "idm": 0.375})
+    assert transfer["idm_lower_in"] == ["lodo_YN"]
+    assert transfer["idm_transfers_better"] is False
     assert json.loads(json.dumps(found)) == found
 
 

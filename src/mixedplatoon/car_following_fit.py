@@ -358,6 +358,22 @@ def idm_residual_data(arx: ArxModel, params: IdmParameters, logs: Sequence[Drive
 
 # --- the record ---------------------------------------------------------------------------------
 
+def record_problems(path: Path) -> list[str]:
+    """What is wrong with a ``car_following.json`` (the artifact checks'): a missing file or key
+    of the contract, a pooled fit that does not read or holds a non-finite value."""
+    from mixedplatoon.contract import CAR_FOLLOWING_KEYS
+
+    try:
+        record = json.loads(Path(path).read_text())
+        problems = [f"{path}: missing key {k!r}" for k in CAR_FOLLOWING_KEYS if k not in record]
+        for model in MODELS:
+            if not all(map(np.isfinite, vars(read_car_following(path, model)).values())):
+                problems.append(f"{path}: pooled.{model}: a value is not finite")
+    except (OSError, ValueError, AttributeError, TypeError) as err:
+        return [f"{path}: not a readable car-following record ({err})"]
+    return problems
+
+
 def read_car_following(path: str | Path, model: str, which: str = "pooled"):
     """The fitted parameters of ``model`` (``idm`` or ``gipps``) from a
     ``car_following.json``: the pooled fit, or driver ``which``'s.

@@ -40,6 +40,8 @@ from mixedplatoon.contract import (
     PUBLISHED_COMPARISON_COLUMNS,
     RMSE_MODELS,
     SCALING_COLUMNS,
+    SPACING_RMSE_COLUMNS,
+    SPACING_RMSE_MODELS,
     TRACE_TEXT_COLUMNS,
     RowStatus,
     closed_loop_columns,
@@ -129,8 +131,8 @@ def check_identify(vdir: Path, test_logs: list[str], problems: list[str]) -> Non
 def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: list[str]) -> None:
     from mixedplatoon.gp_predict import GPPredictor
 
-    for kind in ("exact", "sparse"):
-        path = vdir / f"gp/{kind}.npz"
+    for name, kind in (("exact", "exact"), ("sparse", "sparse"), ("idm_exact", "exact")):
+        path = vdir / f"gp/{name}.npz"
         if not path.is_file():
             problems.append(f"{path}: missing")
             continue
@@ -161,6 +163,20 @@ def check_gp(vdir: Path, test_logs: list[str], horizon: int | None, problems: li
             if not points <= have:
                 problems.append(f"{path}: model {kind!r} has points {sorted(have)}, "
                                 f"expected {sorted(points)}")
+
+
+def check_car_following(vdir: Path, test_logs: list[str], problems: list[str]) -> None:
+    """``identify/car_following.json`` and ``tables/spacing_rmse.csv`` (issue 23)."""
+    from mixedplatoon.car_following_fit import record_problems
+
+    problems += record_problems(vdir / "identify/car_following.json")
+    path = vdir / "tables/spacing_rmse.csv"
+    frame = _read_csv(path, problems)
+    if frame is not None and _require_columns(path, frame, SPACING_RMSE_COLUMNS, problems):
+        _require_finite(path, frame, ("rmse_m",), problems, minimum=0.0)
+        expected = set(itertools.product(SPACING_RMSE_MODELS, [*test_logs, "mean"]))
+        if set(zip(frame["model"], frame["dataset"])) != expected:
+            problems.append(f"{path}: (model, dataset) rows differ from {sorted(expected)}")
 
 
 def check_closed_loop(vdir: Path, scenarios: Mapping[str, Mapping], problems: list[str]) -> None:
@@ -390,7 +406,8 @@ def variant_checks(vdir: Path, variant: str, config: Mapping[str, Any]) -> list[
                and stage_params(config, variant, "control")) or {}
     horizon = int(control["horizon"]) if control else None
     checks = [("identify", check_identify, (vdir, test_logs)),
-              ("gp", check_gp, (vdir, test_logs, horizon))]
+              ("gp", check_gp, (vdir, test_logs, horizon)),
+              ("car_following", check_car_following, (vdir, test_logs))]
     if scenarios:
         checks.append(("closed_loop", check_closed_loop, (vdir, scenarios)))
     if "scaling" in control:

@@ -16,6 +16,8 @@ CONTROLLERS = ("nominal", "gpmpc")
 RMSE_MODELS = ("arx", "gp_arx", "sparse_gp_arx", "idm", "gipps", "idm_gp")
 #: Columns of ``tables/spacing_rmse.csv``: the free-running models' AV 2 - HV spacing RMSE (m).
 SPACING_RMSE_COLUMNS = ("model", "dataset", "rmse_m")
+#: Its models: the free-running ones.
+SPACING_RMSE_MODELS = ("arx", "idm", "gipps")
 #: Keys of ``identify/car_following.json`` (the SUMO human reads ``pooled``).
 CAR_FOLLOWING_KEYS = ("pooled", "per_driver", "spacing", "simulation", "fit", "settings",
                       "idm_gp")

@@ -30,7 +30,7 @@ from mixedplatoon.car_following_fit import (
     read_car_following,
     sample_times,
 )
-from mixedplatoon.contract import SPACING_RMSE_COLUMNS
+from mixedplatoon.contract import SPACING_RMSE_COLUMNS, SPACING_RMSE_MODELS
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.logs import DriverLog
 from mixedplatoon.scoring import ScoredLog
@@ -38,7 +38,7 @@ from mixedplatoon.scoring import ScoredLog
 #: rmse.csv rows of this module, in table order (after the ARX and GP+ARX rows).
 FOLLOWING_MODELS = ("idm", "gipps", "idm_gp")
 #: spacing_rmse.csv models: the free-running ones.
-SPACING_MODELS = ("arx", "idm", "gipps")
+SPACING_MODELS = SPACING_RMSE_MODELS
 LABELS = {"arx": "ARX", "gp_arx": "GP+ARX", "idm": "IDM", "gipps": "Gipps", "idm_gp": "IDM+GP"}
 
 

@@ -40,7 +40,8 @@ from mixedplatoon.splits import PAPER
 #: ``contract``: every stage imports that module, and a new name there would rerun them all.)
 GENERALISATION_COLUMNS = ("split", "held_out", "model", "dataset", "rmse", "profiles_from",
                           "train")
-MODEL_LABELS = {"arx": "ARX", "gp_arx": "GP+ARX", "sparse_gp_arx": "sparse GP+ARX"}
+MODEL_LABELS = {"arx": "ARX", "gp_arx": "GP+ARX", "sparse_gp_arx": "sparse GP+ARX", "idm": "IDM",
+                "gipps": "Gipps", "idm_gp": "IDM+GP"}
 
 
 class GeneralisationError(ValueError):
@@ -148,7 +149,53 @@ def findings(table: pd.DataFrame) -> dict[str, Any]:
                         "arx": float(r.rmse_arx)} for r in logs.itertuples()],
         "smallest_improvement": {"split": smallest["split"],
                                  "gp_arx_improvement": float(smallest["gp_arx_improvement"])},
+        "car_following": car_following_findings(summary),
     }
+
+
+def car_following_findings(summary: pd.DataFrame) -> dict[str, Any]:
+    """What the car-following rows say (issue 23), from :func:`improvements`' rows.
+
+    Returns
+    -------
+    dict
+        ``splits``: per split the mean RMSE (m/s) of ``arx``, ``gp_arx``, ``idm``, ``gipps``,
+        ``idm_gp`` and the GP correction's gain on each base model, ``gain_on_arx`` = 1 -
+        gp_arx / arx and ``gain_on_idm`` = 1 - idm_gp / idm (fractions); ``correction``:
+        ``larger_on`` (``arx`` or ``idm``, the base model whose correction gains more in the
+        ``paper`` split, else the first) and the splits where each gains more; ``transfer``
+        (None without a split holding out drivers): over the splits that hold out drivers,
+        the mean of their test RMSE for ``arx`` and ``idm``, each one's increase over its
+        ``paper`` split RMSE (a fraction; None without the paper split), the splits where the
+        IDM is below the ARX, and ``idm_transfers_better``: IDM below the ARX in all of them.
+    """
+    rows = []
+    for r in summary.to_dict("records"):
+        rows.append({"split": r["split"], "held_out": r["held_out"],
+                     **{m: r[m] for m in ("arx", "gp_arx", "idm", "gipps", "idm_gp")},
+                     "gain_on_arx": 1.0 - r["gp_arx"] / r["arx"],
+                     "gain_on_idm": 1.0 - r["idm_gp"] / r["idm"]})
+    by_split = {r["split"]: r for r in rows}
+    first = by_split.get(PAPER, rows[0])
+    larger = "arx" if first["gain_on_arx"] >= first["gain_on_idm"] else "idm"
+    drivers = [r for r in rows if r["split"] != PAPER
+               and held_out_label(r["split"], r["held_out"]).startswith("driver")]
+    transfer = None
+    if drivers:
+        means = {m: float(np.mean([r[m] for r in drivers])) for m in ("arx", "idm")}
+        paper = by_split.get(PAPER)
+        lower = [r["split"] for r in drivers if r["idm"] < r["arx"]]
+        transfer = {"splits": [r["split"] for r in drivers], "mean_rmse": means,
+                    "increase_over_paper": None if paper is None else {
+                        m: means[m] / paper[m] - 1.0 for m in ("arx", "idm")},
+                    "idm_lower_in": lower, "idm_transfers_better": len(lower) == len(drivers)}
+    return {"splits": rows,
+            "correction": {"larger_on": larger, "split": first["split"],
+                           "arx_gains_more_in": [r["split"] for r in rows
+                                                 if r["gain_on_arx"] >= r["gain_on_idm"]],
+                           "idm_gains_more_in": [r["split"] for r in rows
+                                                 if r["gain_on_arx"] < r["gain_on_idm"]]},
+            "transfer": transfer}
 
 
 def held_out_label(split: str, held_out: str) -> str:

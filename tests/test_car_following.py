@@ -188,3 +188,36 @@ def test_reader_returns_the_records_and_names_what_is_missing(tmp_path):
         read_car_following(path, "idm", "ZH")
     with pytest.raises(CarFollowingError, match="not found"):
         read_car_following(tmp_path / "missing.json", "idm")
+
+
+# --- the summary ------------------------------------------------------------------------------
+
+def test_summary_says_where_the_correction_is_worth_more_and_whether_the_idm_transfers(tmp_path):
+    import pandas as pd
+
+    from mixedplatoon.generalisation import car_following_findings
+    from mixedplatoon.report_models import car_following_section
+
+    vdir = tmp_path / "v"
+    for sub in ("identify", "tables", "generalisation"):
+        (vdir / sub).mkdir(parents=True)
+    fit = {"rmse_spacing_m": 8.0, "rmse_velocity_mps": 1.8, "at_bounds": ["s0_m"]}
+    (vdir / "identify/car_following.json").write_text(json.dumps({
+        "pooled": {"idm": IDM.__dict__, "gipps": GIPPS.__dict__},
+        "fit": {"pooled": {"idm": fit, "gipps": fit}}, "spacing": {"vehicle_length_m": 4.5}}))
+    pd.DataFrame({"model": ["idm"], "dataset": ["mean"], "rmse_m": [12.0]}).to_csv(
+        vdir / "tables/spacing_rmse.csv", index=False)
+    summary = pd.DataFrame([
+        {"split": "paper", "held_out": "1_RZ 2_YN", "arx": 2.0, "gp_arx": 1.2, "idm": 1.6,
+         "gipps": 1.7, "idm_gp": 0.8},
+        {"split": "lodo_YN", "held_out": "YN", "arx": 2.5, "gp_arx": 1.5, "idm": 2.6,
+         "gipps": 2.7, "idm_gp": 1.6}])
+    (vdir / "generalisation/findings.json").write_text(
+        json.dumps({"car_following": car_following_findings(summary)}))
+    text = car_following_section(vdir)
+    assert "s0_m | 2 (at its bound)" in text
+    assert ("takes 40.0 % off the ARX's mean RMSE (2.0000 -> 1.2000 m/s) and 50.0 % off the "
+            "IDM's (1.6000 -> 0.8000 m/s) in split `paper`: it is worth more on the IDM") in text
+    assert ("mean test RMSE IDM 2.6000 m/s, +62.5 % over `paper`, ARX 2.5000 m/s, +25.0 % "
+            "over `paper`") in text
+    assert "the IDM is below the ARX in 0 of 1: it does not transfer better" in text

@@ -165,6 +165,23 @@ def test_complete_tree_passes(results, tmp_path, capsys):
     assert lines[-1] == "checks: 0 contract problem(s); 8 bands, 0 missed, 1 warning(s)"
 
 
+def test_car_following_artifacts_are_contract_items(results, tmp_path):
+    """The new rows of rmse.csv, the record's keys and the spacing table (issue 23)."""
+    rmse = pd.read_csv(results / "v/tables/rmse.csv")
+    rmse[rmse["model"] != "idm_gp"].to_csv(results / "v/tables/rmse.csv", index=False)
+    record = json.loads((results / "v/identify/car_following.json").read_text())
+    del record["spacing"]
+    record["pooled"]["idm"]["s0_m"] = float("nan")
+    (results / "v/identify/car_following.json").write_text(json.dumps(record))
+    (results / "v/tables/spacing_rmse.csv").unlink()
+    _, outcome = run_checks(results, tmp_path)
+    problems = "\n".join(outcome["contract_problems"])
+    assert "tables/rmse.csv: (model, dataset) rows" in problems and "idm_gp" in problems
+    assert "car_following.json: missing key 'spacing'" in problems
+    assert "car_following.json: pooled.idm: a value is not finite" in problems
+    assert "spacing_rmse.csv" in problems
+
+
 def test_a_miss_fails_only_the_strict_gate(results, tmp_path, capsys):
     """In the pipeline (not strict) a missed band is written and reported, and the command
     exits 0 so the summary is still written; the gate (``--strict``) exits 1 on the same."""

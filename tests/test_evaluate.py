@@ -12,7 +12,11 @@ import pytest
 from conftest import ROOT, synthetic_log
 from mixedplatoon import evaluate
 from mixedplatoon.arx import TransferFunction, discretise, free_run, rmse
+from mixedplatoon.car_following import GippsParameters, IdmParameters
+from mixedplatoon.car_following_fit import CarFollowingSettings
 from mixedplatoon.config import load_config, stage_params
+from mixedplatoon.contract import RMSE_MODELS, SPACING_RMSE_COLUMNS, SPACING_RMSE_MODELS
+from mixedplatoon.evaluate_following import FollowingModels, spacing_table
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.identify import test_log_rmse as identify_rmse_table
 from mixedplatoon.logs import DatasetDescription, write_description, write_log
@@ -81,6 +85,38 @@ def test_rmse_table_rows_and_mean(predictors):
         assert values[model, "mean"] == pytest.approx(np.mean(per_log))
     # the HV is ARX + 0.4 + noise: the exact correction is right, the sparse one nearly so
     assert values["gp_arx", "mean"] < values["sparse_gp_arx", "mean"] < values["arx", "mean"]
+
+
+def following_models() -> FollowingModels:
+    """The pooled car-following models as the evaluation reads them; the IDM's GP adds 0.2."""
+    params = stage_params(load_config(ROOT / "workflow" / "config.yaml"), "reference",
+                          "car_following")
+    return FollowingModels(
+        CarFollowingSettings.from_params(params),
+        {"idm": IdmParameters(25.0, 1.2, 3.0, 1.5, 2.0),
+         "gipps": GippsParameters(2.0, 3.0, 3.0, 25.0, 2.0)},
+        constant_predictor("exact", 0.2))
+
+
+@pytest.mark.parametrize("scoring", ["pipeline", "published"])
+def test_car_following_rows_follow_the_arx_rows_which_stay_as_they_were(predictors, scoring):
+    logs = [hv_log(i, s) for s, i in enumerate(TEST_LOGS)]
+    alone = evaluate.rmse_table([evaluate.predict_log(MODEL, predictors, log, scoring)
+                                 for log in logs])
+    predictions = [evaluate.predict_log(MODEL, predictors, log, scoring, following_models())
+                   for log in logs]
+    table = evaluate.rmse_table(predictions)
+    assert list(zip(table["model"], table["dataset"])) == [
+        (m, d) for m in RMSE_MODELS for d in (*TEST_LOGS, "mean")]
+    pd.testing.assert_frame_equal(table.iloc[:len(alone)], alone)
+    for p in predictions:       # the same samples, the IDM's GP added at each
+        assert len(p.prediction("idm")) == len(p.v_hv_mps) == len(p.prediction("gipps"))
+        np.testing.assert_allclose(p.prediction("idm_gp"), p.prediction("idm") + 0.2)
+    spacing = spacing_table(list(TEST_LOGS), [p.following for p in predictions])
+    assert list(spacing.columns) == list(SPACING_RMSE_COLUMNS)
+    assert list(zip(spacing["model"], spacing["dataset"])) == [
+        (m, d) for m in SPACING_RMSE_MODELS for d in (*TEST_LOGS, "mean")]
+    assert (spacing["rmse_m"] >= 0).all()
 
 
 def test_arx_rows_equal_the_identification_stage(predictors):

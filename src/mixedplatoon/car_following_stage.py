@@ -129,8 +129,10 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, gp_params: dict, out: P
     torch.set_num_threads(gp.threads)
     torch.manual_seed(gp.seed)
     points = check_points(inputs, gp.check_points, gp.seed)
-    predictor, gp_summary, _ = exact_model(inputs, targets, gp, calibration_path,
-                                           description.train, points)
+    # With calibrated hyperparameters the calibration's beta check is for the ARX's residuals
+    # on its own training logs; the IDM's residuals are other data, so (as for a data split)
+    # the hyperparameters are kept and the constant mean is the IDM data's: no logs named.
+    predictor, gp_summary, _ = exact_model(inputs, targets, gp, calibration_path, (), points)
     gp_summary.pop("export_error", None)
     gp_summary.update(targets="v_H[k] - IDM[k] (pooled IDM)", stride=gp.stride,
                       scoring=gp.scoring)

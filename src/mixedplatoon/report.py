@@ -38,7 +38,7 @@ from mixedplatoon.report_control import (
 )
 from mixedplatoon.report_findings import generalisation_section, safety_section
 from mixedplatoon.report_format import fmt
-from mixedplatoon.report_models import gp_section, identify_section
+from mixedplatoon.report_models import car_following_section, gp_section, identify_section
 from mixedplatoon.report_published import published_section
 from mixedplatoon.report_timing import timing_section
 from mixedplatoon.report_variants import differences_section
@@ -85,6 +85,7 @@ def variant_sections(vdir: Path, config: Mapping[str, Any], paper: Mapping[str, 
         ("### Human-driver model: transfer function and ARX", identify_section,
          (vdir, paper, test_logs)),
         ("### GP correction: RMSE and prediction time", gp_section, (vdir, paper)),
+        ("### Car-following baselines: IDM and Gipps", car_following_section, (vdir,)),
         ("### Closed loop", closed_loop_section, (vdir, paper)),
         ("#### Sensitivity", sensitivity_section, (vdir, paper)),
         ("#### MPC solvers", solver_benchmark_section, (vdir,)),

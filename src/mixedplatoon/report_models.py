@@ -83,3 +83,55 @@ def gp_section(vdir: Path, paper: Mapping[str, Any]) -> str:
         parts += ["", f"Exact/sparse time ratio (numpy) at {points} point(s): {ratio:.1f}x "
                       f"(paper, one point: {published['exact'] / published['sparse']:.1f}x)."]
     return "\n".join(parts)
+
+
+def car_following_section(vdir: Path) -> str:
+    """The IDM and Gipps fitted on the logs (issue 23): the pooled parameters, the spacing RMSE
+    of the free-running models, and in words what the GP correction is worth on the ARX and on
+    the IDM, and whether the IDM transfers across drivers better than the ARX
+    (``generalisation/findings.json``, written by the generalisation stage)."""
+    record = read_json(vdir / "identify/car_following.json")
+    spacing = read_csv(vdir / "tables/spacing_rmse.csv")
+    if record is None or spacing is None:
+        return missing(vdir / "identify/car_following.json")
+    fit = record["fit"]["pooled"]
+    rows = [(model, name, f"{value:.4g}" + (" (at its bound)" if name in fit[model]["at_bounds"]
+                                            else ""))
+            for model, values in record["pooled"].items() for name, value in values.items()]
+    parts = [f"IDM and Gipps calibrated on the training logs' spacing (pooled; leader length "
+             f"{record['spacing']['vehicle_length_m']:g} m). Training spacing RMSE: "
+             + ", ".join(f"{m} {fmt(f['rmse_spacing_m'])} m (velocity {fmt(f['rmse_velocity_mps'])}"
+                         " m/s)" for m, f in fit.items()) + ".", "",
+             markdown_table(["model", "parameter", "pooled fit"], rows), "",
+             "Spacing RMSE (m) of the free-running models on the test logs "
+             "(`tables/spacing_rmse.csv`; the ARX's velocity integrated):", "",
+             markdown_table(["model", "dataset", "spacing RMSE (m)"],
+                            [(r.model, r.dataset, r.rmse_m) for r in spacing.itertuples()]), ""]
+    found = read_json(vdir / "generalisation/findings.json")
+    cf = (found or {}).get("car_following")
+    if cf is None:
+        return "\n".join(parts + ["(no car-following findings: "
+                                  f"{missing(vdir / 'generalisation/findings.json')})"])
+    first = next(s for s in cf["splits"] if s["split"] == cf["correction"]["split"])
+    parts.append(f"- The GP correction takes {100 * first['gain_on_arx']:.1f} % off the ARX's "
+                 f"mean RMSE ({fmt(first['arx'])} -> {fmt(first['gp_arx'])} m/s) and "
+                 f"{100 * first['gain_on_idm']:.1f} % off the IDM's ({fmt(first['idm'])} -> "
+                 f"{fmt(first['idm_gp'])} m/s) in split `{first['split']}`: it is worth more "
+                 f"on the {'ARX' if cf['correction']['larger_on'] == 'arx' else 'IDM'} (more on "
+                 f"the IDM in {len(cf['correction']['idm_gains_more_in'])} of "
+                 f"{len(cf['splits'])} splits).")
+    transfer = cf["transfer"]
+    if transfer is not None:
+        increase = transfer["increase_over_paper"]
+
+        def mean(model: str) -> str:
+            grew = "" if increase is None else f", {100 * increase[model]:+.1f} % over `paper`"
+            return f"{fmt(transfer['mean_rmse'][model])} m/s{grew}"
+
+        verdict = ("transfers better" if transfer["idm_transfers_better"]
+                   else "does not transfer better in every split")
+        parts.append(f"- On held-out drivers (splits {', '.join(transfer['splits'])}): mean test "
+                     f"RMSE IDM {mean('idm')}, ARX {mean('arx')}; the IDM is below the ARX in "
+                     f"{len(transfer['idm_lower_in'])} of {len(transfer['splits'])}: it "
+                     f"{verdict}.")
+    return "\n".join(parts)

@@ -105,6 +105,26 @@ bands:
     min_metric: "tables/gp_timing.csv[model=sparse,points=7,path=numpy]:seconds_per_call"
     factor: 18
 
+  # --- car-following baselines (issue 23) -----------------------------------------------------
+  # Sanity bands on the IDM and Gipps fitted on the logs: a broken fit or simulation is far
+  # beyond them (measured on G1, both variants: IDM 1.76, Gipps 1.80, IDM+GP 1.07-1.10 m/s mean
+  # RMSE; spacing RMSE 12 m on the test logs, 8.4 m pooled on the training logs).
+  - name: "{model} mean RMSE at most 3 m/s (the ARX's: 1.9)"
+    for_each: {model: [idm, gipps]}
+    metric: "tables/rmse.csv[model={model},dataset=mean]:rmse"
+    max: 3.0
+  - name: IDM+GP mean RMSE below the IDM's (the GP correction helps the IDM too)
+    metric: "tables/rmse.csv[model=idm_gp,dataset=mean]:rmse"
+    max_metric: "tables/rmse.csv[model=idm,dataset=mean]:rmse"
+  - name: pooled {model} fit's spacing RMSE on the training logs at most 15 m
+    for_each: {model: [idm, gipps]}
+    metric: "identify/car_following.json:fit.pooled.{model}.rmse_spacing_m"
+    max: 15.0
+  - name: "{model} spacing RMSE on the test logs at most 25 m"
+    for_each: {model: [idm, gipps]}
+    metric: "tables/spacing_rmse.csv[model={model},dataset=mean]:rmse_m"
+    max: 25.0
+
   # --- closed loop (issue 4) -----------------------------------------------------------------
   - name: reference GP-MPC smallest HV gap above the nominal MPC's
     variants: [reference]
@@ -153,7 +173,7 @@ bands:
   # plant) reaches 6.5 (reference GP+ARX) and 7.8 m/s (consistent sparse) on the other drivers'
   # logs, where the GP trained on YN alone does not transfer; a broken GP is far beyond either.
   - name: every split's {model} RMSE at most 10 m/s on each test log
-    for_each: {model: [gp_arx, sparse_gp_arx]}
+    for_each: {model: [gp_arx, sparse_gp_arx, idm, gipps, idm_gp]}
     metric: "tables/generalisation.csv[model={model}]:rmse"
     max: 10.0
 

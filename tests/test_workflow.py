@@ -70,8 +70,8 @@ AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 8, "benchmark_mpc_solvers"
 REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
 #: The data splits' jobs (7 splits x 2 variants: the identification and the GP models in one
 #: job, the evaluation in another) and their collection.
-SPLIT_JOBS = {"fit_split_models": 14, "evaluate_split_models": 14,
-              "tabulate_generalisation": 2}
+SPLIT_JOBS = {"fit_split_models": 14, "fit_split_car_following": 14,
+              "evaluate_split_models": 14, "tabulate_generalisation": 2}
 #: Every Monte Carlo job (3 humans, 18 batches and the collection per variant) ...
 MC_ALL = {"prepare_safety_human": 6, "simulate_safety_batch": 36, "tabulate_safety": 2}
 #: ... and those that read a GP: not the residual_replay human's data, nor its nominal MPC's
@@ -86,8 +86,8 @@ PUBLISHED = {"calibrate_plant_gp": 1, "compare_published_runs": 1}
 def test_identify_module_change_replans_identify_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/identify.py")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     **SPLIT_JOBS, **PUBLISHED, **AFTER_GP, **MC_ALL,
-                                     **REPORT_JOBS}
+                                     "fit_car_following_models": 2, **SPLIT_JOBS, **PUBLISHED,
+                                     **AFTER_GP, **MC_ALL, **REPORT_JOBS}
 
 
 def test_gp_module_change_replans_gp_and_downstream_only(project):
@@ -115,8 +115,8 @@ def test_data_csv_change_replans_every_stage_after_ingest(project):
     path = project / "data/raw/g1/1_RZ.csv"
     path.write_text(path.read_text() + "\n")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
-                                     **SPLIT_JOBS, **PUBLISHED, **AFTER_GP, **MC_ALL,
-                                     **REPORT_JOBS}
+                                     "fit_car_following_models": 2, **SPLIT_JOBS, **PUBLISHED,
+                                     **AFTER_GP, **MC_ALL, **REPORT_JOBS}
 
 
 def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(project):
@@ -196,7 +196,8 @@ def test_control_module_change_replans_closed_loop_and_report_only(project):
 # --- data splits and datasets side by side ----------------------------------------------------
 
 #: Jobs of one data split, both variants (the description is shared by the variants).
-ONE_SPLIT = {"write_split_description": 1, "fit_split_models": 2, "evaluate_split_models": 2}
+ONE_SPLIT = {"write_split_description": 1, "fit_split_models": 2, "fit_split_car_following": 2,
+             "evaluate_split_models": 2}
 
 
 def test_adding_a_split_replans_only_that_split_and_the_collection(project):

@@ -72,6 +72,12 @@ presets:
           starts: [{lengthscale: 1.0, outputscale: 1.0, noise_variance: 0.1}]
           max_iterations: 30
         sparse: {restarts: 1, max_iterations: 40}
+      car_following:                # one start each, a few evaluations (its fits are not the paper's)
+        max_nfev: 8
+        idm: {starts: [{v0_mps: 30.0, time_headway_s: 1.5, s0_m: 2.0, a_max_mps2: 1.0,
+                        b_comf_mps2: 1.5}]}
+        gipps: {starts: [{a_max_mps2: 1.5, b_mps2: 3.0, b_lead_mps2: 3.0, v_desired_mps: 30.0,
+                          s0_m: 2.0}]}
       evaluate:
         timing: {calls: 100, warmup_calls: 10, rounds: 1}
       control:

@@ -40,6 +40,8 @@ from mixedplatoon.contract import (
     PUBLISHED_COMPARISON_COLUMNS,
     RMSE_MODELS,
     SCALING_COLUMNS,
+    SPACING_RMSE_COLUMNS,
+    SPACING_RMSE_MODELS,
     TRACE_TEXT_COLUMNS,
     RowStatus,
     closed_loop_columns,
@@ -131,8 +133,8 @@ def check_gp(run: VariantLayout, test_logs: list[str], horizon: int | None,
              problems: list[str]) -> None:
     from mixedplatoon.gp_predict import GPPredictor
 
-    for kind in ("exact", "sparse"):
-        path = run.gp_npz(kind)
+    for name, kind in (("exact", "exact"), ("sparse", "sparse"), ("idm_exact", "exact")):
+        path = run.gp_npz(name)
         if not path.is_file():
             problems.append(f"{path}: missing")
             continue
@@ -163,6 +165,20 @@ def check_gp(run: VariantLayout, test_logs: list[str], horizon: int | None,
             if not points <= have:
                 problems.append(f"{path}: model {kind!r} has points {sorted(have)}, "
                                 f"expected {sorted(points)}")
+
+
+def check_car_following(run: VariantLayout, test_logs: list[str], problems: list[str]) -> None:
+    """``identify/car_following.json`` and ``tables/spacing_rmse.csv`` (issue 23)."""
+    from mixedplatoon.car_following_fit import record_problems
+
+    problems += record_problems(run.car_following_json)
+    path = run.spacing_rmse_csv
+    frame = _read_csv(path, problems)
+    if frame is not None and _require_columns(path, frame, SPACING_RMSE_COLUMNS, problems):
+        _require_finite(path, frame, ("rmse_m",), problems, minimum=0.0)
+        expected = set(itertools.product(SPACING_RMSE_MODELS, [*test_logs, "mean"]))
+        if set(zip(frame["model"], frame["dataset"])) != expected:
+            problems.append(f"{path}: (model, dataset) rows differ from {sorted(expected)}")
 
 
 def check_closed_loop(run: VariantLayout, scenarios: Mapping[str, Mapping],
@@ -409,7 +425,8 @@ def variant_checks(run: VariantLayout, variant: str, config: Mapping[str, Any]) 
                and stage_params(config, variant, "control")) or {}
     horizon = int(control["horizon"]) if control else None
     checks = [("identify", check_identify, (run, test_logs)),
-              ("gp", check_gp, (run, test_logs, horizon))]
+              ("gp", check_gp, (run, test_logs, horizon)),
+              ("car_following", check_car_following, (run, test_logs))]
     if scenarios:
         checks.append(("closed_loop", check_closed_loop, (run, scenarios)))
     if "scaling" in control:

@@ -163,6 +163,11 @@ class RunLayout(_Layout):
         return self.table(RMSE_CSV)
 
     @property
+    def spacing_rmse_csv(self) -> str | Path:
+        """The car-following models' spacing RMSE (m) on the test logs."""
+        return self.table("spacing_rmse.csv")
+
+    @property
     def gp_timing_csv(self) -> str | Path:
         return self.table(GP_TIMING_CSV)
 

@@ -40,7 +40,7 @@ from mixedplatoon.report_control import (
 )
 from mixedplatoon.report_findings import generalisation_section, safety_section
 from mixedplatoon.report_format import fmt
-from mixedplatoon.report_models import gp_section, identify_section
+from mixedplatoon.report_models import car_following_section, gp_section, identify_section
 from mixedplatoon.report_published import published_section
 from mixedplatoon.report_sumo import sumo_section
 from mixedplatoon.report_timing import timing_section
@@ -88,6 +88,7 @@ def variant_sections(run: VariantLayout, config: Mapping[str, Any], paper: Mappi
         ("### Human-driver model: transfer function and ARX", identify_section,
          (run, paper, test_logs)),
         ("### GP correction: RMSE and prediction time", gp_section, (run, paper)),
+        ("### Car-following baselines: IDM and Gipps", car_following_section, (run,)),
         ("### Closed loop", closed_loop_section, (run, paper)),
         ("#### Sensitivity", sensitivity_section, (run, paper)),
         ("#### MPC solvers", solver_benchmark_section, (run,)),

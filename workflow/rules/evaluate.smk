@@ -10,13 +10,17 @@ rule evaluate_models:
         arx_rmse=V.arx_rmse_csv,
         gp_exact=V.gp_npz("exact"),
         gp_sparse=V.gp_npz("sparse"),
+        car_following=V.car_following_json,
+        idm_gp=V.gp_npz("idm_exact"),
         code=module_files("evaluate"),
     output:
         rmse=table_output(V.rmse_csv, "3. GP evaluation"),
         timing=table_output(V.gp_timing_csv, "3. GP evaluation"),
+        spacing=table_output(V.spacing_rmse_csv, "3. GP evaluation"),
         manifest=V.manifest("evaluate"),
         figures=figure_outputs(
-            [f"gp_arx_{log}" for log in DATASET["test"]] + ["gp_sparse_vs_exact"],
+            [f"gp_arx_{log}" for log in DATASET["test"]]
+            + ["gp_sparse_vs_exact", "car_following_test_logs"],
             "3. GP evaluation",
         ),
     log:
@@ -36,6 +40,7 @@ rule evaluate_models:
     shell:
         "python -m mixedplatoon.evaluate --dataset {params.dataset} --arx {input.arx}"
         " --arx-rmse {input.arx_rmse} --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
+        " --car-following {input.car_following} --idm-gp {input.idm_gp}"
         " --params {params.json:q} --tables-dir {params.tables_dir} --fig-dir {params.fig_dir}"
         " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 

@@ -134,12 +134,19 @@ rule evaluate_split_models:
         arx_rmse=SPLIT.arx_rmse_csv,
         gp_exact=SPLIT.gp_npz("exact"),
         gp_sparse=SPLIT.gp_npz("sparse"),
+        car_following=SPLIT.car_following_json,
+        idm_gp=SPLIT.gp_npz("idm_exact"),
         code=module_files("evaluate"),
     output:
         rmse=SPLIT.rmse_csv,
         timing=SPLIT.gp_timing_csv,
+        spacing=SPLIT.spacing_rmse_csv,
         manifest=SPLIT.manifest("evaluate"),
-        figures=[SPLIT.evaluate_figure("gp_sparse_vs_exact", ext) for ext in ("png", "pdf")],
+        figures=[
+            SPLIT.evaluate_figure(name, ext)
+            for ext in ("png", "pdf")
+            for name in ("gp_sparse_vs_exact", "car_following_test_logs")
+        ],
     log:
         split_log("evaluate"),
     benchmark:
@@ -157,6 +164,7 @@ rule evaluate_split_models:
         "rm -rf {params.fig_dir} && python -m mixedplatoon.evaluate --dataset {params.dataset}"
         " --description {input.description} --arx {input.arx} --arx-rmse {input.arx_rmse}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --params {params.json:q}"
+        " --car-following {input.car_following} --idm-gp {input.idm_gp}"
         " --tables-dir {params.tables_dir} --fig-dir {params.fig_dir}"
         " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 

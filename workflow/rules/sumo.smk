@@ -6,25 +6,6 @@
 SUMO_CHECK = config["sumo"]["check"]
 
 
-# Until the car-following fit (issue 23 item 1) has a rule that writes
-# identify/car_following.json, a hand-written stand-in (tests/data/car_following_fixture.json,
-# marked "stand_in") takes its place; the rule exists only while no other rule writes the file.
-if not any(
-    str(path).endswith(V.car_following_json.removeprefix(V.root))
-    for rule_ in workflow.rules
-    if rule_.name != "car_following_stand_in"
-    for path in rule_.output
-):
-
-    rule car_following_stand_in:
-        input:
-            "tests/data/car_following_fixture.json",
-        output:
-            V.car_following_json,
-        shell:
-            "cp {input} {output}"
-
-
 rule check_sumo_idm:
     input:
         trace=V.closed_loop_trace(SUMO_CHECK["scenario"], SUMO_CHECK["controller"]),

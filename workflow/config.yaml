@@ -174,6 +174,16 @@ defaults:
     gp_include_noise: false         # spread of a new observation (true) or of the latent GP
     gp_plan_shift_steps: 1          # previous plan moved to the current time (1) or not (0)
     hv_velocity_delay_steps: 0      # the MPC sees the HV velocity this many steps late
+    # The controller's HV predictor (issue 24; mixedplatoon.hv_predictor, docs/prediction_coverage.md):
+    # paper (the ARX restarted from the measured HV history, the GP mean on top: the published
+    # code's; nominal and gpmpc keep it), free_arx (the ARX run free from the start of the run on
+    # the last AV's velocities, as the GP's training targets and the simulated humans, plus the
+    # GP mean) or arx_measured (paper without the GP mean).
+    hv_predictor: paper
+    conformal:                      # control/conformal.json (rule calibrate_conformal)
+      predictor: arx_measured
+      window_steps: 20              # one calibration score per 20 samples (5 s) of a log
+      gamma: 0.0                    # adaptive conformal inference rate (0: static quantiles)
     reference_preview: false        # false: the current reference over the whole horizon
     plant_v_hv_min_mps: 0.0         # the simulated HV never reverses (null: no floor)
     arx_round_decimals: null        # round the loop's ARX coefficients (null: as identified)

@@ -99,3 +99,14 @@ SAFETY_COLUMNS = ("scenario", "controller", "human", "p_def", "runs", "p_any_vio
                   "failed_steps", "worst_step", "mean_violation_steps",
                   "mean_control_cost_ci_low", "mean_control_cost_ci_high", "min_min_gap_av",
                   "role", "first_seed", "last_seed")
+#: Prediction coverage (issue 24, ``tables/prediction_coverage.csv``): per predictor, log set
+#: (``train``/``test`` logs of the run's split), bound (``gaussian``: ``p_pred +
+#: Phi^-1(p_def) sqrt(Sigma_j)``; ``conformal``: ``p_pred + q_j``), nominal level and horizon
+#: step ``j``: the share of samples whose HV position error ``p_true - p_pred`` the bound
+#: covers, its Clopper-Pearson 95 % interval, the bound's mean width over the prediction (m),
+#: and the error's mean and standard deviation (m).
+PREDICTION_COVERAGE_COLUMNS = ("predictor", "log_set", "bound", "p_def", "j", "samples",
+                               "covered", "coverage", "ci_low", "ci_high", "mean_width_m",
+                               "mean_error_m", "std_error_m", "calibration_scores")
+#: The bounds of the coverage table.
+COVERAGE_BOUNDS = ("gaussian", "conformal")

@@ -299,7 +299,8 @@ $defs:
                gp_include_noise, gp_plan_shift_steps, hv_velocity_delay_steps, reference_preview,
                plant_v_hv_min_mps, arx_round_decimals, feasibility_tol, warm_start,
                jit_plan_function, timing_repeats, formulation, solver, solver_options, benchmark,
-               sensitivity, sparse_solver, auto_sparse_min_accelerations, scaling]
+               sensitivity, sparse_solver, auto_sparse_min_accelerations, scaling,
+               hv_predictor, conformal]
     properties:
       dt_s: {type: number, exclusiveMinimum: 0}
       horizon: {type: integer, minimum: 2}
@@ -320,6 +321,15 @@ $defs:
       gp_include_noise: {type: boolean}
       gp_plan_shift_steps: {enum: [0, 1]}
       hv_velocity_delay_steps: {type: integer, minimum: 0}
+      hv_predictor: {enum: [paper, free_arx, arx_measured]}
+      conformal:
+        type: object
+        required: [predictor, window_steps, gamma]
+        properties:
+          predictor: {enum: [paper, free_arx, arx_measured]}
+          window_steps: {type: integer, minimum: 1}
+          gamma: {type: number, minimum: 0, exclusiveMaximum: 1}
+        additionalProperties: false
       reference_preview: {type: boolean}
       plant_v_hv_min_mps: {type: [number, "null"]}
       arx_round_decimals: {type: [integer, "null"], minimum: 0}

@@ -1,0 +1,133 @@
+# Issue 24: the controller's HV predictor scored open-loop along the logs. Per variant, the
+# coverage of its Gaussian and conformal bounds (tables/prediction_coverage.csv and figures);
+# per run directory (the main run, and the split whose models the Monte Carlo's other_driver
+# controller runs), the conformal quantiles control/conformal.json of the predictor
+# control.conformal.predictor, from the split's training logs only (rule calibrate_conformal).
+# Included before control.smk and monte_carlo.smk, so their rules can ask for conformal_json.
+
+from mixedplatoon.conformal_calibration import conformal_levels
+from mixedplatoon.mc_cells import CONTROLLER_SPLIT, other_driver
+from mixedplatoon.splits import PAPER, configured_splits
+
+# The splits that get a conformal.json of their own: the other_driver controller's (lodo_<D>).
+CONFORMAL_SPLITS = [
+    CONTROLLER_SPLIT.format(driver=d)
+    for d in [other_driver(config)]
+    if d and CONTROLLER_SPLIT.format(driver=d) in {s.name for s in configured_splits(config)}
+]
+CONFORMAL_SPLIT_DIR = RESULTS + "/{variant}/generalisation/{split}"
+
+
+def conformal_json(wildcards):
+    """The conformal quantiles of a job's run directory (:func:`run_dir`: the main run's, or
+    the split's for a job with a ``split`` wildcard)."""
+    return f"{run_dir(wildcards)}/control/conformal.json"
+
+
+def conformal_control_json(wildcards):
+    """The control keys a calibration reads: without the study blocks (benchmark,
+    sensitivity, scaling), so editing a study reruns no calibration."""
+    control = stage_params(config, wildcards.variant, "control")
+    for block in ("benchmark", "sensitivity", "scaling"):
+        control.pop(block)
+    return json.dumps(control, sort_keys=True)
+
+
+def conformal_levels_json(wildcards):
+    """The record's levels: 0.8, 0.9, 0.95, 0.99, control.p_def and the Monte Carlo's sweep."""
+    p_def = stage_params(config, wildcards.variant, "control")["p_def"]
+    return json.dumps(conformal_levels(p_def, config["monte_carlo"]["p_def_sweep"]))
+
+
+# The Monte Carlo's residual_replay human replays the dataset's test logs: the main run's
+# calibration refuses them (they are its test logs as well).
+CONFORMAL_REPLAYED = json.dumps(list(DATASET["test"]))
+
+
+rule calibrate_conformal:
+    input:
+        data=dataset_files(),
+        arx=RESULTS + "/{variant}/identify/arx.json",
+        gp_sparse=RESULTS + "/{variant}/gp/sparse.npz",
+        code=module_files("conformal_calibration"),
+    output:
+        conformal=RESULTS + "/{variant}/control/conformal.json",
+        manifest=RESULTS + "/{variant}/control/manifest.json",
+    log:
+        rule_log("calibrate_conformal"),
+    benchmark:
+        rule_benchmark("calibrate_conformal")
+    resources:
+        mem_mb=600,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
+    params:
+        control=conformal_control_json,
+        levels=conformal_levels_json,
+        replayed=CONFORMAL_REPLAYED,
+        split=PAPER,
+        description="",
+    shell:
+        "python -m mixedplatoon.conformal_calibration --dataset " + DATASET_DIR + " --split"
+        " {params.split} {params.description} --arx {input.arx} --gp-sparse {input.gp_sparse}"
+        " --control {params.control:q} --levels {params.levels:q}"
+        " --replayed-logs {params.replayed:q} --out {output.conformal} 2>&1 | tee {log}"
+
+
+use rule calibrate_conformal as calibrate_split_conformal with:
+    input:
+        data=dataset_files(),
+        description=RESULTS + "/generalisation/{split}/dataset.json",
+        arx=CONFORMAL_SPLIT_DIR + "/identify/arx.json",
+        gp_sparse=CONFORMAL_SPLIT_DIR + "/gp/sparse.npz",
+        code=module_files("conformal_calibration"),
+    output:
+        conformal=CONFORMAL_SPLIT_DIR + "/control/conformal.json",
+        manifest=CONFORMAL_SPLIT_DIR + "/control/manifest.json",
+    log:
+        RESULTS + "/{variant}/logs/calibrate_conformal_split_{split}.log",
+    benchmark:
+        RESULTS + "/{variant}/benchmarks/calibrate_conformal_split_{split}.tsv"
+    params:
+        control=conformal_control_json,
+        levels=conformal_levels_json,
+        replayed="[]",
+        split=lambda wildcards: wildcards.split,
+        description=lambda wildcards, input: f"--description {input.description}",
+
+
+rule tabulate_prediction_coverage:
+    input:
+        data=dataset_files(),
+        arx=RESULTS + "/{variant}/identify/arx.json",
+        gp_sparse=RESULTS + "/{variant}/gp/sparse.npz",
+        code=module_files("prediction_coverage"),
+    output:
+        table=table_output(RESULTS + "/{variant}/tables/prediction_coverage.csv", "4. Closed loop"),
+        manifest=RESULTS + "/{variant}/prediction_coverage/manifest.json",
+        figures=figure_outputs(
+            ["prediction_coverage", "prediction_coverage_by_step"], "4. Closed loop"
+        ),
+    log:
+        rule_log("tabulate_prediction_coverage"),
+    benchmark:
+        rule_benchmark("tabulate_prediction_coverage")
+    resources:
+        mem_mb=800,  # MB, at least twice the peak measured in benchmarks/
+        runtime=10,  # minutes
+    params:
+        control=conformal_control_json,
+        replayed=CONFORMAL_REPLAYED,
+    shell:
+        "python -m mixedplatoon.prediction_coverage --dataset " + DATASET_DIR + " --arx"
+        " {input.arx} --gp-sparse {input.gp_sparse} --control {params.control:q}"
+        " --replayed-logs {params.replayed:q} --out {output.table}"
+        " --fig-dir " + RESULTS + "/{wildcards.variant}/figures"
+        " --manifest-dir " + RESULTS + "/{wildcards.variant}/prediction_coverage"
+        " 2>&1 | tee {log}"
+
+
+FINAL_TARGETS += expand(rules.calibrate_conformal.output, variant=VARIANTS)
+FINAL_TARGETS += expand(
+    rules.calibrate_split_conformal.output, variant=VARIANTS, split=CONFORMAL_SPLITS
+)
+FINAL_TARGETS += expand(rules.tabulate_prediction_coverage.output, variant=VARIANTS)

@@ -53,11 +53,11 @@ from mixedplatoon.mpc_problem import (
     solvers_where,
 )
 from mixedplatoon.mpc_records import (  # the step's records, re-exported
-    MEASURED_PARAMETERS,
     GpTerms,
     Measurement,
     Plan,
     StepStatus,
+    measured_views,
 )
 from mixedplatoon.qp_condensed import build_condensed_qp
 from mixedplatoon.qp_native import NATIVE_QP_SOLVERS, NativeQp
@@ -189,7 +189,7 @@ class MpcController:
                                   res={"v_av": np.zeros(shape), "p_av": np.zeros(shape)})
         slices = self.problem.layout.slices
         # Views of theta, one per field of a Measurement (in its order), written in place.
-        self._measured_views = tuple(self.theta[slices[name]] for name in MEASURED_PARAMETERS)
+        self._measured_views = measured_views(self.theta, slices)
         self._gp_view = (self.theta[slices["gp_mean"].start: slices["gp_spread"].stop]
                          if self.use_gp else None)
         self._cold_start = settings.solver in COLD_START_SOLVERS

@@ -7,7 +7,7 @@ import numpy as np
 
 from mixedplatoon.casadi_util import Bound
 from mixedplatoon.mpc import STATELESS_SOLVERS, MpcController
-from mixedplatoon.mpc_records import MEASURED_PARAMETERS, Plan, StepStatus
+from mixedplatoon.mpc_records import Plan, StepStatus, measured_views
 
 
 class _LaneStep:
@@ -61,7 +61,7 @@ class MpcLanes:
         problem = controller.problem
         slices = problem.layout.slices
         self.theta = np.zeros((n, problem.layout.size))
-        self._measured = tuple(self.theta[:, slices[name]] for name in MEASURED_PARAMETERS)
+        self._measured = measured_views(self.theta, slices)
         self._gp = (self.theta[:, slices["gp_mean"].start: slices["gp_spread"].stop]
                     if controller.use_gp else None)
         mapped = controller.plan_fn.function.map(n, "serial")

@@ -21,6 +21,7 @@ import numpy as np
 
 from mixedplatoon.arx import ARX_ORDER
 from mixedplatoon.gp_predict import GP_SPREADS
+from mixedplatoon.hv_predictor import FREE_RUN_PREDICTORS, HV_PREDICTORS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,6 +135,8 @@ class MpcSettings:
     sparse_solver: str = "hpipm"
     sparse_solver_options: Mapping[str, object] = dataclasses.field(default_factory=dict)
     auto_sparse_min_accelerations: int = 2**31
+    #: The HV predictor (:mod:`mixedplatoon.hv_predictor`; ``paper`` the published code's).
+    hv_predictor: str = "paper"
 
     #: Config keys, in field order (config ``horizon`` is the field ``horizon_steps``).
     KEYS = (
@@ -143,7 +146,7 @@ class MpcSettings:
         "solver", "solver_options", "feasibility_tol", "warm_start", "jit_plan_function",
     )
     #: Optional config keys (defaults: the fields' defaults).
-    OPTIONAL_KEYS = ("sparse_solver", "auto_sparse_min_accelerations")
+    OPTIONAL_KEYS = ("sparse_solver", "auto_sparse_min_accelerations", "hv_predictor")
 
     def __post_init__(self):
         checks = [
@@ -161,6 +164,7 @@ class MpcSettings:
              "an integer >= 1"),
             ("slack_l1_weight", self.slack_l1_weight > 0, "a positive number"),
             ("slack_l2_weight", self.slack_l2_weight >= 0, "a non-negative number"),
+            ("hv_predictor", self.hv_predictor in HV_PREDICTORS, f"one of {HV_PREDICTORS}"),
         ]
         for key, ok, expected in checks:
             if not ok:
@@ -200,7 +204,7 @@ class MpcSettings:
             if key not in ("horizon_steps", "gp_plan_shift_steps", "gp_include_noise",
                            "warm_start", "jit_plan_function", "gp_spread", "formulation",
                            "solver", "solver_options", "sparse_solver", "sparse_solver_options",
-                           "auto_sparse_min_accelerations"):
+                           "auto_sparse_min_accelerations", "hv_predictor"):
                 values[key] = float(values[key])
         return cls(**values)
 
@@ -218,6 +222,11 @@ class MpcSettings:
         return dataclasses.replace(self, formulation=formulation)
 
     @property
+    def free_run(self) -> bool:
+        """Whether the HV predictor's ARX starts from the free run (parameter ``v_hv_arx``)."""
+        return self.hv_predictor in FREE_RUN_PREDICTORS
+
+    @property
     def z_score(self) -> float:
         """``Phi^-1(p_def)``."""
         return NormalDist().inv_cdf(self.p_def)
@@ -226,11 +235,17 @@ class MpcSettings:
 
 @dataclasses.dataclass(frozen=True)
 class ParameterLayout:
-    """Where each measured quantity sits in the problem's parameter vector ``theta``."""
+    """Where each measured quantity sits in the problem's parameter vector ``theta``.
+
+    With ``free_run`` (predictor ``free_arx``) a last block ``v_hv_arx`` holds the ARX
+    recursion's start (``v_hv_hist`` then holds the free run's history; ``v_hv`` stays the
+    measured velocity that moves the position); without it the layout is the published one.
+    """
 
     n_av: int
     horizon_steps: int
     use_gp: bool
+    free_run: bool = False
 
     @functools.cached_property
     def slices(self) -> dict[str, slice]:
@@ -239,6 +254,8 @@ class ParameterLayout:
                  ("v_hv_hist", ARX_ORDER), ("v_last_hist", ARX_ORDER), ("v_ref", n1)]
         if self.use_gp:
             sizes += [("gp_mean", n1), ("gp_spread", n1)]
+        if self.free_run:
+            sizes += [("v_hv_arx", 1)]
         return _stack_slices(sizes)
 
     @property

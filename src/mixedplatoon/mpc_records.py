@@ -37,7 +37,10 @@ class Measurement(NamedTuple):
     """What the controller knows at one step (arrays float64).
 
     ``v_hv_hist_mps`` and ``v_last_hist_mps`` are the 4 previous HV and last-AV velocities,
-    most recent first; ``v_ref_mps`` the lead reference at horizon points ``0..N``. A named
+    most recent first; ``v_ref_mps`` the lead reference at horizon points ``0..N``. With the
+    ``free_arx`` HV predictor (:mod:`mixedplatoon.hv_predictor`) ``v_hv_arx_mps`` is the free
+    ARX's velocity now (the recursion's start) and ``v_hv_hist_mps`` its 4 previous ones;
+    otherwise ``v_hv_arx_mps`` is not read (the layout has no such parameter). A named
     tuple, immutable like a frozen dataclass but made in a fifth of the time: the closed loop
     makes one per step.
     """
@@ -49,11 +52,20 @@ class Measurement(NamedTuple):
     v_hv_hist_mps: np.ndarray
     v_last_hist_mps: np.ndarray
     v_ref_mps: np.ndarray
+    v_hv_arx_mps: float = float("nan")
 
 
 #: The parameter blocks (:class:`~mixedplatoon.mpc_problem.ParameterLayout`) that hold the
 #: fields of a :class:`Measurement`, in the order of its fields.
-MEASURED_PARAMETERS = ("p_av", "v_av", "p_hv", "v_hv", "v_hv_hist", "v_last_hist", "v_ref")
+MEASURED_PARAMETERS = ("p_av", "v_av", "p_hv", "v_hv", "v_hv_hist", "v_last_hist", "v_ref",
+                       "v_hv_arx")
+
+
+def measured_views(theta: np.ndarray, slices) -> tuple[np.ndarray, ...]:
+    """Views of ``theta`` (its last axis) for the fields of a :class:`Measurement`, in their
+    order, as far as the layout ``slices`` holds them (``v_hv_arx`` only with ``free_arx``): a
+    measurement's fields are zipped with them."""
+    return tuple(theta[..., slices[name]] for name in MEASURED_PARAMETERS if name in slices)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

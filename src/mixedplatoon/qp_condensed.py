@@ -73,7 +73,8 @@ def _predict_symbolic(settings: MpcSettings, arx: ArxModel, layout: ParameterLay
     def last_av_velocity(j):
         return v[M - 1][j] if j >= 0 else par["v_last_hist"][-j - 1]
 
-    vh = [par["v_hv"][0]]
+    # the ARX recursion's start: the measured velocity, or the free run's (free_arx)
+    vh = [par["v_hv_arx"][0] if layout.free_run else par["v_hv"][0]]
 
     def hv_velocity(j):
         return vh[j] if j >= 0 else par["v_hv_hist"][-j - 1]
@@ -84,11 +85,14 @@ def _predict_symbolic(settings: MpcSettings, arx: ArxModel, layout: ParameterLay
     shift = settings.gp_plan_shift_steps
     zero = ca.SX(0)
     if layout.use_gp:
-        mu = [zero] + [par["gp_mean"][j - 1 + shift] for j in range(1, N + 1)]
+        mu = [zero] + [zero if settings.hv_predictor == "arx_measured"
+                       else par["gp_mean"][j - 1 + shift] for j in range(1, N + 1)]
         spread = [zero] + [par["gp_spread"][j - 1 + shift] for j in range(1, N + 1)]
     else:
         mu = spread = [zero] * (N + 1)
     vh_gp = [vh[j] + mu[j] for j in range(N + 1)]
+    if layout.free_run:     # the velocity at j = 0 is measured, whatever the ARX starts from
+        vh_gp[0] = par["v_hv"][0]
     ph, var = [par["p_hv"][0]], [zero]
     for j in range(1, N + 1):
         ph.append(ph[j - 1] + T * vh_gp[j - 1])
@@ -131,7 +135,7 @@ def build_condensed_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: 
     """Eq. (17a-h) as a parametric QP in the accelerations and gap slacks (see module doc)."""
     if n_av < 1:
         raise ValueError(f"n_av = {n_av}: expected at least one AV")
-    layout = ParameterLayout(n_av, settings.horizon_steps, use_gp)
+    layout = ParameterLayout(n_av, settings.horizon_steps, use_gp, settings.free_run)
     M, N = n_av, settings.horizon_steps
     a = ca.SX.sym("a", M * N)
     slack = ca.SX.sym("slack", M * N)   # (M-1)*N AV-AV gaps, then N HV gaps

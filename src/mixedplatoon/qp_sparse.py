@@ -175,7 +175,8 @@ def _parameter_terms(settings: MpcSettings, layout: ParameterLayout, theta: ca.S
     if not layout.use_gp:
         return [zero] * (N + 1), [zero] * (N + 1)
     mean, spread = theta[layout.slices["gp_mean"]], theta[layout.slices["gp_spread"]]
-    mu = [zero] + [mean[j - 1 + shift] for j in range(1, N + 1)]
+    mu = [zero] + [zero if settings.hv_predictor == "arx_measured" else mean[j - 1 + shift]
+                   for j in range(1, N + 1)]
     s = [zero] + [spread[j - 1 + shift] for j in range(1, N + 1)]
     var = [zero]
     for j in range(1, N + 1):
@@ -188,7 +189,7 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
     OCP solvers (``settings.solver`` in :data:`OCP_SOLVERS`), the banded form for the others."""
     if n_av < 1:
         raise ValueError(f"n_av = {n_av}: expected at least one AV")
-    layout = ParameterLayout(n_av, settings.horizon_steps, use_gp)
+    layout = ParameterLayout(n_av, settings.horizon_steps, use_gp, settings.free_run)
     M, N, T = n_av, settings.horizon_steps, settings.dt_s
     stages = StageLayout(M, N, settings.r_da > 0, markov=settings.solver in OCP_SOLVERS)
     w = ca.SX.sym("w", stages.size)
@@ -210,7 +211,7 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
     def hv_velocity(j):
         """The HV's ARX velocity at ``j >= -3``: measured at ``j <= 0``, else a state."""
         if j == 0:
-            return par["v_hv"][0]
+            return par["v_hv_arx"][0] if layout.free_run else par["v_hv"][0]
         return par["v_hv_hist"][-j - 1] if j < 0 else w[stages.x_offset(j) + 2 * M]
 
     def last_velocity(j):
@@ -256,7 +257,10 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
         vh, vl, v_last = xk["vh"], xk["vl"], xk["v"][M - 1]
         lags_u = [v_last] + vl                     # v_last[k], v_last[k-1], ..., v_last[k-3]
         vh_next = sum(-arx.c[i] * vh[i] + arx.b[i] * lags_u[i] for i in range(ARX_ORDER))
-        ph_next = xk["ph"] + T * (vh[0] + mu[k])
+        # at k = 0 the measured velocity moves the position (it differs from the ARX
+        # recursion's start with the free_arx predictor)
+        v_now = par["v_hv"][0] if k == 0 and layout.free_run else vh[0]
+        ph_next = xk["ph"] + T * (v_now + mu[k])
         hv_next = ([vh_next] + vh[:ARX_ORDER - 1] + [v_last] + vl[:ARX_ORDER - 2] + [ph_next]
                    if stages.markov else [vh_next, ph_next])
         nxt = ([xk["p"][m] + T * xk["v"][m] for m in range(M)]

@@ -32,6 +32,7 @@ import pandas as pd
 
 from mixedplatoon.arx import ARX_ORDER, ArxModel
 from mixedplatoon.human import HumanModel, PlantLanes, start_lanes
+from mixedplatoon.hv_predictor import FreeArx
 from mixedplatoon.mpc import Measurement, MpcController, MpcSettings
 from mixedplatoon.platoon import Scenario
 
@@ -145,9 +146,20 @@ class PlatoonLanes:
     measures is a view (:meth:`measurement`, :meth:`measured`). :meth:`advance` applies a
     step: the AVs are double integrators (eq. 9), the human plant advances on the last AV's
     velocity. A single run is one lane (:func:`closed_loop_steps`).
+
+    With the ``free_arx`` HV predictor (``settings.hv_predictor``) the lanes also carry the
+    controller's free-run ARX (:class:`~mixedplatoon.hv_predictor.FreeArx`, on the controller's
+    ARX ``arx``, advanced on the last AVs' velocities), whose velocity and history the
+    measurements hand the controller as the ARX recursion's start.
     """
 
-    def __init__(self, scenario: Scenario, settings: MpcSettings, loop: LoopSettings, n: int):
+    def __init__(self, scenario: Scenario, settings: MpcSettings, loop: LoopSettings, n: int,
+                 arx: ArxModel | None = None):
+        if settings.free_run and arx is None:
+            raise ValueError(f"control parameter 'hv_predictor' = {settings.hv_predictor!r}: "
+                             "the loop carries the controller's free-run ARX; pass the "
+                             "controller's ARX (PlatoonLanes(..., arx=controller.arx))")
+        self.free = FreeArx(arx, n) if settings.free_run else None
         T, N, M = settings.dt_s, settings.horizon_steps, scenario.n_av
         self.scenario, self.T, self.M, self.n = scenario, T, M, n
         self.K = K = round(scenario.duration_s / T)
@@ -169,11 +181,18 @@ class PlatoonLanes:
         self.p_av[0], self.v_av[0], self.p_hv[0] = sc.p0_av_m, sc.v0_av_mps, sc.p0_hv_m
         self.v_hv_pad[:pad + 1] = sc.v0_hv_mps
         self.v_last_pad[:pad] = sc.v0_av_mps[-1]
+        if self.free is not None:
+            self.free.start(sc.v0_hv_mps, sc.v0_av_mps[-1])
 
     def measurement(self, k: int, lane: int) -> Measurement:
         """Lane ``lane``'s :class:`~mixedplatoon.mpc.Measurement` at step k (views)."""
         i, pad = k - self.delay + self.pad, self.pad
         hv, last = self.v_hv_pad[:, lane], self.v_last_pad[:, lane]
+        if self.free is not None:
+            return Measurement(self.p_av[k, lane], self.v_av[k, lane], float(self.p_hv[k, lane]),
+                               float(hv[i]), self.free.hist_mps[lane],
+                               last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1], self.v_ref_rows[k],
+                               float(self.free.v_arx_mps[lane]))
         return Measurement(self.p_av[k, lane], self.v_av[k, lane], float(self.p_hv[k, lane]),
                            float(hv[i]), hv[i - 1:i - ARX_ORDER - 1:-1],
                            last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1], self.v_ref_rows[k])
@@ -183,9 +202,13 @@ class PlatoonLanes:
         same for every lane), in the order of the fields of a Measurement."""
         i, pad = k - self.delay + self.pad, self.pad
         hv, last = self.v_hv_pad, self.v_last_pad
+        last_hist = last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1].T
+        if self.free is not None:
+            return (self.p_av[k], self.v_av[k], self.p_hv[k, :, None], hv[i, :, None],
+                    self.free.hist_mps, last_hist, self.v_ref_rows[k],
+                    self.free.v_arx_mps[:, None])
         return (self.p_av[k], self.v_av[k], self.p_hv[k, :, None], hv[i, :, None],
-                hv[i - 1:i - ARX_ORDER - 1:-1].T, last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1].T,
-                self.v_ref_rows[k])
+                hv[i - 1:i - ARX_ORDER - 1:-1].T, last_hist, self.v_ref_rows[k])
 
     def advance(self, k: int, a_mps2: np.ndarray, plants: PlantLanes) -> None:
         """Step k of every lane: the accelerations ``a_mps2`` (lane, AV) applied, the HVs
@@ -197,6 +220,8 @@ class PlatoonLanes:
         np.add(p_av[k], np.multiply(T, v_av[k], out=tmp), out=p_av[k + 1])
         np.add(self.p_hv[k], np.multiply(T, hv[k + pad], out=tmp[:, 0]), out=self.p_hv[k + 1])
         self.v_last_pad[k + pad] = v_av[k, :, -1]
+        if self.free is not None:
+            self.free.advance(self.v_last_pad[k + pad])
         plants.advance(self.v_last_pad[k + pad], hv[k + 1 + pad])
 
     def lane(self, name: str, lane: int) -> np.ndarray:
@@ -218,7 +243,7 @@ def closed_loop_steps(scenario: Scenario, controller: MpcController, human: Huma
     if controller.n_av != scenario.n_av:
         raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the controller "
                          f"was built for {controller.n_av}")
-    state = PlatoonLanes(scenario, settings, loop, 1)
+    state = PlatoonLanes(scenario, settings, loop, 1, controller.arx)
     K = state.K
     state.start()
     plant = start_lanes(human, scenario.v0_hv_mps, scenario.v0_av_mps[-1], [rng])

@@ -1,0 +1,134 @@
+"""The HV predictor (mixedplatoon.hv_predictor, prediction_errors): hand-computed cases, the
+free-run ARX against the simulated human's, and the numpy rollout against the QP's."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mixedplatoon.arx import ArxModel, free_run
+from mixedplatoon.human import ArxLanes
+from mixedplatoon.hv_predictor import FreeArx, free_run_from_rest, rollout
+from mixedplatoon.logs import COLUMNS, DriverLog
+from mixedplatoon.mpc import GpTerms, MpcController, MpcSettings
+from mixedplatoon.prediction_errors import PredictorSetup, open_loop_errors
+from test_mpc import ARX, CONTROL, measurement, synthetic_gp
+
+#: v[k] = 0.5 v[k-1] + 0.5 u[k-1]: steady-state gain 1.
+HALF = ArxModel(1.0, (-0.5, 0.0, 0.0, 0.0), (0.5, 0.0, 0.0, 0.0))
+
+
+def test_rollout_by_hand():
+    # vh = [2, 0.5*2 + 0.5*4, 0.5*3 + 0.5*4] = [2, 3, 3.5]; mu[j] = mean[j] (shift 1);
+    # v_gp = [2 (measured), 3.1, 3.7]; p = [0, 2, 5.1]; Sigma = [0, 0, T^2 spread[1]] = [0, 0, 1]
+    pred = rollout(HALF, 1.0, 1, 0.0, 2.0, 2.0, np.zeros(4), np.zeros(4), np.full(3, 4.0),
+                   np.array([0.0, 0.1, 0.2]), np.array([0.0, 1.0, 4.0]))
+    np.testing.assert_allclose(pred.v_arx_mps, [2.0, 3.0, 3.5])
+    np.testing.assert_allclose(pred.v_gp_mps, [2.0, 3.1, 3.7])
+    np.testing.assert_allclose(pred.p_m, [0.0, 2.0, 5.1])
+    np.testing.assert_allclose(pred.var_m2, [0.0, 0.0, 1.0])
+
+
+def test_free_arx_update_by_hand():
+    arx = ArxModel(0.25, (0.1, 0.2, 0.0, 0.0), (1.0, 0.5, 0.0, 0.0))
+    free = FreeArx(arx, 1)
+    free.start(0.0, 0.0)
+    u = [1.0, 2.0, 0.0]
+    # v1 = -0.1*0 - 0.2*0 + 1*1 = 1; v2 = -0.1*1 + 1*2 + 0.5*1 = 2.4;
+    # v3 = -0.1*2.4 - 0.2*1 + 1*0 + 0.5*2 = 0.56
+    expected = [1.0, 2.4, 0.56]
+    for k, v in enumerate(expected):
+        free.advance(np.array([u[k]]))
+        assert free.v_arx_mps[0] == pytest.approx(v, abs=1e-12)
+    np.testing.assert_allclose(free.hist_mps[0], [2.4, 1.0, 0.0, 0.0])
+    # along a drive from rest (u[0] = 0 held before t = 0): the same run, one sample later,
+    # and the eq. (4) free run from a zero history (the GP's training targets) to the bit
+    drive = np.array([0.0, *u, 0.0])
+    np.testing.assert_allclose(free_run_from_rest(arx, drive, 0.0), [0.0, 0.0, *expected],
+                               atol=1e-12)
+    np.testing.assert_allclose(free_run_from_rest(arx, drive, 0.0), free_run(arx, drive),
+                               atol=1e-14)
+
+
+def test_free_arx_is_the_simulated_humans_arx():
+    rng = np.random.default_rng(3)
+    u = 15 + rng.uniform(-3, 3, 40)
+    free, human = FreeArx(ARX, 1), ArxLanes(ARX, 1, 14.0, 15.0)
+    free.start(14.0, 15.0)
+    for k in range(40):
+        free.advance(u[k:k + 1])
+        assert free.v_arx_mps[0] == human.arx_step(u[k:k + 1])[0]
+
+
+class ConstantGp:
+    """A stub GP: mean 0.5 m/s and variance 0 everywhere."""
+
+    def predict(self, x, include_noise=False):
+        return np.full(len(x), 0.5), np.zeros(len(x))
+
+
+def test_open_loop_errors_by_hand():
+    # both vehicles at 10 m/s throughout; the ARX (gain 1) predicts 10 m/s; the stub GP adds
+    # 0.5 m/s from the second sample on (no previous plan at k = 0), so with T = 1 s the
+    # predicted position runs ahead by 0.5 (j - 1) m: e_j = -0.5 (j - 1) (paper, free_arx);
+    # arx_measured adds no mean: e_j = 0.
+    n = 12
+    log = DriverLog("1_XX", {c: (np.arange(n, dtype=float) if c == "t_s"
+                                 else np.full(n, 10.0)) for c in COLUMNS})
+    setup = PredictorSetup(1.0, 3, 1, 0, "variance", False)
+    expected = -0.5 * np.arange(3)
+    for predictor in ("paper", "free_arx"):
+        run = open_loop_errors(log, HALF, ConstantGp(), setup, predictor)
+        assert run.error_m.shape == (n - 3, 3)
+        np.testing.assert_allclose(run.error_m[0], 0.0, atol=1e-12)
+        np.testing.assert_allclose(run.error_m[1:], np.tile(expected, (n - 4, 1)), atol=1e-12)
+        np.testing.assert_allclose(run.std_m, 0.0)
+    run = open_loop_errors(log, HALF, ConstantGp(), setup, "arx_measured")
+    np.testing.assert_allclose(run.error_m, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
+@pytest.mark.parametrize("predictor", ["paper", "free_arx", "arx_measured"])
+def test_rollout_is_the_qps(predictor, formulation):
+    """The numpy rollout equals the controller's (MpcController.evaluate) on one state."""
+    gp = synthetic_gp("sparse")
+    s = MpcSettings.from_params({**CONTROL, "hv_predictor": predictor,
+                                 "formulation": formulation,
+                                 "sparse_solver": "dual_active_set"})
+    c = MpcController.for_predictor(s, ARX, 2, gp)
+    meas = measurement(2, seed=4)
+    if predictor == "free_arx":
+        meas = meas._replace(v_hv_arx_mps=13.7, v_hv_hist_mps=np.array([13.1, 12.8, 12.0,
+                                                                        11.5]))
+    rng = np.random.default_rng(5)
+    N = s.horizon_steps
+    terms = GpTerms.of(rng.uniform(-0.5, 0.5, N + 1), rng.uniform(0.01, 0.2, N + 1))
+    a = rng.uniform(-2, 2, (2, N))
+    plan = c.evaluate(a, meas, terms)
+    start = meas.v_hv_arx_mps if predictor == "free_arx" else meas.v_hv_mps
+    pred = rollout(ARX, s.dt_s, s.gp_plan_shift_steps, meas.p_hv_m, meas.v_hv_mps, start,
+                   meas.v_hv_hist_mps, meas.v_last_hist_mps, plan.v_av_mps[-1],
+                   None if predictor == "arx_measured" else terms.mean_mps, terms.spread)
+    np.testing.assert_allclose(pred.v_arx_mps, plan.v_hv_arx_mps, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(pred.v_gp_mps, plan.v_hv_gp_mps, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(pred.p_m, plan.p_hv_m, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(pred.var_m2, plan.var_p_hv_m2, rtol=0, atol=1e-12)
+
+
+def test_sparse_and_condensed_plans_agree_with_free_arx():
+    """The stage-wise QP's free_arx dynamics are the condensed QP's: the same optimum."""
+    gp = synthetic_gp("sparse")
+    meas = measurement(2, seed=6, hv_gap=21.0)._replace(
+        v_hv_arx_mps=16.5, v_hv_hist_mps=np.array([16.0, 15.5, 15.0, 14.5]))
+    plans = []
+    for formulation in ("condensed", "sparse"):
+        s = MpcSettings.from_params({**CONTROL, "hv_predictor": "free_arx",
+                                     "formulation": formulation,
+                                     "sparse_solver": "dual_active_set"})
+        s = dataclasses.replace(s, solver_options={})
+        c = MpcController.for_predictor(s, ARX, 2, gp)
+        plans.append(c.solve(meas, None, None))
+    np.testing.assert_allclose(plans[0].a_av_mps2, plans[1].a_av_mps2, atol=1e-6)
+    np.testing.assert_allclose(plans[0].p_hv_m, plans[1].p_hv_m, atol=1e-6)

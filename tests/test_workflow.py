@@ -81,13 +81,17 @@ MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 32, "tabulate_safet
 #: stage's training set with mixedplatoon.scoring, not the gp module) and the comparison with
 #: the published runs (it reads the closed loop).
 PUBLISHED = {"calibrate_plant_gp": 1, "compare_published_runs": 1}
+#: The HV predictor's coverage table and conformal quantiles (issue 24), per variant: the main
+#: run's and the other_driver controller's split (lodo_YN).
+CONFORMAL = {"calibrate_conformal": 2, "calibrate_split_conformal": 2,
+             "tabulate_prediction_coverage": 2}
 
 
 def test_identify_module_change_replans_identify_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/identify.py")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
                                      **SPLIT_JOBS, **PUBLISHED, **AFTER_GP, **MC_ALL,
-                                     **REPORT_JOBS}
+                                     **CONFORMAL, **REPORT_JOBS}
 
 
 def test_gp_module_change_replans_gp_and_downstream_only(project):
@@ -95,7 +99,7 @@ def test_gp_module_change_replans_gp_and_downstream_only(project):
     append_comment(project / "src/mixedplatoon/gp.py")
     assert planned_jobs(project) == {"train_gp_models": 2, **SPLIT_JOBS,
                                      "compare_published_runs": 1, **AFTER_GP, **MC_GP,
-                                     **REPORT_JOBS}
+                                     **CONFORMAL, **REPORT_JOBS}
 
 
 def test_evaluate_module_change_replans_the_evaluations_not_the_models(project):
@@ -116,7 +120,7 @@ def test_data_csv_change_replans_every_stage_after_ingest(project):
     path.write_text(path.read_text() + "\n")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
                                      **SPLIT_JOBS, **PUBLISHED, **AFTER_GP, **MC_ALL,
-                                     **REPORT_JOBS}
+                                     **CONFORMAL, **REPORT_JOBS}
 
 
 def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(project):

@@ -97,6 +97,15 @@ class ArxModel:
                                 f"{err}); rerun the identify stage") from None
 
 
+def rounded(model: ArxModel, decimals: int | None) -> ArxModel:
+    """``model`` with its coefficients rounded to ``decimals`` (None: unchanged); the
+    published code hard-codes 4-decimal values (config ``control.arx_round_decimals``)."""
+    if decimals is None:
+        return model
+    return ArxModel(model.dt_s, tuple(round(x, decimals) for x in model.c),
+                    tuple(round(x, decimals) for x in model.b))
+
+
 def discretise(tf: TransferFunction, dt_s: float) -> ArxModel:
     """Second-order Pade of the delay times the rational part, zero-order hold at ``dt_s``.
 

@@ -404,6 +404,11 @@ def variant_checks(vdir: Path, variant: str, config: Mapping[str, Any]) -> list[
         checks.append(("published", check_published, (vdir,)))
     if "monte_carlo" in config:
         checks.append(("safety", check_safety, (vdir, config)))
+    if "conformal" in control:
+        from mixedplatoon.checks_prediction import check_prediction_coverage
+
+        checks.append(("prediction_coverage", check_prediction_coverage,
+                       (vdir, variant, config)))
     return checks
 
 

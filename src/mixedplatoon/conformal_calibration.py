@@ -33,9 +33,13 @@ from mixedplatoon.conformal import ConformalTightening, conformal_quantile, leve
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.hv_predictor import check_predictor
 from mixedplatoon.logs import DriverLog, read_dataset
-from mixedplatoon.prediction_errors import PredictorSetup, open_loop_errors, window_scores
+from mixedplatoon.prediction_errors import (
+    PredictorSetup,
+    loop_arx,
+    open_loop_errors,
+    window_scores,
+)
 from mixedplatoon.provenance import atomic_outputs, write_manifest
-from mixedplatoon.simulation import LoopSettings
 
 #: Levels every record holds (besides control.p_def and the Monte Carlo's p_def sweep).
 BASE_LEVELS = (0.8, 0.9, 0.95, 0.99)
@@ -102,7 +106,7 @@ def calibrate(dataset: Path, description: Path | None, split: str, arx_path: Pat
                                 "control parameter 'conformal.predictor'")
     desc, logs = read_dataset(dataset, description)
     ids = calibration_logs(desc.train, desc.test, replayed)
-    arx = LoopSettings.from_params(control).loop_arx(ArxModel.read(arx_path))
+    arx = loop_arx(ArxModel.read(arx_path), control)
     gp = GPPredictor.from_npz(gp_path)
     scores = calibration_scores({i: logs[i] for i in ids}, arx, gp,
                                 PredictorSetup.from_params(control), predictor,

@@ -39,13 +39,26 @@ from mixedplatoon.contract import PREDICTION_COVERAGE_COLUMNS
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.hv_predictor import HV_PREDICTORS
 from mixedplatoon.logs import read_dataset
-from mixedplatoon.prediction_errors import PredictorSetup, open_loop_errors, window_scores
+from mixedplatoon.prediction_errors import (
+    PredictorSetup,
+    loop_arx,
+    open_loop_errors,
+    window_scores,
+)
 from mixedplatoon.provenance import atomic_outputs, write_manifest
-from mixedplatoon.safety import clopper_pearson
-from mixedplatoon.simulation import LoopSettings
 
 LOG_SETS = ("train", "test")
 FIGURES = ("prediction_coverage", "prediction_coverage_by_step")
+
+
+def clopper_pearson(successes: int, trials: int) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) 95 % interval of ``successes`` of ``trials`` (SciPy's
+    ``binomtest(...).proportion_ci(method="exact")``: the Beta quantiles, 0 and 1 at the
+    ends, as :func:`mixedplatoon.safety.clopper_pearson`)."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(successes), int(trials)).proportion_ci(0.95, method="exact")
+    return float(ci.low), float(ci.high)
 
 
 def coverage_rows(predictor: str, log_set: str, errors: np.ndarray, std: np.ndarray,
@@ -87,7 +100,7 @@ def coverage_table(dataset: Path, arx_path: Path, gp_path: Path, control: Mappin
     desc, logs = read_dataset(dataset)
     train = calibration_logs(desc.train, desc.test, replayed)
     sets = {"train": train, "test": list(desc.test)}
-    arx = LoopSettings.from_params(control).loop_arx(ArxModel.read(arx_path))
+    arx = loop_arx(ArxModel.read(arx_path), control)
     gp = GPPredictor.from_npz(gp_path)
     setup = PredictorSetup.from_params(control)
     window = control["conformal"]["window_steps"]

@@ -20,7 +20,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from mixedplatoon.arx import ARX_ORDER, ArxModel
+from mixedplatoon.arx import ARX_ORDER, ArxModel, rounded
 from mixedplatoon.gp_predict import spread_of
 from mixedplatoon.hv_predictor import (
     FREE_RUN_PREDICTORS,
@@ -30,6 +30,17 @@ from mixedplatoon.hv_predictor import (
     rollout,
 )
 from mixedplatoon.logs import DriverLog, resample
+
+#: The ``control`` keys the open-loop predictor reads (the rules hand it only these).
+CONTROL_KEYS = ("dt_s", "horizon", "gp_plan_shift_steps", "hv_velocity_delay_steps",
+                "gp_spread", "gp_include_noise", "arx_round_decimals", "conformal")
+
+
+def loop_arx(arx: ArxModel, control: Mapping[str, object]) -> ArxModel:
+    """The ARX the control loop runs (``control.arx_round_decimals``, as
+    :meth:`mixedplatoon.simulation.LoopSettings.loop_arx`)."""
+    decimals = control["arx_round_decimals"]
+    return rounded(arx, None if decimals is None else int(decimals))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,7 +30,7 @@ from collections.abc import Iterator, Mapping
 import numpy as np
 import pandas as pd
 
-from mixedplatoon.arx import ARX_ORDER, ArxModel
+from mixedplatoon.arx import ARX_ORDER, ArxModel, rounded
 from mixedplatoon.human import HumanModel, PlantLanes, start_lanes
 from mixedplatoon.hv_predictor import FreeArx
 from mixedplatoon.mpc import Measurement, MpcController, MpcSettings
@@ -70,11 +70,7 @@ class LoopSettings:
     def loop_arx(self, arx: ArxModel) -> ArxModel:
         """The ARX the loop runs (MPC and plant alike): ``arx``, rounded to
         ``arx_round_decimals`` when set (the published code hard-codes 4-decimal values)."""
-        if self.arx_round_decimals is None:
-            return arx
-        d = self.arx_round_decimals
-        return ArxModel(arx.dt_s, tuple(round(x, d) for x in arx.c),
-                        tuple(round(x, d) for x in arx.b))
+        return rounded(arx, self.arx_round_decimals)
 
 
 

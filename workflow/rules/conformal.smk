@@ -7,6 +7,7 @@
 
 from mixedplatoon.conformal_calibration import conformal_levels
 from mixedplatoon.mc_cells import CONTROLLER_SPLIT, other_driver
+from mixedplatoon.prediction_errors import CONTROL_KEYS as PREDICTOR_CONTROL_KEYS
 from mixedplatoon.splits import PAPER, configured_splits
 
 # The splits that get a conformal.json of their own: the other_driver controller's (lodo_<D>).
@@ -25,12 +26,10 @@ def conformal_json(wildcards):
 
 
 def conformal_control_json(wildcards):
-    """The control keys a calibration reads: without the study blocks (benchmark,
-    sensitivity, scaling), so editing a study reruns no calibration."""
+    """The control keys the open-loop predictor reads (prediction_errors.CONTROL_KEYS) only,
+    so editing a cost weight or a study reruns no calibration."""
     control = stage_params(config, wildcards.variant, "control")
-    for block in ("benchmark", "sensitivity", "scaling"):
-        control.pop(block)
-    return json.dumps(control, sort_keys=True)
+    return json.dumps({key: control[key] for key in PREDICTOR_CONTROL_KEYS}, sort_keys=True)
 
 
 def conformal_levels_json(wildcards):

@@ -9,7 +9,6 @@ import math
 
 import numpy as np
 import pytest
-from test_mpc import synthetic_gp
 
 from mixedplatoon.conformal import ConformalTightening, conformal_quantile, conformal_rank
 from mixedplatoon.conformal_calibration import (
@@ -21,6 +20,7 @@ from mixedplatoon.conformal_calibration import (
 )
 from mixedplatoon.logs import COLUMNS, DatasetDescription, DriverLog, write_description, write_log
 from mixedplatoon.prediction_errors import window_scores
+from test_mpc import synthetic_gp
 
 CONTROL = {"dt_s": 0.25, "horizon": 3, "gp_plan_shift_steps": 1, "hv_velocity_delay_steps": 0,
            "gp_spread": "variance", "gp_include_noise": False, "arx_round_decimals": None,

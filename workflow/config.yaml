@@ -181,8 +181,12 @@ defaults:
     # GP mean) or arx_measured (paper without the GP mean).
     hv_predictor: paper
     conformal:                      # control/conformal.json (rule calibrate_conformal)
+      # the predictor whose errors are scored (the controller must run it): the sharpest
+      # conformal bound at 0.95 on the training logs, measured (tables/prediction_coverage.csv,
+      # mean q_j over j = 1..6): arx_measured 0.82 m, paper 3.70 m, free_arx 5.50 m
+      # (consistent); 1.63, 2.53, 5.21 m (reference)
       predictor: arx_measured
-      window_steps: 20              # one calibration score per 20 samples (5 s) of a log
+      window_steps: 10              # one calibration score per 10 samples (2.5 s) of a log
       gamma: 0.0                    # adaptive conformal inference rate (0: static quantiles)
     reference_preview: false        # false: the current reference over the whole horizon
     plant_v_hv_min_mps: 0.0         # the simulated HV never reverses (null: no floor)

@@ -132,3 +132,37 @@ def test_sparse_and_condensed_plans_agree_with_free_arx():
         plans.append(c.solve(meas, None, None))
     np.testing.assert_allclose(plans[0].a_av_mps2, plans[1].a_av_mps2, atol=1e-6)
     np.testing.assert_allclose(plans[0].p_hv_m, plans[1].p_hv_m, atol=1e-6)
+
+
+def test_the_loop_carries_the_free_run_the_measurements_hand_over():
+    """PlatoonLanes with free_arx: at every step, lane by lane, the measurement's ARX start and
+    history are the free run from rest on the last AV's velocities (the views the Monte Carlo's
+    lanes read equal them); without the controller's ARX the loop refuses to start."""
+    from mixedplatoon.human import ArxGpHuman, start_lanes
+    from mixedplatoon.platoon import Scenario
+    from mixedplatoon.simulation import LoopSettings, PlatoonLanes
+
+    s = MpcSettings.from_params({**CONTROL, "hv_predictor": "free_arx"})
+    sc = Scenario.from_config("m", {"n_av": 2, "duration_s": 5.0,
+                                    "reference_mps": [[0.0, 20.0]],
+                                    "initial_positions_m": [0.0, -24.0, -48.0],
+                                    "initial_velocities_mps": [3.0, 4.0, 5.0]})
+    loop = LoopSettings(1, False, 0.0)
+    with pytest.raises(ValueError, match="pass the controller's ARX"):
+        PlatoonLanes(sc, s, loop, 2)
+    state = PlatoonLanes(sc, s, loop, 2, ARX)
+    state.start()
+    plants = start_lanes(ArxGpHuman(ARX, None, 0.0), sc.v0_hv_mps, sc.v0_av_mps[-1], [None] * 2)
+    rng = np.random.default_rng(7)
+    for k in range(state.K):
+        state.advance(k, rng.uniform(-2.0, 2.0, (2, 2)), plants)
+    for lane in range(2):
+        v_last = state.lane("v_av", lane)[:, -1]
+        free = free_run_from_rest(ARX, v_last, sc.v0_hv_mps)   # held v0 before t = 0
+        for k in range(state.K):
+            meas, measured = state.measurement(k, lane), state.measured(k)
+            hist = [free[k - i] if k - i >= 0 else sc.v0_hv_mps for i in range(1, 5)]
+            assert meas.v_hv_arx_mps == pytest.approx(free[k], abs=1e-12)
+            np.testing.assert_allclose(meas.v_hv_hist_mps, hist, atol=1e-12)
+            assert measured[7][lane, 0] == meas.v_hv_arx_mps
+            np.testing.assert_array_equal(measured[4][lane], meas.v_hv_hist_mps)

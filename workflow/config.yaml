@@ -281,6 +281,9 @@ defaults:
         - {label: plant GP length scales x8, plant_lengthscale_factor: 8.0}
         - {label: sparse GP as the plant, plant: sparse}
         - {label: ARX alone as the plant, plant: none}
+        # issue 24: the HV predictor (docs/prediction_coverage.md), Gaussian tightening
+        - {label: HV predictor arx_measured (the conformal record's), control: {hv_predictor: arx_measured}}
+        - {label: HV predictor free_arx, control: {hv_predictor: free_arx}}
     scaling:                        # rule analyse_controller_scaling: step time vs n_av and N
       n_av: [1, 2, 5, 10, 20, 50]
       horizons: [6, 10, 20, 30]

@@ -145,8 +145,9 @@ class PlatoonLanes:
 
     With the ``free_arx`` HV predictor (``settings.hv_predictor``) the lanes also carry the
     controller's free-run ARX (:class:`~mixedplatoon.hv_predictor.FreeArx`, on the controller's
-    ARX ``arx``, advanced on the last AVs' velocities), whose velocity and history the
-    measurements hand the controller as the ARX recursion's start.
+    ARX ``arx``, advanced on the last AVs' velocities; its velocities kept after :attr:`pad`
+    samples like the HV's), whose velocity and history the measurements hand the controller as
+    the ARX recursion's start.
     """
 
     def __init__(self, scenario: Scenario, settings: MpcSettings, loop: LoopSettings, n: int,
@@ -169,6 +170,7 @@ class PlatoonLanes:
         self.p_av, self.v_av = np.empty((K + 1, n, M)), np.empty((K + 1, n, M))
         self.a_av, self.p_hv = np.empty((K, n, M)), np.empty((K + 1, n))
         self.v_hv_pad, self.v_last_pad = np.empty((K + 1 + pad, n)), np.empty((K + 1 + pad, n))
+        self.v_free_pad = np.empty((K + 1 + pad, n)) if self.free is not None else None
         self._scratch = np.empty((n, M))
 
     def start(self) -> None:
@@ -179,16 +181,18 @@ class PlatoonLanes:
         self.v_last_pad[:pad] = sc.v0_av_mps[-1]
         if self.free is not None:
             self.free.start(sc.v0_hv_mps, sc.v0_av_mps[-1])
+            self.v_free_pad[:pad + 1] = sc.v0_hv_mps
 
     def measurement(self, k: int, lane: int) -> Measurement:
         """Lane ``lane``'s :class:`~mixedplatoon.mpc.Measurement` at step k (views)."""
         i, pad = k - self.delay + self.pad, self.pad
         hv, last = self.v_hv_pad[:, lane], self.v_last_pad[:, lane]
         if self.free is not None:
+            free, f = self.v_free_pad[:, lane], k + pad
             return Measurement(self.p_av[k, lane], self.v_av[k, lane], float(self.p_hv[k, lane]),
-                               float(hv[i]), self.free.hist_mps[lane],
+                               float(hv[i]), free[f - 1:f - ARX_ORDER - 1:-1],
                                last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1], self.v_ref_rows[k],
-                               float(self.free.v_arx_mps[lane]))
+                               float(free[f]))
         return Measurement(self.p_av[k, lane], self.v_av[k, lane], float(self.p_hv[k, lane]),
                            float(hv[i]), hv[i - 1:i - ARX_ORDER - 1:-1],
                            last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1], self.v_ref_rows[k])
@@ -200,9 +204,10 @@ class PlatoonLanes:
         hv, last = self.v_hv_pad, self.v_last_pad
         last_hist = last[k - 1 + pad:k - 1 - ARX_ORDER + pad:-1].T
         if self.free is not None:
+            free, f = self.v_free_pad, k + pad
             return (self.p_av[k], self.v_av[k], self.p_hv[k, :, None], hv[i, :, None],
-                    self.free.hist_mps, last_hist, self.v_ref_rows[k],
-                    self.free.v_arx_mps[:, None])
+                    free[f - 1:f - ARX_ORDER - 1:-1].T, last_hist, self.v_ref_rows[k],
+                    free[f, :, None])
         return (self.p_av[k], self.v_av[k], self.p_hv[k, :, None], hv[i, :, None],
                 hv[i - 1:i - ARX_ORDER - 1:-1].T, last_hist, self.v_ref_rows[k])
 
@@ -218,6 +223,7 @@ class PlatoonLanes:
         self.v_last_pad[k + pad] = v_av[k, :, -1]
         if self.free is not None:
             self.free.advance(self.v_last_pad[k + pad])
+            self.v_free_pad[k + 1 + pad] = self.free.v_arx_mps
         plants.advance(self.v_last_pad[k + pad], hv[k + 1 + pad])
 
     def lane(self, name: str, lane: int) -> np.ndarray:

@@ -127,3 +127,41 @@ def test_the_command_writes_the_record_and_refuses_a_replayed_log(dataset, capsy
     record = ConformalTightening.from_json(out)
     assert sorted(record.quantiles_m) == ["0.5", "0.95"]
     assert (out.parent / "manifest.json").is_file()
+
+
+def test_the_artifact_checks_name_a_leaked_test_log_and_a_missing_row(tmp_path):
+    import pandas as pd
+
+    from mixedplatoon.checks_prediction import check_prediction_coverage
+    from mixedplatoon.config import load_config
+    from mixedplatoon.conformal_calibration import BASE_LEVELS, tightening
+    from mixedplatoon.contract import PREDICTION_COVERAGE_COLUMNS
+    from mixedplatoon.hv_predictor import HV_PREDICTORS
+    from mixedplatoon.prediction_coverage import LOG_SETS, coverage_rows
+
+    config = load_config()
+    control = config["defaults"]["control"]
+    N, rng = control["horizon"], np.random.default_rng(0)
+    vdir = tmp_path / "consistent"
+    rows = [row for p in HV_PREDICTORS for s in LOG_SETS
+            for row in coverage_rows(p, s, rng.normal(size=(50, N)), np.ones((50, N)),
+                                     rng.normal(size=(30, N)), BASE_LEVELS)]
+    (vdir / "tables").mkdir(parents=True)
+    pd.DataFrame(rows, columns=list(PREDICTION_COVERAGE_COLUMNS)).to_csv(
+        vdir / "tables/prediction_coverage.csv", index=False)
+    levels = conformal_levels(control["p_def"], config["monte_carlo"]["p_def_sweep"])
+    split_dir = vdir / "generalisation/lodo_YN"
+    for run_dir, logs in ((vdir, list(config["dataset"]["train"])),
+                          (split_dir, ["1_RZ", "1_YN"])):     # 1_YN: a lodo_YN test log
+        (run_dir / "control").mkdir(parents=True)
+        tightening(rng.normal(size=(40, N)), levels, control["conformal"]["predictor"],
+                   10, logs, "x", 0.0).to_json(run_dir / "control/conformal.json")
+    problems: list[str] = []
+    check_prediction_coverage(vdir, "consistent", config, problems)
+    assert problems == [f"{split_dir}/control/conformal.json: calibration logs ['1_YN'] are "
+                        "test logs"]
+    frame = pd.read_csv(vdir / "tables/prediction_coverage.csv")
+    frame.iloc[1:].to_csv(vdir / "tables/prediction_coverage.csv", index=False)
+    problems = []
+    check_prediction_coverage(vdir, "consistent", config, problems)
+    assert any("missing (predictor, log_set, bound, p_def, j) rows" in p for p in problems)

@@ -28,11 +28,10 @@ import dataclasses
 import numpy as np
 
 from mixedplatoon.arx import ARX_ORDER, ArxModel
+from mixedplatoon.mpc_problem import FREE_RUN_PREDICTORS, HV_PREDICTORS
 
-#: The values of ``control.hv_predictor``; the first is the default (the reproduction's).
-HV_PREDICTORS = ("paper", "free_arx", "arx_measured")
-#: The predictors whose ARX recursion starts from the free run (:class:`FreeArx`).
-FREE_RUN_PREDICTORS = ("free_arx",)
+__all__ = ["FREE_RUN_PREDICTORS", "GP_MEAN_PREDICTORS", "HV_PREDICTORS", "FreeArx", "HvPrediction",
+           "check_predictor", "free_run_from_rest", "rollout"]
 #: The predictors that add the GP mean.
 GP_MEAN_PREDICTORS = ("paper", "free_arx")
 

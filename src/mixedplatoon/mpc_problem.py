@@ -21,7 +21,6 @@ import numpy as np
 
 from mixedplatoon.arx import ARX_ORDER
 from mixedplatoon.gp_predict import GP_SPREADS
-from mixedplatoon.hv_predictor import FREE_RUN_PREDICTORS, HV_PREDICTORS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +91,12 @@ NATIVE_SOLVERS = solvers_where(interface="native")
 #: except ``auto``, which picks one of the two by the platoon's size
 #: (:meth:`MpcSettings.for_platoon`).
 FORMULATIONS = ("condensed", "sparse", "auto")
+#: The HV predictors (config ``control.hv_predictor``; :mod:`mixedplatoon.hv_predictor` defines
+#: them), the first the default, and those whose ARX starts from the free run. Here, not there:
+#: every rule reads this module (the config's validation), so editing the predictor's code
+#: reruns only the rules that run it.
+HV_PREDICTORS = ("paper", "free_arx", "arx_measured")
+FREE_RUN_PREDICTORS = ("free_arx",)
 #: What a chance-constraint level p_def may be (eq. 17g: Phi^-1(p_def) >= 0 tightens).
 P_DEF_EXPECTED = "a probability in [0.5, 1)"
 

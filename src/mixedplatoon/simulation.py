@@ -245,7 +245,8 @@ def closed_loop_steps(scenario: Scenario, controller: MpcController, human: Huma
     if controller.n_av != scenario.n_av:
         raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the controller "
                          f"was built for {controller.n_av}")
-    state = PlatoonLanes(scenario, settings, loop, 1, controller.arx)
+    # the controller's ARX for the free-run predictor (a wrapper of a controller need not have it)
+    state = PlatoonLanes(scenario, settings, loop, 1, controller.arx if settings.free_run else None)
     K = state.K
     state.start()
     plant = start_lanes(human, scenario.v0_hv_mps, scenario.v0_av_mps[-1], [rng])

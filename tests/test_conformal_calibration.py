@@ -165,3 +165,20 @@ def test_the_artifact_checks_name_a_leaked_test_log_and_a_missing_row(tmp_path):
     problems = []
     check_prediction_coverage(vdir, "consistent", config, problems)
     assert any("missing (predictor, log_set, bound, p_def, j) rows" in p for p in problems)
+
+
+def test_adaptive_bounds_by_hand():
+    """ACI with the delayed feedback: scores 1..4 (n = 4), p_def 0.5 (rank ceil(5 * 0.5) = 3),
+    gamma 0.5. Step j = 1: miss at k = 0 -> alpha 0.25, level 0.75, rank 4 -> q 4; miss at
+    k = 1 -> alpha 0, level 1 -> +inf; cover at k = 2 -> alpha 0.25 -> q 4. Step j = 2 learns
+    of each miss one step later."""
+    from mixedplatoon.conformal_adaptive import adaptive_bounds
+
+    scores = np.tile(np.arange(1.0, 5.0)[:, None], (1, 2))
+    errors = np.tile(np.array([10.0, 10.0, 0.0, 0.0])[:, None], (1, 2))
+    bounds, covered = adaptive_bounds(errors, scores, 0.5, 0.5)
+    np.testing.assert_array_equal(bounds[:, 0], [3.0, 4.0, math.inf, 4.0])
+    np.testing.assert_array_equal(bounds[:, 1], [3.0, 3.0, 4.0, math.inf])
+    np.testing.assert_array_equal(covered[:, 0], [False, False, True, True])
+    static, _ = adaptive_bounds(errors, scores, 0.5, 0.0)
+    np.testing.assert_array_equal(static, 3.0)

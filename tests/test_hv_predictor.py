@@ -166,3 +166,36 @@ def test_the_loop_carries_the_free_run_the_measurements_hand_over():
             np.testing.assert_allclose(meas.v_hv_hist_mps, hist, atol=1e-12)
             assert measured[7][lane, 0] == meas.v_hv_arx_mps
             np.testing.assert_array_equal(measured[4][lane], meas.v_hv_hist_mps)
+
+
+def test_jstep_pairs_by_hand():
+    """The j-step GP's data: on the constant drive the ARX from the measured history predicts
+    10 m/s exactly, so every target is 0 and every input (10, 10); (K - 1) (N - 1) pairs."""
+    from mixedplatoon.jstep_gp import exact_predictor, jstep_pairs
+
+    n = 12
+    log = DriverLog("1_XX", {c: (np.arange(n, dtype=float) if c == "t_s"
+                                 else np.full(n, 10.0)) for c in COLUMNS})
+    setup = PredictorSetup(1.0, 3, 1, 0, "variance", False)
+    inputs, targets = jstep_pairs(log, HALF, ConstantGp(), setup)
+    assert inputs.shape == ((n - 3 - 1) * 2, 2)
+    np.testing.assert_allclose(inputs, 10.0)
+    np.testing.assert_allclose(targets, 0.0, atol=1e-12)
+    # an ARX that holds the velocity (v[k] = v[k-1]) on an HV ramp v_HV[k] = k (T = 1 s), AV 2
+    # at 100 + k: v_pred[k, j] = k, so the target of step j is (k + j) - k = j, its input the
+    # previous prediction's point i = j (shift 1): (k - 1, 100 + k - 1 + j)
+    hold = ArxModel(1.0, (-1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    ramp = {c: np.arange(n, dtype=float) for c in COLUMNS}
+    ramp["v_av2"] = 100.0 + np.arange(n)
+    inputs, targets = jstep_pairs(DriverLog("1_XX", ramp), hold, ConstantGp(), setup)
+    k = np.repeat(np.arange(1, n - 3), 2)
+    j = np.tile([1, 2], n - 4)
+    np.testing.assert_allclose(targets, j, atol=1e-12)
+    np.testing.assert_allclose(inputs, np.column_stack([k - 1, 100 + k - 1 + j]), atol=1e-12)
+    # the export: the posterior of eq. (7) at a training point of a two-point GP, by hand
+    gp = exact_predictor(np.array([[0.0, 0.0], [10.0, 10.0]]), np.array([1.0, -1.0]),
+                         [1.0, 1.0], 2.0, 0.5)
+    mean, var = gp.predict(np.array([[0.0, 0.0]]))
+    # K = diag(2.5, 2.5) (the points are far apart): mean = 2 / 2.5, var = 2 - 4 / 2.5
+    assert mean[0] == pytest.approx(0.8, abs=1e-9)
+    assert var[0] == pytest.approx(0.4, abs=1e-9)

@@ -64,12 +64,14 @@ class PredictorSetup:
 
 @dataclasses.dataclass(frozen=True)
 class LogErrors:
-    """One log's open-loop errors: ``error_m`` and ``std_m`` (K, N), row k, column j - 1."""
+    """One log's open-loop errors: ``error_m`` and ``std_m`` (K, N), row k, column j - 1, and
+    the predicted (GP-corrected) HV velocities ``v_pred_mps`` (K, N + 1), column j."""
 
     log_id: str
     predictor: str
     error_m: np.ndarray
     std_m: np.ndarray
+    v_pred_mps: np.ndarray
 
 
 def _held(values: np.ndarray, k: int) -> float:
@@ -111,7 +113,7 @@ def open_loop_errors(log: DriverLog, arx: ArxModel, gp, setup: PredictorSetup,
     v_free = (free_run_from_rest(arx, v_av2, v_hv[0]) if predictor in FREE_RUN_PREDICTORS
               else None)
     K = n - N
-    error, std = np.empty((K, N)), np.empty((K, N))
+    error, std, v_pred = np.empty((K, N)), np.empty((K, N)), np.empty((K, N + 1))
     mean = spread = None
     for k in range(K):
         hist_meas = np.array([_held(v_hv, k - d - i) for i in range(1, ARX_ORDER + 1)])
@@ -129,10 +131,11 @@ def open_loop_errors(log: DriverLog, arx: ArxModel, gp, setup: PredictorSetup,
                        spread)
         error[k] = p_true[k + 1:k + N + 1] - pred.p_m[1:]
         std[k] = np.sqrt(pred.var_m2[1:])
+        v_pred[k] = pred.v_gp_mps
         gp_mean, gp_var = gp.predict(np.column_stack([pred.v_gp_mps, plan]),
                                      include_noise=setup.gp_include_noise)
         mean, spread = gp_mean, spread_of(gp_var, setup.gp_spread)
-    return LogErrors(log.log_id, predictor, error, std)
+    return LogErrors(log.log_id, predictor, error, std, v_pred)
 
 
 def window_scores(errors: np.ndarray, window_steps: int) -> np.ndarray:

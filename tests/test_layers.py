@@ -27,16 +27,20 @@ LAYERS: dict[str, tuple[str, ...]] = {
                "conformal", "evaluate", "evaluate_following"),
     "control": ("mpc", "mpc_problem", "mpc_records", "mpc_lanes", "qp_condensed", "qp_sparse",
                 "qp_native", "qp_active_set", "qp_active_set_form", "qp_active_set_schur",
-                "qp_active_set_iterations", "qp_active_set_refine", "qp_active_set_phase_one"),
+                "qp_active_set_iterations", "qp_active_set_refine", "qp_active_set_phase_one",
+                "hv_predictor"),
     "sim": ("platoon", "human", "idm_human", "sumo_human", "simulation", "metrics", "timing",
             "mc_loop"),
     "studies": ("closed_loop", "closed_loop_tables", "closed_loop_plots", "bench_mpc",
                 "sensitivity", "scaling", "calibration", "calibrate_plant",
                 "published_comparison", "generalisation", "monte_carlo", "mc_cells",
-                "mc_humans", "mc_residuals", "safety", "safety_findings", "sumo_check"),
+                "mc_humans", "mc_residuals", "safety", "safety_findings", "sumo_check",
+                "prediction_errors", "prediction_coverage", "conformal_calibration",
+                "conformal_adaptive", "jstep_gp"),
     "report": ("config_checks", "bands", "checks", "report", "report_format", "report_models",
                "report_control", "report_published", "report_findings", "report_variants",
-               "report_timing", "report_sumo"),
+               "report_timing", "report_sumo",
+               "checks_prediction"),
 }
 LEVEL = {module: level for level, modules in enumerate(LAYERS.values()) for module in modules}
 NAMES = list(LAYERS)

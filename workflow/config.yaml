@@ -212,6 +212,20 @@ defaults:
     gp_include_noise: false         # spread of a new observation (true) or of the latent GP
     gp_plan_shift_steps: 1          # previous plan moved to the current time (1) or not (0)
     hv_velocity_delay_steps: 0      # the MPC sees the HV velocity this many steps late
+    # The controller's HV predictor (issue 24; mixedplatoon.hv_predictor, docs/prediction_coverage.md):
+    # paper (the ARX restarted from the measured HV history, the GP mean on top: the published
+    # code's; nominal and gpmpc keep it), free_arx (the ARX run free from the start of the run on
+    # the last AV's velocities, as the GP's training targets and the simulated humans, plus the
+    # GP mean) or arx_measured (paper without the GP mean).
+    hv_predictor: paper
+    conformal:                      # control/conformal.json (rule calibrate_conformal)
+      # the predictor whose errors are scored (the controller must run it): the sharpest
+      # conformal bound at 0.95 on the training logs, measured (tables/prediction_coverage.csv,
+      # mean q_j over j = 1..6): arx_measured 0.82 m, paper 3.70 m, free_arx 5.50 m
+      # (consistent); 1.63, 2.53, 5.21 m (reference)
+      predictor: arx_measured
+      window_steps: 10              # one calibration score per 10 samples (2.5 s) of a log
+      gamma: 0.0                    # adaptive conformal inference rate (0: static quantiles)
     reference_preview: false        # false: the current reference over the whole horizon
     plant_v_hv_min_mps: 0.0         # the simulated HV never reverses (null: no floor)
     arx_round_decimals: null        # round the loop's ARX coefficients (null: as identified)
@@ -305,6 +319,9 @@ defaults:
         - {label: plant GP length scales x8, plant_lengthscale_factor: 8.0}
         - {label: sparse GP as the plant, plant: sparse}
         - {label: ARX alone as the plant, plant: none}
+        # issue 24: the HV predictor (docs/prediction_coverage.md), Gaussian tightening
+        - {label: HV predictor arx_measured (the conformal record's), control: {hv_predictor: arx_measured}}
+        - {label: HV predictor free_arx, control: {hv_predictor: free_arx}}
     scaling:                        # rule analyse_controller_scaling: step time vs n_av and N
       n_av: [1, 2, 5, 10, 20, 50]
       horizons: [6, 10, 20, 30]

@@ -442,6 +442,11 @@ def variant_checks(run: VariantLayout, variant: str, config: Mapping[str, Any]) 
         checks.append(("safety", check_safety, (run, config)))
     if "sumo" in config:
         checks.append(("sumo", check_sumo, (run,)))
+    if "conformal" in control:
+        from mixedplatoon.checks_prediction import check_prediction_coverage
+
+        checks.append(("prediction_coverage", check_prediction_coverage,
+                       (run, variant, config)))
     return checks
 
 

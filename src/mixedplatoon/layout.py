@@ -157,6 +157,12 @@ class RunLayout(_Layout):
     def gp_training_json(self) -> str | Path:
         return self._at(f"gp/{GP_TRAINING_JSON}")
 
+    # --- control ---
+    @property
+    def conformal_json(self) -> str | Path:
+        """The conformal quantiles of the run's HV predictor (rule calibrate_conformal)."""
+        return self._at("control/conformal.json")
+
     # --- evaluate ---
     @property
     def rmse_csv(self) -> str | Path:
@@ -218,6 +224,10 @@ class VariantLayout(RunLayout):
     @property
     def published_comparison_csv(self) -> str | Path:
         return self.table("published_comparison.csv")
+
+    @property
+    def prediction_coverage_csv(self) -> str | Path:
+        return self.table("prediction_coverage.csv")
 
     @property
     def safety_csv(self) -> str | Path:

@@ -93,8 +93,10 @@ class LeanLoop:
     def _group(self, n: int) -> tuple[PlatoonLanes, MpcLanes]:
         """The states and the controller's lanes of ``n`` runs stepped together."""
         if n not in self._groups:
-            self._groups[n] = (PlatoonLanes(self.scenario, self.controller.settings, self.loop,
-                                            n), MpcLanes(self.controller, n))
+            settings = self.controller.settings
+            arx = self.controller.arx if settings.free_run else None
+            self._groups[n] = (PlatoonLanes(self.scenario, settings, self.loop, n, arx),
+                               MpcLanes(self.controller, n))
         return self._groups[n]
 
     def run(self, human, seed: int) -> dict[str, Any]:

@@ -14,6 +14,7 @@ import pytest
 
 from mixedplatoon import bench_mpc, closed_loop, closed_loop_tables, sensitivity, timing
 from mixedplatoon.arx import ArxModel
+from mixedplatoon.conformal import ConformalTightening
 from mixedplatoon.contract import SOLVER_BENCHMARK_COLUMNS, trace_columns
 from mixedplatoon.gp_predict import exact_mean_predictor
 from mixedplatoon.human import ArxGpHuman, start_lanes
@@ -332,15 +333,20 @@ def test_command_line_simulate_and_tabulate(tmp_path, gps):
     scenarios = {"short": SCENARIO,
                  "solo": {**SCENARIO, "n_av": 1, "initial_positions_m": [0.0, -30.0]}}
     run_dir, fig_dir, table = tmp_path / "closed_loop", tmp_path / "figures", tmp_path / "t.csv"
+    conformal = tmp_path / "conformal.json"
+    ConformalTightening("paper", 6, 24, {"0.95": [0.2 * j for j in range(1, 7)]}, [99] * 6,
+                        ["1_ZH"], "paper").to_json(conformal)
     for name, entry in scenarios.items():
         code = closed_loop.main([
             "--arx", str(arx), "--gp-exact", str(exact_npz), "--gp-sparse",
-            str(sparse_npz), "--params", json.dumps(CONTROL),
+            str(sparse_npz), "--conformal", str(conformal), "--params", json.dumps(CONTROL),
             "--scenario", json.dumps({"name": name, **entry}), "--out-dir",
             str(run_dir / name)])
         assert code == 0
         job = json.loads((run_dir / name / "manifest.json").read_text())
         assert str(run_dir / name / "gpmpc.csv") in job["outputs"]
+        assert str(run_dir / name / "gpmpc_conformal.csv") in job["outputs"]
+        assert str(conformal) in job["inputs"]
         assert job["params"]["scenario"] == {"name": name, **entry}
     assert not fig_dir.exists(), "the timed job draws nothing"
     args = ["--params", json.dumps(CONTROL), "--scenarios", json.dumps(scenarios),
@@ -351,7 +357,9 @@ def test_command_line_simulate_and_tabulate(tmp_path, gps):
     assert list(out.columns[:7]) == ["scenario", "controller", "n_av", "final_p_av1",
                                      "final_p_av2", "final_p_hv", "min_gap_av"]
     assert set(zip(out["scenario"], out["controller"])) == {
-        (s, c) for s in scenarios for c in ("nominal", "gpmpc")}
+        (s, c) for s in scenarios for c in ("nominal", "gpmpc", "gpmpc_conformal")}
+    conf = out[out["controller"] == "gpmpc_conformal"]
+    assert np.allclose(conf["max_tightening_m"], 1.2)     # q_6 at p_def 0.95
     solo = out[out["scenario"] == "solo"]
     assert solo["final_p_av2"].isna().all() and solo["min_gap_av"].isna().all()
     assert (out["timing_repeats"] == CONTROL["timing_repeats"]).all()
@@ -361,6 +369,7 @@ def test_command_line_simulate_and_tabulate(tmp_path, gps):
     assert row["max_step_any_repeat_s"] == pytest.approx(run["timing"]["max_step_any_repeat_s"],
                                                          rel=1e-5)
     for stem in ["closed_loop_short_nominal", "closed_loop_short_gpmpc",
+                 "closed_loop_short_gpmpc_conformal",
                  "closed_loop_short_gap_overlay", "closed_loop_solo_gap_overlay"]:
         assert (fig_dir / f"{stem}.png").stat().st_size > 0 and (fig_dir / f"{stem}.pdf").exists()
     trace = pd.read_csv(run_dir / "short" / "gpmpc.csv")

@@ -317,11 +317,21 @@ def test_cells_and_their_run_counts(config):
     head = [c for c in cells if c.role == "headline"]
     assert {(c.scenario, c.controller, c.human, c.p_def) for c in head} == {
         (mc["headline"]["scenario"], ctrl, mc["headline"]["human"], "0.95")
-        for ctrl in ("nominal", "gpmpc")}
+        for ctrl in ("nominal", "gpmpc", "gpmpc_conformal")}
     assert all(c.runs == preset["headline"] >= 1000 for c in head)
-    sweep = sorted(float(c.p_def) for c in cells if c.human == mc["headline"]["human"]
-                   and c.controller == "gpmpc" and c.scenario == mc["headline"]["scenario"])
-    assert sweep == [0.5, 0.8, 0.9, 0.95, 0.99]
+    for ctrl in ("gpmpc", "gpmpc_conformal"):
+        sweep = sorted(float(c.p_def) for c in cells if c.human == mc["headline"]["human"]
+                       and c.controller == ctrl and c.scenario == mc["headline"]["scenario"])
+        assert sweep == [0.5, 0.8, 0.9, 0.95, 0.99]
+    assert not [c for c in cells if c.controller == "nominal" and c.role == "p_def_sweep"]
+    # issue 24: the conformal GP-MPC's stress_braking cells of gp_sample and residual_replay
+    # have >= 1000 runs (its own count for role humans); the other controllers keep theirs
+    stress = {(c.controller, c.human): c.runs for c in cells
+              if c.scenario == "stress_braking" and c.p_def == "0.95"}
+    assert stress["gpmpc_conformal", "gp_sample"] >= 1000
+    assert stress["gpmpc_conformal", "residual_replay"] >= 1000
+    assert stress["gpmpc", "residual_replay"] == preset["humans"]
+    assert {c.controller for c in cells} == {"nominal", "gpmpc", "gpmpc_conformal"}
     assert len({(c.scenario, c.name) for c in cells}) == len(cells)
     batches = head[0].batches(300, 7)
     assert [b[1] for b in batches] == [7, 307, 607, 907] and sum(b[2] for b in batches) == 1000

@@ -39,10 +39,13 @@ def test_clopper_pearson_is_vectorised_and_refuses_nonsense():
             clopper_pearson(k, n)
 
 
-def rows_of(gaps, steps, costs=None):
+def rows_of(gaps, steps, costs=None, infeasible=None, overran=None):
     n = len(gaps)
     costs = np.arange(n, dtype=float) + 100.0 if costs is None else costs
+    infeasible = np.zeros(n, int) if infeasible is None else np.asarray(infeasible, int)
+    overran = np.zeros(n, int) if overran is None else np.asarray(overran, int)
     return pd.DataFrame({
+        "hv_slack_steps": 3 * infeasible, "infeasible": infeasible, "overran": overran,
         "seed": np.arange(n), "min_gap_hv": gaps,
         "violation_steps": [len(s) for s in steps], "any_violation": [int(bool(s)) for s in steps],
         "final_p_hv": np.zeros(n), "control_cost": costs, "failed_steps": np.zeros(n, int),
@@ -74,6 +77,29 @@ def test_a_cell_without_violations_has_zero_rates_and_an_upper_bound():
                        rows_of([21.0, 22.0, 23.0], [[], [], []]))
     assert row["p_any_violation"] == 0 and row["max_step_violation_rate"] == 0
     assert row["worst_step"] == -1 and row["ci_high"] == pytest.approx(1 - 0.025 ** (1 / 3))
+
+
+def test_the_violation_rate_among_the_runs_that_stayed_feasible():
+    """Six runs: 0-2 below Delta, of which 1 and 2 needed HV-gap slack, as did run 5 (not
+    below); run 2 also overran. Feasible: runs 0, 3, 4, one of three below Delta (step 4)."""
+    rows = rows_of([19.0, 18.0, 15.0, 21.0, 22.0, 20.5], [[4], [4, 5], [3, 4, 5], [], [], []],
+                   infeasible=[0, 1, 1, 0, 0, 1], overran=[0, 0, 1, 0, 0, 0])
+    row = cell_summary(Cell("s", "gpmpc_conformal", "residual_replay", "0.95", 6, "humans"),
+                       rows)
+    assert row["p_any_violation"] == 0.5 and row["max_step_violation_rate"] == 0.5
+    assert row["feasible_runs"] == 3
+    assert row["feasible_p_any_violation"] == pytest.approx(1 / 3)
+    assert (row["feasible_ci_low"], row["feasible_ci_high"]) == clopper_pearson(1, 3)
+    assert row["feasible_max_step_violation_rate"] == pytest.approx(1 / 3)
+    assert (row["feasible_max_step_ci_low"],
+            row["feasible_max_step_ci_high"]) == clopper_pearson(1, 3)
+    assert row["p_infeasible"] == 0.5 and row["p_overran"] == pytest.approx(1 / 6)
+    assert (row["infeasible_ci_low"], row["infeasible_ci_high"]) == clopper_pearson(3, 6)
+    # no run stayed feasible: the feasible-only rates are NaN, the rest as before
+    none = cell_summary(Cell("s", "nominal", "h", "0.95", 2, "humans"),
+                        rows_of([19.0, 21.0], [[1], []], infeasible=[1, 1]))
+    assert none["feasible_runs"] == 0 and np.isnan(none["feasible_p_any_violation"])
+    assert none["p_infeasible"] == 1.0 and none["p_any_violation"] == 0.5
 
 
 def write_batches(root, cell, batch_size, base_seed, rng):
@@ -117,7 +143,11 @@ def test_the_stage_writes_the_cells_the_table_throughput_and_figures(tmp_path):
         assert (tmp_path / f"figures/safety_{kind}_s.png").stat().st_size > 0
     found = json.loads((tmp_path / "safety/findings.json").read_text())
     headline = {"scenario": "s", "human": "gp_sample", "p_def": "0.95"}
-    assert found == json.loads(json.dumps(safety_findings.findings(table, headline)))
+    expected = json.loads(json.dumps(safety_findings.findings(table, headline)))
+    assert {k: v for k, v in found.items() if k != "cells"} == {
+        k: v for k, v in expected.items() if k != "cells"}
+    nominal = found["cells"][0]["controllers"]["nominal"]["cost_ratio_to_gpmpc"]
+    assert nominal["pairs"] == 25 and nominal["ratio"] == pytest.approx(1.0)   # same costs
     assert found["sweep"]["p_defs"] == ["0.5", "0.95"]
     assert [(f["scenario"], f["human"]) for f in found["others"]] == []  # no nominal replay
     manifest = json.loads((tmp_path / "safety/manifest.json").read_text())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -17,7 +18,12 @@ def row(controller="gpmpc", p_def="0.95", scenario="s", human="h", **values) -> 
             "mean_min_gap_hv": 25.0, "q05_min_gap_hv": 21.0, "mean_control_cost": 100.0,
             "failed_steps": 0, "worst_step": -1, "mean_violation_steps": 0.0,
             "mean_control_cost_ci_low": 99.0, "mean_control_cost_ci_high": 101.0,
-            "min_min_gap_av": 20.0, "role": "headline", "first_seed": 0, "last_seed": 99}
+            "min_min_gap_av": 20.0, "role": "headline", "first_seed": 0, "last_seed": 99,
+            "feasible_runs": 100, "feasible_p_any_violation": 0.0, "feasible_ci_low": 0.0,
+            "feasible_ci_high": 0.04, "feasible_max_step_violation_rate": 0.0,
+            "feasible_max_step_ci_low": 0.0, "feasible_max_step_ci_high": 0.04,
+            "p_infeasible": 0.0, "infeasible_ci_low": 0.0, "infeasible_ci_high": 0.04,
+            "p_overran": 0.0}
     return base | values
 
 
@@ -93,7 +99,8 @@ def test_a_monotone_sweep_has_no_breaks_and_keeps_its_promises():
                     row(p_def="0.5", mean_control_cost=90.0, mean_control_cost_ci_low=89.0,
                         **below(0.20, 0.13, 0.29), **worst(0.10, 0.05, 0.18)),
                     row("nominal", p_def="0.9", **below(0.9, 0.8, 1.0)))
-    assert finding == {"scenario": "s", "human": "h", "p_defs": ["0.5", "0.9"], "breaks": [],
+    assert finding == {"scenario": "s", "human": "h", "controller": "gpmpc",
+                       "p_defs": ["0.5", "0.9"], "breaks": [],
                        "point_estimates_monotone": True, "kept": ["0.5", "0.9"],
                        "above_within_interval": [], "significantly_above": []}
 
@@ -183,3 +190,56 @@ def test_the_summary_says_the_findings_in_words(tmp_path):
             "[40.0 %, 60.0 %] (nominal): the GP-MPC is safer (the 95 % intervals do not "
             "overlap); no run of the GP-MPC fell below Delta: within its promise of at most "
             "5.0 %; cost +0.0 %;") in text
+
+
+# --- issue 24: which controllers keep the promise, at what cost, and infeasibility ---------
+
+def test_cost_ratio_of_paired_runs_with_its_delta_method_interval():
+    reference = np.array([100.0, 110.0, 90.0, 105.0])
+    ratio = sf.cost_ratio(1.2 * reference, reference)
+    assert ratio["ratio"] == pytest.approx(1.2) and ratio["pairs"] == 4
+    assert ratio["ci_low"] == pytest.approx(1.2) and ratio["ci_high"] == pytest.approx(1.2)
+    cost = reference + np.array([30.0, 10.0, 20.0, 20.0])     # mean +20 on a mean of 101.25
+    ratio = sf.cost_ratio(cost, reference)
+    d = cost - ratio["ratio"] * reference
+    se = np.std(d, ddof=1) / (2.0 * reference.mean())
+    assert ratio["ratio"] == pytest.approx(121.25 / 101.25)
+    assert ratio["ci_high"] - ratio["ratio"] == pytest.approx(1.959963984540054 * se)
+    assert ratio["ci_low"] < ratio["ratio"] < ratio["ci_high"]
+    with pytest.raises(ValueError, match="paired runs"):
+        sf.cost_ratio(cost[:3], reference)
+
+
+def test_findings_say_who_keeps_the_promise_at_what_cost_and_what_is_infeasibility():
+    """One cell: the GP-MPC breaks the promise (worst step 21 %, interval above 5 %); the
+    conformal GP-MPC keeps it (its lower bound at 4 %), costs 1.3x, and 40 of its 50 runs below
+    Delta needed HV-gap slack; the nominal MPC breaks it, every violation feasible."""
+    rows = table(
+        row("nominal", **below(0.30, 0.27, 0.33), **worst(0.25, 0.22, 0.28),
+            runs=1000, feasible_runs=1000, feasible_p_any_violation=0.30),
+        row("gpmpc", **below(0.25, 0.22, 0.28), **worst(0.21, 0.18, 0.24), runs=1000,
+            feasible_runs=900, feasible_p_any_violation=0.2),
+        row("gpmpc_conformal", **below(0.05, 0.037, 0.065), **worst(0.052, 0.04, 0.068),
+            runs=1000, feasible_runs=800, feasible_p_any_violation=0.0125,
+            feasible_max_step_violation_rate=0.01, feasible_max_step_ci_low=0.004,
+            p_infeasible=0.2, p_overran=0.01, mean_control_cost=130.0))
+    ratios = {("s", "gpmpc_conformal", "h", "0.95"): {"ratio": 1.3, "ci_low": 1.25,
+                                                      "ci_high": 1.35, "pairs": 1000}}
+    cells = sf.findings(rows, {"scenario": "s", "human": "h", "p_def": "0.95"},
+                        ratios)["cells"]
+    assert len(cells) == 1
+    cell = cells[0]
+    assert cell["kept_by"] == ["gpmpc_conformal"] and cell["promised_rate"] == pytest.approx(0.05)
+    conf, gp, nom = (cell["controllers"][c] for c in ("gpmpc_conformal", "gpmpc", "nominal"))
+    assert conf["keeps_promise"] and not gp["keeps_promise"] and not nom["keeps_promise"]
+    assert conf["cost_ratio_to_gpmpc"]["ratio"] == 1.3 and gp["cost_ratio_to_gpmpc"] is None
+    assert nom["cost_ratio_to_gpmpc"] is None          # no paired ratio given
+    assert conf["infeasible_share"] == pytest.approx(0.8)      # 1 - 10 / 50
+    assert gp["infeasible_share"] == pytest.approx(1 - 180 / 250)
+    assert nom["infeasible_share"] == pytest.approx(0.0)
+    assert conf["feasible_max_step_violation_rate"] == 0.01 and conf["p_overran"] == 0.01
+    # no run below Delta: no share; a lower bound just above 1 - p_def breaks the promise
+    quiet = sf.promise_cells(table(row("gpmpc_conformal"),
+                                   row("gpmpc", **worst(0.08, 0.0501, 0.11))), {})[0]
+    assert quiet["controllers"]["gpmpc_conformal"]["infeasible_share"] is None
+    assert quiet["kept_by"] == ["gpmpc_conformal"]

@@ -386,14 +386,18 @@ scenarios:
 monte_carlo:
   runs: default
   run_presets:
-    default: {headline: 1000, p_def_sweep: 200, humans: 200, scenarios: 100}
+    # controllers: a controller's own count for a role (issue 24: the conformal GP-MPC's
+    # residual_replay and other_driver cells on the headline scenario get 1000 runs, as its
+    # gp_sample headline cell has)
+    default: {headline: 1000, p_def_sweep: 200, humans: 200, scenarios: 100,
+              controllers: {gpmpc_conformal: {humans: 1000}}}
     full: {headline: 10000, p_def_sweep: 10000, humans: 10000, scenarios: 10000,
            batch_size: 1000}
   batch_size: 500                   # seeds per job (a preset may set its own)
   base_seed: 0
   scenarios: [stress_braking, emergency_braking]
   headline: {scenario: stress_braking, human: gp_sample, p_def: 0.95}
-  p_def_sweep: [0.5, 0.8, 0.9, 0.95, 0.99]      # the GP-MPC's, headline scenario and human
+  p_def_sweep: [0.5, 0.8, 0.9, 0.95, 0.99]      # both GP-MPCs, headline scenario and human
   humans:                           # one entry each; every entry runs
     gp_sample:                      # ARX + the plant GP's mean + its predictive std x N(0, 1)
       # the predictive distribution the controller assumes: with the noise variance when

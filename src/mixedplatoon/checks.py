@@ -38,6 +38,7 @@ from mixedplatoon.contract import (
     CONTROLLERS,
     PLANT_CALIBRATION_KEYS,
     PUBLISHED_COMPARISON_COLUMNS,
+    PUBLISHED_CONTROLLERS,
     RMSE_MODELS,
     SCALING_COLUMNS,
     TRACE_TEXT_COLUMNS,
@@ -312,13 +313,13 @@ def check_published(vdir: Path, problems: list[str]) -> None:
     frame = _read_csv(path, problems)
     columns = PUBLISHED_COMPARISON_COLUMNS
     if frame is not None and _require_columns(path, frame, columns, problems):
-        if sorted(frame["controller"]) != sorted(CONTROLLERS):
+        if sorted(frame["controller"]) != sorted(PUBLISHED_CONTROLLERS):
             problems.append(f"{path}: controllers {list(frame['controller'])}, expected "
-                            f"{list(CONTROLLERS)}")
+                            f"{list(PUBLISHED_CONTROLLERS)}")
         _require_finite(path, frame, [c for c in columns if c not in ("controller",
                                                                       "first_parting_t_s")],
                         problems)
-    for controller in CONTROLLERS:
+    for controller in PUBLISHED_CONTROLLERS:
         png = vdir / f"figures/published_vs_pipeline_{controller}.png"
         if not png.is_file() or png.stat().st_size == 0:
             problems.append(f"{png}: missing or empty")
@@ -332,7 +333,11 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
     configured cell and its configured runs, rates and Clopper-Pearson intervals in [0, 1]
     around them; every cell's run file with those seeds; the figures, throughput, findings
     and manifest."""
-    from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
+    from mixedplatoon.contract import (
+        SAFETY_COLUMNS,
+        SAFETY_FEASIBLE_COLUMNS,
+        SAFETY_RUN_COLUMNS,
+    )
     from mixedplatoon.mc_cells import configured_cells
 
     cells = configured_cells(config)
@@ -348,18 +353,31 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
             if keys:
                 problems.append(f"{path}: {what} (scenario, controller, human, p_def) rows "
                                 f"{sorted(keys)}")
+        # the feasible-only rates are NaN in a cell where no run stayed feasible
+        nan_ok = [c for c in SAFETY_FEASIBLE_COLUMNS if c.startswith("feasible_")
+                  and c != "feasible_runs"]
         _require_finite(path, frame, [c for c in SAFETY_COLUMNS if c not in
                                       ("scenario", "controller", "human", "p_def", "role",
-                                       "min_min_gap_av")], problems)
+                                       "min_min_gap_av", *nan_ok)], problems)
         for key in expected.keys() & found.keys():
             row = found[key]
             if int(row.runs) != expected[key].runs:
                 problems.append(f"{path}: cell {key}: {row.runs} runs, the config asks for "
                                 f"{expected[key].runs}")
+            if not 0 <= int(row.feasible_runs) <= int(row.runs):
+                problems.append(f"{path}: cell {key}: feasible_runs {row.feasible_runs} not in "
+                                f"0 .. runs = {row.runs}")
             for rate, low, high in (("p_any_violation", "ci_low", "ci_high"),
                                     ("max_step_violation_rate", "max_step_ci_low",
-                                     "max_step_ci_high")):
+                                     "max_step_ci_high"),
+                                    ("p_infeasible", "infeasible_ci_low", "infeasible_ci_high"),
+                                    ("feasible_p_any_violation", "feasible_ci_low",
+                                     "feasible_ci_high"),
+                                    ("feasible_max_step_violation_rate",
+                                     "feasible_max_step_ci_low", "feasible_max_step_ci_high")):
                 values = [getattr(row, c) for c in (low, rate, high)]
+                if rate.startswith("feasible_") and int(row.feasible_runs) == 0:
+                    continue          # no feasible run: NaN
                 if not 0.0 <= values[0] <= values[1] <= values[2] <= 1.0:
                     problems.append(f"{path}: cell {key}: {low} <= {rate} <= {high} in [0, 1] "
                                     f"does not hold ({values})")
@@ -369,7 +387,8 @@ def check_safety(vdir: Path, config: Mapping[str, Any], problems: list[str]) -> 
         if runs is None or not _require_columns(path, runs, SAFETY_RUN_COLUMNS, problems):
             continue
         _require_finite(path, runs, ("seed", "min_gap_hv", "violation_steps", "any_violation",
-                                     "final_p_hv", "control_cost", "failed_steps"), problems)
+                                     "final_p_hv", "control_cost", "failed_steps",
+                                     "hv_slack_steps", "infeasible", "overran"), problems)
         if runs["seed"].tolist() != list(range(base_seed, base_seed + cell.runs)):
             problems.append(f"{path}: seeds are not {base_seed} .. {base_seed + cell.runs - 1}")
     for scenario in config["monte_carlo"]["scenarios"]:

@@ -1,14 +1,15 @@
-"""Stage ``control``: one scenario of the simulated mixed platoon under the nominal MPC and
-the GP-MPC.
+"""Stage ``control``: one scenario of the simulated mixed platoon under the nominal MPC, the
+GP-MPC and the conformally tightened GP-MPC.
 
 Command line (Snakemake rule ``simulate_platoon``)::
 
     python -m mixedplatoon.closed_loop --arx results/<v>/identify/arx.json \\
         --gp-exact results/<v>/gp/exact.npz --gp-sparse results/<v>/gp/sparse.npz \\
+        --conformal results/<v>/control/conformal.json \\
         --params '<control json>' --scenario '<{"name": ..., <scenario entry>} json>' \\
         --out-dir results/<v>/closed_loop/<scenario>
 
-Runs the scenario with both controllers in lockstep, timed (:mod:`mixedplatoon.timing`), the
+Runs the scenario with every controller in lockstep, timed (:mod:`mixedplatoon.timing`), the
 simulated human (:mod:`mixedplatoon.human`) being ARX + the exact GP's mean; writes
 ``<controller>.csv`` (the per-step trace), ``<controller>.json`` (run metadata) and the job's
 ``manifest.json``. The table and the figures are drawn from these files by
@@ -25,6 +26,7 @@ from pathlib import Path
 import pandas as pd
 
 from mixedplatoon.arx import ArxModel
+from mixedplatoon.contract import CONTROLLERS
 from mixedplatoon.gp_predict import GPPredictor
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -40,7 +42,8 @@ def simulate_scenario(args) -> int:
     scenario = Scenario.from_config(entry.pop("name"), entry)
     arx = ArxModel.read(args.arx)
     runs = run_controllers(arx, GPPredictor.from_npz(args.gp_exact),
-                           GPPredictor.from_npz(args.gp_sparse), params, scenario)
+                           GPPredictor.from_npz(args.gp_sparse), params, scenario, CONTROLLERS,
+                           conformal=args.conformal)
     out_dir = Path(args.out_dir)
     outputs = []
     for name, (frame, meta) in runs.items():
@@ -52,7 +55,8 @@ def simulate_scenario(args) -> int:
               f"of {meta['loop_dt_s']} s; statuses {meta['status_counts']}")
     summary = pd.DataFrame([meta["summary"] for _, meta in runs.values()])
     print(summary.T.to_string(header=False))
-    write_manifest(out_dir, "closed_loop", [args.arx, args.gp_exact, args.gp_sparse], outputs,
+    write_manifest(out_dir, "closed_loop",
+                   [args.arx, args.gp_exact, args.gp_sparse, args.conformal], outputs,
                    {"control": params, "scenario": {"name": scenario.name, **entry}},
                    speed_index=measure())
     return 0
@@ -65,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gp-exact", type=Path, required=True,
                         help="exact GP of the simulated HV")
     parser.add_argument("--gp-sparse", type=Path, required=True, help="sparse GP of the GP-MPC")
+    parser.add_argument("--conformal", type=Path, required=True,
+                        help="control/conformal.json: the quantiles of gpmpc_conformal")
     parser.add_argument("--params", required=True, help="control parameters as JSON")
     parser.add_argument("--scenario", required=True,
                         help='{"name": ..., <scenario entry>} as JSON')

@@ -51,6 +51,10 @@ def plot_gap_overlay(frames: dict[str, pd.DataFrame], gap_m: float, title: str, 
             f = frames["gpmpc"]
             ax.plot(f["t"], gap_m + f["tightening"], "r--", lw=0.8,
                     label="GP-MPC: Delta + Phi^-1(p) sqrt(Sigma) (horizon end)")
+        if "gpmpc_conformal" in frames:
+            f = frames["gpmpc_conformal"]
+            ax.plot(f["t"], gap_m + f["tightening"], "g--", lw=0.8,
+                    label="conformal GP-MPC: Delta + q_N")
         ax.set_ylabel("last AV - HV gap (m)")
         ax.grid(alpha=0.3)
     low = min(min(float(f["gap_hv"].min()) for f in frames.values()), gap_m) - 2.0

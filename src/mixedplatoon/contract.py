@@ -9,8 +9,14 @@ from __future__ import annotations
 import enum
 from collections.abc import Mapping
 
-#: Closed-loop controllers, in table order: the nominal MPC and the chance-constrained GP-MPC.
-CONTROLLERS = ("nominal", "gpmpc")
+#: Closed-loop controllers, in table order: the nominal MPC, the chance-constrained GP-MPC
+#: (Gaussian tightening, eq. 17g) and the GP-MPC tightened by the split-conformal quantiles of
+#: ``control/conformal.json`` (issue 24).
+CONTROLLERS = ("nominal", "gpmpc", "gpmpc_conformal")
+#: The controllers of the authors' published runs (``published_runs``, ``published.smk``).
+PUBLISHED_CONTROLLERS = ("nominal", "gpmpc")
+#: The controllers that read ``control/conformal.json``.
+CONFORMAL_CONTROLLERS = ("gpmpc_conformal",)
 #: Models of the RMSE table.
 RMSE_MODELS = ("arx", "gp_arx", "sparse_gp_arx")
 
@@ -88,14 +94,27 @@ def closed_loop_columns(max_n_av: int) -> list[str]:
 
 #: Monte Carlo (DESIGN.md section 5): one row per run of ``safety/<scenario>/<cell>.csv``, the
 #: contract's columns, then the smallest AV-AV gap and the samples below Delta as ranges
-#: (``"31-34 40"``: what the worst step's share of runs is taken from).
+#: (``"31-34 40"``: what the worst step's share of runs is taken from), then where no
+#: controller can (issue 24): the steps whose plan needed HV-gap slack above
+#: ``feasibility_tol``, whether there was one (``infeasible``, 0/1) and whether the HV's position
+#: passed the last AV's (``overran``, 0/1).
 SAFETY_RUN_COLUMNS = ("seed", "min_gap_hv", "violation_steps", "any_violation", "final_p_hv",
-                      "control_cost", "failed_steps", "min_gap_av", "violated_steps")
+                      "control_cost", "failed_steps", "min_gap_av", "violated_steps",
+                      "hv_slack_steps", "infeasible", "overran")
+#: The feasible-only and the infeasibility columns of ``tables/safety.csv`` (issue 24).
+SAFETY_FEASIBLE_COLUMNS = ("feasible_runs", "feasible_p_any_violation", "feasible_ci_low",
+                           "feasible_ci_high", "feasible_max_step_violation_rate",
+                           "feasible_max_step_ci_low", "feasible_max_step_ci_high",
+                           "p_infeasible", "infeasible_ci_low", "infeasible_ci_high",
+                           "p_overran")
 #: Columns of ``tables/safety.csv``: the cell, the contract's columns (Clopper-Pearson 95 %
-#: intervals), then the worst step, the mean cost's 95 % interval, the cell's role and seeds.
+#: intervals), then the worst step, the mean cost's 95 % interval, the cell's role and seeds,
+#: then (issue 24) the runs that stayed feasible (no HV-gap slack, :data:`SAFETY_RUN_COLUMNS`),
+#: their any-sample and worst-step violation rates with Clopper-Pearson intervals, and the
+#: shares of runs that were infeasible and that overran.
 SAFETY_COLUMNS = ("scenario", "controller", "human", "p_def", "runs", "p_any_violation",
                   "ci_low", "ci_high", "max_step_violation_rate", "max_step_ci_low",
                   "max_step_ci_high", "mean_min_gap_hv", "q05_min_gap_hv", "mean_control_cost",
                   "failed_steps", "worst_step", "mean_violation_steps",
                   "mean_control_cost_ci_low", "mean_control_cost_ci_high", "min_min_gap_av",
-                  "role", "first_seed", "last_seed")
+                  "role", "first_seed", "last_seed", *SAFETY_FEASIBLE_COLUMNS)

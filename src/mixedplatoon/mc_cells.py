@@ -26,6 +26,8 @@ GP_HUMANS = ("gp_sample", "other_driver")
 #: What a cell is for: the headline cells, the rest of the p_def sweep, the other humans on the
 #: headline scenario, the other scenarios (config ``monte_carlo.run_presets.<preset>``).
 ROLES = ("headline", "p_def_sweep", "humans", "scenarios")
+#: The controllers that run the p_def sweep (the nominal MPC has no p_def).
+SWEPT = tuple(c for c in CONTROLLERS if c != "nominal")
 #: The data splits of the ``other_driver`` human: the plant's and the controller's.
 PLANT_SPLIT, CONTROLLER_SPLIT = "only_{driver}", "lodo_{driver}"
 
@@ -84,6 +86,7 @@ def run_preset(mc: Mapping[str, Any]) -> dict[str, int]:
         raise ValueError(f"config monte_carlo.runs: {name!r} is not a preset; expected one of "
                          f"{sorted(presets)} (monte_carlo.run_presets)")
     preset = dict(presets[name])
+    preset.pop("controllers", None)         # per-controller counts: controller_counts
     missing = [role for role in ROLES if role not in preset]
     if missing:
         raise ValueError(f"config monte_carlo.run_presets.{name}: missing run counts {missing}")
@@ -95,17 +98,41 @@ def run_preset(mc: Mapping[str, Any]) -> dict[str, int]:
     return {key: int(value) for key, value in preset.items()}
 
 
+def controller_counts(mc: Mapping[str, Any]) -> dict[str, dict[str, int]]:
+    """The selected preset's per-controller run counts (``run_presets.<preset>.controllers``:
+    controller -> role -> runs), which replace the role's count in that controller's cells."""
+    name = mc["runs"]
+    run_preset(mc)
+    counts = {}
+    for controller, roles in (mc["run_presets"][name].get("controllers") or {}).items():
+        key = f"config monte_carlo.run_presets.{name}.controllers.{controller}"
+        if controller not in CONTROLLERS:
+            raise ValueError(f"{key}: {controller!r} is not a controller; expected one of "
+                             f"{list(CONTROLLERS)}")
+        for role, runs in roles.items():
+            if role not in ROLES or int(runs) < 1:
+                raise ValueError(f"{key}.{role} = {runs}: expected a role of {list(ROLES)} "
+                                 "and an integer >= 1")
+        counts[controller] = {role: int(runs) for role, runs in roles.items()}
+    return counts
+
+
 def configured_cells(config: Mapping[str, Any]) -> list[Cell]:
     """Every cell of the Monte Carlo, the same for every variant.
 
     Per scenario of ``monte_carlo.scenarios``, human of ``monte_carlo.humans`` and controller:
     one cell at the headline p_def (the nominal MPC has no p_def: its cells carry the p_def
     they are compared with). On the headline scenario with the headline human, the GP-MPC also
-    runs every other p_def of ``monte_carlo.p_def_sweep``. Run counts by role
-    (:func:`run_preset`).
+    runs every other p_def of ``monte_carlo.p_def_sweep`` (both GP-MPCs: :data:`SWEPT`). Run
+    counts by role (:func:`run_preset`), a controller's own where the preset gives one
+    (:func:`controller_counts`).
     """
     mc = config["monte_carlo"]
-    counts = run_preset(mc)
+    counts, own = run_preset(mc), controller_counts(mc)
+
+    def runs(controller: str, role: str) -> int:
+        return own.get(controller, {}).get(role, counts[role])
+
     head = mc["headline"]
     head_p = p_def_text(head["p_def"])
     cells = []
@@ -116,11 +143,14 @@ def configured_cells(config: Mapping[str, Any]) -> list[Cell]:
             else:
                 role = "scenarios"
             for controller in CONTROLLERS:
-                cells.append(Cell(scenario, controller, human, head_p, counts[role], role))
-    for p_def in mc["p_def_sweep"]:
-        if p_def_text(p_def) != head_p:
-            cells.append(Cell(head["scenario"], "gpmpc", head["human"], p_def_text(p_def),
-                              counts["p_def_sweep"], "p_def_sweep"))
+                cells.append(Cell(scenario, controller, human, head_p, runs(controller, role),
+                                  role))
+    for controller in SWEPT:
+        for p_def in mc["p_def_sweep"]:
+            if p_def_text(p_def) != head_p:
+                cells.append(Cell(head["scenario"], controller, head["human"],
+                                  p_def_text(p_def), runs(controller, "p_def_sweep"),
+                                  "p_def_sweep"))
     return cells
 
 
@@ -148,7 +178,7 @@ def check_config(config: Mapping[str, Any], dataset_dir: str | Path | None = Non
     again).
     """
     mc = config["monte_carlo"]
-    run_preset(mc)
+    controller_counts(mc)
     scenarios = config.get("scenarios") or {}
     for i, name in enumerate(mc["scenarios"]):
         if name not in scenarios:

@@ -121,18 +121,25 @@ class LeanLoop:
         state.start()
         lanes.start()
         failed = np.zeros(len(seeds), dtype=int)
+        slack = np.zeros(len(seeds), dtype=int)
+        tol = self.controller.settings.feasibility_tol
         for k in range(state.K):
             lanes.step(state.measured(k), functools.partial(state.measurement, k))
             failed += lanes.failed
+            slack += lanes.hv_slack_m > tol
             state.advance(k, lanes.first_acceleration, plants)
         self._last = state
-        return [self.row(seed, int(failed[lane]), state, lane) for lane, seed in enumerate(seeds)]
+        return [self.row(seed, int(failed[lane]), state, lane, int(slack[lane]))
+                for lane, seed in enumerate(seeds)]
 
-    def row(self, seed: int, failed: int, state: PlatoonLanes, lane: int) -> dict[str, Any]:
+    def row(self, seed: int, failed: int, state: PlatoonLanes, lane: int,
+            hv_slack_steps: int = 0) -> dict[str, Any]:
         """Lane ``lane``'s run's metrics (:data:`~mixedplatoon.contract.SAFETY_RUN_COLUMNS`):
         gaps over every sample ``0 .. K`` (the final state included, as the closed-loop table
         takes them), the control cost of eq. (18) over the K steps (as
-        :func:`mixedplatoon.metrics.eq18_cost`)."""
+        :func:`mixedplatoon.metrics.eq18_cost`); ``hv_slack_steps`` steps whose plan needed
+        HV-gap slack above ``feasibility_tol`` (``infeasible``: at least one), ``overran``: the
+        HV's position passed the last AV's at some sample."""
         s = self.controller.settings
         p_av, p_hv = state.lane("p_av", lane), state.lane("p_hv", lane)
         gap_hv = p_av[:, -1] - p_hv
@@ -145,7 +152,10 @@ class LeanLoop:
                 "failed_steps": int(failed),
                 "min_gap_av": (float(np.min(p_av[:, :-1] - p_av[:, 1:]))
                                if self.M > 1 else math.nan),
-                "violated_steps": step_ranges(below)}
+                "violated_steps": step_ranges(below),
+                "hv_slack_steps": int(hv_slack_steps),
+                "infeasible": int(hv_slack_steps > 0),
+                "overran": int(bool(np.any(p_hv > p_av[:, -1])))}
 
     def last(self, name: str, lane: int = -1) -> np.ndarray:
         """Array ``name`` (:meth:`~mixedplatoon.simulation.PlatoonLanes.lane`) of lane ``lane``

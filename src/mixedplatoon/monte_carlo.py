@@ -118,8 +118,8 @@ def prepare(args) -> int:
 
 # --- batches and reruns ------------------------------------------------------------------------
 
-BATCH_ARGS = ("controller", "arx", "gp_sparse", "plant_arx", "plant_gp", "human_data", "human",
-              "params", "p_def", "scenario")
+BATCH_ARGS = ("controller", "arx", "gp_sparse", "conformal", "plant_arx", "plant_gp",
+              "human_data", "human", "params", "p_def", "scenario")
 
 
 @dataclasses.dataclass
@@ -143,7 +143,8 @@ def build_job(args) -> Job:
     loop = LoopSettings.from_params(params)
     arx = loop.loop_arx(ArxModel.read(args.arx))
     sparse = GPPredictor.from_npz(args.gp_sparse) if args.gp_sparse else None
-    controller = build_controller(params, args.controller, scenario.n_av, arx, sparse)
+    controller = build_controller(params, args.controller, scenario.n_av, arx, sparse,
+                                  getattr(args, "conformal", None))
     plant_arx = loop.loop_arx(ArxModel.read(args.plant_arx))
     plant_gp = GPPredictor.from_npz(args.plant_gp) if args.plant_gp else None
     human = make_human(json.loads(args.human), plant_arx, plant_gp, Path(args.human_data),
@@ -177,15 +178,14 @@ def batch(args) -> int:
                        "plan_function": job.loop.controller.plan_function_kind},
         "human": {"exact_std_queries": getattr(grid, "exact_queries", None)},
         "violating_runs": int(frame["any_violation"].sum()),
+        "infeasible_runs": int(frame["infeasible"].sum()),
         "failed_steps": int(frame["failed_steps"].sum()),
     }
     write_json_atomic(run_json, record)
-    inputs = [p for p in (args.arx, args.gp_sparse, args.plant_arx, args.plant_gp,
-                          args.human_data) if p]
+    paths = ("arx", "gp_sparse", "conformal", "plant_arx", "plant_gp", "human_data")
+    inputs = [getattr(args, key) for key in paths if getattr(args, key)]
     write_manifest(out_dir, "monte_carlo_batch", inputs, [rows, run_json],
-                   {k: v for k, v in record["args"].items() if k not in ("arx", "gp_sparse",
-                                                                         "plant_arx", "plant_gp",
-                                                                         "human_data")})
+                   {k: v for k, v in record["args"].items() if k not in paths})
     print(f"monte_carlo batch: {args.controller} seeds {seeds[0]}..{seeds[-1]}: "
           f"{len(seeds) / seconds:.1f} runs/s (build {job.build_s:.2f} s), "
           f"{record['violating_runs']} runs below Delta, {record['failed_steps']} failed steps")
@@ -234,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     run = commands.add_parser("batch", help="one batch of seeds of one cell")
     run.add_argument("--controller", choices=CONTROLLERS, required=True)
     run.add_argument("--arx", required=True, help="the controller's ARX")
-    run.add_argument("--gp-sparse", default=None, help="the GP-MPC's sparse GP")
+    run.add_argument("--gp-sparse", default=None, help="the GP-MPCs' sparse GP")
+    run.add_argument("--conformal", default=None,
+                     help="gpmpc_conformal: control/conformal.json (its q_j at --p-def)")
     run.add_argument("--plant-arx", required=True, help="the plant's ARX")
     run.add_argument("--plant-gp", default=None, help="the plant's exact GP (GP humans)")
     run.add_argument("--human-data", required=True, help="the prepare job's human.npz")

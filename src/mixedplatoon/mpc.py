@@ -192,6 +192,8 @@ class MpcController:
         self._measured_views = tuple(self.theta[slices[name]] for name in MEASURED_PARAMETERS)
         self._gp_view = (self.theta[slices["gp_mean"].start: slices["gp_spread"].stop]
                          if self.use_gp else None)
+        if self.problem.layout.conformal:     # static q_j: written once, kept by every step
+            self.theta[slices["tightening_q"]] = settings.conformal_q_m
         self._cold_start = settings.solver in COLD_START_SOLVERS
         self.build_s = time.perf_counter() - started
 
@@ -205,7 +207,10 @@ class MpcController:
 
     @property
     def name(self) -> str:
-        return "gpmpc" if self.use_gp else "nominal"
+        """The controller's name (:data:`~mixedplatoon.contract.CONTROLLERS`)."""
+        if not self.use_gp:
+            return "nominal"
+        return "gpmpc_conformal" if self.settings.tightening == "conformal" else "gpmpc"
 
     def _make_solver(self, args=None, res=None) -> Bound | NativeQp:
         return make_solver(self.problem, self.settings.solver, self.settings.solver_options,
@@ -338,7 +343,8 @@ class MpcController:
         return Plan(self.problem.accelerations(x), r["v_av"].copy(), r["p_av"].copy(),
                     r["v_hv_arx"].copy(), r["v_hv_gp"].copy(), r["p_hv"].copy(),
                     r["var_p_hv"].copy(), r["tightening"].copy(), gp_next,
-                    slack, violation, status, solver_status, valid_steps, x, lam_x, lam_g)
+                    slack, violation, status, solver_status, valid_steps, x, lam_x, lam_g,
+                    float(r["hv_shortfall"][0]))
 
 
 def checked_gp_function(sparse_gp, settings: MpcSettings) -> ca.Function:

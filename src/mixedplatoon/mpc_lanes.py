@@ -48,7 +48,8 @@ class MpcLanes:
     :meth:`step` (the measurements it is given, the GP terms of each lane's previous plan);
     this step's and the previous step's plans, as arrays (:meth:`plan` makes one lane's
     :class:`Plan`). After a step, :attr:`first_acceleration` (lane, AV) holds the accelerations
-    to apply and :attr:`failed` whether the lane's step fell back.
+    to apply, :attr:`failed` whether the lane's step fell back and :attr:`hv_slack_m` its plan's
+    HV gap shortfall (m; above ``feasibility_tol``: the HV constraint needed slack).
     """
 
     def __init__(self, controller: MpcController, n: int):
@@ -60,7 +61,8 @@ class MpcLanes:
                              "solver without state between solves)")
         problem = controller.problem
         slices = problem.layout.slices
-        self.theta = np.zeros((n, problem.layout.size))
+        # the controller's parameters in every lane: its static ones (the conformal q_j) stay
+        self.theta = np.repeat(controller.theta[None, :], n, axis=0)
         self._measured = tuple(self.theta[:, slices[name]] for name in MEASURED_PARAMETERS)
         self._gp = (self.theta[:, slices["gp_mean"].start: slices["gp_spread"].stop]
                     if controller.use_gp else None)
@@ -72,6 +74,7 @@ class MpcLanes:
                                               ).ravel().astype(np.intp)
         self.first_acceleration = np.zeros((n, controller.n_av))
         self.failed = np.zeros(n, dtype=bool)
+        self.hv_slack_m = np.zeros(n)
         self._k = 0
 
     def start(self) -> None:
@@ -113,9 +116,11 @@ class MpcLanes:
         N = self.controller.settings.horizon_steps
         self.first_acceleration[:] = step.rollout.args["a"].reshape(self.n, -1, N)[:, :, 0]
         self.failed[:] = False
+        self.hv_slack_m[:] = step.rollout.res["hv_shortfall"][:, 0]
         for lane, plan in step.solved.items():
             self.first_acceleration[lane] = plan.a_av_mps2[:, 0]
             self.failed[lane] = plan.failed
+            self.hv_slack_m[lane] = plan.hv_slack_m
 
     def _set_gp_terms(self, previous: _LaneStep | None) -> None:
         """Each lane's GP terms: its previous plan's ``gp_next`` (zero where there is none)."""

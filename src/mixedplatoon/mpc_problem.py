@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Mapping
 from statistics import NormalDist
 
@@ -20,6 +21,7 @@ import casadi as ca
 import numpy as np
 
 from mixedplatoon.arx import ARX_ORDER
+from mixedplatoon.conformal import ConformalTightening
 from mixedplatoon.gp_predict import GP_SPREADS
 
 
@@ -93,6 +95,13 @@ NATIVE_SOLVERS = solvers_where(interface="native")
 FORMULATIONS = ("condensed", "sparse", "auto")
 #: What a chance-constraint level p_def may be (eq. 17g: Phi^-1(p_def) >= 0 tightens).
 P_DEF_EXPECTED = "a probability in [0.5, 1)"
+#: How the GP-MPC tightens its HV gap constraint at ``j = 1..N``: ``gaussian``, eq. (17g)'s
+#: ``Phi^-1(p_def) sqrt(Sigma_j)``; ``conformal``, the split-conformal quantiles ``q_j`` of
+#: ``control/conformal.json`` at p_def (:mod:`mixedplatoon.conformal`), QP parameters.
+TIGHTENINGS = ("gaussian", "conformal")
+#: The HV predictors the controller implements (``control.hv_predictor``); a conformal record
+#: scored on another predictor is refused (:meth:`MpcSettings.with_conformal`).
+HV_PREDICTORS = ("paper",)
 
 
 def valid_p_def(p_def: float) -> bool:
@@ -134,6 +143,10 @@ class MpcSettings:
     sparse_solver: str = "hpipm"
     sparse_solver_options: Mapping[str, object] = dataclasses.field(default_factory=dict)
     auto_sparse_min_accelerations: int = 2**31
+    #: The HV gap constraint's tightening (:data:`TIGHTENINGS`) and, for ``conformal``, its
+    #: ``q_j`` (m), ``j = 1..N`` (set by :meth:`with_conformal`, not by the config).
+    tightening: str = "gaussian"
+    conformal_q_m: tuple[float, ...] = ()
 
     #: Config keys, in field order (config ``horizon`` is the field ``horizon_steps``).
     KEYS = (
@@ -161,6 +174,11 @@ class MpcSettings:
              "an integer >= 1"),
             ("slack_l1_weight", self.slack_l1_weight > 0, "a positive number"),
             ("slack_l2_weight", self.slack_l2_weight >= 0, "a non-negative number"),
+            ("tightening", self.tightening in TIGHTENINGS, f"one of {TIGHTENINGS}"),
+            ("conformal_q_m", (len(self.conformal_q_m) == self.horizon_steps
+                               and all(math.isfinite(q) for q in self.conformal_q_m))
+             if self.tightening == "conformal" else not self.conformal_q_m,
+             "N = horizon finite quantiles (m) with tightening 'conformal', none without"),
         ]
         for key, ok, expected in checks:
             if not ok:
@@ -217,6 +235,34 @@ class MpcSettings:
                                        solver_options=dict(self.sparse_solver_options))
         return dataclasses.replace(self, formulation=formulation)
 
+    def with_conformal(self, record: ConformalTightening, hv_predictor: str = "paper"
+                       ) -> MpcSettings:
+        """These settings with the HV constraint tightened by ``record``'s ``q_j`` at
+        :attr:`p_def` (the ``gpmpc_conformal`` controller).
+
+        Refused, with the reason, when the record scored a predictor other than
+        ``hv_predictor`` or one the controller does not know (:data:`HV_PREDICTORS`), was made
+        for another horizon, asks for online adaptation (``gamma > 0``, not implemented), or
+        has no finite quantile at p_def (too few scores)."""
+        if record.predictor not in HV_PREDICTORS:
+            raise ValueError(f"conformal record: HV predictor {record.predictor!r} is not one "
+                             f"the controller knows {HV_PREDICTORS}")
+        if record.predictor != hv_predictor:
+            raise ValueError(f"conformal record: scored HV predictor {record.predictor!r}, but "
+                             f"the controller predicts with {hv_predictor!r} "
+                             "(control.hv_predictor)")
+        if record.horizon_steps != self.horizon_steps:
+            raise ValueError(f"conformal record: horizon_steps {record.horizon_steps}, the "
+                             f"controller's horizon is {self.horizon_steps}")
+        if record.gamma != 0.0:
+            raise ValueError(f"conformal record: gamma = {record.gamma}: adaptive conformal "
+                             "inference (gamma > 0) is not implemented; expected 0")
+        q = [float(x) for x in record.quantile_m(self.p_def)]
+        if not all(math.isfinite(x) for x in q):
+            raise ValueError(f"conformal record: quantiles at level {self.p_def:g} are {q}: an "
+                             f"infinite one has too few scores (n_scores {list(record.n_scores)})")
+        return dataclasses.replace(self, tightening="conformal", conformal_q_m=tuple(q))
+
     @property
     def z_score(self) -> float:
         """``Phi^-1(p_def)``."""
@@ -231,6 +277,18 @@ class ParameterLayout:
     n_av: int
     horizon_steps: int
     use_gp: bool
+    #: The HV constraint's tightening is the parameter block ``tightening_q`` (``q_j``,
+    #: ``j = 1..N``, m) instead of Phi^-1(p_def) sqrt(Sigma_j); GP-MPC only.
+    conformal: bool = False
+
+    def __post_init__(self):
+        if self.conformal and not self.use_gp:
+            raise ValueError("conformal tightening: the controller needs the GP (GP-MPC only)")
+
+    @classmethod
+    def of(cls, settings: MpcSettings, n_av: int, use_gp: bool) -> ParameterLayout:
+        """The layout of a controller of ``n_av`` AVs with ``settings``."""
+        return cls(n_av, settings.horizon_steps, use_gp, settings.tightening == "conformal")
 
     @functools.cached_property
     def slices(self) -> dict[str, slice]:
@@ -239,6 +297,8 @@ class ParameterLayout:
                  ("v_hv_hist", ARX_ORDER), ("v_last_hist", ARX_ORDER), ("v_ref", n1)]
         if self.use_gp:
             sizes += [("gp_mean", n1), ("gp_spread", n1)]
+        if self.conformal:
+            sizes += [("tightening_q", self.horizon_steps)]
         return _stack_slices(sizes)
 
     @property
@@ -255,26 +315,43 @@ def _stack_slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
 
 
 
+def hv_tightening(settings: MpcSettings, layout: ParameterLayout, theta: ca.SX,
+                  var: list) -> list:
+    """The HV gap constraint's tightening at ``j = 0..N`` (0 at ``j = 0``, the measured state):
+    none for the nominal MPC; ``Phi^-1(p_def) sqrt(Sigma_j)`` of the position variances ``var``
+    (eq. 17g); or, with the conformal layout, the parameters ``q_j`` (``tightening_q``). The
+    one definition both formulations and the rollout use."""
+    N, zero = layout.horizon_steps, ca.SX(0)
+    if not layout.use_gp:
+        return [zero] * (N + 1)
+    if layout.conformal:
+        q = theta[layout.slices["tightening_q"]]
+        return [zero] + [q[j - 1] for j in range(1, N + 1)]
+    return [settings.z_score * ca.sqrt(v) for v in var]
+
+
 def plan_checks(settings: MpcSettings, a: ca.SX, pred: Mapping[str, ca.SX]) -> dict[str, ca.SX]:
     """How far a plan is from its constraints, as expressions of ``a`` and the parameters.
 
     ``violation``: the largest bound violation (accelerations, velocities at ``j >= 1``), 0 within
     bounds; ``shortfall``: the largest gap shortfall, AV-AV and HV (with the tightening), 0 when
-    every gap constraint holds without slack. Computed in the compiled plan function, so a
-    step's check costs no numpy calls.
+    every gap constraint holds without slack; ``hv_shortfall``: the HV gap's alone (m).
+    Computed in the compiled plan function, so a step's check costs no numpy calls.
     """
     v, pos = pred["v_av"][1:, :], pred["p_av"][1:, :]
     bound_excess = ca.vertcat(settings.a_min_mps2 - a, a - settings.a_max_mps2,
                               ca.vec(settings.v_min_mps - v), ca.vec(v - settings.v_max_mps))
-    gap_excess = settings.gap_m + pred["tightening"][1:] - (pos[:, -1] - pred["p_hv"][1:])
+    hv_excess = settings.gap_m + pred["tightening"][1:] - (pos[:, -1] - pred["p_hv"][1:])
+    gap_excess = hv_excess
     if pos.shape[1] > 1:
         gap_excess = ca.vertcat(gap_excess, ca.vec(settings.gap_m - (pos[:, :-1] - pos[:, 1:])))
     return {"violation": ca.fmax(0, ca.mmax(bound_excess)),
-            "shortfall": ca.fmax(0, ca.mmax(gap_excess))}
+            "shortfall": ca.fmax(0, ca.mmax(gap_excess)),
+            "hv_shortfall": ca.fmax(0, ca.mmax(hv_excess))}
 
 
 ROLLOUT_OUTPUTS = ("v_av", "p_av", "v_hv_arx", "v_hv_gp", "p_hv", "var_p_hv", "tightening",
-                   "violation", "shortfall")
+                   "violation", "shortfall", "hv_shortfall")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

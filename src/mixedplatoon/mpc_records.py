@@ -104,6 +104,7 @@ class Plan(NamedTuple):
     x: np.ndarray                # raw decision vector and multipliers (warm start)
     lam_x: np.ndarray
     lam_g: np.ndarray
+    hv_slack_m: float = 0.0      # the HV gap's shortfall alone (m; part of slack_m)
 
     @property
     def first_acceleration(self) -> np.ndarray:

@@ -32,7 +32,9 @@ AVs. Formulation, 0-based horizon index ``j = 0..N`` (``j = 0`` the measured sta
   (the published velocity terms also include ``j = 0``, a constant that does not move the plan).
 - Constraints, ``j = 1..N``: ``v_min <= v[m,j] <= v_max``; ``a_min <= a[m,j] <= a_max`` (bounds);
   eq. (17f) ``p[m-1,j] - p[m,j] + slack >= Delta``; eq. (17g)
-  ``p[M-1,j] - ph[j] + slack >= Delta + Phi^-1(p_def) sqrt(Sigma[j])``; ``slack >= 0``.
+  ``p[M-1,j] - ph[j] + slack >= Delta + Phi^-1(p_def) sqrt(Sigma[j])``; ``slack >= 0``. With
+  the conformal tightening (``gpmpc_conformal``) the last term is the parameter ``q_j``
+  instead (:func:`~mixedplatoon.mpc_problem.hv_tightening`).
   The nominal MPC is the same problem without GP parameters (``mu = s = 0``, plain ``Delta``).
 
   One slack per gap constraint, with the exact penalty ``w1`` per metre (larger than any
@@ -54,6 +56,7 @@ from mixedplatoon.mpc_problem import (
     MpcSettings,
     ParameterLayout,
     QpProblem,
+    hv_tightening,
     plan_checks,
 )
 
@@ -93,8 +96,7 @@ def _predict_symbolic(settings: MpcSettings, arx: ArxModel, layout: ParameterLay
     for j in range(1, N + 1):
         ph.append(ph[j - 1] + T * vh_gp[j - 1])
         var.append(var[j - 1] + T**2 * spread[j - 1])
-    z = settings.z_score
-    tight = [z * ca.sqrt(var_j) if layout.use_gp else zero for var_j in var]
+    tight = hv_tightening(settings, layout, theta, var)
     return {
         "v_av": ca.horzcat(*[ca.vertcat(*row) for row in v]),   # (N+1, M)
         "p_av": ca.horzcat(*[ca.vertcat(*row) for row in p]),
@@ -131,7 +133,7 @@ def build_condensed_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: 
     """Eq. (17a-h) as a parametric QP in the accelerations and gap slacks (see module doc)."""
     if n_av < 1:
         raise ValueError(f"n_av = {n_av}: expected at least one AV")
-    layout = ParameterLayout(n_av, settings.horizon_steps, use_gp)
+    layout = ParameterLayout.of(settings, n_av, use_gp)
     M, N = n_av, settings.horizon_steps
     a = ca.SX.sym("a", M * N)
     slack = ca.SX.sym("slack", M * N)   # (M-1)*N AV-AV gaps, then N HV gaps

@@ -32,7 +32,8 @@ measured values and histories (``v_hv``, ``v_hv_hist``, ``v_last_hist``) stand i
   mu[k])``, AV double integrators, and in the Markov form the shifts of the lags);
   ``gaps_k``: the gaps at ``j = k + 1`` written with ``x_k`` and ``u_k`` (``p[m, k+1] =
   p[m, k] + T v[m, k]``), each with its slack, ``>= Delta`` (the HV gap minus the tightening
-  ``Phi^-1(p_def) sqrt(Sigma[k+1])``, a function of the GP parameters only). Velocity bounds
+  ``Phi^-1(p_def) sqrt(Sigma[k+1])``, a function of the GP parameters only, or the conformal
+  ``q_{k+1}``, a parameter). Velocity bounds
   are bounds on the states, acceleration bounds and ``slack >= 0`` on the inputs.
 
 The Hessian and the constraint Jacobian do not depend on the parameters (the GP terms and
@@ -58,6 +59,7 @@ from mixedplatoon.mpc_problem import (
     MpcSettings,
     ParameterLayout,
     QpProblem,
+    hv_tightening,
     plan_checks,
     solvers_where,
 )
@@ -168,8 +170,9 @@ class SparseQp(QpProblem):
 
 
 def _parameter_terms(settings: MpcSettings, layout: ParameterLayout, theta: ca.SX):
-    """GP mean ``mu[j]`` and tightening ``Phi^-1(p_def) sqrt(Sigma[j])``, ``j = 0..N``: the
-    condensed formulation's expressions of the parameters."""
+    """GP mean ``mu[j]`` and the HV constraint's tightening
+    (:func:`~mixedplatoon.mpc_problem.hv_tightening`), ``j = 0..N``: the condensed
+    formulation's expressions of the parameters."""
     N, T, shift = layout.horizon_steps, settings.dt_s, settings.gp_plan_shift_steps
     zero = ca.SX(0)
     if not layout.use_gp:
@@ -180,7 +183,7 @@ def _parameter_terms(settings: MpcSettings, layout: ParameterLayout, theta: ca.S
     var = [zero]
     for j in range(1, N + 1):
         var.append(var[j - 1] + T**2 * s[j - 1])
-    return mu, [settings.z_score * ca.sqrt(v) for v in var]
+    return mu, hv_tightening(settings, layout, theta, var)
 
 
 def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: bool) -> SparseQp:
@@ -188,7 +191,7 @@ def build_sparse_qp(settings: MpcSettings, arx: ArxModel, n_av: int, use_gp: boo
     OCP solvers (``settings.solver`` in :data:`OCP_SOLVERS`), the banded form for the others."""
     if n_av < 1:
         raise ValueError(f"n_av = {n_av}: expected at least one AV")
-    layout = ParameterLayout(n_av, settings.horizon_steps, use_gp)
+    layout = ParameterLayout.of(settings, n_av, use_gp)
     M, N, T = n_av, settings.horizon_steps, settings.dt_s
     stages = StageLayout(M, N, settings.r_da > 0, markov=settings.solver in OCP_SOLVERS)
     w = ca.SX.sym("w", stages.size)

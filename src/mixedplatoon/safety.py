@@ -38,7 +38,7 @@ from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
 from mixedplatoon.mc_cells import Cell
 from mixedplatoon.mc_loop import parse_step_ranges, write_rows
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
-from mixedplatoon.safety_findings import findings
+from mixedplatoon.safety_findings import cost_ratio, findings
 
 #: Confidence level of every interval of the table.
 CONFIDENCE = 0.95
@@ -102,7 +102,56 @@ def cell_summary(cell: Cell, rows: pd.DataFrame) -> dict[str, Any]:
         "mean_control_cost_ci_high": float(cost.mean() + half),
         "min_min_gap_av": float(rows["min_gap_av"].min()), "role": cell.role,
         "first_seed": int(rows["seed"].min()), "last_seed": int(rows["seed"].max()),
+        **feasibility_summary(rows),
     }
+
+
+def feasibility_summary(rows: pd.DataFrame) -> dict[str, Any]:
+    """Where no controller can (issue 24): :data:`~mixedplatoon.contract.SAFETY_FEASIBLE_COLUMNS`
+    of a cell's run rows. Among the runs whose HV constraint never needed slack
+    (``infeasible == 0``) the share ever below Delta and the worst step's share, each with its
+    Clopper-Pearson interval (NaN when no run stayed feasible); the share of infeasible runs
+    (with its interval) and of runs in which the HV overran the platoon."""
+    n = len(rows)
+    infeasible = rows["infeasible"].to_numpy(dtype=int)
+    feasible = rows[infeasible == 0]
+    m = len(feasible)
+    out = {"feasible_runs": m}
+    if m:
+        k = int(feasible["any_violation"].sum())
+        counts = step_counts(feasible["violated_steps"].fillna("").astype(str))
+        worst = int(counts.max())
+        out.update(zip(("feasible_ci_low", "feasible_ci_high"), clopper_pearson(k, m)))
+        out.update(zip(("feasible_max_step_ci_low", "feasible_max_step_ci_high"),
+                       clopper_pearson(worst, m)))
+        out.update(feasible_p_any_violation=k / m, feasible_max_step_violation_rate=worst / m)
+    else:
+        out.update(dict.fromkeys(("feasible_p_any_violation", "feasible_ci_low",
+                                  "feasible_ci_high", "feasible_max_step_violation_rate",
+                                  "feasible_max_step_ci_low", "feasible_max_step_ci_high"),
+                                 math.nan))
+    low, high = clopper_pearson(int(infeasible.sum()), n)
+    out.update(p_infeasible=float(infeasible.mean()), infeasible_ci_low=low,
+               infeasible_ci_high=high, p_overran=float(rows["overran"].mean()))
+    return out
+
+
+def paired_cost_ratios(rows: Mapping[Cell, pd.DataFrame]) -> dict[tuple, dict[str, Any]]:
+    """Per cell other than the GP-MPC's, its mean control cost relative to the GP-MPC's in the
+    same (scenario, human, p_def), over the seeds both ran (common random numbers:
+    :func:`~mixedplatoon.safety_findings.cost_ratio`); keyed by (scenario, controller, human,
+    p_def)."""
+    reference = {(c.scenario, c.human, c.p_def): r for c, r in rows.items()
+                 if c.controller == "gpmpc"}
+    out = {}
+    for cell, frame in rows.items():
+        ref = reference.get((cell.scenario, cell.human, cell.p_def))
+        if cell.controller == "gpmpc" or ref is None:
+            continue
+        paired = frame.merge(ref, on="seed", suffixes=("", "_ref"))
+        out[(cell.scenario, cell.controller, cell.human, cell.p_def)] = cost_ratio(
+            paired["control_cost"].to_numpy(float), paired["control_cost_ref"].to_numpy(float))
+    return out
 
 
 def batch_dir(safety_dir: Path, cell: Cell, index: int) -> Path:
@@ -171,7 +220,8 @@ def throughput(records: Mapping[Cell, list[dict]], headline: Mapping[str, Any]) 
 # --- figures ------------------------------------------------------------------------------
 
 CONTROLLER_STYLE = {"nominal": {"color": "tab:red", "label": "nominal MPC"},
-                    "gpmpc": {"color": "tab:blue", "label": "GP-MPC"}}
+                    "gpmpc": {"color": "tab:blue", "label": "GP-MPC"},
+                    "gpmpc_conformal": {"color": "tab:green", "label": "conformal GP-MPC"}}
 HUMAN_MARKERS = {"gp_sample": "o", "residual_replay": "s", "other_driver": "^"}
 HUMAN_LINES = {"gp_sample": "--", "residual_replay": ":", "other_driver": "-."}
 
@@ -305,7 +355,8 @@ def tabulate(cells: list[Cell], safety_dir: Path, batch_size: int, base_seed: in
     written.append(out)
     # Judged on the table as written (6 significant digits), the numbers the summary shows.
     shown = pd.read_csv(out, dtype={"p_def": str})
-    write_json_atomic(safety_dir / "findings.json", findings(shown, headline))
+    write_json_atomic(safety_dir / "findings.json",
+                      findings(shown, headline, paired_cost_ratios(rows)))
     written.append(safety_dir / "findings.json")
     speed = throughput(records, headline)
     write_json_atomic(safety_dir / "throughput.json", speed)

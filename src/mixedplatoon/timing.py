@@ -14,12 +14,14 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from mixedplatoon.arx import ArxModel
-from mixedplatoon.contract import CONTROLLERS
+from mixedplatoon.conformal import ConformalTightening
+from mixedplatoon.contract import CONFORMAL_CONTROLLERS, CONTROLLERS
 from mixedplatoon.human import ArxGpHuman, HumanModel
 from mixedplatoon.metrics import summarise
 from mixedplatoon.mpc import MpcController, MpcSettings
@@ -65,17 +67,32 @@ def simulate_timed(scenario: Scenario, controllers: Mapping[str, MpcController],
     return traces, timing
 
 
+#: The controllers a run builds unless told otherwise: those that need no conformal record.
+GAUSSIAN_CONTROLLERS = tuple(c for c in CONTROLLERS if c not in CONFORMAL_CONTROLLERS)
+
+
 def build_controller(params: Mapping[str, object], controller: str, n_av: int, arx: ArxModel,
-                     sparse_gp=None) -> MpcController:
+                     sparse_gp=None, conformal: str | Path | None = None) -> MpcController:
     """The named controller (:data:`~mixedplatoon.contract.CONTROLLERS`) from the control
-    config; the GP-MPC needs the sparse GP."""
+    config; the GP-MPCs need the sparse GP, ``gpmpc_conformal`` also the conformal record
+    ``conformal`` (``control/conformal.json``), whose ``q_j`` at ``params["p_def"]`` tighten
+    its HV constraint (:meth:`MpcSettings.with_conformal`)."""
     if controller not in CONTROLLERS:
         raise ValueError(f"controller {controller!r}: expected one of {CONTROLLERS}")
-    use_gp = controller == "gpmpc"
+    use_gp = controller != "nominal"
     if use_gp and sparse_gp is None:
-        raise ValueError("controller 'gpmpc' needs the sparse GP (--gp-sparse)")
-    return MpcController.for_predictor(MpcSettings.from_params(params), arx, n_av,
-                                       sparse_gp if use_gp else None)
+        raise ValueError(f"controller {controller!r} needs the sparse GP (--gp-sparse)")
+    settings = MpcSettings.from_params(params)
+    if controller in CONFORMAL_CONTROLLERS:
+        if conformal is None:
+            raise ValueError(f"controller {controller!r} needs the conformal quantiles "
+                             "(--conformal control/conformal.json)")
+        try:
+            settings = settings.with_conformal(ConformalTightening.from_json(conformal),
+                                               str(params.get("hv_predictor", "paper")))
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"{conformal}: {err}") from err
+    return MpcController.for_predictor(settings, arx, n_av, sparse_gp if use_gp else None)
 
 
 class ControllerCache:
@@ -92,32 +109,35 @@ class ControllerCache:
         self._built: dict[tuple, MpcController] = {}
 
     def get(self, params: Mapping[str, object], controller: str, n_av: int, arx: ArxModel,
-            sparse_gp=None) -> MpcController:
+            sparse_gp=None, conformal: str | Path | None = None) -> MpcController:
         """The controller :func:`build_controller` builds from these arguments, built on the
         first request only. The key holds every control parameter, so a changed one builds
         anew."""
         key = (controller, n_av, json.dumps(params, sort_keys=True), arx.dt_s, arx.c, arx.b,
-               id(sparse_gp))
+               id(sparse_gp), None if conformal is None else str(conformal))
         if key not in self._built:
-            self._built[key] = build_controller(params, controller, n_av, arx, sparse_gp)
+            self._built[key] = build_controller(params, controller, n_av, arx, sparse_gp,
+                                                conformal)
         return self._built[key]
 
 
 def run_controllers(arx: ArxModel, plant_gp, sparse_gp, params: Mapping[str, object],
-                    scenario: Scenario, controllers: tuple[str, ...] = CONTROLLERS,
-                    cache: ControllerCache | None = None
+                    scenario: Scenario, controllers: tuple[str, ...] = GAUSSIAN_CONTROLLERS,
+                    cache: ControllerCache | None = None, conformal: str | Path | None = None
                     ) -> dict[str, tuple[pd.DataFrame, dict]]:
     """Build the controllers (or take them from ``cache``) and run the scenario with all of
     them in lockstep, timed.
 
-    The human is ARX + ``plant_gp``'s mean (``None``: ARX alone). Returns controller name ->
-    (trace frame, run metadata with its summary row).
+    The human is ARX + ``plant_gp``'s mean (``None``: ARX alone); ``conformal`` is the
+    conformal record of ``gpmpc_conformal``. Returns controller name -> (trace frame, run
+    metadata with its summary row).
     """
     loop = LoopSettings.from_params(params)
     arx = loop.loop_arx(arx)
     human = ArxGpHuman(arx, plant_gp, loop.plant_v_hv_min_mps)
     cache = ControllerCache() if cache is None else cache
-    built = {name: cache.get(params, name, scenario.n_av, arx, sparse_gp)
+    built = {name: cache.get(params, name, scenario.n_av, arx, sparse_gp,
+                             conformal if name in CONFORMAL_CONTROLLERS else None)
              for name in controllers}
     traces, timing = simulate_timed(scenario, built, human, loop)
     out = {}
@@ -131,6 +151,8 @@ def run_controllers(arx: ArxModel, plant_gp, sparse_gp, params: Mapping[str, obj
             "plan_function": controller.plan_function_kind,
             "loop_dt_s": controller.settings.dt_s, "arx_dt_s": arx.dt_s,
             "arx_steps_per_loop_step": 1, "arx": arx.to_json(),
+            "tightening": controller.settings.tightening,
+            "conformal_q_m": list(controller.settings.conformal_q_m),
             "hv_velocity_delay_steps": loop.hv_velocity_delay_steps,
             "timed_in_lockstep_with": [n for n in built if n != name],
             "status_counts": {s: int(n) for s, n in frame["status"].value_counts().items()},

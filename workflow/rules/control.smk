@@ -1,6 +1,6 @@
-# Closed loop (eq. 17): nominal MPC and GP-MPC on every scenario of the config, the simulated
+# Closed loop (eq. 17): nominal MPC, GP-MPC and conformal GP-MPC on every scenario of the config, the simulated
 # HV being ARX + the exact GP; the closed-loop table, its figures and the stage manifest; the
-# MPC solver benchmark; a sensitivity table (what moves the closed-loop numbers). Both
+# MPC solver benchmark; a sensitivity table (what moves the closed-loop numbers). The
 # controllers of a scenario run in one job, in lockstep, so their step times are measured side
 # by side; timed jobs take every core, so nothing runs beside them. Each rule gets only the
 # config it reads and writes its own manifest.
@@ -8,6 +8,17 @@
 from mixedplatoon.contract import CONTROLLERS
 
 SCENARIOS = list(config["scenarios"])
+
+
+# STAND-IN until rule calibrate_conformal (workflow/rules/conformal.smk, issue 24 item 3) is
+# merged: the same name and signature, the same path; nothing here writes the file (a
+# development fixture is placed there by hand). Main swaps in the real function at merge.
+def conformal_json(wildcards):
+    """``{run_dir}/control/conformal.json`` of a job: the variant's, or for the Monte Carlo's
+    other_driver human the controller split's (``generalisation/lodo_<D>``)."""
+    if getattr(wildcards, "mc_human", None) == "other_driver":
+        return f"{mc_split_dirs(wildcards)[0]}/control/conformal.json"
+    return f"{RESULTS}/{wildcards.variant}/control/conformal.json"
 
 
 wildcard_constraints:
@@ -64,6 +75,7 @@ CONTROL_INPUTS = {
 rule simulate_platoon:
     input:
         **CONTROL_INPUTS,
+        conformal=conformal_json,
         code=module_files("closed_loop"),
     output:
         traces=expand(
@@ -89,6 +101,7 @@ rule simulate_platoon:
     shell:
         "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
+        " --conformal {input.conformal}"
         " --params {params.json:q} --scenario {params.scenario:q}"
         " --out-dir " + RESULTS + "/{wildcards.variant}/closed_loop/{wildcards.scenario} 2>&1"
         " | tee {log}"

@@ -21,6 +21,7 @@ from mixedplatoon.mc_cells import (
     other_driver,
     run_preset,
 )
+from mixedplatoon.contract import CONFORMAL_CONTROLLERS
 from mixedplatoon.simulation import LOOP_KEYS
 
 MC = config["monte_carlo"]
@@ -127,8 +128,10 @@ def mc_batch_inputs(wildcards):
         "human_data": f"{RESULTS}/{wildcards.variant}/safety/humans/{wildcards.mc_human}"
         "/human.npz",
     }
-    if wildcards.mc_controller == "gpmpc":
+    if wildcards.mc_controller != "nominal":
         inputs["gp_sparse"] = f"{controller_dir}/gp/sparse.npz"
+    if wildcards.mc_controller in CONFORMAL_CONTROLLERS:
+        inputs["conformal"] = conformal_json(wildcards)
     if wildcards.mc_human in GP_HUMANS:
         inputs["plant_gp"] = f"{plant_dir}/gp/exact.npz"
     return inputs
@@ -137,7 +140,7 @@ def mc_batch_inputs(wildcards):
 def mc_batch_options(wildcards, input):
     options = [
         f"--{key.replace('_', '-')} {input[key]}"
-        for key in ("gp_sparse", "plant_gp")
+        for key in ("gp_sparse", "conformal", "plant_gp")
         if key in input.keys()
     ]
     for index, first, count in mc_cell(wildcards).batches(MC_BATCH_SIZE, MC["base_seed"]):

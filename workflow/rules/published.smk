@@ -4,6 +4,8 @@
 # pipeline's run of the same scenario with them step by step. Only for the variants whose
 # `published.enabled` is true.
 
+from mixedplatoon.contract import PUBLISHED_CONTROLLERS
+
 PUBLISHED_RUNS = config["published_runs"]
 PUBLISHED_VARIANTS = [v for v in VARIANTS if stage_params(config, v, "published")["enabled"]]
 
@@ -84,7 +86,7 @@ def published_scenario_runs(wildcards):
         )
     return {
         f"{c}_{kind}": f"{RESULTS}/{wildcards.variant}/closed_loop/{scenario}/{c}.{kind}"
-        for c in CONTROLLERS
+        for c in PUBLISHED_CONTROLLERS
         for kind in ("csv", "json")
     }
 
@@ -100,7 +102,7 @@ rule compare_published_runs:
         ),
         manifest=RESULTS + "/{variant}/published_comparison/manifest.json",
         figures=figure_outputs(
-            [f"published_vs_pipeline_{c}" for c in CONTROLLERS], "5. Published runs"
+            [f"published_vs_pipeline_{c}" for c in PUBLISHED_CONTROLLERS], "5. Published runs"
         ),
     log:
         rule_log("compare_published_runs"),
@@ -112,8 +114,8 @@ rule compare_published_runs:
     params:
         json=published_params_json,
         gap_m=lambda wildcards: stage_params(config, wildcards.variant, "control")["gap_m"],
-        runs=lambda wildcards, input: " ".join(f"{c}={input[c]}" for c in CONTROLLERS),
-        sha256=" ".join(f"{c}={PUBLISHED_RUNS[c]['sha256']}" for c in CONTROLLERS),
+        runs=lambda wildcards, input: " ".join(f"{c}={input[c]}" for c in PUBLISHED_CONTROLLERS),
+        sha256=" ".join(f"{c}={PUBLISHED_RUNS[c]['sha256']}" for c in PUBLISHED_CONTROLLERS),
         run_dir=lambda wildcards, input: str(Path(input["nominal_csv"]).parent),
     shell:
         "python -m mixedplatoon.published_comparison --run-dir {params.run_dir}"

@@ -116,6 +116,14 @@ $defs:
             humans: {type: integer, minimum: 1}
             scenarios: {type: integer, minimum: 1}
             batch_size: {type: integer, minimum: 1}
+            controllers:
+              description: per-controller run counts (controller -> role -> runs)
+              type: object
+              propertyNames: {enum: [nominal, gpmpc, gpmpc_conformal]}
+              additionalProperties:
+                type: object
+                propertyNames: {enum: [headline, p_def_sweep, humans, scenarios]}
+                additionalProperties: {type: integer, minimum: 1}
           additionalProperties: false
       batch_size: {type: integer, minimum: 1}
       base_seed: {type: integer, minimum: 0}

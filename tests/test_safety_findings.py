@@ -238,6 +238,14 @@ def test_findings_say_who_keeps_the_promise_at_what_cost_and_what_is_infeasibili
     assert gp["infeasible_share"] == pytest.approx(1 - 180 / 250)
     assert nom["infeasible_share"] == pytest.approx(0.0)
     assert conf["feasible_max_step_violation_rate"] == 0.01 and conf["p_overran"] == 0.01
+    from mixedplatoon.report_findings import safety_promise_line
+
+    line = safety_promise_line(cell)        # the summary's words, computing nothing
+    assert line.startswith("- `s`, `h`, p_def 0.95: the promise (worst step at most 5.0 %, "
+                           "judged by the interval) is kept by conformal GP-MPC.")
+    assert ("conformal GP-MPC worst step 5.2 % [4.0 %, 6.8 %], cost 1.300x the GP-MPC's "
+            "[1.250, 1.350]; 80 % of its runs below Delta infeasible (infeasible runs 20.0 %, "
+            "HV overran 1.0 %, feasible runs' worst step 1.0 %)") in line
     # no run below Delta: no share; a lower bound just above 1 - p_def breaks the promise
     quiet = sf.promise_cells(table(row("gpmpc_conformal"),
                                    row("gpmpc", **worst(0.08, 0.0501, 0.11))), {})[0]

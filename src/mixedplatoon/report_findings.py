@@ -125,12 +125,14 @@ def safety_headline_lines(cells: Mapping[tuple, Any], finding: Mapping[str, Any]
 def safety_sweep_lines(cells: Mapping[tuple, Any], sweep: Mapping[str, Any]) -> list[str]:
     """The p_def sweep in words: its rows, then whether it is monotone and where the worst
     step keeps 1 - p_def (the finding :func:`mixedplatoon.safety_findings.sweep_finding`)."""
-    rows = [cells[(sweep["scenario"], "gpmpc", sweep["human"], p)] for p in sweep["p_defs"]]
+    controller = sweep.get("controller", "gpmpc")
+    rows = [cells[(sweep["scenario"], controller, sweep["human"], p)] for p in sweep["p_defs"]]
     breaks = [BREAK_TEXT[b["kind"]].format(**b) for b in sweep["breaks"]]
     kept, between = sweep["kept"], sweep["above_within_interval"]
     missed = sweep["significantly_above"]
     return [
-        "The p_def sweep (GP-MPC, same scenario and human): "
+        f"The p_def sweep ({CONTROLLER_NAMES.get(controller, controller)}, same scenario and "
+        "human): "
         + "; ".join(f"p_def {r.p_def}: {_pct(r.p_any_violation)} below Delta, worst step "
                     f"{_pct(r.max_step_violation_rate)}, cost {fmt(r.mean_control_cost)}"
                     for r in rows) + ". "
@@ -146,6 +148,39 @@ def safety_sweep_lines(cells: Mapping[tuple, Any], sweep: Mapping[str, Any]) -> 
            if between else "")
         + (f"; it is significantly above it at p_def {', '.join(missed)}." if missed
            else "; it is nowhere significantly above it."), ""]
+
+
+#: The controllers in words.
+CONTROLLER_NAMES = {"nominal": "nominal MPC", "gpmpc": "GP-MPC",
+                    "gpmpc_conformal": "conformal GP-MPC"}
+
+
+def _ratio(ratio: Mapping[str, Any] | None) -> str:
+    if ratio is None:
+        return ""
+    return (f", cost {ratio['ratio']:.3f}x the GP-MPC's "
+            f"[{ratio['ci_low']:.3f}, {ratio['ci_high']:.3f}]")
+
+
+def safety_promise_line(cell: Mapping[str, Any]) -> str:
+    """One cell of ``findings["cells"]`` (:func:`~mixedplatoon.safety_findings.promise_cells`)
+    in one line: who keeps the promise, at what cost against the GP-MPC, and how much of each
+    controller's violation came from runs whose HV constraint needed slack."""
+    kept = [CONTROLLER_NAMES.get(c, c) for c in cell["kept_by"]]
+    parts = []
+    for name, c in cell["controllers"].items():
+        share = ("no run below Delta" if c["infeasible_share"] is None else
+                 f"{100 * c['infeasible_share']:.0f} % of its runs below Delta infeasible")
+        feasible = ("" if c["feasible_max_step_violation_rate"] is None else
+                    f", feasible runs' worst step {_pct(c['feasible_max_step_violation_rate'])}")
+        parts.append(f"{CONTROLLER_NAMES.get(name, name)} worst step "
+                     f"{_pct(c['max_step_violation_rate'])} [{_pct(c['max_step_ci_low'])}, "
+                     f"{_pct(c['max_step_ci_high'])}]{_ratio(c['cost_ratio_to_gpmpc'])}; "
+                     f"{share} (infeasible runs {_pct(c['p_infeasible'])}, HV overran "
+                     f"{_pct(c['p_overran'])}{feasible})")
+    return (f"- `{cell['scenario']}`, `{cell['human']}`, p_def {cell['p_def']}: the promise "
+            f"(worst step at most {_pct(cell['promised_rate'])}, judged by the interval) is "
+            f"kept by {', '.join(kept) if kept else 'no controller'}. " + "; ".join(parts) + ".")
 
 
 def safety_other_line(cells: Mapping[tuple, Any], finding: Mapping[str, Any]) -> str:
@@ -200,6 +235,14 @@ def safety_section(vdir: Path, config: Mapping[str, Any]) -> str:
         if findings["sweep"] is not None:
             parts += safety_sweep_lines(cells, findings["sweep"])
         parts += [safety_other_line(cells, f) for f in findings["others"]]
+        if findings.get("conformal_sweep") is not None:
+            parts += ["", *safety_sweep_lines(cells, findings["conformal_sweep"])]
+        if findings.get("cells"):
+            parts += ["", "**Who keeps the promise, at what cost, and where no controller can** "
+                      "(per cell; cost: the ratio of mean control costs to the GP-MPC's over the "
+                      "same seeds, 95 % delta-method interval; infeasible: the HV gap "
+                      "constraint needed slack at some step):", "",
+                      *(safety_promise_line(c) for c in findings["cells"])]
     parts += ["", *safety_throughput_lines(vdir, list(dict.fromkeys(table["human"])))]
     return "\n".join(parts)
 

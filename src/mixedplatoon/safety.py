@@ -260,7 +260,7 @@ def _floor(values: np.ndarray, runs: np.ndarray) -> np.ndarray:
 
 
 def plot_calibration(scenario: str, table: pd.DataFrame, stem: Path) -> list[Path]:
-    """The GP-MPC's violation rates against 1 - p_def (its promise): left the worst step's
+    """The GP-MPCs' violation rates against 1 - p_def (their promise): left the worst step's
     share of runs below Delta (the chance constraint is per step), right the share of runs
     ever below; the diagonal is the promise, the nominal MPC's rates the dashed lines."""
     from mixedplatoon.plotting import save_figure, subplots
@@ -272,15 +272,17 @@ def plot_calibration(scenario: str, table: pd.DataFrame, stem: Path) -> list[Pat
                 ("p_any_violation", "ci_low", "ci_high", "share of runs ever below Delta"))
     for ax, (col, lo, hi, title) in zip(axes[0], measures):
         x_all = []
-        for human, group in sub[sub["controller"] == "gpmpc"].groupby("human", sort=False):
+        for (controller, human), group in sub[sub["controller"] != "nominal"].groupby(
+                ["controller", "human"], sort=False):
             group = group.assign(q=1 - group["p_def"].astype(float)).sort_values("q")
             runs = group["runs"].to_numpy(dtype=float)
             y = _floor(group[col].to_numpy(dtype=float), runs)
             err = np.vstack([y - _floor(group[lo].to_numpy(dtype=float), runs),
                              _floor(group[hi].to_numpy(dtype=float), runs) - y])
+            style = CONTROLLER_STYLE[controller]
             ax.errorbar(group["q"], y, yerr=np.maximum(err, 0), marker=HUMAN_MARKERS[human],
-                        color="tab:blue", capsize=3, ls="-" if len(group) > 1 else "none",
-                        label=f"GP-MPC, {human}")
+                        color=style["color"], capsize=3, ls="-" if len(group) > 1 else "none",
+                        label=f"{style['label']}, {human}")
             x_all += list(group["q"])
         for human, group in sub[sub["controller"] == "nominal"].groupby("human", sort=False):
             ax.axhline(max(float(group[col].iloc[0]), 0.5 / float(group["runs"].iloc[0])),
@@ -320,7 +322,7 @@ def plot_cost_tradeoff(scenario: str, table: pd.DataFrame, stem: Path) -> list[P
             ax.errorbar(x, y, xerr=np.maximum(xerr, 0), yerr=np.maximum(yerr, 0),
                         marker=HUMAN_MARKERS[human], color=style["color"], capsize=2,
                         ls="-" if len(group) > 1 else "none", label=style["label"])
-            if controller == "gpmpc":
+            if controller != "nominal":
                 for i, (xi, yi, p) in enumerate(zip(x, y, group["p_def"])):
                     ax.annotate(f"{p}", (xi, yi), fontsize=7, textcoords="offset points",
                                 xytext=(6, 6) if i % 2 == 0 else (6, -10))

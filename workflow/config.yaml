@@ -380,8 +380,8 @@ scenarios:
 # nominal MPC has no p_def: its cells carry the one they are compared with); on the headline
 # scenario with the headline human both GP-MPCs also run every p_def of p_def_sweep. A cell's
 # runs are the seeds base_seed + 0 .. runs - 1, in batches of batch_size seeds (one job each).
-# Run counts per cell role come from the preset `runs` names: `default` keeps the pipeline within 10 minutes
-# on 2 cores; `full` (10,000 runs a cell) is meant for a cluster:
+# Run counts per cell role come from the preset `runs` names: `default` keeps the pipeline
+# within 10 minutes on 2 cores; `full` (10,000 runs a cell) is meant for a cluster:
 #   snakemake --config 'monte_carlo={runs: full}' --profile workflow/profiles/slurm ...
 monte_carlo:
   runs: default

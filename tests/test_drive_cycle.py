@@ -14,11 +14,10 @@ import pandas as pd
 import pytest
 import yaml
 
-from mixedplatoon.contract import CONTROLLERS
 from mixedplatoon.mc_cells import check_config, configured_cells
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.profiles import file_sha256, read_profile
-from mixedplatoon.timing import run_controllers
+from mixedplatoon.timing import GAUSSIAN_CONTROLLERS, run_controllers
 from test_mpc import ARX, CONTROL, synthetic_gp
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,8 +138,9 @@ def test_a_missing_file_and_a_too_long_duration_are_refused(tmp_path):
 
 
 def test_the_closed_loop_on_the_smoke_segment_has_no_failed_step():
-    """The cycle's first 120 s (the smoke preset's override), every controller of the
-    contract, the test suite's ARX and synthetic GPs as plant and model: the platoon starts
+    """The cycle's first 120 s (the smoke preset's override), the Gaussian controllers (the
+    conformal one's tightening is the GP-MPC's with other numbers: tests/test_mpc_conformal.py),
+    the test suite's ARX and synthetic GPs as plant and model: the platoon starts
     from rest, moves off with the cycle, keeps within the velocity bounds, and no step fails.
     (The lead does not track the cycle's stops here either: the simulated HV pushes the
     platoon, docs/scenarios.md.)"""
@@ -151,7 +151,7 @@ def test_the_closed_loop_on_the_smoke_segment_has_no_failed_step():
     runs = run_controllers(ARX, synthetic_gp("exact", n=150, seed=1),
                            synthetic_gp("sparse", n=150, seed=1),
                            {**CONTROL, "timing_repeats": 1}, sc)
-    assert set(runs) == set(CONTROLLERS)
+    assert set(runs) == set(GAUSSIAN_CONTROLLERS)
     for name, (frame, meta) in runs.items():
         assert len(frame) == 480 and meta["summary"]["failed_steps"] == 0, name
         np.testing.assert_allclose(frame["v_ref"], sc.reference(frame["t"]), atol=1e-12)

@@ -465,25 +465,30 @@ scenarios:
     initial_velocities_mps: 0.0
 
 # --- Monte Carlo safety (issue 10; README "Monte Carlo safety") ------------------------------
-# Cells: per scenario, human and controller, one at headline.p_def (the nominal MPC has no
-# p_def: its cells carry the one they are compared with); on the headline scenario with the
-# headline human the GP-MPC also runs every p_def of p_def_sweep. A cell's runs are the seeds
-# base_seed + 0 .. runs - 1, in batches of batch_size seeds (one job each). Run counts per
-# cell role come from the preset `runs` names: `default` keeps the pipeline within 10 minutes
-# on 2 cores; `full` (10,000 runs a cell) is meant for a cluster:
+# Cells: per scenario, human and controller (contract.CONTROLLERS), one at headline.p_def (the
+# nominal MPC has no p_def: its cells carry the one they are compared with); on the headline
+# scenario with the headline human both GP-MPCs also run every p_def of p_def_sweep. A cell's
+# runs are the seeds base_seed + 0 .. runs - 1, in batches of batch_size seeds (one job each).
+# Run counts per cell role come from the preset `runs` names: `default` keeps the pipeline
+# within 10 minutes on 2 cores; `full` (10,000 runs a cell) is meant for a cluster:
 #   snakemake --config 'monte_carlo={runs: full}' --profile workflow/profiles/slurm ...
 monte_carlo:
   runs: default
   run_presets:
+    # scenario_runs: a scenario's own count for every cell (the 1800-s wltc_class3 runs few);
+    # controllers: a controller's own count per role or per human (issue 24: the conformal
+    # GP-MPC's residual_replay and other_driver cells on the headline scenario get 1000 runs, as
+    # its gp_sample headline cell has)
     default: {headline: 1000, p_def_sweep: 200, humans: 200, scenarios: 100,
-              scenario_runs: {wltc_class3: 4}}
+              scenario_runs: {wltc_class3: 4},
+              controllers: {gpmpc_conformal: {residual_replay: 1000, other_driver: 1000}}}
     full: {headline: 10000, p_def_sweep: 10000, humans: 10000, scenarios: 10000,
            batch_size: 1000, scenario_runs: {wltc_class3: 1000}}
   batch_size: 500                   # seeds per job (a preset may set its own)
   base_seed: 0
   scenarios: [stress_braking, emergency_braking, wltc_class3]
   headline: {scenario: stress_braking, human: gp_sample, p_def: 0.95}
-  p_def_sweep: [0.5, 0.8, 0.9, 0.95, 0.99]      # the GP-MPC's, headline scenario and human
+  p_def_sweep: [0.5, 0.8, 0.9, 0.95, 0.99]      # both GP-MPCs, headline scenario and human
   humans:                           # one entry each; every entry runs
     gp_sample:                      # ARX + the plant GP's mean + its predictive std x N(0, 1)
       # the predictive distribution the controller assumes: with the noise variance when

@@ -28,6 +28,8 @@ GP_HUMANS = ("gp_sample", "other_driver")
 #: What a cell is for: the headline cells, the rest of the p_def sweep, the other humans on the
 #: headline scenario, the other scenarios (config ``monte_carlo.run_presets.<preset>``).
 ROLES = ("headline", "p_def_sweep", "humans", "scenarios")
+#: The controllers that run the p_def sweep (the nominal MPC has no p_def).
+SWEPT = tuple(c for c in CONTROLLERS if c != "nominal")
 #: The data splits of the ``other_driver`` human: the plant's and the controller's.
 PLANT_SPLIT, CONTROLLER_SPLIT = "only_{driver}", "lodo_{driver}"
 #: A cell's name, its file stem (``gpmpc_gp_sample_p0.95``).
@@ -89,6 +91,7 @@ def run_preset(mc: Mapping[str, Any]) -> dict[str, int]:
                          f"{sorted(presets)} (monte_carlo.run_presets)")
     preset = dict(presets[name])
     preset.pop("scenario_runs", None)
+    preset.pop("controllers", None)         # per-controller counts: controller_counts
     missing = [role for role in ROLES if role not in preset]
     if missing:
         raise ValueError(f"config monte_carlo.run_presets.{name}: missing run counts {missing}")
@@ -113,18 +116,44 @@ def scenario_runs(mc: Mapping[str, Any]) -> dict[str, int]:
     return {scenario: int(value) for scenario, value in overrides.items()}
 
 
+def controller_counts(mc: Mapping[str, Any]) -> dict[str, dict[str, int]]:
+    """The selected preset's per-controller run counts (``run_presets.<preset>.controllers``:
+    controller -> role or human -> runs), which replace the role's count in that controller's
+    cells (a human's count, on the headline scenario, beats its role's)."""
+    name = mc["runs"]
+    run_preset(mc)
+    counts = {}
+    for controller, roles in (mc["run_presets"][name].get("controllers") or {}).items():
+        key = f"config monte_carlo.run_presets.{name}.controllers.{controller}"
+        if controller not in CONTROLLERS:
+            raise ValueError(f"{key}: {controller!r} is not a controller; expected one of "
+                             f"{list(CONTROLLERS)}")
+        for role, runs in roles.items():
+            if role not in (*ROLES, *HUMANS) or int(runs) < 1:
+                raise ValueError(f"{key}.{role} = {runs}: expected a role of {list(ROLES)} "
+                                 f"or a human of {list(HUMANS)}, and an integer >= 1")
+        counts[controller] = {role: int(runs) for role, runs in roles.items()}
+    return counts
+
+
 def configured_cells(config: Mapping[str, Any]) -> list[Cell]:
     """Every cell of the Monte Carlo, the same for every variant.
 
     Per scenario of ``monte_carlo.scenarios``, human of ``monte_carlo.humans`` and controller:
     one cell at the headline p_def (the nominal MPC has no p_def: its cells carry the p_def
     they are compared with). On the headline scenario with the headline human, the GP-MPC also
-    runs every other p_def of ``monte_carlo.p_def_sweep``. Run counts by role
-    (:func:`run_preset`), or the scenario's own (:func:`scenario_runs`).
+    runs every other p_def of ``monte_carlo.p_def_sweep`` (both GP-MPCs: :data:`SWEPT`). Run
+    counts by role (:func:`run_preset`), a controller's own where the preset gives one
+    (:func:`controller_counts`), the scenario's own above both (:func:`scenario_runs`).
     """
     mc = config["monte_carlo"]
-    counts = run_preset(mc)
-    overrides = scenario_runs(mc)
+    counts, own, overrides = run_preset(mc), controller_counts(mc), scenario_runs(mc)
+
+    def runs(scenario: str, controller: str, role: str, human: str) -> int:
+        mine = own.get(controller, {})
+        by_human = mine.get(human) if role in ("headline", "humans") else None
+        return overrides.get(scenario, by_human or mine.get(role, counts[role]))
+
     head = mc["headline"]
     head_p = p_def_text(head["p_def"])
     cells = []
@@ -136,12 +165,15 @@ def configured_cells(config: Mapping[str, Any]) -> list[Cell]:
                 role = "scenarios"
             for controller in CONTROLLERS:
                 cells.append(Cell(scenario, controller, human, head_p,
-                                  overrides.get(scenario, counts[role]), role))
-    for p_def in mc["p_def_sweep"]:
-        if p_def_text(p_def) != head_p:
-            cells.append(Cell(head["scenario"], "gpmpc", head["human"], p_def_text(p_def),
-                              overrides.get(head["scenario"], counts["p_def_sweep"]),
-                              "p_def_sweep"))
+                                  runs(scenario, controller, role, human), role))
+    for controller in SWEPT:
+        for p_def in mc["p_def_sweep"]:
+            if p_def_text(p_def) != head_p:
+                cells.append(Cell(head["scenario"], controller, head["human"],
+                                  p_def_text(p_def),
+                                  runs(head["scenario"], controller, "p_def_sweep",
+                                       head["human"]),
+                                  "p_def_sweep"))
     return cells
 
 
@@ -171,7 +203,7 @@ def check_config(config: Mapping[str, Any], dataset_dir: str | Path | None = Non
     again).
     """
     mc = config["monte_carlo"]
-    run_preset(mc)
+    controller_counts(mc)
     scenarios = config.get("scenarios") or {}
     for i, name in enumerate(mc["scenarios"]):
         if name not in scenarios:

@@ -39,7 +39,7 @@ from mixedplatoon.layout import BATCH_RECORD, BATCH_ROWS, SafetyLayout
 from mixedplatoon.mc_cells import Cell
 from mixedplatoon.mc_loop import parse_step_ranges, write_rows
 from mixedplatoon.provenance import atomic_outputs, write_json_atomic, write_manifest
-from mixedplatoon.safety_findings import findings
+from mixedplatoon.safety_findings import cost_ratio, findings
 
 #: Confidence level of every interval of the table.
 CONFIDENCE = 0.95
@@ -103,7 +103,56 @@ def cell_summary(cell: Cell, rows: pd.DataFrame) -> dict[str, Any]:
         "mean_control_cost_ci_high": float(cost.mean() + half),
         "min_min_gap_av": float(rows["min_gap_av"].min()), "role": cell.role,
         "first_seed": int(rows["seed"].min()), "last_seed": int(rows["seed"].max()),
+        **feasibility_summary(rows),
     }
+
+
+def feasibility_summary(rows: pd.DataFrame) -> dict[str, Any]:
+    """Where no controller can (issue 24): :data:`~mixedplatoon.contract.SAFETY_FEASIBLE_COLUMNS`
+    of a cell's run rows. Among the runs whose HV constraint never needed slack
+    (``infeasible == 0``) the share ever below Delta and the worst step's share, each with its
+    Clopper-Pearson interval (NaN when no run stayed feasible); the share of infeasible runs
+    (with its interval) and of runs in which the HV overran the platoon."""
+    n = len(rows)
+    infeasible = rows["infeasible"].to_numpy(dtype=int)
+    feasible = rows[infeasible == 0]
+    m = len(feasible)
+    out = {"feasible_runs": m}
+    if m:
+        k = int(feasible["any_violation"].sum())
+        counts = step_counts(feasible["violated_steps"].fillna("").astype(str))
+        worst = int(counts.max())
+        out.update(zip(("feasible_ci_low", "feasible_ci_high"), clopper_pearson(k, m)))
+        out.update(zip(("feasible_max_step_ci_low", "feasible_max_step_ci_high"),
+                       clopper_pearson(worst, m)))
+        out.update(feasible_p_any_violation=k / m, feasible_max_step_violation_rate=worst / m)
+    else:
+        out.update(dict.fromkeys(("feasible_p_any_violation", "feasible_ci_low",
+                                  "feasible_ci_high", "feasible_max_step_violation_rate",
+                                  "feasible_max_step_ci_low", "feasible_max_step_ci_high"),
+                                 math.nan))
+    low, high = clopper_pearson(int(infeasible.sum()), n)
+    out.update(p_infeasible=float(infeasible.mean()), infeasible_ci_low=low,
+               infeasible_ci_high=high, p_overran=float(rows["overran"].mean()))
+    return out
+
+
+def paired_cost_ratios(rows: Mapping[Cell, pd.DataFrame]) -> dict[tuple, dict[str, Any]]:
+    """Per cell other than the GP-MPC's, its mean control cost relative to the GP-MPC's in the
+    same (scenario, human, p_def), over the seeds both ran (common random numbers:
+    :func:`~mixedplatoon.safety_findings.cost_ratio`); keyed by (scenario, controller, human,
+    p_def)."""
+    reference = {(c.scenario, c.human, c.p_def): r for c, r in rows.items()
+                 if c.controller == "gpmpc"}
+    out = {}
+    for cell, frame in rows.items():
+        ref = reference.get((cell.scenario, cell.human, cell.p_def))
+        if cell.controller == "gpmpc" or ref is None:
+            continue
+        paired = frame.merge(ref, on="seed", suffixes=("", "_ref"))
+        out[(cell.scenario, cell.controller, cell.human, cell.p_def)] = cost_ratio(
+            paired["control_cost"].to_numpy(float), paired["control_cost_ref"].to_numpy(float))
+    return out
 
 
 def batch_dir(safety_dir: Path, cell: Cell, index: int) -> Path:
@@ -172,7 +221,8 @@ def throughput(records: Mapping[Cell, list[dict]], headline: Mapping[str, Any]) 
 # --- figures ------------------------------------------------------------------------------
 
 CONTROLLER_STYLE = {"nominal": {"color": "tab:red", "label": "nominal MPC"},
-                    "gpmpc": {"color": "tab:blue", "label": "GP-MPC"}}
+                    "gpmpc": {"color": "tab:blue", "label": "GP-MPC"},
+                    "gpmpc_conformal": {"color": "tab:green", "label": "conformal GP-MPC"}}
 HUMAN_MARKERS = {"gp_sample": "o", "residual_replay": "s", "other_driver": "^", "sumo_idm": "D",
                  "sumo_krauss": "v"}
 HUMAN_LINES = {"gp_sample": "--", "residual_replay": ":", "other_driver": "-.",
@@ -213,7 +263,7 @@ def _floor(values: np.ndarray, runs: np.ndarray) -> np.ndarray:
 
 
 def plot_calibration(scenario: str, table: pd.DataFrame, stem: Path) -> list[Path]:
-    """The GP-MPC's violation rates against 1 - p_def (its promise): left the worst step's
+    """The GP-MPCs' violation rates against 1 - p_def (their promise): left the worst step's
     share of runs below Delta (the chance constraint is per step), right the share of runs
     ever below; the diagonal is the promise, the nominal MPC's rates the dashed lines."""
     from mixedplatoon.plotting import save_figure, subplots
@@ -225,15 +275,17 @@ def plot_calibration(scenario: str, table: pd.DataFrame, stem: Path) -> list[Pat
                 ("p_any_violation", "ci_low", "ci_high", "share of runs ever below Delta"))
     for ax, (col, lo, hi, title) in zip(axes[0], measures):
         x_all = []
-        for human, group in sub[sub["controller"] == "gpmpc"].groupby("human", sort=False):
+        for (controller, human), group in sub[sub["controller"] != "nominal"].groupby(
+                ["controller", "human"], sort=False):
             group = group.assign(q=1 - group["p_def"].astype(float)).sort_values("q")
             runs = group["runs"].to_numpy(dtype=float)
             y = _floor(group[col].to_numpy(dtype=float), runs)
             err = np.vstack([y - _floor(group[lo].to_numpy(dtype=float), runs),
                              _floor(group[hi].to_numpy(dtype=float), runs) - y])
+            style = CONTROLLER_STYLE[controller]
             ax.errorbar(group["q"], y, yerr=np.maximum(err, 0), marker=HUMAN_MARKERS[human],
-                        color="tab:blue", capsize=3, ls="-" if len(group) > 1 else "none",
-                        label=f"GP-MPC, {human}")
+                        color=style["color"], capsize=3, ls="-" if len(group) > 1 else "none",
+                        label=f"{style['label']}, {human}")
             x_all += list(group["q"])
         for human, group in sub[sub["controller"] == "nominal"].groupby("human", sort=False):
             ax.axhline(max(float(group[col].iloc[0]), 0.5 / float(group["runs"].iloc[0])),
@@ -273,7 +325,7 @@ def plot_cost_tradeoff(scenario: str, table: pd.DataFrame, stem: Path) -> list[P
             ax.errorbar(x, y, xerr=np.maximum(xerr, 0), yerr=np.maximum(yerr, 0),
                         marker=HUMAN_MARKERS[human], color=style["color"], capsize=2,
                         ls="-" if len(group) > 1 else "none", label=style["label"])
-            if controller == "gpmpc":
+            if controller != "nominal":
                 for i, (xi, yi, p) in enumerate(zip(x, y, group["p_def"])):
                     ax.annotate(f"{p}", (xi, yi), fontsize=7, textcoords="offset points",
                                 xytext=(6, 6) if i % 2 == 0 else (6, -10))
@@ -309,7 +361,7 @@ def tabulate(cells: list[Cell], safety_dir: Path, batch_size: int, base_seed: in
     written.append(out)
     # Judged on the table as written (6 significant digits), the numbers the summary shows.
     shown = pd.read_csv(out, dtype={"p_def": str})
-    write_json_atomic(layout.findings_json, findings(shown, headline))
+    write_json_atomic(layout.findings_json, findings(shown, headline, paired_cost_ratios(rows)))
     written.append(layout.findings_json)
     speed = throughput(records, headline)
     write_json_atomic(layout.throughput_json, speed)

@@ -1,6 +1,6 @@
-# Closed loop (eq. 17): nominal MPC and GP-MPC on every scenario of the config, the simulated
-# HV being ARX + the exact GP; the closed-loop table, its figures and the stage manifest; the
-# MPC solver benchmark; a sensitivity table (what moves the closed-loop numbers). Both
+# Closed loop (eq. 17): nominal MPC, GP-MPC and conformal GP-MPC on every scenario of the
+# config, the simulated HV being ARX + the exact GP (or a SUMO human); the closed-loop table, its figures and the stage manifest; the
+# MPC solver benchmark; a sensitivity table (what moves the closed-loop numbers). The
 # controllers of a scenario run in one job, in lockstep, so their step times are measured side
 # by side; timed jobs take every core, so nothing runs beside them. Each rule gets only the
 # config it reads and writes its own manifest.
@@ -107,6 +107,7 @@ rule simulate_platoon:
         unpack(closed_loop_human_inputs),
         **CONTROL_INPUTS,
         profile=lambda wildcards: scenario_files(wildcards.scenario),
+        conformal=conformal_json,
         code=module_files("closed_loop"),
     output:
         traces=[V.closed_loop_trace("{scenario}", c, "csv") for c in CONTROLLERS],
@@ -128,6 +129,7 @@ rule simulate_platoon:
     shell:
         "python -m mixedplatoon.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
+        " --conformal {input.conformal}"
         " --params {params.json:q} --scenario {params.scenario:q} {params.human}"
         " --out-dir {params.out_dir} 2>&1 | tee {log}"
 

@@ -24,6 +24,7 @@ from mixedplatoon.mc_cells import (
     other_driver,
     run_preset,
 )
+from mixedplatoon.contract import CONFORMAL_CONTROLLERS
 from mixedplatoon.simulation import LOOP_KEYS
 
 MC = config["monte_carlo"]
@@ -138,8 +139,10 @@ def mc_batch_inputs(wildcards):
         "plant_arx": plant_run.arx_json,
         "human_data": safety.human_file(wildcards.mc_human, HUMAN_DATA),
     }
-    if wildcards.mc_controller == "gpmpc":
+    if wildcards.mc_controller != "nominal":
         inputs["gp_sparse"] = controller_run.gp_npz("sparse")
+    if wildcards.mc_controller in CONFORMAL_CONTROLLERS:
+        inputs["conformal"] = controller_run.conformal_json
     if wildcards.mc_human in GP_HUMANS:
         inputs["plant_gp"] = plant_run.gp_npz("exact")
     inputs["profile"] = scenario_files(wildcards.scenario)
@@ -149,7 +152,7 @@ def mc_batch_inputs(wildcards):
 def mc_batch_options(wildcards, input):
     options = [
         f"--{key.replace('_', '-')} {input[key]}"
-        for key in ("gp_sparse", "plant_gp")
+        for key in ("gp_sparse", "conformal", "plant_gp")
         if key in input.keys()
     ]
     for index, first, count in mc_cell(wildcards).batches(MC_BATCH_SIZE, MC["base_seed"]):

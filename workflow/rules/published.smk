@@ -4,6 +4,8 @@
 # pipeline's run of the same scenario with them step by step. Only for the variants whose
 # `published.enabled` is true.
 
+from mixedplatoon.contract import PUBLISHED_CONTROLLERS
+
 PUBLISHED_RUNS = config["published_runs"]
 # The runs are the project's, whatever the preset or dataset: their logs under results/ itself.
 PUBLISHED_LOGS = ResultsLayout("results")
@@ -86,7 +88,7 @@ def published_scenario_runs(wildcards):
     runs = RES.variant(wildcards.variant)
     return {
         f"{c}_{kind}": runs.closed_loop_trace(scenario, c, kind)
-        for c in CONTROLLERS
+        for c in PUBLISHED_CONTROLLERS
         for kind in ("csv", "json")
     }
 
@@ -100,7 +102,7 @@ rule compare_published_runs:
         table=table_output(V.published_comparison_csv, "5. Published runs"),
         manifest=V.manifest("published_comparison"),
         figures=figure_outputs(
-            [f"published_vs_pipeline_{c}" for c in CONTROLLERS], "5. Published runs"
+            [f"published_vs_pipeline_{c}" for c in PUBLISHED_CONTROLLERS], "5. Published runs"
         ),
     log:
         rule_log("compare_published_runs"),
@@ -112,8 +114,8 @@ rule compare_published_runs:
     params:
         json=published_params_json,
         gap_m=lambda wildcards: stage_params(config, wildcards.variant, "control")["gap_m"],
-        runs=lambda wildcards, input: " ".join(f"{c}={input[c]}" for c in CONTROLLERS),
-        sha256=" ".join(f"{c}={PUBLISHED_RUNS[c]['sha256']}" for c in CONTROLLERS),
+        runs=lambda wildcards, input: " ".join(f"{c}={input[c]}" for c in PUBLISHED_CONTROLLERS),
+        sha256=" ".join(f"{c}={PUBLISHED_RUNS[c]['sha256']}" for c in PUBLISHED_CONTROLLERS),
         run_dir=lambda wildcards, input: str(Path(input["nominal_csv"]).parent),
         fig_dir=folder_of("figures"),
         manifest_dir=folder_of("manifest"),

@@ -123,6 +123,13 @@ $defs:
               description: per scenario, the runs of each of its cells (whatever their role)
               type: object
               additionalProperties: {type: integer, minimum: 1}
+            controllers:
+              description: per-controller run counts (controller -> role, or human of the headline scenario, -> runs)
+              type: object
+              propertyNames: {enum: [nominal, gpmpc, gpmpc_conformal]}
+              additionalProperties:
+                type: object
+                additionalProperties: {type: integer, minimum: 1}
           additionalProperties: false
       batch_size: {type: integer, minimum: 1}
       base_seed: {type: integer, minimum: 0}

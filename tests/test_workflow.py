@@ -64,20 +64,24 @@ def test_touching_a_module_is_not_a_change(project):
     assert planned_jobs(project) == {}
 
 
-#: Job counts of everything downstream of the GP models, both variants, five scenarios.
-AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 10, "benchmark_mpc_solvers": 2,
+#: Job counts of everything downstream of the GP models, both variants, seven scenarios (two
+#: with a SUMO human), and the SUMO cross-check, which reads a closed-loop trace.
+AFTER_GP = {"evaluate_models": 2, "simulate_platoon": 14, "benchmark_mpc_solvers": 2,
             "analyse_closed_loop_sensitivity": 2, "analyse_controller_scaling": 2,
-            "tabulate_closed_loop": 2}
+            "tabulate_closed_loop": 2, "check_sumo_idm": 2}
 REPORT_JOBS = {"check_artifacts": 1, "write_summary": 1, "all": 1}
 #: The data splits' jobs (7 splits x 2 variants: the identification and the GP models in one
 #: job, the evaluation in another) and their collection.
 SPLIT_JOBS = {"fit_split_models": 14, "fit_split_car_following": 14,
               "evaluate_split_models": 14, "tabulate_generalisation": 2}
-#: Every Monte Carlo job (3 humans, 24 batches and the collection per variant) ...
-MC_ALL = {"prepare_safety_human": 6, "simulate_safety_batch": 48, "tabulate_safety": 2}
-#: ... and those that read a GP: not the residual_replay human's data, nor its nominal MPC's
-#: batches (3 per variant).
-MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 42, "tabulate_safety": 2}
+#: The Monte Carlo jobs that read the identified ARX: every batch (3 scenarios x 5 humans x 3
+#: controllers, the headline cells' two batches each, the conformal GP-MPC's 1000-run
+#: residual_replay and other_driver cells two each, the 8 p_def sweep cells: 58 per variant), the
+#: collection, and every human's data but sumo_krauss's (SUMO's own model: it reads none) ...
+MC_ALL = {"prepare_safety_human": 8, "simulate_safety_batch": 116, "tabulate_safety": 2}
+#: ... and those that read the gp module's GP: not the residual_replay human's data, nor the
+#: nominal MPC's batches with the residual_replay and the two SUMO humans (9 per variant).
+MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 98, "tabulate_safety": 2}
 #: The reference variant's plant calibration (it reads the identified ARX and builds the gp
 #: stage's training set with mixedplatoon.scoring, not the gp module) and the comparison with
 #: the published runs (it reads the closed loop).
@@ -136,7 +140,7 @@ def test_one_scenario_entry_replans_that_scenario_and_the_collection_only(projec
 
 def test_the_drive_cycles_table_is_checked_and_replans_its_scenario_only(project):
     """An edited WLTC table is refused at parse time (its sha256 is pinned); with the new
-    sha256 pinned, the drive cycle's closed loops and Monte Carlo batches (3 humans x 2
+    sha256 pinned, the drive cycle's closed loops and Monte Carlo batches (5 humans x 3
     controllers, one batch each) rerun, and their collections."""
     table = project / "workflow/data/wltc_class3.csv"
     table.write_text(table.read_text().replace("\n13,1.7,low\n", "\n13,1.8,low\n"))
@@ -149,7 +153,7 @@ def test_the_drive_cycles_table_is_checked_and_replans_its_scenario_only(project
     edit_config(project, lambda c: c["scenarios"]["wltc_class3"]["reference_profile"].update(
         sha256=hashlib.sha256(table.read_bytes()).hexdigest()))
     assert planned_jobs(project) == {"simulate_platoon": 2, "tabulate_closed_loop": 2,
-                                     "simulate_safety_batch": 12, "tabulate_safety": 2,
+                                     "simulate_safety_batch": 30, "tabulate_safety": 2,
                                      **REPORT_JOBS}
 
 
@@ -175,10 +179,11 @@ def test_scaling_cells_replan_the_scaling_stage_only(project):
 
 def test_more_monte_carlo_runs_plan_only_the_new_batches(project):
     """A cell's seeds keep their batches: 1000 -> 1200 headline runs (batches of 500) adds one
-    batch per headline cell and variant; control.p_def (each batch has its own) reruns none."""
+    batch per headline cell (three controllers) and variant; control.p_def (each batch has its
+    own) reruns none."""
     edit_config(project, lambda c: c["monte_carlo"]["run_presets"]["default"].update(
         headline=1200))
-    assert planned_jobs(project) == {"simulate_safety_batch": 4, "tabulate_safety": 2,
+    assert planned_jobs(project) == {"simulate_safety_batch": 6, "tabulate_safety": 2,
                                      **REPORT_JOBS}
 
 
@@ -209,14 +214,14 @@ def test_mpc_parameter_replans_closed_loop_and_report_only(project):
         q_ref=float(c["defaults"]["control"]["q_ref"]) + 1.0))
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
-    assert planned <= CONTROL | MONTE_CARLO | REPORT | {"compare_published_runs"}
+    assert planned <= CONTROL | MONTE_CARLO | REPORT | {"compare_published_runs", "check_sumo_idm"}
 
 
 def test_control_module_change_replans_closed_loop_and_report_only(project):
     append_comment(project / "src/mixedplatoon/mpc.py")
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
-    assert planned <= CONTROL | MONTE_CARLO | REPORT | {"compare_published_runs"}
+    assert planned <= CONTROL | MONTE_CARLO | REPORT | {"compare_published_runs", "check_sumo_idm"}
 
 
 # --- data splits and datasets side by side ----------------------------------------------------

@@ -40,7 +40,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "report": ("config_checks", "bands", "checks", "report", "report_format", "report_models",
                "report_control", "report_published", "report_findings", "report_variants",
                "report_timing", "report_sumo",
-               "checks_prediction"),
+               "checks_prediction", "checks_io", "checks_baselines"),
 }
 LEVEL = {module: level for level, modules in enumerate(LAYERS.values()) for module in modules}
 NAMES = list(LAYERS)

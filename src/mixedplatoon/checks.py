@@ -33,6 +33,8 @@ import pandas as pd
 import yaml
 
 from mixedplatoon.bands import BandResult, band_status, check_bands, format_outcome
+from mixedplatoon.checks_baselines import check_car_following, check_sumo
+from mixedplatoon.checks_io import read_record, read_table, require_columns, require_finite
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.contract import (
     CONTROLLERS,
@@ -41,8 +43,6 @@ from mixedplatoon.contract import (
     PUBLISHED_CONTROLLERS,
     RMSE_MODELS,
     SCALING_COLUMNS,
-    SPACING_RMSE_COLUMNS,
-    SPACING_RMSE_MODELS,
     TRACE_TEXT_COLUMNS,
     RowStatus,
     closed_loop_columns,
@@ -55,53 +55,8 @@ from mixedplatoon.provenance import write_json_atomic
 TF_KEYS = ("K", "Tz", "Tw", "gamma", "Td")
 
 
-def _require_columns(path: Path, frame: pd.DataFrame, columns, problems: list[str]) -> bool:
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        problems.append(f"{path}: missing column(s) {missing}; has {list(frame.columns)}")
-        return False
-    return True
-
-
-def _require_finite(path: Path, frame: pd.DataFrame, columns, problems: list[str],
-                    minimum: float | None = None) -> None:
-    for column in columns:
-        values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=float)
-        bad = ~np.isfinite(values)
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0]) + 1
-            problems.append(f"{path}: row {row}, column {column!r}: {frame[column].iloc[row - 1]!r}"
-                            " is not a finite number")
-        elif minimum is not None and (values < minimum).any():
-            row = int(np.flatnonzero(values < minimum)[0]) + 1
-            problems.append(f"{path}: row {row}, column {column!r}: {values[row - 1]} "
-                            f"below {minimum}")
-
-
-def _read_csv(path: Path, problems: list[str]) -> pd.DataFrame | None:
-    if not path.is_file():
-        problems.append(f"{path}: missing")
-        return None
-    try:
-        return pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError) as err:
-        problems.append(f"{path}: not a readable CSV ({err})")
-        return None
-
-
-def _read_json(path: Path, problems: list[str]) -> dict | None:
-    if not path.is_file():
-        problems.append(f"{path}: missing")
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        problems.append(f"{path}: not valid JSON ({err})")
-        return None
-
-
 def check_identify(run: VariantLayout, test_logs: list[str], problems: list[str]) -> None:
-    tf = _read_json(run.tf_json, problems)
+    tf = read_record(run.tf_json, problems)
     if tf is not None:
         for key in (*TF_KEYS, "fit_rmse", "reference_fit_rmse"):
             if not isinstance(tf.get(key), (int, float)) or not math.isfinite(tf[key]):
@@ -110,7 +65,7 @@ def check_identify(run: VariantLayout, test_logs: list[str], problems: list[str]
         if tf.get("source") not in ("fitted", "reference"):
             problems.append(f"{run.tf_json}: key 'source' must be 'fitted' or "
                             f"'reference', got {tf.get('source')!r}")
-    arx = _read_json(run.arx_json, problems)
+    arx = read_record(run.arx_json, problems)
     if arx is not None:
         if not isinstance(arx.get("dt"), (int, float)) or not arx["dt"] > 0:
             problems.append(f"{run.arx_json}: key 'dt' must be a positive number")
@@ -121,9 +76,9 @@ def check_identify(run: VariantLayout, test_logs: list[str], problems: list[str]
                 problems.append(f"{run.arx_json}: key {key!r} must be 4 finite numbers,"
                                 f" got {values!r}")
     path = run.arx_rmse_csv
-    frame = _read_csv(path, problems)
-    if frame is not None and _require_columns(path, frame, ("dataset", "rmse"), problems):
-        _require_finite(path, frame, ("rmse",), problems, minimum=0.0)
+    frame = read_table(path, problems)
+    if frame is not None and require_columns(path, frame, ("dataset", "rmse"), problems):
+        require_finite(path, frame, ("rmse",), problems, minimum=0.0)
         expected = set(test_logs) | {"mean"}
         if set(frame["dataset"]) != expected:
             problems.append(f"{path}: datasets {sorted(frame['dataset'])}, expected "
@@ -147,19 +102,19 @@ def check_gp(run: VariantLayout, test_logs: list[str], horizon: int | None,
         if predictor.kind != kind:
             problems.append(f"{path}: kind {predictor.kind!r}, expected {kind!r}")
     path = run.rmse_csv
-    frame = _read_csv(path, problems)
-    if frame is not None and _require_columns(path, frame, ("model", "dataset", "rmse"), problems):
-        _require_finite(path, frame, ("rmse",), problems, minimum=0.0)
+    frame = read_table(path, problems)
+    if frame is not None and require_columns(path, frame, ("model", "dataset", "rmse"), problems):
+        require_finite(path, frame, ("rmse",), problems, minimum=0.0)
         expected = set(itertools.product(RMSE_MODELS, [*test_logs, "mean"]))
         found = set(zip(frame["model"], frame["dataset"]))
         if found != expected:
             problems.append(f"{path}: (model, dataset) rows {sorted(found)}, expected "
                             f"{sorted(expected)}")
     path = run.gp_timing_csv
-    frame = _read_csv(path, problems)
+    frame = read_table(path, problems)
     columns = ("model", "points", "seconds_per_call")
-    if frame is not None and _require_columns(path, frame, columns, problems):
-        _require_finite(path, frame, ("points", "seconds_per_call"), problems, minimum=0.0)
+    if frame is not None and require_columns(path, frame, columns, problems):
+        require_finite(path, frame, ("points", "seconds_per_call"), problems, minimum=0.0)
         points = {1, horizon + 1} if horizon else {1}
         for kind in ("exact", "sparse"):
             have = set(frame.loc[frame["model"] == kind, "points"].astype(int))
@@ -168,49 +123,35 @@ def check_gp(run: VariantLayout, test_logs: list[str], horizon: int | None,
                                 f"expected {sorted(points)}")
 
 
-def check_car_following(run: VariantLayout, test_logs: list[str], problems: list[str]) -> None:
-    """``identify/car_following.json`` and ``tables/spacing_rmse.csv`` (issue 23)."""
-    from mixedplatoon.car_following_fit import record_problems
-
-    problems += record_problems(run.car_following_json)
-    path = run.spacing_rmse_csv
-    frame = _read_csv(path, problems)
-    if frame is not None and _require_columns(path, frame, SPACING_RMSE_COLUMNS, problems):
-        _require_finite(path, frame, ("rmse_m",), problems, minimum=0.0)
-        expected = set(itertools.product(SPACING_RMSE_MODELS, [*test_logs, "mean"]))
-        if set(zip(frame["model"], frame["dataset"])) != expected:
-            problems.append(f"{path}: (model, dataset) rows differ from {sorted(expected)}")
-
-
 def check_closed_loop(run: VariantLayout, scenarios: Mapping[str, Mapping],
                       problems: list[str]) -> None:
     for name, scenario in scenarios.items():
         n_av = int(scenario["n_av"])
         for controller in CONTROLLERS:
             path = run.closed_loop_trace(name, controller)
-            frame = _read_csv(path, problems)
+            frame = read_table(path, problems)
             columns = trace_columns(n_av)
-            if frame is None or not _require_columns(path, frame, columns, problems):
+            if frame is None or not require_columns(path, frame, columns, problems):
                 continue
-            _require_finite(path, frame, [c for c in columns if c not in TRACE_TEXT_COLUMNS],
+            require_finite(path, frame, [c for c in columns if c not in TRACE_TEXT_COLUMNS],
                             problems)
-            _require_finite(path, frame, ("step_s", "tightening"), problems, minimum=0.0)
+            require_finite(path, frame, ("step_s", "tightening"), problems, minimum=0.0)
             gap = frame[f"p_av{n_av}"] - frame["p_hv"] - frame["gap_hv"]
             if len(frame) and np.nanmax(np.abs(gap.to_numpy(dtype=float))) > 1e-6:
                 problems.append(f"{path}: gap_hv differs from p_av{n_av} - p_hv")
             if "duration_s" in scenario and len(frame) < 2:
                 problems.append(f"{path}: {len(frame)} row(s); expected one per step")
     path = run.closed_loop_csv
-    frame = _read_csv(path, problems)
+    frame = read_table(path, problems)
     max_av = max(int(s["n_av"]) for s in scenarios.values())
-    if frame is None or not _require_columns(path, frame, closed_loop_columns(max_av), problems):
+    if frame is None or not require_columns(path, frame, closed_loop_columns(max_av), problems):
         return
     expected = set(itertools.product(scenarios, CONTROLLERS))
     found = set(zip(frame["scenario"], frame["controller"]))
     if found != expected:
         problems.append(f"{path}: (scenario, controller) rows {sorted(found)}, expected "
                         f"{sorted(expected)}")
-    _require_finite(path, frame, ("final_p_hv", "min_gap_hv", "mean_step_s", "control_cost",
+    require_finite(path, frame, ("final_p_hv", "min_gap_hv", "mean_step_s", "control_cost",
                                   "failed_steps"), problems)
 
 
@@ -220,8 +161,8 @@ def check_scaling(run: VariantLayout, scaling: Mapping[str, Any], problems: list
     ``ran`` with finite step times (an ``error`` row, a solver that refused the problem, is a
     problem too: no configured cell goes untimed); the manifest with its speed index."""
     path = run.scaling_csv
-    frame = _read_csv(path, problems)
-    if frame is None or not _require_columns(path, frame, SCALING_COLUMNS, problems):
+    frame = read_table(path, problems)
+    if frame is None or not require_columns(path, frame, SCALING_COLUMNS, problems):
         return
     expected = {(int(m), int(n), c["formulation"], c["solver"]) for m in scaling["n_av"]
                 for n in scaling["horizons"] for c in scaling["cases"]
@@ -235,10 +176,10 @@ def check_scaling(run: VariantLayout, scaling: Mapping[str, Any], problems: list
     for row in frame[frame["status"] != RowStatus.RAN].itertuples():
         problems.append(f"{path}: n_av {row.n_av} N {row.horizon} {row.formulation}/"
                         f"{row.solver}: status {row.status!r} ({row.error}); expected 'ran'")
-    _require_finite(path, frame[frame["status"] == RowStatus.RAN],
+    require_finite(path, frame[frame["status"] == RowStatus.RAN],
                     ("median_step_s", "max_step_s", "median_step_kernels", "build_s", "steps",
                      "failed_steps"), problems, minimum=0.0)
-    manifest = _read_json(run.manifest("scaling"), problems)
+    manifest = read_record(run.manifest("scaling"), problems)
     for key in ("params", "speed_index"):
         if manifest is not None and key not in manifest:
             problems.append(f"{run.manifest('scaling')}: missing key {key!r}")
@@ -263,7 +204,7 @@ MANIFEST_STAGES = ("identify", "gp", "evaluate", "closed_loop", "solver_benchmar
 def check_manifests(run: VariantLayout, scenarios, problems: list[str]) -> None:
     for stage in [*MANIFEST_STAGES, *(f"closed_loop/{name}" for name in scenarios)]:
         path = run.manifest(stage)
-        manifest = _read_json(path, problems)
+        manifest = read_record(path, problems)
         if manifest is not None:
             for key in ("inputs", "outputs", "params", "versions", "git_commit"):
                 if key not in manifest:
@@ -284,11 +225,11 @@ def check_generalisation(run: VariantLayout, config: Mapping[str, Any],
         problems.append(str(err))
         return
     path = run.generalisation_csv
-    frame = _read_csv(path, problems)
-    if frame is None or not _require_columns(path, frame, GENERALISATION_COLUMNS, problems):
+    frame = read_table(path, problems)
+    if frame is None or not require_columns(path, frame, GENERALISATION_COLUMNS, problems):
         return
     frame = frame.astype({"split": str, "dataset": str})
-    _require_finite(path, frame, ("rmse",), problems, minimum=0.0)
+    require_finite(path, frame, ("rmse",), problems, minimum=0.0)
     expected = {(s.name, m, d) for s in splits for m in RMSE_MODELS for d in [*s.test, "mean"]}
     found = list(zip(frame["split"], frame["model"], frame["dataset"]))
     for what, rows in (("missing", sorted(expected - set(found))),
@@ -313,7 +254,7 @@ def check_generalisation(run: VariantLayout, config: Mapping[str, Any],
     stages = [f"generalisation/{s.name}/{stage}" for s in splits if s.name != PAPER
               for stage in ("identify", "gp", "evaluate")]
     for stage in ["generalisation", *stages]:
-        manifest = _read_json(run.manifest(stage), problems)
+        manifest = read_record(run.manifest(stage), problems)
         if manifest is not None and "outputs" not in manifest:
             problems.append(f"{run.manifest(stage)}: missing key 'outputs'")
     if not run.generalisation_findings_json.is_file():
@@ -324,19 +265,19 @@ def check_published(run: VariantLayout, problems: list[str]) -> None:
     """The published stage's artifacts: the plant calibration, the comparison table and its
     figures and manifests."""
     path = run.plant_calibration_json
-    record = _read_json(path, problems)
+    record = read_record(path, problems)
     if record is not None:
         missing = [k for k in PLANT_CALIBRATION_KEYS if k not in record]
         if missing:
             problems.append(f"{path}: missing key(s) {missing}")
     path = run.published_comparison_csv
-    frame = _read_csv(path, problems)
+    frame = read_table(path, problems)
     columns = PUBLISHED_COMPARISON_COLUMNS
-    if frame is not None and _require_columns(path, frame, columns, problems):
+    if frame is not None and require_columns(path, frame, columns, problems):
         if sorted(frame["controller"]) != sorted(PUBLISHED_CONTROLLERS):
             problems.append(f"{path}: controllers {list(frame['controller'])}, expected "
                             f"{list(PUBLISHED_CONTROLLERS)}")
-        _require_finite(path, frame, [c for c in columns if c not in ("controller",
+        require_finite(path, frame, [c for c in columns if c not in ("controller",
                                                                       "first_parting_t_s")],
                         problems)
     for controller in PUBLISHED_CONTROLLERS:
@@ -363,8 +304,8 @@ def check_safety(run: VariantLayout, config: Mapping[str, Any], problems: list[s
     cells = configured_cells(config)
     base_seed = int(config["monte_carlo"]["base_seed"])
     path = run.safety_csv
-    frame = _read_csv(path, problems)
-    if frame is not None and _require_columns(path, frame, SAFETY_COLUMNS, problems):
+    frame = read_table(path, problems)
+    if frame is not None and require_columns(path, frame, SAFETY_COLUMNS, problems):
         frame = frame.astype({"p_def": str})
         found = {(r.scenario, r.controller, r.human, r.p_def): r for r in frame.itertuples()}
         expected = {(c.scenario, c.controller, c.human, c.p_def): c for c in cells}
@@ -376,7 +317,7 @@ def check_safety(run: VariantLayout, config: Mapping[str, Any], problems: list[s
         # the feasible-only rates are NaN in a cell where no run stayed feasible
         nan_ok = [c for c in SAFETY_FEASIBLE_COLUMNS if c.startswith("feasible_")
                   and c != "feasible_runs"]
-        _require_finite(path, frame, [c for c in SAFETY_COLUMNS if c not in
+        require_finite(path, frame, [c for c in SAFETY_COLUMNS if c not in
                                       ("scenario", "controller", "human", "p_def", "role",
                                        "min_min_gap_av", *nan_ok)], problems)
         for key in expected.keys() & found.keys():
@@ -403,10 +344,10 @@ def check_safety(run: VariantLayout, config: Mapping[str, Any], problems: list[s
                                     f"does not hold ({values})")
     for cell in cells:
         path = run.safety.cell_csv(cell.scenario, cell.name)
-        runs = _read_csv(path, problems)
-        if runs is None or not _require_columns(path, runs, SAFETY_RUN_COLUMNS, problems):
+        runs = read_table(path, problems)
+        if runs is None or not require_columns(path, runs, SAFETY_RUN_COLUMNS, problems):
             continue
-        _require_finite(path, runs, ("seed", "min_gap_hv", "violation_steps", "any_violation",
+        require_finite(path, runs, ("seed", "min_gap_hv", "violation_steps", "any_violation",
                                      "final_p_hv", "control_cost", "failed_steps",
                                      "hv_slack_steps", "infeasible", "overran"), problems)
         if runs["seed"].tolist() != list(range(base_seed, base_seed + cell.runs)):
@@ -419,21 +360,6 @@ def check_safety(run: VariantLayout, config: Mapping[str, Any], problems: list[s
     for path in (run.safety.throughput_json, run.safety.findings_json, run.safety.manifest):
         if not path.is_file():
             problems.append(f"{path}: missing")
-
-
-def check_sumo(run: VariantLayout, problems: list[str]) -> None:
-    """The SUMO cross-check's record (keys of the contract, finite errors) and manifest."""
-    from mixedplatoon.contract import SUMO_CHECK_KEYS
-
-    path = run.sumo_check_json
-    record = _read_json(path, problems)
-    if record is not None:
-        missing = [k for k in SUMO_CHECK_KEYS if k not in record]
-        bad = [k for k in SUMO_CHECK_KEYS[4:] if k in record and not np.isfinite(record[k])]
-        if missing or bad:
-            problems.append(f"{path}: missing key(s) {missing}, non-finite {bad}")
-    if not run.manifest("sumo").is_file():
-        problems.append(f"{run.manifest('sumo')}: missing")
 
 
 def variant_checks(run: VariantLayout, variant: str, config: Mapping[str, Any]) -> list[tuple]:

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from mixedplatoon.artifacts import ArtifactError
-from mixedplatoon.checks import _read_csv, _require_columns, _require_finite
+from mixedplatoon.checks_io import read_table, require_columns, require_finite
 from mixedplatoon.config import stage_params
 from mixedplatoon.conformal import ConformalTightening, level_key
 from mixedplatoon.conformal_calibration import BASE_LEVELS, conformal_levels
@@ -29,8 +29,8 @@ def check_prediction_coverage(run: VariantLayout, variant: str, config: Mapping[
     control = stage_params(config, variant, "control")
     horizon = int(control["horizon"])
     path = run.prediction_coverage_csv
-    frame = _read_csv(path, problems)
-    if frame is not None and _require_columns(path, frame, PREDICTION_COVERAGE_COLUMNS,
+    frame = read_table(path, problems)
+    if frame is not None and require_columns(path, frame, PREDICTION_COVERAGE_COLUMNS,
                                               problems):
         expected = {(p, s, b, level_key(x), j) for p in HV_PREDICTORS for s in LOG_SETS
                     for b in COVERAGE_BOUNDS for x in BASE_LEVELS for j in range(1, horizon + 1)}
@@ -43,7 +43,7 @@ def check_prediction_coverage(run: VariantLayout, variant: str, config: Mapping[
                                 f"{rows[:5]}{' ...' if len(rows) > 5 else ''}")
         if len(found) != len(set(found)):
             problems.append(f"{path}: duplicate (predictor, log_set, bound, p_def, j) rows")
-        _require_finite(path, frame, ("coverage", "ci_low", "ci_high", "samples", "covered"),
+        require_finite(path, frame, ("coverage", "ci_low", "ci_high", "samples", "covered"),
                         problems, minimum=0.0)
         bad = frame[(frame["ci_low"] > frame["coverage"] + 1e-12)
                     | (frame["coverage"] > frame["ci_high"] + 1e-12) | (frame["ci_high"] > 1)]

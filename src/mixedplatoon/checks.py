@@ -34,7 +34,13 @@ import yaml
 
 from mixedplatoon.bands import BandResult, band_status, check_bands, format_outcome
 from mixedplatoon.checks_baselines import check_car_following, check_sumo
-from mixedplatoon.checks_io import read_record, read_table, require_columns, require_finite
+from mixedplatoon.checks_io import (
+    read_record,
+    read_table,
+    require_columns,
+    require_finite,
+    require_rows,
+)
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.contract import (
     CONTROLLERS,
@@ -169,10 +175,7 @@ def check_scaling(run: VariantLayout, scaling: Mapping[str, Any], problems: list
                 if scaling_case_covers(c, m, n)}
     found = list(zip(frame["n_av"].astype(int), frame["horizon"].astype(int),
                      frame["formulation"], frame["solver"]))
-    for what, rows in (("missing", sorted(expected - set(found))),
-                       ("unexpected", sorted(set(found) - expected))):
-        if rows:
-            problems.append(f"{path}: {what} (n_av, horizon, formulation, solver) rows {rows}")
+    require_rows(path, expected, found, "(n_av, horizon, formulation, solver)", problems)
     for row in frame[frame["status"] != RowStatus.RAN].itertuples():
         problems.append(f"{path}: n_av {row.n_av} N {row.horizon} {row.formulation}/"
                         f"{row.solver}: status {row.status!r} ({row.error}); expected 'ran'")
@@ -232,13 +235,7 @@ def check_generalisation(run: VariantLayout, config: Mapping[str, Any],
     require_finite(path, frame, ("rmse",), problems, minimum=0.0)
     expected = {(s.name, m, d) for s in splits for m in RMSE_MODELS for d in [*s.test, "mean"]}
     found = list(zip(frame["split"], frame["model"], frame["dataset"]))
-    for what, rows in (("missing", sorted(expected - set(found))),
-                       ("unexpected", sorted(set(found) - expected))):
-        if rows:
-            problems.append(f"{path}: {what} (split, model, dataset) rows {rows[:6]}"
-                            f"{' ...' if len(rows) > 6 else ''} ({len(rows)} in all)")
-    if len(found) != len(set(found)):
-        problems.append(f"{path}: a (split, model, dataset) row appears more than once")
+    require_rows(path, expected, found, "(split, model, dataset)", problems)
     for split in splits:
         held = set(frame.loc[frame["split"] == split.name, "held_out"].astype(str))
         if held and held != {split.held_out}:

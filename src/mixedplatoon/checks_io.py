@@ -59,3 +59,16 @@ def read_record(path: Path, problems: list[str]) -> dict | None:
     except json.JSONDecodeError as err:
         problems.append(f"{path}: not valid JSON ({err})")
         return None
+
+
+def require_rows(path: Path, expected: set, found: list, key: str, problems: list[str]) -> None:
+    """A problem for the rows of ``expected`` not ``found``, for those found but not expected
+    (the first six of each, and how many), and for a row found twice; ``key`` names a row's
+    fields (``"(split, model, dataset)"``)."""
+    for what, rows in (("missing", sorted(expected - set(found))),
+                       ("unexpected", sorted(set(found) - expected))):
+        if rows:
+            problems.append(f"{path}: {what} {key} rows {rows[:6]}"
+                            f"{' ...' if len(rows) > 6 else ''} ({len(rows)} in all)")
+    if len(found) != len(set(found)):
+        problems.append(f"{path}: a {key} row appears more than once")

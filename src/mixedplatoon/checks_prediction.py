@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from mixedplatoon.artifacts import ArtifactError
-from mixedplatoon.checks_io import read_table, require_columns, require_finite
+from mixedplatoon.checks_io import read_table, require_columns, require_finite, require_rows
 from mixedplatoon.config import stage_params
 from mixedplatoon.conformal import ConformalTightening, level_key
 from mixedplatoon.conformal_calibration import BASE_LEVELS, conformal_levels
@@ -36,13 +36,7 @@ def check_prediction_coverage(run: VariantLayout, variant: str, config: Mapping[
                     for b in COVERAGE_BOUNDS for x in BASE_LEVELS for j in range(1, horizon + 1)}
         found = [(r.predictor, r.log_set, r.bound, level_key(r.p_def), int(r.j))
                  for r in frame.itertuples()]
-        for what, rows in (("missing", sorted(expected - set(found))),
-                           ("unexpected", sorted(set(found) - expected))):
-            if rows:
-                problems.append(f"{path}: {what} (predictor, log_set, bound, p_def, j) rows "
-                                f"{rows[:5]}{' ...' if len(rows) > 5 else ''}")
-        if len(found) != len(set(found)):
-            problems.append(f"{path}: duplicate (predictor, log_set, bound, p_def, j) rows")
+        require_rows(path, expected, found, "(predictor, log_set, bound, p_def, j)", problems)
         require_finite(path, frame, ("coverage", "ci_low", "ci_high", "samples", "covered"),
                         problems, minimum=0.0)
         bad = frame[(frame["ci_low"] > frame["coverage"] + 1e-12)

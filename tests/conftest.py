@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from filelock import FileLock
 
-from mixedplatoon.logs import COLUMNS, DriverLog
+from mixedplatoon.data.logs import COLUMNS, DriverLog
 
 ROOT = Path(__file__).resolve().parents[1]
 G1_SHA256 = "630db2e3f957435eee62c32b7dab35e97feb4faa3eb5f36b26904814da8fae96"

@@ -1,6 +1,6 @@
 """A corrupt artifact is refused by its reader with the file's path and what was expected,
 never with a bare library error (issue 21): a truncated predictor, a broken ARX model, the
-shared readers of :mod:`mixedplatoon.artifacts` and the stages that read through them."""
+shared readers of :mod:`mixedplatoon.core.artifacts` and the stages that read through them."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon.artifacts import ArtifactError, open_npz, read_csv, read_json
-from mixedplatoon.arx import ArxModel
-from mixedplatoon.closed_loop_tables import read_run
-from mixedplatoon.contract import trace_columns
-from mixedplatoon.gp_predict import GPPredictor
-from mixedplatoon.human import PredictiveStdGrid
-from mixedplatoon.platoon import Scenario
+from mixedplatoon.core.artifacts import ArtifactError, open_npz, read_csv, read_json
+from mixedplatoon.core.contract import trace_columns
+from mixedplatoon.models.arx import ArxModel
+from mixedplatoon.models.gp_predict import GPPredictor
+from mixedplatoon.sim.human import PredictiveStdGrid
+from mixedplatoon.sim.platoon import Scenario
+from mixedplatoon.studies.closed_loop_tables import read_run
 
 
 @pytest.mark.parametrize("content", [b"PK\x03\x04 truncated", b"", b"not a zip file"])
@@ -33,7 +33,7 @@ def test_a_broken_arx_model_is_named(tmp_path, content):
         ArxModel.read(path)
 
 
-# --- the shared readers (mixedplatoon.artifacts) and the stages that use them ---------------
+# --- the shared readers (mixedplatoon.core.artifacts) and the stages that use them ---------------
 
 def _read_json(path):
     return read_json(path, "record", "the closed loop", ["a", "b"])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from mixedplatoon.arx import (
+from mixedplatoon.models.arx import (
     ARX_ORDER,
     ArxModel,
     TransferFunction,

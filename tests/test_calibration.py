@@ -12,13 +12,13 @@ import scipy.io
 from scipy.stats import multivariate_normal
 
 from conftest import ROOT, synthetic_log
-from mixedplatoon import calibration as cal
-from mixedplatoon import constant_mean_gp as cmgp
-from mixedplatoon.arx import TransferFunction, discretise, free_run
-from mixedplatoon.config import load_config
-from mixedplatoon.kernels import se_kernel, squared_distances
-from mixedplatoon.provenance import sha256_of
-from mixedplatoon.scoring import residual_data
+from mixedplatoon.core.config import load_config
+from mixedplatoon.core.kernels import se_kernel, squared_distances
+from mixedplatoon.core.provenance import sha256_of
+from mixedplatoon.models import constant_mean_gp as cmgp
+from mixedplatoon.models.arx import TransferFunction, discretise, free_run
+from mixedplatoon.models.scoring import residual_data
+from mixedplatoon.studies import calibration as cal
 
 #: The published runs' files and pinned checksums, as the pipeline reads them.
 PUBLISHED_RUNS = load_config(ROOT / "workflow/config.yaml")["published_runs"]
@@ -265,7 +265,7 @@ def _published_dir() -> Path:
 
 
 def test_real_published_runs_are_reproduced(g1_mat):
-    from mixedplatoon.ingest import logs_from_mat
+    from mixedplatoon.data.ingest import logs_from_mat
 
     folder = _published_dir()
     runs = [cal.read_published_run(folder / run["file"], run["sha256"])
@@ -290,9 +290,9 @@ def test_real_published_runs_are_reproduced(g1_mat):
 def test_export_with_a_mean_offset_equals_a_direct_gp_computation(tmp_path):
     """gp_export.export_calibrated: mean beta + k A^-1 (y - beta), variance sf2 (1 - k_u A^-1 k_u')
     (A = K_u + r I, unit kernel), in numpy, one point and CasADi alike."""
-    from mixedplatoon.gp_export import export_calibrated
-    from mixedplatoon.gp_predict import GPPredictor, gp_batch_function
-    from mixedplatoon.scoring import GPTrainingError
+    from mixedplatoon.models.gp_export import export_calibrated
+    from mixedplatoon.models.gp_predict import GPPredictor, gp_batch_function
+    from mixedplatoon.models.scoring import GPTrainingError
 
     X, y = _training_data(80, seed=3)
     ls, ratio = 2.5, 0.3
@@ -329,9 +329,9 @@ def test_export_with_a_mean_offset_equals_a_direct_gp_computation(tmp_path):
 def test_calibrated_export_and_its_check_share_one_factorisation(monkeypatch):
     """gp_stage.calibrated_exact factorises K + r I once for the export and its check, and
     gives what the export and the check give apart."""
-    from mixedplatoon import gp_export
-    from mixedplatoon.gp_data import check_points
-    from mixedplatoon.gp_stage import calibrated_exact
+    from mixedplatoon.models import gp_export
+    from mixedplatoon.models.gp_data import check_points
+    from mixedplatoon.models.gp_stage import calibrated_exact
 
     X, y = _training_data(60, seed=5)
     ls, ratio = 2.0, 0.2
@@ -354,11 +354,11 @@ def test_calibrated_export_and_its_check_share_one_factorisation(monkeypatch):
 
 
 def test_the_calibration_stage_loads_no_torch():
-    """It builds the gp stage's training set (mixedplatoon.scoring.residual_data) without the
+    """It builds the gp stage's training set (mixedplatoon.models.scoring.residual_data) without the
     gp stage's torch, which takes seconds to load."""
     import subprocess
     import sys
 
-    code = ("import sys, mixedplatoon.calibrate_plant; "
+    code = ("import sys, mixedplatoon.studies.calibrate_plant; "
             "sys.exit('torch' in sys.modules or 'gpytorch' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from mixedplatoon.car_following import (
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.core.layout import VariantLayout
+from mixedplatoon.data.logs import COLUMNS, DriverLog
+from mixedplatoon.models.car_following import (
     GippsParameters,
     IdmParameters,
     gipps_velocity,
@@ -18,7 +21,7 @@ from mixedplatoon.car_following import (
     simulate_gipps,
     simulate_idm,
 )
-from mixedplatoon.car_following_fit import (
+from mixedplatoon.models.car_following_fit import (
     G1_STANDSTILL_SPACINGS_M,
     CarFollowingError,
     CarFollowingSettings,
@@ -26,9 +29,6 @@ from mixedplatoon.car_following_fit import (
     read_car_following,
     spacing_convention,
 )
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.layout import VariantLayout
-from mixedplatoon.logs import COLUMNS, DriverLog
 
 IDM = IdmParameters(v0_mps=30.0, time_headway_s=1.5, s0_m=2.0, a_max_mps2=1.0, b_comf_mps2=1.5)
 GIPPS = GippsParameters(a_max_mps2=2.0, b_mps2=3.0, b_lead_mps2=3.0, v_desired_mps=30.0, s0_m=2.0)
@@ -158,7 +158,7 @@ def test_settings_refuse_a_start_outside_its_box():
 # --- G1's spacing convention ------------------------------------------------------------------
 
 def test_g1_positions_are_one_reference_point_per_vehicle(g1_mat):
-    from mixedplatoon.ingest import logs_from_mat
+    from mixedplatoon.data.ingest import logs_from_mat
 
     logs = {log.log_id: log for log in logs_from_mat(g1_mat)}
     convention = spacing_convention(logs, settings())
@@ -196,8 +196,8 @@ def test_reader_returns_the_records_and_names_what_is_missing(tmp_path):
 def test_summary_says_where_the_correction_is_worth_more_and_whether_the_idm_transfers(tmp_path):
     import pandas as pd
 
-    from mixedplatoon.generalisation import car_following_findings
-    from mixedplatoon.report_models import car_following_section
+    from mixedplatoon.report.report_models import car_following_section
+    from mixedplatoon.studies.generalisation import car_following_findings
 
     vdir = tmp_path / "v"
     for sub in ("identify", "tables", "generalisation"):

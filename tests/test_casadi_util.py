@@ -6,7 +6,7 @@ import os
 
 import casadi as ca
 
-from mixedplatoon.casadi_util import jit_compiled, jit_work_dir
+from mixedplatoon.core.casadi_util import jit_compiled, jit_work_dir
 
 
 def test_jit_files_never_land_in_the_working_directory(tmp_path, monkeypatch):

@@ -14,11 +14,12 @@ import pandas as pd
 import pytest
 import yaml
 
-from mixedplatoon import bands, checks, report, report_control
-from mixedplatoon.contract import CAR_FOLLOWING_KEYS, SPACING_RMSE_COLUMNS, SPACING_RMSE_MODELS
-from mixedplatoon.gp_predict import GPPredictor
-from mixedplatoon.layout import VariantLayout
-from mixedplatoon.provenance import verify_manifests, write_manifest
+from mixedplatoon.core.contract import CAR_FOLLOWING_KEYS, SPACING_RMSE_COLUMNS, SPACING_RMSE_MODELS
+from mixedplatoon.core.layout import VariantLayout
+from mixedplatoon.core.provenance import verify_manifests, write_manifest
+from mixedplatoon.models.gp_predict import GPPredictor
+from mixedplatoon.report import bands, checks, report_control
+from mixedplatoon.report import summary as report
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_LOGS = ["1_RZ", "2_YN", "3_YN"]
@@ -570,7 +571,7 @@ def test_sensitivity_section_says_how_far_the_configured_run_is_from_the_paper()
 def test_check_scaling_expects_a_row_per_cell_within_each_case_s_max_accelerations(tmp_path):
     """A case with ``max_accelerations`` has no row beyond it: a missing row within it and a
     row beyond it are each a problem."""
-    from mixedplatoon.contract import SCALING_COLUMNS
+    from mixedplatoon.core.contract import SCALING_COLUMNS
 
     cases = [{"formulation": "condensed", "solver": "daqp", "max_accelerations": 10},
              {"formulation": "sparse", "solver": "dual_active_set"}]

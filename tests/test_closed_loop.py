@@ -12,22 +12,22 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon import bench_mpc, closed_loop, closed_loop_tables, sensitivity, timing
-from mixedplatoon.arx import ArxModel
-from mixedplatoon.conformal import ConformalTightening
-from mixedplatoon.contract import SOLVER_BENCHMARK_COLUMNS, trace_columns
-from mixedplatoon.gp_predict import exact_mean_predictor
-from mixedplatoon.human import ArxGpHuman, start_lanes
-from mixedplatoon.metrics import control_cost, retried_steps, summarise
-from mixedplatoon.mpc import (
+from mixedplatoon.control.mpc import (
     RETRY_SOLVER_OPTIONS,
     MpcController,
     MpcSettings,
     StepStatus,
 )
-from mixedplatoon.mpc_records import FALLBACK_STATUSES
-from mixedplatoon.platoon import Scenario
-from mixedplatoon.simulation import (
+from mixedplatoon.control.mpc_records import FALLBACK_STATUSES
+from mixedplatoon.core.contract import SOLVER_BENCHMARK_COLUMNS, trace_columns
+from mixedplatoon.models.arx import ArxModel
+from mixedplatoon.models.conformal import ConformalTightening
+from mixedplatoon.models.gp_predict import exact_mean_predictor
+from mixedplatoon.sim import timing
+from mixedplatoon.sim.human import ArxGpHuman, start_lanes
+from mixedplatoon.sim.metrics import control_cost, retried_steps, summarise
+from mixedplatoon.sim.platoon import Scenario
+from mixedplatoon.sim.simulation import (
     LoopSettings,
     PlatoonLanes,
     closed_loop_steps,
@@ -35,7 +35,8 @@ from mixedplatoon.simulation import (
     simulate,
     simulate_lockstep,
 )
-from mixedplatoon.timing import run_controllers
+from mixedplatoon.sim.timing import run_controllers
+from mixedplatoon.studies import bench_mpc, closed_loop, closed_loop_tables, sensitivity
 from test_mpc import ARX, CONTROL, synthetic_gp
 
 SCENARIO = {"n_av": 2, "duration_s": 15.0, "reference_mps": [[0.0, 20.0], [8.0, 10.0]],

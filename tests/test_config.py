@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from mixedplatoon.config import DEFAULT_SCHEMA, ConfigError, config_problems, load_config
-from mixedplatoon.config_checks import validate_config
+from mixedplatoon.core.config import DEFAULT_SCHEMA, ConfigError, config_problems, load_config
+from mixedplatoon.report.config_checks import validate_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = ROOT / DEFAULT_SCHEMA
@@ -125,8 +125,8 @@ def test_a_dataset_name_must_be_a_plain_identifier(config, schema, name):
 
 
 def test_the_schema_names_the_solvers_of_the_solver_table(schema):
-    """The schema cannot import the solver table (mixedplatoon.mpc_problem.SOLVER_TABLE); this
-    keeps its list of solver names equal to it."""
-    from mixedplatoon.mpc_problem import SOLVERS
+    """The schema cannot import the solver table (mixedplatoon.control.mpc_problem.SOLVER_TABLE);
+    this keeps its list of solver names equal to it."""
+    from mixedplatoon.control.mpc_problem import SOLVERS
 
     assert tuple(schema["$defs"]["solver_name"]["enum"]) == SOLVERS

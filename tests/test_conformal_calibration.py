@@ -10,17 +10,23 @@ import math
 import numpy as np
 import pytest
 
-from mixedplatoon.conformal import ConformalTightening, conformal_quantile, conformal_rank
-from mixedplatoon.conformal_calibration import (
+from mixedplatoon.core.layout import VariantLayout
+from mixedplatoon.data.logs import (
+    COLUMNS,
+    DatasetDescription,
+    DriverLog,
+    write_description,
+    write_log,
+)
+from mixedplatoon.models.conformal import ConformalTightening, conformal_quantile, conformal_rank
+from mixedplatoon.studies.conformal_calibration import (
     CalibrationError,
     calibrate,
     calibration_logs,
     conformal_levels,
     main,
 )
-from mixedplatoon.layout import VariantLayout
-from mixedplatoon.logs import COLUMNS, DatasetDescription, DriverLog, write_description, write_log
-from mixedplatoon.prediction_errors import window_scores
+from mixedplatoon.studies.prediction_errors import window_scores
 from test_mpc import synthetic_gp
 
 CONTROL = {"dt_s": 0.25, "horizon": 3, "gp_plan_shift_steps": 1, "hv_velocity_delay_steps": 0,
@@ -133,12 +139,12 @@ def test_the_command_writes_the_record_and_refuses_a_replayed_log(dataset, capsy
 def test_the_artifact_checks_name_a_leaked_test_log_and_a_missing_row(tmp_path):
     import pandas as pd
 
-    from mixedplatoon.checks_prediction import check_prediction_coverage
-    from mixedplatoon.config import load_config
-    from mixedplatoon.conformal_calibration import BASE_LEVELS, tightening
-    from mixedplatoon.contract import PREDICTION_COVERAGE_COLUMNS
-    from mixedplatoon.hv_predictor import HV_PREDICTORS
-    from mixedplatoon.prediction_coverage import LOG_SETS, coverage_rows
+    from mixedplatoon.control.hv_predictor import HV_PREDICTORS
+    from mixedplatoon.core.config import load_config
+    from mixedplatoon.core.contract import PREDICTION_COVERAGE_COLUMNS
+    from mixedplatoon.report.checks_prediction import check_prediction_coverage
+    from mixedplatoon.studies.conformal_calibration import BASE_LEVELS, tightening
+    from mixedplatoon.studies.prediction_coverage import LOG_SETS, coverage_rows
 
     config = load_config()
     control = config["defaults"]["control"]
@@ -173,7 +179,7 @@ def test_adaptive_bounds_by_hand():
     gamma 0.5. Step j = 1: miss at k = 0 -> alpha 0.25, level 0.75, rank 4 -> q 4; miss at
     k = 1 -> alpha 0, level 1 -> +inf; cover at k = 2 -> alpha 0.25 -> q 4. Step j = 2 learns
     of each miss one step later."""
-    from mixedplatoon.conformal_adaptive import adaptive_bounds
+    from mixedplatoon.studies.conformal_adaptive import adaptive_bounds
 
     scores = np.tile(np.arange(1.0, 5.0)[:, None], (1, 2))
     errors = np.tile(np.array([10.0, 10.0, 0.0, 0.0])[:, None], (1, 2))

@@ -14,10 +14,10 @@ import pandas as pd
 import pytest
 import yaml
 
-from mixedplatoon.mc_cells import check_config, configured_cells
-from mixedplatoon.platoon import Scenario
-from mixedplatoon.profiles import file_sha256, read_profile
-from mixedplatoon.timing import GAUSSIAN_CONTROLLERS, run_controllers
+from mixedplatoon.data.profiles import file_sha256, read_profile
+from mixedplatoon.sim.platoon import Scenario
+from mixedplatoon.sim.timing import GAUSSIAN_CONTROLLERS, run_controllers
+from mixedplatoon.studies.mc_cells import check_config, configured_cells
 from test_mpc import ARX, CONTROL, synthetic_gp
 
 ROOT = Path(__file__).resolve().parents[1]

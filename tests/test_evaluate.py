@@ -10,16 +10,16 @@ import pandas as pd
 import pytest
 
 from conftest import ROOT, synthetic_log
-from mixedplatoon import evaluate
-from mixedplatoon.arx import TransferFunction, discretise, free_run, rmse
-from mixedplatoon.car_following import GippsParameters, IdmParameters
-from mixedplatoon.car_following_fit import CarFollowingSettings
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.contract import RMSE_MODELS, SPACING_RMSE_COLUMNS, SPACING_RMSE_MODELS
-from mixedplatoon.evaluate_following import FollowingModels, spacing_table
-from mixedplatoon.gp_predict import GPPredictor
-from mixedplatoon.identify import test_log_rmse as identify_rmse_table
-from mixedplatoon.logs import DatasetDescription, write_description, write_log
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.core.contract import RMSE_MODELS, SPACING_RMSE_COLUMNS, SPACING_RMSE_MODELS
+from mixedplatoon.data.logs import DatasetDescription, write_description, write_log
+from mixedplatoon.models import evaluate
+from mixedplatoon.models.arx import TransferFunction, discretise, free_run, rmse
+from mixedplatoon.models.car_following import GippsParameters, IdmParameters
+from mixedplatoon.models.car_following_fit import CarFollowingSettings
+from mixedplatoon.models.evaluate_following import FollowingModels, spacing_table
+from mixedplatoon.models.gp_predict import GPPredictor
+from mixedplatoon.models.identify import test_log_rmse as identify_rmse_table
 
 MODEL = discretise(TransferFunction(1.0, 2.0, 3.0, 0.7, 0.3), 0.25)
 TEST_LOGS = ("1_BB", "2_BB")
@@ -212,7 +212,7 @@ def test_the_stage_loads_casadi_only_to_time_the_controller_path():
     import subprocess
     import sys
 
-    code = ("import sys, mixedplatoon.evaluate; "
+    code = ("import sys, mixedplatoon.models.evaluate; "
             "sys.exit(any(m in sys.modules for m in ('casadi', 'torch')))")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
@@ -224,7 +224,7 @@ def test_figures_are_cropped_as_savefig_tight_crops_them(tmp_path, predictors, m
     savefig(bbox_inches="tight") writes, and the PDF has the same page size to a point."""
     import matplotlib.pyplot as plt
 
-    from mixedplatoon import plotting
+    from mixedplatoon.core import plotting
 
     p = evaluate.predict_log(MODEL, predictors, hv_log("1_BB", 0))
     figures = []

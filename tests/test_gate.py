@@ -1,6 +1,6 @@
 """A missed band never withholds results: the pipeline writes the summary and exits 0, the
 summary and the run's last lines show the miss, and only the gate
-(``python -m mixedplatoon.checks --strict``) exits non-zero.
+(``python -m mixedplatoon.report.checks --strict``) exits non-zero.
 
 Runs the two report rules for real on a copy of the project whose other outputs are
 placeholders (``tests/test_workflow.py``'s completed copy): every artifact is unreadable, so
@@ -16,7 +16,7 @@ import sys
 import pytest
 import yaml
 
-from mixedplatoon.provenance import verify_expected_outputs
+from mixedplatoon.core.provenance import verify_expected_outputs
 from test_workflow import planned_jobs, snakemake
 
 pytestmark = pytest.mark.pipeline
@@ -42,7 +42,7 @@ def test_an_impossible_band_is_reported_and_only_the_gate_fails(project):
     assert "MISSED [reference] an impossible band: identify/arx.json:dt" in out
 
     def gate(*args: str) -> int:
-        return subprocess.run([sys.executable, "-m", "mixedplatoon.checks", *args],
+        return subprocess.run([sys.executable, "-m", "mixedplatoon.report.checks", *args],
                               cwd=project, capture_output=True, text=True).returncode
 
     assert gate("--strict") == 1

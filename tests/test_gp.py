@@ -11,24 +11,29 @@ import torch
 from scipy.stats import multivariate_normal
 
 from conftest import ROOT, synthetic_log
-from mixedplatoon import gp
-from mixedplatoon.arx import ArxModel, TransferFunction, discretise, free_run
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.gp_data import Hyperparameters, check_training_data, log_box
-from mixedplatoon.gp_exact import _ExactObjective, exact_nlml, fit_exact
-from mixedplatoon.gp_export import export_exact, export_sparse
-from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function, lagged_inputs
-from mixedplatoon.gp_reference import (
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.data.logs import DatasetDescription, read_dataset, write_description, write_log
+from mixedplatoon.models import gp
+from mixedplatoon.models.arx import ArxModel, TransferFunction, discretise, free_run
+from mixedplatoon.models.gp_data import Hyperparameters, check_training_data, log_box
+from mixedplatoon.models.gp_exact import _ExactObjective, exact_nlml, fit_exact
+from mixedplatoon.models.gp_export import export_exact, export_sparse
+from mixedplatoon.models.gp_predict import (
+    GPPredictor,
+    check_gp_batch,
+    gp_batch_function,
+    lagged_inputs,
+)
+from mixedplatoon.models.gp_reference import (
     exact_gpytorch_model,
     gpytorch_nlml,
     gpytorch_posterior,
     model_hyperparameters,
     sparse_gpytorch_model,
 )
-from mixedplatoon.gp_settings import ExactSettings, SparseSettings
-from mixedplatoon.gp_sparse import fit_sparse, initial_inducing_points, sparse_objective
-from mixedplatoon.logs import DatasetDescription, read_dataset, write_description, write_log
-from mixedplatoon.scoring import GPTrainingError, residual_data, scored_log
+from mixedplatoon.models.gp_settings import ExactSettings, SparseSettings
+from mixedplatoon.models.gp_sparse import fit_sparse, initial_inducing_points, sparse_objective
+from mixedplatoon.models.scoring import GPTrainingError, residual_data, scored_log
 
 HYPER = Hyperparameters(lengthscales=(2.5, 4.0), outputscale=1.7, noise_variance=0.04)
 #: Relative agreement of the exported predictors with GPyTorch (the issue's 1e-8).
@@ -362,7 +367,7 @@ def test_cli_exports_the_calibrated_plant(tmp_path, arx_file, small_params):
     """exact.hyperparameters 'calibrated': the exact export is the constant-mean isotropic GP of
     the calibration record, the sparse GP approximates it (same offset); without the record
     the stage refuses to run."""
-    from mixedplatoon import constant_mean_gp as cmgp
+    from mixedplatoon.models import constant_mean_gp as cmgp
 
     arx_path, model = arx_file
     dataset = synthetic_dataset(tmp_path / "data", model)
@@ -419,7 +424,7 @@ def test_cli_refuses_a_missing_arx_model(tmp_path, small_params, capsys):
 
 @pytest.fixture(scope="module")
 def g1_logs(g1_mat: Path):
-    from mixedplatoon.ingest import logs_from_mat
+    from mixedplatoon.data.ingest import logs_from_mat
 
     return {log.log_id: log for log in logs_from_mat(g1_mat)}
 
@@ -442,7 +447,7 @@ def test_gp_on_the_consistent_variant_beats_the_arx_on_every_test_log(g1_logs):
                             params["stride"])
     exact = fit_exact(data.inputs, data.targets_mps, exact_settings(params))
     predictor = export_exact(data.inputs, data.targets_mps, exact.hyper)
-    from mixedplatoon.evaluate import predict_log, rmse_table
+    from mixedplatoon.models.evaluate import predict_log, rmse_table
 
     table = rmse_table([predict_log(model, {"exact": predictor, "sparse": predictor},
                                     g1_logs[i]) for i in config["dataset"]["test"]])

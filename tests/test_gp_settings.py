@@ -1,4 +1,5 @@
-"""The gp stage's parameter record (mixedplatoon.gp_settings): built once, refusing by name."""
+"""The gp stage's parameter record (mixedplatoon.models.gp_settings): built once, refusing by
+name."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ import dataclasses
 import pytest
 
 from conftest import ROOT
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.gp_settings import GPSettings
-from mixedplatoon.scoring import GPTrainingError
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.models.gp_settings import GPSettings
+from mixedplatoon.models.scoring import GPTrainingError
 
 #: ``edited``'s value that deletes the key.
 DELETE = object()

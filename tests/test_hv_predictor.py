@@ -1,4 +1,4 @@
-"""The HV predictor (mixedplatoon.hv_predictor, prediction_errors): hand-computed cases, the
+"""The HV predictor (mixedplatoon.control.hv_predictor, prediction_errors): hand-computed cases, the
 free-run ARX against the simulated human's, and the numpy rollout against the QP's."""
 
 from __future__ import annotations
@@ -8,12 +8,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mixedplatoon.arx import ArxModel, free_run
-from mixedplatoon.human import ArxLanes
-from mixedplatoon.hv_predictor import FreeArx, free_run_from_rest, rollout
-from mixedplatoon.logs import COLUMNS, DriverLog
-from mixedplatoon.mpc import GpTerms, MpcController, MpcSettings
-from mixedplatoon.prediction_errors import PredictorSetup, open_loop_errors
+from mixedplatoon.control.hv_predictor import FreeArx, free_run_from_rest, rollout
+from mixedplatoon.control.mpc import GpTerms, MpcController, MpcSettings
+from mixedplatoon.data.logs import COLUMNS, DriverLog
+from mixedplatoon.models.arx import ArxModel, free_run
+from mixedplatoon.sim.human import ArxLanes
+from mixedplatoon.studies.prediction_errors import PredictorSetup, open_loop_errors
 from test_mpc import ARX, CONTROL, measurement, synthetic_gp
 
 #: v[k] = 0.5 v[k-1] + 0.5 u[k-1]: steady-state gain 1.
@@ -138,9 +138,9 @@ def test_the_loop_carries_the_free_run_the_measurements_hand_over():
     """PlatoonLanes with free_arx: at every step, lane by lane, the measurement's ARX start and
     history are the free run from rest on the last AV's velocities (the views the Monte Carlo's
     lanes read equal them); without the controller's ARX the loop refuses to start."""
-    from mixedplatoon.human import ArxGpHuman, start_lanes
-    from mixedplatoon.platoon import Scenario
-    from mixedplatoon.simulation import LoopSettings, PlatoonLanes
+    from mixedplatoon.sim.human import ArxGpHuman, start_lanes
+    from mixedplatoon.sim.platoon import Scenario
+    from mixedplatoon.sim.simulation import LoopSettings, PlatoonLanes
 
     s = MpcSettings.from_params({**CONTROL, "hv_predictor": "free_arx"})
     sc = Scenario.from_config("m", {"n_av": 2, "duration_s": 5.0,
@@ -171,7 +171,7 @@ def test_the_loop_carries_the_free_run_the_measurements_hand_over():
 def test_jstep_pairs_by_hand():
     """The j-step GP's data: on the constant drive the ARX from the measured history predicts
     10 m/s exactly, so every target is 0 and every input (10, 10); (K - 1) (N - 1) pairs."""
-    from mixedplatoon.jstep_gp import exact_predictor, jstep_pairs
+    from mixedplatoon.studies.jstep_gp import exact_predictor, jstep_pairs
 
     n = 12
     log = DriverLog("1_XX", {c: (np.arange(n, dtype=float) if c == "t_s"

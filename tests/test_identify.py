@@ -10,17 +10,17 @@ import pytest
 from scipy import signal
 
 from conftest import ROOT, synthetic_log
-from mixedplatoon.arx import TransferFunction, discretise, free_run
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.identify import (
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.data.ingest import logs_from_mat
+from mixedplatoon.models.arx import TransferFunction, discretise, free_run
+from mixedplatoon.models.identify import (
     MeanProfile,
     fit_transfer_function,
     mean_profiles,
     profile_rmse,
     tf_response,
 )
-from mixedplatoon.identify import test_log_rmse as log_rmse
-from mixedplatoon.ingest import logs_from_mat
+from mixedplatoon.models.identify import test_log_rmse as log_rmse
 
 AUTHORS_TF = TransferFunction(K=1.0, Tz=6.96, Tw=4.76, gamma=0.65, Td=0.512)
 #: Paper, Table "RMSE results", ARX row.
@@ -122,7 +122,7 @@ def test_free_run_is_lfilter_to_the_last_bit_without_loading_scipy_signal(seed):
     expected = signal.lfilter(np.concatenate([[0.0], model.b]), np.concatenate([[1.0], model.c]),
                               u)
     assert free_run(model, u).tobytes() == expected.tobytes()
-    code = ("import sys, numpy as np; from mixedplatoon.arx import ArxModel, free_run; "
+    code = ("import sys, numpy as np; from mixedplatoon.models.arx import ArxModel, free_run; "
             "free_run(ArxModel(0.25, (0.1, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)), np.ones(9)); "
             "sys.exit('scipy.signal' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -10,10 +10,10 @@ import pytest
 import scipy.io
 
 from conftest import G1_SHA256
-from mixedplatoon import ingest
-from mixedplatoon.ingest import IngestError, convert, fetch, logs_from_mat
-from mixedplatoon.logs import COLUMNS, LogValidationError, read_dataset
-from mixedplatoon.provenance import sha256_of, verify_manifests
+from mixedplatoon.core.provenance import sha256_of, verify_manifests
+from mixedplatoon.data import ingest
+from mixedplatoon.data.ingest import IngestError, convert, fetch, logs_from_mat
+from mixedplatoon.data.logs import COLUMNS, LogValidationError, read_dataset
 
 G1_IDS = ["1_RZ", "1_YN", "1_ZH", "2_RZ", "2_YN", "2_ZH", "3_RZ", "3_YN", "3_ZH"]
 TRAIN = ["1_YN", "1_ZH", "2_ZH", "2_RZ", "3_ZH", "3_RZ"]

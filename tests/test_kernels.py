@@ -1,4 +1,4 @@
-"""The squared-exponential kernel (mixedplatoon.kernels) against hand-computed values."""
+"""The squared-exponential kernel (mixedplatoon.core.kernels) against hand-computed values."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mixedplatoon.kernels import ScaledPoints, se_kernel, squared_distances
+from mixedplatoon.core.kernels import ScaledPoints, se_kernel, squared_distances
 
 
 def test_se_kernel_is_the_outputscale_times_exp_of_minus_half_r2():

@@ -1,4 +1,4 @@
-"""The artifact layout (mixedplatoon.layout): one spelling of every path under results/.
+"""The artifact layout (mixedplatoon.core.layout): one spelling of every path under results/.
 
 The rules ask it for their paths, with Snakemake wildcards left in (str roots); the checks and
 the report read through it (Path roots). A file name of the contract written anywhere else in
@@ -11,7 +11,7 @@ import ast
 import re
 from pathlib import Path
 
-from mixedplatoon.layout import (
+from mixedplatoon.core.layout import (
     ResultsLayout,
     RunLayout,
     SafetyLayout,
@@ -82,7 +82,7 @@ def contract_literals(path: Path) -> list[str]:
 
 
 def test_no_artifact_file_name_outside_the_layout():
-    found = [hit for path in sorted(PACKAGE.glob("*.py")) if path.stem not in OWNERS
+    found = [hit for path in sorted(PACKAGE.glob("*/*.py")) if path.stem not in OWNERS
              for hit in contract_literals(path)]
     assert found == []
 

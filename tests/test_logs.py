@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from conftest import synthetic_log
-from mixedplatoon.logs import (
+from mixedplatoon.data.logs import (
     COLUMNS,
     DESCRIPTION_NAME,
     DatasetDescription,

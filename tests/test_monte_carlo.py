@@ -1,6 +1,6 @@
-"""Monte Carlo safety (mixedplatoon.monte_carlo, the stochastic humans of mixedplatoon.human):
-the lean loop is the closed loop, the humans draw only from their seed, rows do not depend on
-the batching, and the config is refused where it cannot work."""
+"""Monte Carlo safety (mixedplatoon.studies.monte_carlo, the stochastic humans of
+mixedplatoon.sim.human): the lean loop is the closed loop, the humans draw only from their seed,
+rows do not depend on the batching, and the config is refused where it cannot work."""
 
 from __future__ import annotations
 
@@ -14,8 +14,9 @@ import pandas as pd
 import pytest
 import yaml
 
-from mixedplatoon import mc_cells, monte_carlo
-from mixedplatoon.human import (
+from mixedplatoon.control.mpc import MpcController, MpcSettings
+from mixedplatoon.control.mpc_records import FALLBACK_STATUSES
+from mixedplatoon.sim.human import (
     ArxGpHuman,
     ArxLanes,
     GpMean,
@@ -23,13 +24,12 @@ from mixedplatoon.human import (
     PredictiveStdGrid,
     ResidualReplayHuman,
 )
-from mixedplatoon.mc_cells import configured_cells
-from mixedplatoon.mc_loop import LeanLoop, parse_step_ranges, run_seeds, step_ranges
-from mixedplatoon.metrics import summarise
-from mixedplatoon.mpc import MpcController, MpcSettings
-from mixedplatoon.mpc_records import FALLBACK_STATUSES
-from mixedplatoon.platoon import Scenario
-from mixedplatoon.simulation import LoopSettings, simulate
+from mixedplatoon.sim.mc_loop import LeanLoop, parse_step_ranges, run_seeds, step_ranges
+from mixedplatoon.sim.metrics import summarise
+from mixedplatoon.sim.platoon import Scenario
+from mixedplatoon.sim.simulation import LoopSettings, simulate
+from mixedplatoon.studies import mc_cells, monte_carlo
+from mixedplatoon.studies.mc_cells import configured_cells
 from test_mpc import ARX, CONTROL, synthetic_gp
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -373,7 +373,7 @@ def test_bad_monte_carlo_config_is_refused_naming_the_key_and_range(config, edit
 def test_block_longer_than_the_residual_logs_is_refused(config, tmp_path):
     """At parse time, against the test logs' lengths at each variant's ARX sample time."""
     from conftest import synthetic_log
-    from mixedplatoon.logs import write_log
+    from mixedplatoon.data.logs import write_log
 
     t = np.arange(0.0, 30.0, 0.1)                     # 300 samples, 29.9 s
     for log_id in config["dataset"]["test"]:

@@ -1,4 +1,5 @@
-"""Controllers (mixedplatoon.mpc): formulation, GP terms, slack, fallbacks; synthetic GPs only."""
+"""Controllers (mixedplatoon.control.mpc): formulation, GP terms, slack, fallbacks; synthetic GPs
+only."""
 
 from __future__ import annotations
 
@@ -7,11 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mixedplatoon import mpc
-from mixedplatoon.arx import ArxModel
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.gp_predict import GPPredictor, check_gp_batch, gp_batch_function
-from mixedplatoon.mpc import (
+from mixedplatoon.control import mpc
+from mixedplatoon.control.mpc import (
     RETRY_SOLVER_OPTIONS,
     GpTerms,
     Measurement,
@@ -21,7 +19,10 @@ from mixedplatoon.mpc import (
     braking_accelerations,
     gp_terms,
 )
-from mixedplatoon.mpc_records import FALLBACK_STATUSES
+from mixedplatoon.control.mpc_records import FALLBACK_STATUSES
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.models.arx import ArxModel
+from mixedplatoon.models.gp_predict import GPPredictor, check_gp_batch, gp_batch_function
 
 #: The published 0.1-s ARX (REFERENCE.md section 2), rounded as the published code has it.
 ARX = ArxModel(0.1, (-3.0227, 3.3543, -1.6329, 0.3014), (0.0063, -0.0303, 0.0495, -0.0254))

@@ -10,16 +10,16 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from mixedplatoon.conformal import ConformalTightening
-from mixedplatoon.mc_loop import LeanLoop
-from mixedplatoon.mpc import MpcController
-from mixedplatoon.mpc_lanes import MpcLanes
-from mixedplatoon.mpc_problem import MpcSettings
-from mixedplatoon.platoon import Scenario
-from mixedplatoon.qp_condensed import build_condensed_qp
-from mixedplatoon.qp_sparse import build_sparse_qp
-from mixedplatoon.simulation import LoopSettings, simulate
-from mixedplatoon.timing import build_controller
+from mixedplatoon.control.mpc import MpcController
+from mixedplatoon.control.mpc_lanes import MpcLanes
+from mixedplatoon.control.mpc_problem import MpcSettings
+from mixedplatoon.control.qp_condensed import build_condensed_qp
+from mixedplatoon.control.qp_sparse import build_sparse_qp
+from mixedplatoon.models.conformal import ConformalTightening
+from mixedplatoon.sim.mc_loop import LeanLoop
+from mixedplatoon.sim.platoon import Scenario
+from mixedplatoon.sim.simulation import LoopSettings, simulate
+from mixedplatoon.sim.timing import build_controller
 from test_mpc import ARX, CONTROL, measurement, synthetic_gp
 
 Q_M = (0.3, 0.9, 1.4, 2.2, 2.9, 3.7)       # q_j, j = 1..6 (m)
@@ -114,7 +114,7 @@ def scenario(hv_gap_m: float) -> Scenario:
 
 
 def test_lanes_carry_q_and_the_lean_loop_is_the_closed_loop(sparse_gp):
-    from mixedplatoon.human import ArxGpHuman
+    from mixedplatoon.sim.human import ArxGpHuman
 
     c = MpcController.for_predictor(conformal(), ARX, 2, sparse_gp)
     lanes = MpcLanes(c, 3)
@@ -133,7 +133,7 @@ def test_lanes_carry_q_and_the_lean_loop_is_the_closed_loop(sparse_gp):
 def test_rows_say_when_the_hv_constraint_was_infeasible_and_when_the_hv_overran(sparse_gp):
     """A run starting 15 m behind (Delta 20 m) needs HV-gap slack; one starting ahead of the
     last AV has overrun it; neither under a comfortable start."""
-    from mixedplatoon.human import ArxGpHuman
+    from mixedplatoon.sim.human import ArxGpHuman
 
     loop, human = LoopSettings.from_params(CONTROL), ArxGpHuman(ARX, None, 0.0)
     for c in (MpcController.for_predictor(gaussian(), ARX, 2),

@@ -1,8 +1,8 @@
 """End to end: the identify stage on a small synthetic dataset made here.
 
 Three driving scenarios x two drivers; each HV velocity is a known transfer function's response
-(``mixedplatoon.identify.tf_response``) to that log's AV 2 velocity plus small seeded noise. The
-stage runs through its command-line entry point with the ``consistent`` variant's parameters,
+(``mixedplatoon.models.identify.tf_response``) to that log's AV 2 velocity plus small seeded noise.
+The stage runs through its command-line entry point with the ``consistent`` variant's parameters,
 read from workflow/config.yaml.
 """
 
@@ -16,11 +16,11 @@ import pandas as pd
 import pytest
 
 from conftest import ROOT, synthetic_log
-from mixedplatoon.arx import TransferFunction, discretise
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.identify import main, tf_response
-from mixedplatoon.logs import COLUMNS, DatasetDescription, write_description, write_log
-from mixedplatoon.provenance import verify_manifests
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.core.provenance import verify_manifests
+from mixedplatoon.data.logs import COLUMNS, DatasetDescription, write_description, write_log
+from mixedplatoon.models.arx import TransferFunction, discretise
+from mixedplatoon.models.identify import main, tf_response
 
 TRUTH = TransferFunction(K=1.02, Tz=4.0, Tw=3.5, gamma=0.7, Td=0.5)
 DT_LOG_S = 0.1

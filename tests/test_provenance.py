@@ -9,8 +9,9 @@ import stat
 
 import pytest
 
-from mixedplatoon import __version__, provenance
-from mixedplatoon.provenance import (
+from mixedplatoon import __version__
+from mixedplatoon.core import provenance
+from mixedplatoon.core.provenance import (
     EXPECTED_OUTPUTS_NAME,
     MANIFEST_NAME,
     atomic_outputs,

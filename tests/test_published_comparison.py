@@ -1,4 +1,4 @@
-"""The pipeline's run beside a published run (mixedplatoon.published_comparison)."""
+"""The pipeline's run beside a published run (mixedplatoon.studies.published_comparison)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 import scipy.io
 
-from mixedplatoon import published_comparison as pc
-from mixedplatoon.contract import PUBLISHED_COMPARED
-from mixedplatoon.provenance import sha256_of
+from mixedplatoon.core.contract import PUBLISHED_COMPARED
+from mixedplatoon.core.provenance import sha256_of
+from mixedplatoon.studies import published_comparison as pc
 
 T = 0.25
 K = 240

@@ -1,4 +1,4 @@
-"""The dual active-set QP solver (mixedplatoon.qp_active_set) on small random QPs: the KKT
+"""The dual active-set QP solver (mixedplatoon.control.qp_active_set) on small random QPs: the KKT
 conditions at its solution, the slacks it keeps out of the factorised matrix, its refusals and
 its failures. PIQP, an interior-point solver, is the independent reference."""
 
@@ -9,7 +9,7 @@ import piqp
 import pytest
 import scipy.sparse as sp
 
-from mixedplatoon.qp_active_set import (
+from mixedplatoon.control.qp_active_set import (
     INFEASIBLE,
     ITERATION_LIMIT,
     SOLVED,
@@ -185,9 +185,9 @@ def test_the_schur_inverse_follows_appends_removals_and_releases(monkeypatch):
     """The inverse of S kept by the active set (bordering on append, deletion on removal,
     Sherman-Morrison on a released slack) stays the inverse, member by member (kept at
     every size here: SMALL_SCHUR 0)."""
-    from mixedplatoon.qp_active_set_schur import ActiveSet as _ActiveSet
+    from mixedplatoon.control.qp_active_set_schur import ActiveSet as _ActiveSet
 
-    monkeypatch.setattr("mixedplatoon.qp_active_set_schur.SMALL_SCHUR", 0)
+    monkeypatch.setattr("mixedplatoon.control.qp_active_set_schur.SMALL_SCHUR", 0)
     rng = np.random.default_rng(0)
     L = rng.normal(size=(30, 30))
     M = L @ L.T + 30 * np.eye(30)                 # the Schur complement of 30 candidates
@@ -224,8 +224,8 @@ def test_primal_steps_by_a_solve_or_by_the_responses_agree(ratio, monkeypatch):
     SOLVE_COST_RATIO picks) give the same solutions."""
     qp = random_qp(11, n=30, p=5, m=20, slacks=4)
     expected = solve(qp)[1]
-    monkeypatch.setattr("mixedplatoon.qp_active_set_refine.SOLVE_COST_RATIO", ratio)
-    from mixedplatoon.qp_active_set_iterations import Solve as _Solve
+    monkeypatch.setattr("mixedplatoon.control.qp_active_set_refine.SOLVE_COST_RATIO", ratio)
+    from mixedplatoon.control.qp_active_set_iterations import Solve as _Solve
 
     original = _Solve.responses_times
     compared = []
@@ -251,8 +251,8 @@ def unit_solve(lam, S_diagonal):
     the ratio tests alone."""
     import types
 
-    from mixedplatoon.qp_active_set_iterations import Solve as _Solve
-    from mixedplatoon.qp_active_set_schur import ActiveSet as _ActiveSet
+    from mixedplatoon.control.qp_active_set_iterations import Solve as _Solve
+    from mixedplatoon.control.qp_active_set_schur import ActiveSet as _ActiveSet
 
     W = _ActiveSet(rows=1, capacity=len(lam))
     for i, (value, diagonal) in enumerate(zip(lam, S_diagonal)):

@@ -1,5 +1,5 @@
-"""The natively called solvers (mixedplatoon.qp_native: PIQP through its own package, the dual
-active-set method): the QP's constant matrices, CasADi's conventions for the multipliers, the
+"""The natively called solvers (mixedplatoon.control.qp_native: PIQP through its own package, the
+dual active-set method): the QP's constant matrices, CasADi's conventions for the multipliers, the
 set-up-once solver, clear refusals. Synthetic GPs only."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import numpy as np
 import piqp
 import pytest
 
-from mixedplatoon.mpc import GpTerms, MpcController
-from mixedplatoon.mpc_problem import ParameterLayout
-from mixedplatoon.qp_native import NativeActiveSet, NativePiqp, affine_parts
+from mixedplatoon.control.mpc import GpTerms, MpcController
+from mixedplatoon.control.mpc_problem import ParameterLayout
+from mixedplatoon.control.qp_native import NativeActiveSet, NativePiqp, affine_parts
 from test_mpc import ARX, measurement, synthetic_gp
 from test_qp_sparse import SOLVER_OPTIONS, settings
 

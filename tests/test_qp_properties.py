@@ -1,4 +1,5 @@
-"""Property tests of the dual active-set QP solver (mixedplatoon.qp_active_set) against PIQP.
+"""Property tests of the dual active-set QP solver (mixedplatoon.control.qp_active_set) against
+PIQP.
 
 Families: random strictly convex QPs of the form it accepts (equalities, two-sided rows,
 bounds, slack rows ``G_i x + kappa s >= h_l`` with ``s >= 0``), with Hessian condition numbers
@@ -26,14 +27,20 @@ import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mixedplatoon import qp_active_set, qp_active_set_iterations, qp_active_set_schur
-from mixedplatoon.bench_mpc import RecordingController
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.human import ArxGpHuman
-from mixedplatoon.mpc import GpTerms, Measurement, MpcController, MpcSettings, checked_gp_function
-from mixedplatoon.qp_active_set import INFEASIBLE, SOLVED, DualActiveSet
-from mixedplatoon.scaling import case_params, cell_scenario
-from mixedplatoon.simulation import LoopSettings, simulate
+from mixedplatoon.control import qp_active_set, qp_active_set_iterations, qp_active_set_schur
+from mixedplatoon.control.mpc import (
+    GpTerms,
+    Measurement,
+    MpcController,
+    MpcSettings,
+    checked_gp_function,
+)
+from mixedplatoon.control.qp_active_set import INFEASIBLE, SOLVED, DualActiveSet
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.sim.human import ArxGpHuman
+from mixedplatoon.sim.simulation import LoopSettings, simulate
+from mixedplatoon.studies.bench_mpc import RecordingController
+from mixedplatoon.studies.scaling import case_params, cell_scenario
 from test_mpc import ARX, synthetic_gp
 
 try:                        # a second reference where it installs (not in the requirements)
@@ -818,7 +825,7 @@ MPC_STATES = 4
 def mpc_cells():
     """Per cell: the GP-MPC (sparse QP, dual active-set method, the configured options; the
     synthetic GPs of test_mpc) and the steps of a short closed loop of the scaling scenario
-    (:func:`mixedplatoon.bench_mpc.record_problems`' recording, 1.5 s)."""
+    (:func:`mixedplatoon.studies.bench_mpc.record_problems`' recording, 1.5 s)."""
     params = stage_params(load_config(), "consistent", "control")
     exact, sparse = synthetic_gp("exact", n=150, seed=1), synthetic_gp("sparse", n=150, seed=1)
     cells = {}

@@ -1,14 +1,14 @@
-"""The sparse (stage-wise) QP (mixedplatoon.qp_sparse): the same problem as the condensed QP, its
-layout, the warm start, and the ``auto`` choice of formulation. Synthetic GPs only."""
+"""The sparse (stage-wise) QP (mixedplatoon.control.qp_sparse): the same problem as the condensed
+QP, its layout, the warm start, and the ``auto`` choice of formulation. Synthetic GPs only."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.mpc import GpTerms, MpcController, MpcSettings, StepStatus
-from mixedplatoon.qp_sparse import StageLayout, build_sparse_qp
+from mixedplatoon.control.mpc import GpTerms, MpcController, MpcSettings, StepStatus
+from mixedplatoon.control.qp_sparse import StageLayout, build_sparse_qp
+from mixedplatoon.core.config import load_config, stage_params
 from test_mpc import ARX, CONTROL, assert_plan_consistent, measurement, synthetic_gp
 
 #: The solver options as configured (PIQP's defaults stop at 1e-6 or so, DAQP's default primal

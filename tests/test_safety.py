@@ -1,4 +1,4 @@
-"""The Monte Carlo's collection (mixedplatoon.safety): intervals, cell rows, the stage."""
+"""The Monte Carlo's collection (mixedplatoon.studies.safety): intervals, cell rows, the stage."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon import safety, safety_findings
-from mixedplatoon.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
-from mixedplatoon.mc_cells import Cell
-from mixedplatoon.mc_loop import step_ranges
-from mixedplatoon.safety import cell_summary, clopper_pearson, step_counts
+from mixedplatoon.core.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
+from mixedplatoon.sim.mc_loop import step_ranges
+from mixedplatoon.studies import safety, safety_findings
+from mixedplatoon.studies.mc_cells import Cell
+from mixedplatoon.studies.safety import cell_summary, clopper_pearson, step_counts
 
 
 @pytest.mark.parametrize(("k", "n", "low", "high"), [

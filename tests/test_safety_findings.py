@@ -6,9 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon import safety_findings as sf
-from mixedplatoon.contract import SAFETY_COLUMNS
-from mixedplatoon.layout import VariantLayout
+from mixedplatoon.core.contract import SAFETY_COLUMNS
+from mixedplatoon.core.layout import VariantLayout
+from mixedplatoon.studies import safety_findings as sf
 
 
 def row(controller="gpmpc", p_def="0.95", scenario="s", human="h", **values) -> dict:
@@ -162,8 +162,8 @@ CONFIG = {"monte_carlo": {"base_seed": 0, "runs": "small"}, "variants": {"v": {}
 
 
 def test_the_summary_says_the_findings_in_words(tmp_path):
-    from mixedplatoon import report_findings
-    from mixedplatoon.provenance import write_json_atomic
+    from mixedplatoon.core.provenance import write_json_atomic
+    from mixedplatoon.report import report_findings
 
     frame = table(row("nominal", mean_control_cost=100.0, **below(0.2, 0.15, 0.25),
                       **worst(0.12, 0.08, 0.17)),
@@ -240,7 +240,7 @@ def test_findings_say_who_keeps_the_promise_at_what_cost_and_what_is_infeasibili
     assert gp["infeasible_share"] == pytest.approx(1 - 180 / 250)
     assert nom["infeasible_share"] == pytest.approx(0.0)
     assert conf["feasible_max_step_violation_rate"] == 0.01 and conf["p_overran"] == 0.01
-    from mixedplatoon.report_findings import safety_promise_line
+    from mixedplatoon.report.report_findings import safety_promise_line
 
     line = safety_promise_line(cell)        # the summary's words, computing nothing
     assert line.startswith("- `s`, `h`, p_def 0.95: the promise (worst step at most 5.0 %, "

@@ -1,5 +1,5 @@
-"""The scaling stage (mixedplatoon.scaling): its table on tiny cells, the sampling fixed by the
-config (never by the clock), the growth exponents and the CLI's outputs. Synthetic GPs; no
+"""The scaling stage (mixedplatoon.studies.scaling): its table on tiny cells, the sampling fixed by
+the config (never by the clock), the growth exponents and the CLI's outputs. Synthetic GPs; no
 timing is asserted."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon import scaling
-from mixedplatoon.contract import SCALING_COLUMNS
+from mixedplatoon.core.contract import SCALING_COLUMNS
+from mixedplatoon.studies import scaling
 from test_mpc import ARX, CONTROL, synthetic_gp
 from test_qp_sparse import SOLVER_OPTIONS
 

@@ -1,4 +1,5 @@
-"""Scoring conventions (mixedplatoon.scoring): which samples score a model and train the GP."""
+"""Scoring conventions (mixedplatoon.models.scoring): which samples score a model and train the
+GP."""
 
 from __future__ import annotations
 
@@ -6,9 +7,9 @@ import numpy as np
 import pytest
 
 from conftest import synthetic_log
-from mixedplatoon.arx import TransferFunction, discretise, free_run
-from mixedplatoon.logs import DriverLog, resample
-from mixedplatoon.scoring import scored_log
+from mixedplatoon.data.logs import DriverLog, resample
+from mixedplatoon.models.arx import TransferFunction, discretise, free_run
+from mixedplatoon.models.scoring import scored_log
 
 MODEL = discretise(TransferFunction(K=1.0, Tz=6.96, Tw=4.76, gamma=0.65, Td=0.512), 0.1)
 

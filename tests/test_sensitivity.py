@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mixedplatoon import sensitivity
+from mixedplatoon.studies import sensitivity
 
 TABLE = pd.DataFrame({
     "case": ["as configured", "as configured", "slower plant", "slower plant"],

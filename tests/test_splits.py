@@ -12,11 +12,10 @@ import pandas as pd
 import pytest
 
 from conftest import ROOT
-from mixedplatoon import checks, generalisation, report_findings
-from mixedplatoon.config import load_config, stage_params
-from mixedplatoon.layout import VariantLayout
-from mixedplatoon.logs import read_description
-from mixedplatoon.splits import (
+from mixedplatoon.core.config import load_config, stage_params
+from mixedplatoon.core.layout import VariantLayout
+from mixedplatoon.data.logs import read_description
+from mixedplatoon.data.splits import (
     PAPER,
     SplitError,
     configured_splits,
@@ -27,6 +26,8 @@ from mixedplatoon.splits import (
     make_split,
     split_stage_params,
 )
+from mixedplatoon.report import checks, report_findings
+from mixedplatoon.studies import generalisation
 
 LOGS = [f"{s}_{d}" for s in "123" for d in ("YN", "ZH", "RZ")]
 
@@ -392,7 +393,7 @@ def test_split_fit_job_writes_what_the_two_stage_commands_write(tmp_path, config
     """The gp command with --identify-params (rule fit_split_models) runs the identify stage,
     then the gp stage, in one process; each stage's tables, models and manifest are those of
     its own command line, byte for byte where the content is the stage's."""
-    from mixedplatoon import gp, identify
+    from mixedplatoon.models import gp, identify
     from test_pipeline_identify import write_synthetic_dataset
 
     dataset = write_synthetic_dataset(tmp_path / "data/synthetic")
@@ -429,7 +430,7 @@ def test_split_fit_job_writes_what_the_two_stage_commands_write(tmp_path, config
 
 
 def test_split_fit_job_needs_its_figure_folder_and_an_arx_json(tmp_path, capsys):
-    from mixedplatoon import gp
+    from mixedplatoon.models import gp
 
     args = ["--dataset", str(tmp_path), "--params", "{}", "--out-dir", str(tmp_path / "gp")]
     with pytest.raises(SystemExit):

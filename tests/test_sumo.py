@@ -13,11 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mixedplatoon.car_following import IdmParameters
-from mixedplatoon.idm_human import IdmHuman, follow_ballistic
-from mixedplatoon.mc_humans import make_human, sumo_record
-from mixedplatoon.sumo_check import cross_check
-from mixedplatoon.sumo_human import (
+from mixedplatoon.models.car_following import IdmParameters
+from mixedplatoon.sim.idm_human import IdmHuman, follow_ballistic
+from mixedplatoon.sim.sumo_human import (
     SumoHuman,
     SumoSession,
     SumoStartError,
@@ -28,6 +26,8 @@ from mixedplatoon.sumo_human import (
     run_seed,
     write_network,
 )
+from mixedplatoon.studies.mc_humans import make_human, sumo_record
+from mixedplatoon.studies.sumo_check import cross_check
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 FIXTURE = Path(__file__).parent / "data" / "car_following_fixture.json"
@@ -148,7 +148,7 @@ def test_a_failed_sumo_start_is_a_clear_error(tmp_path):
 
 
 def test_a_failed_netconvert_is_a_clear_error(tmp_path, monkeypatch):
-    import mixedplatoon.sumo_human as sumo_human
+    import mixedplatoon.sim.sumo_human as sumo_human
 
     monkeypatch.setattr(sumo_human, "EDGE", 'bad" from="nowhere')
     with pytest.raises(SumoStartError, match=r"netconvert failed(.|\n)*Error: attribute 'from'"):
@@ -172,7 +172,7 @@ def test_no_sumo_process_survives_a_job(tmp_path):
     assert libc.prctl(36, 1, 0, 0, 0) == 0                  # PR_SET_CHILD_SUBREAPER
     human = {"name": "sumo_krauss", "sigma": 0.5, "max_speed_mps": 36.0, "sumo": ROAD}
     env = {**os.environ, "PYTHONPATH": str(SRC)}
-    job = subprocess.Popen([sys.executable, "-m", "mixedplatoon.monte_carlo", "prepare",
+    job = subprocess.Popen([sys.executable, "-m", "mixedplatoon.studies.monte_carlo", "prepare",
                             "--human", json.dumps(human), "--params", json.dumps({"dt_s": DT}),
                             "--out-dir", str(tmp_path)], env=env, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)
@@ -195,8 +195,8 @@ def test_sumo_idm_reads_the_pooled_fit():
 def test_sumo_idm_in_the_closed_loop_is_the_project_idm(sumo_idm):
     """The timed closed loop with SUMO's IDM HV (controllers one after the other) and with this
     project's IDM plant: the same HV (to rounding), so the same decisions."""
-    from mixedplatoon.platoon import Scenario
-    from mixedplatoon.timing import run_controllers
+    from mixedplatoon.sim.platoon import Scenario
+    from mixedplatoon.sim.timing import run_controllers
     from test_closed_loop import SCENARIO
     from test_mpc import ARX, CONTROL, synthetic_gp
 
@@ -217,7 +217,7 @@ def test_both_sumo_humans_run_in_both_scenarios_and_the_closed_loop():
     closed-loop table a scenario per SUMO human."""
     import yaml
 
-    from mixedplatoon.mc_cells import SUMO_HUMANS, configured_cells
+    from mixedplatoon.studies.mc_cells import SUMO_HUMANS, configured_cells
 
     config = yaml.safe_load((SRC.parent / "workflow" / "config.yaml").read_text())
     cells = {(c.scenario, c.controller, c.human) for c in configured_cells(config)}
@@ -231,7 +231,7 @@ def test_both_sumo_humans_run_in_both_scenarios_and_the_closed_loop():
 def test_the_gp_mpc_hv_gap_band_skips_the_sumo_scenarios():
     """The GP-MPC's HV-gap band holds it to its promise with the human its GP models; a
     scenario with a SUMO human is reported by a warning band instead."""
-    from mixedplatoon.bands import expand_band
+    from mixedplatoon.report.bands import expand_band
 
     config = {"scenarios": {"a": {"n_av": 2}, "b": {"n_av": 2, "human": "sumo_idm"}}}
     band = {"name": "gap in {s}", "for_each": {"s": "@model_scenarios"}, "metric": "x:{s}",

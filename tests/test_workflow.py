@@ -60,7 +60,7 @@ def test_complete_run_leaves_nothing_to_do(project):
 
 
 def test_touching_a_module_is_not_a_change(project):
-    (project / "src/mixedplatoon/identify.py").touch()
+    (project / "src/mixedplatoon/models/identify.py").touch()
     assert planned_jobs(project) == {}
 
 
@@ -83,7 +83,7 @@ MC_ALL = {"prepare_safety_human": 8, "simulate_safety_batch": 116, "tabulate_saf
 #: nominal MPC's batches with the residual_replay and the two SUMO humans (9 per variant).
 MC_GP = {"prepare_safety_human": 4, "simulate_safety_batch": 98, "tabulate_safety": 2}
 #: The reference variant's plant calibration (it reads the identified ARX and builds the gp
-#: stage's training set with mixedplatoon.scoring, not the gp module) and the comparison with
+#: stage's training set with mixedplatoon.models.scoring, not the gp module) and the comparison with
 #: the published runs (it reads the closed loop).
 PUBLISHED = {"calibrate_plant_gp": 1, "compare_published_runs": 1}
 #: The HV predictor's coverage table and conformal quantiles (issue 24), per variant: the main
@@ -93,7 +93,7 @@ CONFORMAL = {"calibrate_conformal": 2, "calibrate_split_conformal": 2,
 
 
 def test_identify_module_change_replans_identify_and_downstream_only(project):
-    append_comment(project / "src/mixedplatoon/identify.py")
+    append_comment(project / "src/mixedplatoon/models/identify.py")
     assert planned_jobs(project) == {"identify_driver_model": 2, "train_gp_models": 2,
                                      "fit_car_following_models": 2, **SPLIT_JOBS, **PUBLISHED,
                                      **AFTER_GP, **MC_ALL,
@@ -102,7 +102,7 @@ def test_identify_module_change_replans_identify_and_downstream_only(project):
 
 def test_gp_module_change_replans_gp_and_downstream_only(project):
     """Not the plant calibration: its training set is built without the gp module."""
-    append_comment(project / "src/mixedplatoon/gp.py")
+    append_comment(project / "src/mixedplatoon/models/gp.py")
     assert planned_jobs(project) == {"train_gp_models": 2, **SPLIT_JOBS,
                                      "compare_published_runs": 1, **AFTER_GP, **MC_GP,
                                      **CONFORMAL, **REPORT_JOBS}
@@ -111,13 +111,13 @@ def test_gp_module_change_replans_gp_and_downstream_only(project):
 def test_evaluate_module_change_replans_the_evaluations_not_the_models(project):
     """Every evaluation, and nothing that reads the models: no data split's models (the Monte
     Carlo's other_driver human reads them), no closed loop."""
-    append_comment(project / "src/mixedplatoon/evaluate.py")
+    append_comment(project / "src/mixedplatoon/models/evaluate.py")
     assert planned_jobs(project) == {"evaluate_models": 2, "evaluate_split_models": 14,
                                      "tabulate_generalisation": 2, **REPORT_JOBS}
 
 
 def test_training_set_code_change_replans_the_plant_calibration(project):
-    append_comment(project / "src/mixedplatoon/scoring.py")
+    append_comment(project / "src/mixedplatoon/models/scoring.py")
     assert planned_jobs(project)["calibrate_plant_gp"] == 1
 
 
@@ -158,7 +158,7 @@ def test_the_drive_cycles_table_is_checked_and_replans_its_scenario_only(project
 
 
 def test_plot_helper_change_replans_only_the_rules_that_draw(project):
-    append_comment(project / "src/mixedplatoon/closed_loop_plots.py")
+    append_comment(project / "src/mixedplatoon/studies/closed_loop_plots.py")
     assert planned_jobs(project) == {"tabulate_closed_loop": 2, **REPORT_JOBS}
 
 
@@ -218,7 +218,7 @@ def test_mpc_parameter_replans_closed_loop_and_report_only(project):
 
 
 def test_control_module_change_replans_closed_loop_and_report_only(project):
-    append_comment(project / "src/mixedplatoon/mpc.py")
+    append_comment(project / "src/mixedplatoon/control/mpc.py")
     planned = set(planned_jobs(project))
     assert {"simulate_platoon", "tabulate_closed_loop"} <= planned
     assert planned <= CONTROL | MONTE_CARLO | REPORT | {"compare_published_runs", "check_sumo_idm"}
@@ -265,7 +265,7 @@ def write_csv_dataset(workdir: Path, name: str, train: list[str], test: list[str
     import numpy as np
 
     from conftest import synthetic_log
-    from mixedplatoon.logs import DatasetDescription, write_description, write_log
+    from mixedplatoon.data.logs import DatasetDescription, write_description, write_log
 
     folder = workdir / "data/raw" / name
     folder.mkdir(parents=True)

@@ -212,7 +212,7 @@ defaults:
     gp_include_noise: false         # spread of a new observation (true) or of the latent GP
     gp_plan_shift_steps: 1          # previous plan moved to the current time (1) or not (0)
     hv_velocity_delay_steps: 0      # the MPC sees the HV velocity this many steps late
-    # The controller's HV predictor (issue 24; mixedplatoon.hv_predictor, docs/prediction_coverage.md):
+    # The controller's HV predictor (issue 24; mixedplatoon.control.hv_predictor, docs/prediction_coverage.md):
     # paper (the ARX restarted from the measured HV history, the GP mean on top: the published
     # code's; nominal and gpmpc keep it), free_arx (the ARX run free from the start of the run on
     # the last AV's velocities, as the GP's training targets and the simulated humans, plus the
@@ -265,7 +265,7 @@ defaults:
       # 20-AV problems but stops with dual residuals of 1e-6 and plans 3e-5 off (5 AVs, N = 6).
       piqp: {piqp: {preconditioner_scale_cost: true, eps_abs: 1.0e-10, eps_rel: 1.0e-11,
                     eps_duality_gap_abs: 1.0e-10, eps_duality_gap_rel: 1.0e-11, max_iter: 1000}}
-      # The same settings for PIQP 0.7 through its own package (mixedplatoon.qp_native), at most
+      # The same settings for PIQP 0.7 through its own package (mixedplatoon.control.qp_native), at most
       # 200 iterations (the scaling stage's steps take a median 12-26), then retries while an
       # attempt stops without a solution: (1) a floor of 1e-10 (default 1e-13) under the
       # regularisation PIQP fine-tunes near the solution, tolerances 1e-9; (2) a relative
@@ -282,7 +282,7 @@ defaults:
                     retry: [{reg_finetune_lower_limit: 1.0e-10, eps_abs: 1.0e-9, eps_rel: 1.0e-10,
                              eps_duality_gap_abs: 1.0e-9, eps_duality_gap_rel: 1.0e-10},
                             {eps_duality_gap_rel: 1.0e-10}]}
-      # The dual active-set method (mixedplatoon.qp_active_set): the KKT matrix of the
+      # The dual active-set method (mixedplatoon.control.qp_active_set): the KKT matrix of the
       # equalities factorised once, a step adds the most violated constraint until none is
       # violated by more than tol (metres, m/s, m/s^2). The scaling stage's cells take a median
       # of 0-25 iterations a step (tables/scaling.csv); max_iter only stops a runaway solve.

@@ -1,5 +1,5 @@
 # The paper's published numbers (REFERENCE.md section 1) and the bands the pipeline's artifacts
-# must fall in. Read by `python -m mixedplatoon.checks` (rule check_artifacts) and by the
+# must fall in. Read by `python -m mixedplatoon.report.checks` (rule check_artifacts) and by the
 # summary (rule write_summary). Edit the bands here, nowhere else.
 #
 # A metric names one value (or one per row) of an artifact of a variant:
@@ -9,10 +9,10 @@
 # config; @model_scenarios: the scenarios without a SUMO `human`); `except: {name: [values]}`
 # leaves those values out. Band kinds: max / min (a number), target + rel_tol or abs_tol (a
 # number or @paper.x.y), max_metric / min_metric (another metric, times `factor`), eq (a number).
-# severity: fail (default) fails the gate (python -m mixedplatoon.checks --strict, which CI runs);
+# severity: fail (default) fails the gate (python -m mixedplatoon.report.checks --strict, which CI runs);
 # warn is reported only. No band is an absolute time: a timing band is a ratio of two figures
 # measured in the same job (GP-MPC over nominal step, one solver over another on the same
-# problems, N = 30 over N = 6), or a figure in machine-speed kernels (mixedplatoon.speed_index:
+# problems, N = 30 over N = 6), or a figure in machine-speed kernels (mixedplatoon.core.speed_index:
 # the figure divided by a fixed Python + numpy kernel's time, measured in the same job; the
 # kernel takes 0.05 s on the machine the README's numbers come from, so 0.4 kernels is 20 ms
 # there). Timing bands are warnings: the shared 2-core machine's noise moves even ratios.

@@ -1,21 +1,18 @@
 """Learning-based human-driver modelling and GP-MPC of mixed AV/HV platoons.
 
-One module per pipeline stage; each has a small command line (``python -m mixedplatoon.<stage>``)
-that Snakemake calls:
+The modules live in one folder per layer, in the order of the DAG; each layer imports only from
+its own and lower ones (tests/test_layers.py):
 
-- :mod:`mixedplatoon.ingest`     place and verify ``G1.mat``; convert it to validated CSV logs
-- :mod:`mixedplatoon.logs`       the CSV log schema, its validation, resampling
-- :mod:`mixedplatoon.identify`   driver-mean profiles, transfer-function fit, ARX discretisation
-- :mod:`mixedplatoon.arx`        the ARX model (eq. 2) and its free run
-- :mod:`mixedplatoon.gp`         residual data (eq. 4), exact and sparse GP training, export
-- :mod:`mixedplatoon.gp_predict` closed-form GP predictors (numpy and CasADi, no torch)
-- :mod:`mixedplatoon.evaluate`   RMSE and timing tables, model figures
-- :mod:`mixedplatoon.mpc`        nominal MPC and GP-MPC (CasADi QP, built once)
-- :mod:`mixedplatoon.closed_loop` the simulated platoon with the ARX+GP human
-- :mod:`mixedplatoon.report`     summary.md beside the paper's numbers
-- :mod:`mixedplatoon.checks`     artifact contract checks; the command that runs them and the bands
-- :mod:`mixedplatoon.bands`      the metric bands of ``workflow/expected.yaml``
-- :mod:`mixedplatoon.provenance` atomic writes, per-stage manifests and their verification
+- :mod:`mixedplatoon.core`     the artifact contract and layout, config, provenance, utilities
+- :mod:`mixedplatoon.data`     ingest of ``G1.mat``, the CSV logs, data splits, speed profiles
+- :mod:`mixedplatoon.models`   ARX, identification, GP corrections, car-following baselines,
+  conformal scores, model evaluation
+- :mod:`mixedplatoon.control`  the nominal MPC and GP-MPC, their QP formulations and solvers
+- :mod:`mixedplatoon.sim`      the simulated platoon, the humans, the closed loop
+- :mod:`mixedplatoon.studies`  the experiments' stages (closed loop, scaling, Monte Carlo, ...)
+- :mod:`mixedplatoon.report`   metric bands, artifact checks, the summary
+
+A stage runs as ``python -m mixedplatoon.<layer>.<module>`` (docs/layout.md lists them).
 """
 
 __version__ = "0.1.0"

@@ -7,7 +7,7 @@
 def car_following_shell(extra):
     """The stage's command; `extra` adds a split job's --description."""
     return (
-        "python -m mixedplatoon.car_following_stage --dataset {params.dataset}"
+        "python -m mixedplatoon.models.car_following_stage --dataset {params.dataset}"
         f"{extra} --arx {{input.arx}} --params {{params.json:q}} --gp-params {{params.gp:q}}"
         " {params.calibration} --out {output.record} --gp-out {output.gp}"
         " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"

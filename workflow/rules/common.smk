@@ -7,10 +7,10 @@ from pathlib import Path
 
 from snakemake.utils import update_config
 
-from mixedplatoon.config import stage_params
-from mixedplatoon.config_checks import validate_config
-from mixedplatoon.layout import DEFAULT_DATASET, ResultsLayout, results_root
-from mixedplatoon.logs import description_file, log_path
+from mixedplatoon.core.config import stage_params
+from mixedplatoon.report.config_checks import validate_config
+from mixedplatoon.core.layout import DEFAULT_DATASET, ResultsLayout, results_root
+from mixedplatoon.data.logs import description_file, log_path
 
 # A run preset (`--config preset=smoke`): its overrides, then the command line's again, so an
 # explicit --config value beats the preset's.
@@ -39,7 +39,7 @@ DATASET_DIR = f"data/raw/{DATASET['name']}"
 LOG_IDS = sorted(set(DATASET["train"]) | set(DATASET["test"]))
 # Where this dataset's results go: results/ for the default dataset, results/<name>/ for any
 # other, so two studies live side by side (README, "Your own data"); a preset's under
-# results/<preset>/. Every rule's paths come from the layout (mixedplatoon.layout): RES for the
+# results/<preset>/. Every rule's paths come from the layout (mixedplatoon.core.layout): RES for the
 # files under the root, V for a variant's (its `{variant}` wildcard left for Snakemake; a shell
 # command gets a folder as a param, which Snakemake fills in); the checks and the report get
 # RESULTS as --results and build the same layout.
@@ -86,23 +86,29 @@ def stage_params_json(stage):
 
 def package_imports(name):
     """The package modules that module ``name`` imports, at any depth of its code (lazy imports
-    inside functions included), read from its source."""
-    tree = ast.parse(Path(f"{PACKAGE}/{name}.py").read_text())
-    found = set()
+    inside functions included), read from its source: their names (the last part of
+    ``mixedplatoon.<layer>.<module>``; ``__init__`` for the package's own, its version)."""
+    tree = ast.parse(PACKAGE_MODULES[name].read_text())
+    found = set()  # dotted paths mixedplatoon.<layer>.<module>
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             found.add(node.module)
             found |= {f"{node.module}.{a.name}" for a in node.names}
-    return {
-        m.split(".", 1)[1] if "." in m else "__init__"
-        for m in found
-        if m.split(".")[0] == "mixedplatoon"
-    } & PACKAGE_MODULES
+    parts = (m.split(".") for m in found)
+    names = {p[2] for p in parts if p[0] == "mixedplatoon" and len(p) == 3}
+    if "mixedplatoon.__version__" in found:
+        names.add("__init__")
+    return names & PACKAGE_MODULES.keys()
 
 
-PACKAGE_MODULES = {p.stem for p in Path(PACKAGE).glob("*.py")}
+#: Module name -> its source file, in the layers' folders (a name is unique across them:
+#: tests/test_layers.py).
+PACKAGE_MODULES = {
+    "__init__": Path(PACKAGE, "__init__.py"),
+    **{p.stem: p for p in sorted(Path(PACKAGE).glob("*/*.py")) if p.stem != "__init__"},
+}
 
 
 def module_files(*names):
@@ -115,7 +121,7 @@ def module_files(*names):
         if name not in seen:
             seen.add(name)
             todo += sorted(package_imports(name) - seen)
-    return [f"{PACKAGE}/{name}.py" for name in sorted(seen)]
+    return [str(PACKAGE_MODULES[name]) for name in sorted(seen)]
 
 
 def dataset_files():

@@ -5,10 +5,10 @@
 # control.conformal.predictor, from the split's training logs only (rule calibrate_conformal).
 # Included before control.smk and monte_carlo.smk, so their rules can ask for conformal_json.
 
-from mixedplatoon.conformal_calibration import conformal_levels
-from mixedplatoon.mc_cells import CONTROLLER_SPLIT, other_driver
-from mixedplatoon.prediction_errors import CONTROL_KEYS as PREDICTOR_CONTROL_KEYS
-from mixedplatoon.splits import PAPER, configured_splits
+from mixedplatoon.studies.conformal_calibration import conformal_levels
+from mixedplatoon.studies.mc_cells import CONTROLLER_SPLIT, other_driver
+from mixedplatoon.studies.prediction_errors import CONTROL_KEYS as PREDICTOR_CONTROL_KEYS
+from mixedplatoon.data.splits import PAPER, configured_splits
 
 # The splits that get a conformal.json of their own: the other_driver controller's (lodo_<D>).
 CONFORMAL_SPLITS = [
@@ -67,7 +67,7 @@ rule calibrate_conformal:
         description="",
         dataset=folder_of("data", "input"),
     shell:
-        "python -m mixedplatoon.conformal_calibration --dataset {params.dataset} --split"
+        "python -m mixedplatoon.studies.conformal_calibration --dataset {params.dataset} --split"
         " {params.split} {params.description} --arx {input.arx} --gp-sparse {input.gp_sparse}"
         " --control {params.control:q} --levels {params.levels:q}"
         " --replayed-logs {params.replayed:q} --out {output.conformal} 2>&1 | tee {log}"
@@ -122,7 +122,7 @@ rule tabulate_prediction_coverage:
         fig_dir=folder_of("figures"),
         manifest_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.prediction_coverage --dataset {params.dataset} --arx"
+        "python -m mixedplatoon.studies.prediction_coverage --dataset {params.dataset} --arx"
         " {input.arx} --gp-sparse {input.gp_sparse} --control {params.control:q}"
         " --replayed-logs {params.replayed:q} --out {output.table}"
         " --fig-dir {params.fig_dir} --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"

@@ -5,8 +5,8 @@
 # by side; timed jobs take every core, so nothing runs beside them. Each rule gets only the
 # config it reads and writes its own manifest.
 
-from mixedplatoon.contract import CONTROLLERS
-from mixedplatoon.mc_cells import human_entry
+from mixedplatoon.core.contract import CONTROLLERS
+from mixedplatoon.studies.mc_cells import human_entry
 
 SCENARIOS = list(config["scenarios"])
 
@@ -127,7 +127,7 @@ rule simulate_platoon:
         out_dir=folder_of("manifest"),
         human=closed_loop_human_options,
     shell:
-        "python -m mixedplatoon.closed_loop --arx {input.arx}"
+        "python -m mixedplatoon.studies.closed_loop --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
         " --conformal {input.conformal}"
         " --params {params.json:q} --scenario {params.scenario:q} {params.human}"
@@ -155,7 +155,7 @@ rule benchmark_mpc_solvers:
         scenario=named_scenario_json("benchmark"),
         manifest_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.bench_mpc --arx {input.arx} --gp-exact {input.gp_exact}"
+        "python -m mixedplatoon.studies.bench_mpc --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --scenario {params.scenario:q}"
         " --out {output.table} --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 
@@ -182,7 +182,7 @@ rule analyse_closed_loop_sensitivity:
         scenario=named_scenario_json("sensitivity"),
         manifest_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.sensitivity --arx {input.arx}"
+        "python -m mixedplatoon.studies.sensitivity --arx {input.arx}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --residuals {input.residuals}"
         " --params {params.json:q} --sensitivity {params.sensitivity:q}"
         " --scenario {params.scenario:q} --out {output.table}"
@@ -216,7 +216,7 @@ rule tabulate_closed_loop:
         run_dir=folder_of("manifest"),
         fig_dir=folder_of("figures"),
     shell:
-        "python -m mixedplatoon.closed_loop_tables --params {params.json:q}"
+        "python -m mixedplatoon.studies.closed_loop_tables --params {params.json:q}"
         " --scenarios {params.scenarios:q} --run-dir {params.run_dir} --out {output.table}"
         " --fig-dir {params.fig_dir} --inputs {input.arx} {input.gp_exact} {input.gp_sparse}"
         " 2>&1 | tee {log}"

@@ -38,7 +38,7 @@ rule evaluate_models:
         fig_dir=folder_of("figures"),
         manifest_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.evaluate --dataset {params.dataset} --arx {input.arx}"
+        "python -m mixedplatoon.models.evaluate --dataset {params.dataset} --arx {input.arx}"
         " --arx-rmse {input.arx_rmse} --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse}"
         " --car-following {input.car_following} --idm-gp {input.idm_gp}"
         " --params {params.json:q} --tables-dir {params.tables_dir} --fig-dir {params.fig_dir}"

@@ -6,7 +6,7 @@
 # bad split is refused before any job runs. The `paper` split is the dataset's own train/test:
 # its rows are the main run's tables/rmse.csv, nothing recomputed.
 
-from mixedplatoon.splits import PAPER, configured_splits, split_stage_params
+from mixedplatoon.data.splits import PAPER, configured_splits, split_stage_params
 
 SPLITS = {split.name: split for split in configured_splits(config)}
 # The splits that run jobs of their own (all but the paper's).
@@ -26,7 +26,7 @@ def split_json(wildcards):
 
 def split_params_json(stage):
     """A params function: the variant's stage parameters as the split's job runs them
-    (`mixedplatoon.splits.split_stage_params`: profiles from the training logs, the comparison
+    (`mixedplatoon.data.splits.split_stage_params`: profiles from the training logs, the comparison
     figure on a test log of the split, a smoke-sized predictor timing)."""
 
     def params(wildcards):
@@ -70,12 +70,12 @@ rule write_split_description:
         split=split_json,
         dataset=folder_of("description", "input"),
     shell:
-        "python -m mixedplatoon.splits write --dataset {params.dataset} --split {params.split:q}"
+        "python -m mixedplatoon.data.splits write --dataset {params.dataset} --split {params.split:q}"
         " --out {output.description} 2>&1 | tee {log}"
 
 
 # One job per variant and split identifies its ARX and trains its GP models in one process
-# (`python -m mixedplatoon.gp --identify-params ...`): a split's work is seconds, and two
+# (`python -m mixedplatoon.models.gp --identify-params ...`): a split's work is seconds, and two
 # processes would each pay the start-up of Python and its libraries. Each stage still writes its
 # own folder and manifest, as the main run's stages do.
 rule fit_split_models:
@@ -114,7 +114,7 @@ rule fit_split_models:
         fig_dir=folder_of("figures"),
         out_dir=folder_of("gp_manifest"),
     shell:
-        "python -m mixedplatoon.gp --dataset {params.dataset} --description {input.description}"
+        "python -m mixedplatoon.models.gp --dataset {params.dataset} --description {input.description}"
         " --identify-params {params.identify:q} --fig-dir {params.fig_dir}"
         " --arx {output.arx} --params {params.gp:q} {params.gp_inputs}"
         " --out-dir {params.out_dir} 2>&1 | tee {log}"
@@ -161,7 +161,7 @@ rule evaluate_split_models:
         fig_dir=folder_of("figures"),
         manifest_dir=folder_of("manifest"),
     shell:
-        "rm -rf {params.fig_dir} && python -m mixedplatoon.evaluate --dataset {params.dataset}"
+        "rm -rf {params.fig_dir} && python -m mixedplatoon.models.evaluate --dataset {params.dataset}"
         " --description {input.description} --arx {input.arx} --arx-rmse {input.arx_rmse}"
         " --gp-exact {input.gp_exact} --gp-sparse {input.gp_sparse} --params {params.json:q}"
         " --car-following {input.car_following} --idm-gp {input.idm_gp}"
@@ -195,7 +195,7 @@ rule tabulate_generalisation:
         split_dir=folder_of("manifest"),
         fig_dir=folder_of("figures"),
     shell:
-        "python -m mixedplatoon.generalisation --splits {params.splits:q}"
+        "python -m mixedplatoon.studies.generalisation --splits {params.splits:q}"
         " --dataset {params.dataset} --paper-rmse {input.paper}"
         " --paper-profiles-from {params.profiles_from} --split-dir {params.split_dir}"
         " --out {output.table} --fig-dir {params.fig_dir} 2>&1 | tee {log}"

@@ -50,7 +50,7 @@ rule train_gp_models:
         dataset=folder_of("data", "input"),
         out_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.gp --dataset {params.dataset} --arx {input.arx}"
+        "python -m mixedplatoon.models.gp --dataset {params.dataset} --arx {input.arx}"
         " --params {params.json:q} {params.calibration} --out-dir {params.out_dir}"
         " 2>&1 | tee {log}"
 

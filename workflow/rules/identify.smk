@@ -25,7 +25,7 @@ rule identify_driver_model:
         out_dir=folder_of("manifest"),
         fig_dir=folder_of("figures"),
     shell:
-        "python -m mixedplatoon.identify --dataset {params.dataset} --params {params.json:q}"
+        "python -m mixedplatoon.models.identify --dataset {params.dataset} --params {params.json:q}"
         " --out-dir {params.out_dir} --fig-dir {params.fig_dir} 2>&1 | tee {log}"
 
 

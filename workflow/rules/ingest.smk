@@ -23,7 +23,7 @@ if DATASET["source"] == "g1_mat":
         run:
             source = f"--source {config['raw_mat']!r}" if config.get("raw_mat") else ""
             shell(
-                "python -m mixedplatoon.ingest fetch --out {output} --sha256 {params.sha256}"
+                "python -m mixedplatoon.data.ingest fetch --out {output} --sha256 {params.sha256}"
                 " {source} --url {params.url} 2>&1 | tee {log}"
             )
 
@@ -47,6 +47,6 @@ if DATASET["source"] == "g1_mat":
             sample_limits=json.dumps(DATASET.get("sample_limits", {}), sort_keys=True),
             out_dir=folder_of(0),
         shell:
-            "python -m mixedplatoon.ingest convert --mat {input.mat} --out-dir {params.out_dir}"
+            "python -m mixedplatoon.data.ingest convert --mat {input.mat} --out-dir {params.out_dir}"
             " --name {params.name} --train {params.train} --test {params.test}"
             " --sample-limits {params.sample_limits:q} 2>&1 | tee {log}"

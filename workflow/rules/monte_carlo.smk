@@ -1,7 +1,7 @@
 # Monte Carlo safety (issue 10): does the GP-MPC's chance constraint (eq. 17g) deliver what it
 # promises when the human is random? Per variant: each random human's data once (the plant
 # GP's std table, or the test logs' residual sequences), then per cell (scenario, controller,
-# human, p_def; mixedplatoon.monte_carlo.configured_cells) its seeds in batches, one job each
+# human, p_def; mixedplatoon.studies.monte_carlo.configured_cells) its seeds in batches, one job each
 # (single-threaded, so the DAG fans out over cores or cluster nodes), and one collection:
 # tables/safety.csv, the per-cell run files, safety/throughput.json, safety/findings.json (what
 # the summary says of the table) and the figures. The config block `monte_carlo` is checked
@@ -10,8 +10,8 @@
 
 import dataclasses
 
-from mixedplatoon.layout import BATCH_FILES, HUMAN_DATA, HUMAN_INFO, MANIFEST
-from mixedplatoon.mc_cells import (
+from mixedplatoon.core.layout import BATCH_FILES, HUMAN_DATA, HUMAN_INFO, MANIFEST
+from mixedplatoon.studies.mc_cells import (
     CELL_NAME,
     CONTROLLER_SPLIT,
     GP_HUMANS,
@@ -24,8 +24,8 @@ from mixedplatoon.mc_cells import (
     other_driver,
     run_preset,
 )
-from mixedplatoon.contract import CONFORMAL_CONTROLLERS
-from mixedplatoon.simulation import LOOP_KEYS
+from mixedplatoon.core.contract import CONFORMAL_CONTROLLERS
+from mixedplatoon.sim.simulation import LOOP_KEYS
 
 MC = config["monte_carlo"]
 check_config(config, DATASET_DIR, SPLIT_NAMES)
@@ -117,7 +117,7 @@ rule prepare_safety_human:
         options=mc_prepare_options,
         out_dir=folder_of("manifest"),
     shell:
-        "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo prepare"
+        "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.studies.monte_carlo prepare"
         " --human {params.human:q} {params.options} --out-dir {params.out_dir} 2>&1 | tee {log}"
 
 
@@ -197,7 +197,7 @@ rule simulate_safety_batch:
         options=mc_batch_options,
         out_dir=folder_of("manifest"),
     shell:
-        "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.monte_carlo batch"
+        "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python -m mixedplatoon.studies.monte_carlo batch"
         " --controller {wildcards.mc_controller} --p-def {wildcards.mc_p_def}"
         " --arx {input.arx} --plant-arx {input.plant_arx} --human-data {input.human_data}"
         " {params.options} --params {params.control:q} --human {params.human:q}"
@@ -246,7 +246,7 @@ rule tabulate_safety:
         safety_dir=folder_of("manifest"),
         fig_dir=folder_of("figures"),
     shell:
-        "python -m mixedplatoon.safety --cells {params.cells:q} --headline {params.headline:q}"
+        "python -m mixedplatoon.studies.safety --cells {params.cells:q} --headline {params.headline:q}"
         " --batch-size {params.batch_size} --base-seed {params.base_seed}"
         " --safety-dir {params.safety_dir} --gap-m {params.gap_m} --out {output.table}"
         " --fig-dir {params.fig_dir} --inputs {input.humans} 2>&1 | tee {log}"

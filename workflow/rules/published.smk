@@ -4,7 +4,7 @@
 # pipeline's run of the same scenario with them step by step. Only for the variants whose
 # `published.enabled` is true.
 
-from mixedplatoon.contract import PUBLISHED_CONTROLLERS
+from mixedplatoon.core.contract import PUBLISHED_CONTROLLERS
 
 PUBLISHED_RUNS = config["published_runs"]
 # The runs are the project's, whatever the preset or dataset: their logs under results/ itself.
@@ -42,7 +42,7 @@ rule fetch_published_run:
         folder = config.get("published_dir")
         source = f"--source {str(Path(folder) / entry['file'])!r}" if folder else ""
         shell(
-            "python -m mixedplatoon.ingest fetch --out {output} --sha256 {params.sha256}"
+            "python -m mixedplatoon.data.ingest fetch --out {output} --sha256 {params.sha256}"
             " {source} --url {params.url} 2>&1 | tee {log}"
         )
 
@@ -74,7 +74,7 @@ rule calibrate_plant_gp:
         sha256=" ".join(run["sha256"] for run in PUBLISHED_RUNS.values()),
         dataset=folder_of("data", "input"),
     shell:
-        "python -m mixedplatoon.calibrate_plant --runs {params.runs} --sha256 {params.sha256}"
+        "python -m mixedplatoon.studies.calibrate_plant --runs {params.runs} --sha256 {params.sha256}"
         " --dataset {params.dataset} --arx {input.arx} --gp-params {params.gp:q}"
         " --params {params.json:q} --out {output.calibration} 2>&1 | tee {log}"
 
@@ -120,7 +120,7 @@ rule compare_published_runs:
         fig_dir=folder_of("figures"),
         manifest_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.published_comparison --run-dir {params.run_dir}"
+        "python -m mixedplatoon.studies.published_comparison --run-dir {params.run_dir}"
         " --published {params.runs} --sha256 {params.sha256} --params {params.json:q}"
         " --gap-m {params.gap_m} --out {output.table} --fig-dir {params.fig_dir}"
         " --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"

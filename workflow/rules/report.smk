@@ -1,7 +1,7 @@
 # Report: artifact checks against the contract and the bands of workflow/expected.yaml, then
 # results/summary.md beside the paper's numbers. Included last: it reads every other stage's
 # final targets. The checks never stop the run (the summary opens with their verdict, and the
-# run ends with it: onsuccess below); the gate is `python -m mixedplatoon.checks --strict`.
+# run ends with it: onsuccess below); the gate is `python -m mixedplatoon.report.checks --strict`.
 # The HTML report: snakemake --report results/report.html
 
 STAGE_TARGETS = list(FINAL_TARGETS)
@@ -35,7 +35,7 @@ rule check_artifacts:
         config=checked_config_json,
         results=folder_of(0),
     shell:
-        "python -m mixedplatoon.checks --results {params.results} --config-json {params.config:q}"
+        "python -m mixedplatoon.report.checks --results {params.results} --config-json {params.config:q}"
         " --expected {input.expected} --out {output} 2>&1 | tee {log}"
 
 
@@ -44,7 +44,7 @@ rule write_summary:
         targets=STAGE_TARGETS,
         checks=RES.checks_json,
         expected="workflow/expected.yaml",
-        code=module_files("report"),
+        code=module_files("summary"),
     output:
         report(
             RES.summary_md,
@@ -62,14 +62,14 @@ rule write_summary:
         config=checked_config_json,
         results=folder_of(0),
     shell:
-        "python -m mixedplatoon.report --results {params.results} --config-json {params.config:q}"
+        "python -m mixedplatoon.report.summary --results {params.results} --config-json {params.config:q}"
         " --expected {input.expected} --checks {input.checks} --out {output} 2>&1 | tee {log}"
 
 
 SUMMARY_TARGETS = [RES.checks_json, RES.summary_md]
 
 
-# What the DAG builds, for `python -m mixedplatoon.provenance verify`: a deleted result that no
+# What the DAG builds, for `python -m mixedplatoon.core.provenance verify`: a deleted result that no
 # remaining manifest mentions (a whole Monte Carlo batch folder, say) is then still found.
 rule list_expected_outputs:
     output:
@@ -82,7 +82,7 @@ rule list_expected_outputs:
     params:
         outputs=lambda wildcards: sorted(map(str, STAGE_TARGETS + SUMMARY_TARGETS)),
     run:
-        from mixedplatoon.provenance import write_expected_outputs
+        from mixedplatoon.core.provenance import write_expected_outputs
 
         write_expected_outputs(output[0], params.outputs + [output[0]])
         Path(log[0]).write_text(f"{len(params.outputs) + 1} expected outputs\n")
@@ -99,7 +99,7 @@ def print_checks_verdict(path):
     except (OSError, ValueError):
         print(
             f"\nArtifact checks: {path} is missing or unreadable; run "
-            "python -m mixedplatoon.checks --strict"
+            "python -m mixedplatoon.report.checks --strict"
         )
         return
     bands = checks["bands"]
@@ -118,7 +118,7 @@ def print_checks_verdict(path):
     for problem in checks["contract_problems"]:
         print(f"  contract: {problem}")
     print(
-        f"Summary: {Path(path).parent}/summary.md; the gate: python -m mixedplatoon.checks "
+        f"Summary: {Path(path).parent}/summary.md; the gate: python -m mixedplatoon.report.checks "
         "--strict"
     )
 

@@ -22,7 +22,7 @@ rule analyse_controller_scaling:
         fig_dir=folder_of("figures"),
         manifest_dir=folder_of("manifest"),
     shell:
-        "python -m mixedplatoon.scaling --arx {input.arx} --gp-exact {input.gp_exact}"
+        "python -m mixedplatoon.studies.scaling --arx {input.arx} --gp-exact {input.gp_exact}"
         " --gp-sparse {input.gp_sparse} --params {params.json:q} --out {output.table}"
         " --fig-dir {params.fig_dir} --manifest-dir {params.manifest_dir} 2>&1 | tee {log}"
 

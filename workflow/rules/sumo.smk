@@ -24,7 +24,7 @@ rule check_sumo_idm:
         ),
         sumo=json.dumps(config["sumo"], sort_keys=True),
     shell:
-        "python -m mixedplatoon.sumo_check --trace {input.trace}"
+        "python -m mixedplatoon.studies.sumo_check --trace {input.trace}"
         " --car-following {input.car_following} --params {params.control:q}"
         " --sumo {params.sumo:q} --out {output.check} 2>&1 | tee {log}"
 

@@ -30,7 +30,7 @@ properties:
       source: {enum: [g1_mat, csv]}
       train: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
       test: {type: array, minItems: 1, items: {type: string, pattern: "^[^_]+_.+$"}}
-      sample_limits:                # mixedplatoon.logs.SampleLimits: what a plausible log is
+      sample_limits:                # mixedplatoon.data.logs.SampleLimits: what a plausible log is
         type: object
         properties:
           max_median_s: {type: number, exclusiveMinimum: 0}
@@ -38,7 +38,7 @@ properties:
         additionalProperties: false
     additionalProperties: false
   splits:
-    description: per dataset name, split name -> train and test log ids (mixedplatoon.splits)
+    description: per dataset name, split name -> train and test log ids (mixedplatoon.data.splits)
     type: [object, "null"]
     propertyNames: {pattern: "^[A-Za-z0-9_.-]+$"}
     additionalProperties:
@@ -98,11 +98,11 @@ properties:
     additionalProperties: {type: object}
 additionalProperties: false
 $defs:
-  solver_name:                      # mixedplatoon.mpc_problem.SOLVERS
+  solver_name:                      # mixedplatoon.control.mpc_problem.SOLVERS
     enum: [qpoases, osqp, hpipm, daqp, proxqp, highs, qrqp, piqp, fatrop, ipopt, piqp_native,
            dual_active_set]
   monte_carlo:
-    description: Monte Carlo safety (mixedplatoon.monte_carlo; parse-time checks in monte_carlo.smk)
+    description: Monte Carlo safety (mixedplatoon.studies.monte_carlo; parse-time checks in monte_carlo.smk)
     type: object
     required: [runs, run_presets, batch_size, base_seed, scenarios, headline, p_def_sweep, humans]
     properties:
@@ -185,7 +185,7 @@ $defs:
             additionalProperties: false
     additionalProperties: false
   sumo:
-    description: SUMO as the simulated human (mixedplatoon.sumo_human; docs/sumo.md)
+    description: SUMO as the simulated human (mixedplatoon.sim.sumo_human; docs/sumo.md)
     type: object
     required: [road_length_m, speed_limit_mps, leader_length_m, emergency_decel_mps2, check]
     properties:
@@ -256,7 +256,7 @@ $defs:
             items: {$ref: "#/$defs/tf"}
     additionalProperties: false
   scoring:
-    description: which samples score a model and train the GP (mixedplatoon.scoring)
+    description: which samples score a model and train the GP (mixedplatoon.models.scoring)
     enum: [pipeline, published]
   gp_relative_pair:
     type: array
@@ -312,7 +312,7 @@ $defs:
         additionalProperties: false
     additionalProperties: false
   cf_box: {type: array, minItems: 2, maxItems: 2, items: {type: number}}
-  car_following:                    # mixedplatoon.car_following_fit.CarFollowingSettings
+  car_following:                    # mixedplatoon.models.car_following_fit.CarFollowingSettings
     type: object
     required: [vehicle_length_m, min_gap_m, max_nfev, idm, gipps]
     properties:
@@ -357,7 +357,7 @@ $defs:
           warmup_calls: {type: integer, minimum: 0}
           rounds: {type: integer, minimum: 1}
           seed: {type: integer, minimum: 0}
-          paths:                    # mixedplatoon.evaluate.TIMING_PATHS
+          paths:                    # mixedplatoon.models.evaluate.TIMING_PATHS
             type: array
             minItems: 1
             uniqueItems: true
@@ -491,7 +491,7 @@ $defs:
         minItems: 1
         items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
       reference_profile:
-        description: a pinned speed profile (mixedplatoon.profiles), linear between samples
+        description: a pinned speed profile (mixedplatoon.data.profiles), linear between samples
         type: object
         required: [file, sha256, units]
         properties:

@@ -172,8 +172,10 @@ bands:
     for_each: {scenario: "@scenarios", controller: [nominal, gpmpc]}
     metric: "tables/closed_loop.csv[scenario={scenario},controller={controller}]:failed_steps"
     eq: 0
+  # A ratio of two step times is only fair when the runs went side by side (in lockstep): with a
+  # SUMO human (one libsumo simulation per process) the controllers run one after the other.
   - name: GP-MPC mean step at most 1.10x the nominal MPC's in {scenario}
-    for_each: {scenario: "@scenarios"}
+    for_each: {scenario: "@model_scenarios"}
     metric: "tables/closed_loop.csv[scenario={scenario},controller=gpmpc]:mean_step_s"
     max_metric: "tables/closed_loop.csv[scenario={scenario},controller=nominal]:mean_step_s"
     factor: 1.10

@@ -1,6 +1,6 @@
 """A missed band never withholds results: the pipeline writes the summary and exits 0, the
 summary and the run's last lines show the miss, and only the gate
-(``python -m mixedplatoon.report.checks --strict``) exits non-zero.
+(``python -m mixedplatoon.checks --strict``) exits non-zero.
 
 Runs the two report rules for real on a copy of the project whose other outputs are
 placeholders (``tests/test_workflow.py``'s completed copy): every artifact is unreadable, so

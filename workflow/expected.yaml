@@ -9,7 +9,7 @@
 # config; @model_scenarios: the scenarios without a SUMO `human`); `except: {name: [values]}`
 # leaves those values out. Band kinds: max / min (a number), target + rel_tol or abs_tol (a
 # number or @paper.x.y), max_metric / min_metric (another metric, times `factor`), eq (a number).
-# severity: fail (default) fails the gate (python -m mixedplatoon.report.checks --strict, which CI runs);
+# severity: fail (default) fails the gate (python -m mixedplatoon.checks --strict, which CI runs);
 # warn is reported only. No band is an absolute time: a timing band is a ratio of two figures
 # measured in the same job (GP-MPC over nominal step, one solver over another on the same
 # problems, N = 30 over N = 6), or a figure in machine-speed kernels (mixedplatoon.core.speed_index:

@@ -1,7 +1,7 @@
 # Report: artifact checks against the contract and the bands of workflow/expected.yaml, then
 # results/summary.md beside the paper's numbers. Included last: it reads every other stage's
 # final targets. The checks never stop the run (the summary opens with their verdict, and the
-# run ends with it: onsuccess below); the gate is `python -m mixedplatoon.report.checks --strict`.
+# run ends with it: onsuccess below); the gate is `python -m mixedplatoon.checks --strict`.
 # The HTML report: snakemake --report results/report.html
 
 STAGE_TARGETS = list(FINAL_TARGETS)
@@ -99,7 +99,7 @@ def print_checks_verdict(path):
     except (OSError, ValueError):
         print(
             f"\nArtifact checks: {path} is missing or unreadable; run "
-            "python -m mixedplatoon.report.checks --strict"
+            "python -m mixedplatoon.checks --strict"
         )
         return
     bands = checks["bands"]

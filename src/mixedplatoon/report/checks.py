@@ -11,7 +11,7 @@ Command line (Snakemake rule ``check_artifacts``)::
 The contract is DESIGN.md section 3 (paths, columns, types, ranges); the bands are in
 ``workflow/expected.yaml``. A miss prints the metric, the value and the band. In the pipeline
 the command always exits 0: a missed band never withholds the summary, which opens with the
-verdict. The gate is ``python -m mixedplatoon.report.checks --strict`` (run from the project root,
+verdict. The gate is ``python -m mixedplatoon.checks --strict`` (run from the project root,
 on the artifacts present): it exits 1 when any contract problem or any band of severity ``fail``
 is missed.
 """

@@ -61,7 +61,7 @@ def checks_section(checks: Mapping[str, Any] | None) -> str:
              f"{len(bands) - len(missed) - len(warned)} met, {len(missed)} missed, "
              f"{len(warned)} warnings; {len(checks['contract_problems'])} contract problems "
              "(bands and tolerances: `workflow/expected.yaml`; the gate: "
-             "`python -m mixedplatoon.report.checks --strict`).", ""]
+             "`python -m mixedplatoon.checks --strict`).", ""]
     for b in missed + warned:
         value = "n/a" if b["value"] is None else fmt(b["value"])
         lines.append(f"- {'MISSED' if b in missed else 'warning'} [{b['variant']}] {b['name']}: "

@@ -2,6 +2,7 @@
 
 import ast
 import copy
+import functools
 import json
 from pathlib import Path
 
@@ -84,10 +85,12 @@ def stage_params_json(stage):
     )
 
 
+@functools.cache
 def package_imports(name):
     """The package modules that module ``name`` imports, at any depth of its code (lazy imports
     inside functions included), read from its source: their names (the last part of
-    ``mixedplatoon.<layer>.<module>``; ``__init__`` for the package's own, its version)."""
+    ``mixedplatoon.<layer>.<module>``; ``__init__`` for the package's own, its version). Each
+    module is read once a parse: 28 rules ask for about 600 modules' imports."""
     tree = ast.parse(PACKAGE_MODULES[name].read_text())
     found = set()  # dotted paths mixedplatoon.<layer>.<module>
     for node in ast.walk(tree):
@@ -100,7 +103,7 @@ def package_imports(name):
     names = {p[2] for p in parts if p[0] == "mixedplatoon" and len(p) == 3}
     if "mixedplatoon.__version__" in found:
         names.add("__init__")
-    return names & PACKAGE_MODULES.keys()
+    return frozenset(names & PACKAGE_MODULES.keys())
 
 
 #: Module name -> its source file, in the layers' folders (a name is unique across them:

@@ -28,6 +28,7 @@ from mixedplatoon.mpc import (
 from mixedplatoon.mpc_records import FALLBACK_STATUSES
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.simulation import (
+    ClosedLoop,
     LoopSettings,
     PlatoonLanes,
     closed_loop_steps,
@@ -173,6 +174,81 @@ def test_states_follow_the_double_integrator_and_the_plant(gps):
     final = meta["final_state"]
     assert final["p_av"][0] == pytest.approx(frame["p_av1"].iloc[-1] + T * frame["v_av1"].iloc[-1])
     assert final["p_hv"] == pytest.approx(frame["p_hv"].iloc[-1] + T * frame["v_hv"].iloc[-1])
+
+
+@pytest.mark.parametrize(("delay", "preview"), [(0, False), (1, True)])
+def test_the_step_is_measure_solve_apply_advance(gps, delay, preview):
+    """simulate()'s run (ClosedLoop.step, one lane) is, to the bit, the closed loop spelled out:
+    per step the measurement measurement() defines, MpcController.solve with the previous
+    plan's GP terms and warm start (after one warm-up solve on the initial state), its first
+    acceleration into the double integrators (eq. 9), the HV's plant advanced on the last AV's
+    velocity and the HV gap at k."""
+    exact, sparse = gps
+    sc = Scenario.from_config("r", {**SCENARIO, "initial_velocities_mps": [3.0, 4.0, 5.0]})
+    s = MpcSettings.from_params(CONTROL)
+    loop = LoopSettings(delay, preview, 0.0)
+    human = ArxGpHuman(ARX, exact, 0.0)
+    c = MpcController.for_predictor(s, ARX, 2, sparse)
+    got = simulate(sc, c, human, loop, seed=3)
+    c.reset_solver()
+    K, T = len(got.status), s.dt_s
+    t_s = T * np.arange(K + 1)
+    p_av, v_av = np.full((K + 1, 2), np.nan), np.full((K + 1, 2), np.nan)
+    p_hv, v_hv, a_av = np.full(K + 1, np.nan), np.full(K + 1, np.nan), np.full((K + 1, 2), np.nan)
+    p_av[0], v_av[0], p_hv[0], v_hv[0] = sc.p0_av_m, sc.v0_av_mps, sc.p0_hv_m, sc.v0_hv_mps
+    plant = human.start(sc.v0_hv_mps, sc.v0_av_mps[-1], np.random.default_rng(3))
+    c.solve(measurement(0, sc, s, loop, t_s, p_av, v_av, p_hv, v_hv), None, None)
+    previous, status = None, []
+    for k in range(K):
+        meas = measurement(k, sc, s, loop, t_s, p_av, v_av, p_hv, v_hv)
+        plan = c.solve(meas, None if previous is None else previous.gp_next, previous)
+        previous, a_av[k] = plan, plan.first_acceleration
+        status.append(plan.status)
+        v_av[k + 1] = v_av[k] + T * a_av[k]
+        p_av[k + 1] = p_av[k] + T * v_av[k]
+        p_hv[k + 1] = p_hv[k] + T * v_hv[k]
+        v_hv[k + 1] = plant.advance(float(v_av[k, -1]), float(p_av[k, -1] - p_hv[k]))
+    for name, want in [("p_av_m", p_av), ("v_av_mps", v_av), ("a_av_mps2", a_av),
+                       ("p_hv_m", p_hv), ("v_hv_mps", v_hv)]:
+        np.testing.assert_array_equal(getattr(got, name), want, err_msg=name)
+    assert list(got.status) == status
+
+
+def test_every_recorder_sees_every_step_between_plan_and_advance(gps):
+    """ClosedLoop.step tells each recorder of step k once, in order, after the controller's
+    plans (the accelerations it then applies) and before the plant's advance (the states at
+    k + 1 not yet written); the traced loop hands its extra recorders every step too."""
+    exact, sparse = gps
+    sc = Scenario.from_config("r", SCENARIO)
+    loop = LoopSettings.from_params(CONTROL)
+    c = MpcController.for_predictor(MpcSettings.from_params(CONTROL), ARX, 2, sparse)
+
+    class Spy:
+        def __init__(self):
+            self.seen = []
+
+        def record(self, k, run):
+            a = run.lanes.first_acceleration.copy()
+            assert np.array_equal(a[0], run.lanes.plan(0).first_acceleration)
+            self.seen.append((k, a, run.state.p_av[k + 1].copy()))
+
+    run = ClosedLoop(sc, c, loop, 2)
+    run.start(ArxGpHuman(ARX, exact, 0.0), [None, None])
+    run.state.p_av.fill(np.nan)
+    run.state.start()
+    spies = (Spy(), Spy())
+    for k in range(run.K):
+        run.step(k, spies)
+    for spy in spies:
+        assert [k for k, _, _ in spy.seen] == list(range(run.K))
+        for k, a, p_next in spy.seen:
+            np.testing.assert_array_equal(run.state.a_av[k], a)
+            assert np.all(np.isnan(p_next)), k
+    traced = Spy()
+    trace = simulate(sc, c, ArxGpHuman(ARX, exact, 0.0), loop, recorders=(traced,))
+    assert [k for k, _, _ in traced.seen] == list(range(len(trace.status)))
+    np.testing.assert_array_equal(np.stack([a[0] for _, a, _ in traced.seen]),
+                                  trace.a_av_mps2[:-1])
 
 
 def test_lockstep_gives_the_same_runs_as_separate_ones(gps):

@@ -24,12 +24,12 @@ from mixedplatoon.human import (
     ResidualReplayHuman,
 )
 from mixedplatoon.mc_cells import configured_cells
-from mixedplatoon.mc_loop import LeanLoop, parse_step_ranges, run_seeds, step_ranges
+from mixedplatoon.mc_loop import LeanCounts, LeanLoop, parse_step_ranges, run_seeds, step_ranges
 from mixedplatoon.metrics import summarise
 from mixedplatoon.mpc import MpcController, MpcSettings
 from mixedplatoon.mpc_records import FALLBACK_STATUSES
 from mixedplatoon.platoon import Scenario
-from mixedplatoon.simulation import LoopSettings, simulate
+from mixedplatoon.simulation import ClosedLoop, LoopSettings, TraceRecorder, simulate
 from test_mpc import ARX, CONTROL, synthetic_gp
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,11 +166,14 @@ def test_lean_loop_runs_are_the_closed_loop_runs(gps, overrides):
     {"solver_options": {"daqp": {"daqp": {"iter_limit": 30}}}},    # some solves fail
     {"feasibility_tol": -1.0},                 # every plan off its bounds: every step falls back
 ])
-def test_runs_stepped_together_are_the_runs_alone(gps, grid, overrides):
-    """The Monte Carlo's lanes (one solver for the problems of every lane, the plans rolled out
-    in one mapped call, the plants' arithmetic on all lanes at once) give, lane by lane and to
-    the bit, the closed loop that simulate() runs alone (MpcController.solve per step, one
-    plant), also where solves fail or plans fall back (those lanes go to solve())."""
+def test_one_step_with_both_recorders_is_the_run_alone(gps, grid, overrides):
+    """The closed loop's one step (ClosedLoop.step) of three lanes stepped together (one solver
+    for the problems of every lane, the plans rolled out in one mapped call, the plants'
+    arithmetic on all lanes at once), seen by both recorders at once, the trace's of every lane
+    and the Monte Carlo's lean counts: each lane's trace is, to the bit (step times aside), the
+    run simulate() makes alone (one lane, MpcController.solve per step), and the lean counts
+    are its fallbacks and HV-slack steps, also where solves fail or plans fall back (those
+    lanes go to solve())."""
     sc = Scenario.from_config("t", SCENARIO)
     loop = LoopSettings.from_params({**CONTROL, **overrides})
     seeds = [4, 11, 5]
@@ -179,20 +182,41 @@ def test_runs_stepped_together_are_the_runs_alone(gps, grid, overrides):
     failed = 0
     for human in humans:
         for c in controllers(gps, **overrides).values():
-            lean = LeanLoop(sc, c, loop, lanes=len(seeds))
-            rows = lean.run_lanes(human, seeds)
+            run = ClosedLoop(sc, c, loop, len(seeds))
+            run.start(human, [np.random.default_rng(seed) for seed in seeds])
+            counts = LeanCounts(len(seeds), c.settings.feasibility_tol)
+            traces = [TraceRecorder(run.K, lane) for lane in range(len(seeds))]
+            for k in range(run.K):
+                run.step(k, (counts, *traces))
             for lane, seed in enumerate(seeds):
-                alone, trace = simulate(sc, c, human, loop, seed=seed), lean.trace(lane)
-                for name, got, want in [("p_av", lean.last("p_av", lane), alone.p_av_m),
-                                        ("v_av", lean.last("v_av", lane), alone.v_av_mps),
-                                        ("a_av", lean.last("a_av", lane), alone.a_av_mps2[:-1]),
-                                        ("p_hv", trace["p_hv"], alone.p_hv_m),
-                                        ("v_hv", trace["v_hv"], alone.v_hv_mps)]:
-                    np.testing.assert_array_equal(got, want, err_msg=f"{name}, seed {seed}")
+                alone, trace = simulate(sc, c, human, loop, seed=seed), traces[lane]
+                got = trace.trace(run.state)
+                for name in ("p_av_m", "v_av_mps", "a_av_mps2", "p_hv_m", "v_hv_mps",
+                             "tightening_m", "slack_m", "status", "solver_status"):
+                    np.testing.assert_array_equal(getattr(got, name), getattr(alone, name),
+                                                  err_msg=f"{name}, seed {seed}")
+                assert np.all(np.isfinite(alone.step_s[:-1]))      # each solve timed
                 fallbacks = sum(s in FALLBACK_STATUSES for s in alone.status)
-                assert rows[lane]["failed_steps"] == fallbacks
+                assert counts.failed[lane] == fallbacks
+                slack = [p.hv_slack_m > c.settings.feasibility_tol for p in plans(sc, c, human,
+                                                                                 loop, seed)]
+                assert counts.hv_slack[lane] == sum(slack)
                 failed += fallbacks
     assert (failed > 0) == bool(overrides.get("solver_options") or "feasibility_tol" in overrides)
+
+
+def plans(sc, c, human, loop, seed):
+    """The plans of simulate()'s run of ``seed``, step by step (a recorder of them)."""
+    class Plans:
+        def __init__(self):
+            self.plans = []
+
+        def record(self, k, run):
+            self.plans.append(run.lanes.plan(0))
+
+    recorder = Plans()
+    simulate(sc, c, human, loop, seed=seed, recorders=(recorder,))
+    return recorder.plans
 
 
 @pytest.mark.parametrize("vecdot", [True, False])

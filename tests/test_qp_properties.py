@@ -27,7 +27,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mixedplatoon import qp_active_set, qp_active_set_iterations, qp_active_set_schur
-from mixedplatoon.bench_mpc import RecordingController
+from mixedplatoon.bench_mpc import ProblemRecorder
 from mixedplatoon.config import load_config, stage_params
 from mixedplatoon.human import ArxGpHuman
 from mixedplatoon.mpc import GpTerms, Measurement, MpcController, MpcSettings, checked_gp_function
@@ -830,10 +830,13 @@ def mpc_cells():
         loop = LoopSettings.from_params(p)
         arx = loop.loop_arx(ARX)
         controller = MpcController(settings_, arx, n_av, checked_gp_function(sparse, settings_))
-        recorder = RecordingController(controller, [])
+        recorder = ProblemRecorder()
         scenario = cell_scenario({**params["scaling"]["scenario"], "duration_s": 1.5}, n_av)
-        simulate(scenario, recorder, ArxGpHuman(arx, exact, loop.plant_v_hv_min_mps), loop)
-        cells[(n_av, horizon)] = (controller, recorder.steps)
+        simulate(scenario, controller, ArxGpHuman(arx, exact, loop.plant_v_hv_min_mps), loop,
+                 recorders=(recorder,))
+        # step 0's problem twice: the warm-up solve's (the same problem), as the states drawn
+        # from these steps were drawn when the recording held the warm-up too
+        cells[(n_av, horizon)] = (controller, [recorder.steps[0], *recorder.steps])
     return cells
 
 

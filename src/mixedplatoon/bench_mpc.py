@@ -49,7 +49,7 @@ from mixedplatoon.mpc import (
 )
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs, write_manifest
-from mixedplatoon.simulation import LoopSettings, simulate
+from mixedplatoon.simulation import ClosedLoop, LoopSettings, simulate
 from mixedplatoon.speed_index import measure
 
 
@@ -62,25 +62,17 @@ class Recorded:
     plan: Plan
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class RecordingController:
-    """An :class:`MpcController` that records every step it takes."""
+class ProblemRecorder:
+    """A one-lane closed loop's recorder (:class:`~mixedplatoon.simulation.StepRecorder`) of
+    every step's problem: what the controller was given (the measurement, the GP terms in use)
+    and its plan, in :attr:`steps`."""
 
-    inner: MpcController
-    steps: list
+    def __init__(self):
+        self.steps: list[Recorded] = []
 
-    @property
-    def settings(self) -> MpcSettings:
-        return self.inner.settings
-
-    @property
-    def n_av(self) -> int:
-        return self.inner.n_av
-
-    def solve(self, meas: Measurement, gp: GpTerms | None, previous: Plan | None) -> Plan:
-        plan = self.inner.solve(meas, gp, previous)
-        self.steps.append(Recorded(meas, self.inner.gp_terms_in_use(), plan))
-        return plan
+    def record(self, k: int, run: ClosedLoop) -> None:
+        self.steps.append(Recorded(run.state.measurement(k, 0),
+                                   run.lanes.controller.gp_terms_in_use(), run.lanes.plan(0)))
 
 
 def record_problems(params: Mapping[str, object], arx: ArxModel, exact_gp, gp_function,
@@ -88,10 +80,11 @@ def record_problems(params: Mapping[str, object], arx: ArxModel, exact_gp, gp_fu
     """The closed loop with the configured solver; its steps (the warm-up solve left out)."""
     loop = LoopSettings.from_params(params)
     settings = MpcSettings.from_params(params)
-    recorder = RecordingController(
-        MpcController(settings, arx, scenario.n_av, gp_function if use_gp else None), [])
-    simulate(scenario, recorder, ArxGpHuman(arx, exact_gp, loop.plant_v_hv_min_mps), loop)
-    return recorder.steps[1:]
+    controller = MpcController(settings, arx, scenario.n_av, gp_function if use_gp else None)
+    recorder = ProblemRecorder()
+    simulate(scenario, controller, ArxGpHuman(arx, exact_gp, loop.plant_v_hv_min_mps), loop,
+             recorders=(recorder,))
+    return recorder.steps
 
 
 def run_case(params: Mapping[str, object], benchmark: Mapping[str, object], solver: str,

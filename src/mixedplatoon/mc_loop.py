@@ -7,10 +7,12 @@ a row depends on its seed only: rerun it alone, or batch the seeds in any way, a
 the same. The nominal MPC and the GP-MPC face the same draws for a seed (common random
 numbers), and so do the cells of the p_def sweep.
 
-The loop (:class:`LeanLoop`) is :func:`mixedplatoon.simulation.closed_loop_steps` without the
-trace, for :data:`LANES` runs stepped together: the same measurements, the same plans (each
-lane's problem solved by the controller's solver, the plans rolled out together,
-:class:`~mixedplatoon.mpc_lanes.MpcLanes`), the same plant (its lanes,
+The loop (:class:`LeanLoop`) is the closed loop's one step
+(:meth:`mixedplatoon.simulation.ClosedLoop.step`, which the traced loop
+:func:`~mixedplatoon.simulation.closed_loop_steps` runs too) for :data:`LANES` runs stepped
+together, with a lean recorder (:class:`LeanCounts`) instead of the trace's: the same
+measurements, the same plans (each lane's problem solved by the controller's solver, the plans
+rolled out together, :class:`~mixedplatoon.mpc_lanes.MpcLanes`), the same plant (its lanes,
 :func:`~mixedplatoon.human.start_lanes`), on arrays allocated once per job, the runs' metrics
 taken from them at the end. Its runs are those of :func:`~mixedplatoon.simulation.simulate` to
 the bit, however many lanes (``tests/test_monte_carlo.py``).
@@ -18,7 +20,6 @@ the bit, however many lanes (``tests/test_monte_carlo.py``).
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from collections.abc import Sequence
@@ -29,13 +30,11 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.contract import SAFETY_RUN_COLUMNS
-from mixedplatoon.human import start_lanes
 from mixedplatoon.metrics import eq18_cost
 from mixedplatoon.mpc import STATELESS_SOLVERS, MpcController
-from mixedplatoon.mpc_lanes import MpcLanes
 from mixedplatoon.platoon import Scenario
 from mixedplatoon.provenance import atomic_outputs
-from mixedplatoon.simulation import LoopSettings, PlatoonLanes
+from mixedplatoon.simulation import ClosedLoop, LoopSettings, PlatoonLanes
 
 
 def step_ranges(steps: np.ndarray) -> str:
@@ -62,12 +61,28 @@ def parse_step_ranges(text: str) -> list[int]:
 LANES = 32
 
 
+class LeanCounts:
+    """The lean loop's recorder: per lane, the steps that fell back (``failed``) and those whose
+    plan needed HV-gap slack above ``feasibility_tol`` (``hv_slack``); the rest of a run's
+    metrics are read from its states after the last step (:meth:`LeanLoop.row`)."""
+
+    def __init__(self, n: int, feasibility_tol: float):
+        self.tol = feasibility_tol
+        self.failed = np.zeros(n, dtype=int)
+        self.hv_slack = np.zeros(n, dtype=int)
+
+    def record(self, k: int, run: ClosedLoop) -> None:
+        self.failed += run.lanes.failed
+        self.hv_slack += run.lanes.hv_slack_m > self.tol
+
+
 class LeanLoop:
     """One scenario's closed loop under one controller, prepared once for many runs.
 
-    :func:`~mixedplatoon.simulation.closed_loop_steps` without the trace, ``lanes`` runs at a
-    time: the same states (:class:`~mixedplatoon.simulation.PlatoonLanes`, one lane per run,
-    allocated once per number of lanes), the same plans (the controller steps the lanes,
+    The closed loop's step (:class:`~mixedplatoon.simulation.ClosedLoop`) with the lean
+    recorder (:class:`LeanCounts`), ``lanes`` runs at a time: the same states
+    (:class:`~mixedplatoon.simulation.PlatoonLanes`, one lane per run, allocated once per
+    number of lanes), the same plans (the controller steps the lanes,
     :class:`~mixedplatoon.mpc_lanes.MpcLanes`), the same plants (the human's lanes). Every operation
     on a lane's numbers is the one its run alone makes, so a row does not depend on the lanes
     beside it. With a solver that keeps state between solves
@@ -78,25 +93,18 @@ class LeanLoop:
 
     def __init__(self, scenario: Scenario, controller: MpcController, loop: LoopSettings,
                  lanes: int = LANES):
-        settings = controller.settings
-        if controller.n_av != scenario.n_av:
-            raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the "
-                             f"controller was built for {controller.n_av}")
         self.scenario, self.controller, self.loop = scenario, controller, loop
-        self.lanes = lanes if settings.solver in STATELESS_SOLVERS else 1
-        self._groups: dict[int, tuple[PlatoonLanes, MpcLanes]] = {}
-        one = self._group(1)[0]
+        self.lanes = lanes if controller.settings.solver in STATELESS_SOLVERS else 1
+        self._groups: dict[int, ClosedLoop] = {}
+        one = self._group(1).state
         self.K, self.M, self.pad, self.t_s = one.K, one.M, one.pad, one.t_s
         self.v_ref_trace = scenario.reference(self.t_s)[:self.K]
         self._last: PlatoonLanes | None = None
 
-    def _group(self, n: int) -> tuple[PlatoonLanes, MpcLanes]:
-        """The states and the controller's lanes of ``n`` runs stepped together."""
+    def _group(self, n: int) -> ClosedLoop:
+        """The closed loop of ``n`` runs stepped together (made once per ``n``)."""
         if n not in self._groups:
-            settings = self.controller.settings
-            arx = self.controller.arx if settings.free_run else None
-            self._groups[n] = (PlatoonLanes(self.scenario, settings, self.loop, n, arx),
-                               MpcLanes(self.controller, n))
+            self._groups[n] = ClosedLoop(self.scenario, self.controller, self.loop, n)
         return self._groups[n]
 
     def run(self, human, seed: int) -> dict[str, Any]:
@@ -116,25 +124,17 @@ class LeanLoop:
         with the human's draws from ``default_rng(seed)``: their rows."""
         if not 1 <= len(seeds) <= self.lanes:
             raise ValueError(f"{len(seeds)} runs together: expected 1 .. {self.lanes}")
-        state, lanes = self._group(len(seeds))
-        if not lanes.fast:
+        run = self._group(len(seeds))
+        if not run.lanes.fast:
             self.controller.reset_solver()
-        sc = self.scenario
-        plants = start_lanes(human, sc.v0_hv_mps, sc.v0_av_mps[-1],
-                             [np.random.default_rng(seed) for seed in seeds])
-        state.start()
-        lanes.start()
-        failed = np.zeros(len(seeds), dtype=int)
-        slack = np.zeros(len(seeds), dtype=int)
-        tol = self.controller.settings.feasibility_tol
-        for k in range(state.K):
-            lanes.step(state.measured(k), functools.partial(state.measurement, k))
-            failed += lanes.failed
-            slack += lanes.hv_slack_m > tol
-            state.advance(k, lanes.first_acceleration, plants)
-        self._last = state
-        return [self.row(seed, int(failed[lane]), state, lane, int(slack[lane]))
-                for lane, seed in enumerate(seeds)]
+        run.start(human, [np.random.default_rng(seed) for seed in seeds])
+        counts = LeanCounts(len(seeds), self.controller.settings.feasibility_tol)
+        recorders = (counts,)
+        for k in range(run.K):
+            run.step(k, recorders)
+        self._last = run.state
+        return [self.row(seed, int(counts.failed[lane]), run.state, lane,
+                         int(counts.hv_slack[lane])) for lane, seed in enumerate(seeds)]
 
     def row(self, seed: int, failed: int, state: PlatoonLanes, lane: int,
             hv_slack_steps: int = 0) -> dict[str, Any]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import casadi as ca
 import numpy as np
 
@@ -42,7 +44,10 @@ class MpcLanes:
     being stateless (:data:`STATELESS_SOLVERS`), its first attempt repeats the failed one
     exactly. Every lane thus gets the plan that :meth:`~MpcController.solve` gives its loop.
     With a solver that keeps state there is a single lane and every step is
-    :meth:`~MpcController.solve` (the caller resets the solver before each run).
+    :meth:`~MpcController.solve` (the caller resets the solver before each run); so it is for
+    every lane with ``alone`` (the traced closed loop's way, whose step time is the solve's).
+    Each lane's :meth:`~MpcController.solve` is timed (``time.perf_counter``, the call alone):
+    :attr:`solve_s` (s; NaN for a lane solved with the others).
 
     State: the lanes' parameters :attr:`theta` (lane, parameter), written by each
     :meth:`step` (the measurements it is given, the GP terms of each lane's previous plan);
@@ -52,9 +57,10 @@ class MpcLanes:
     HV gap shortfall (m; above ``feasibility_tol``: the HV constraint needed slack).
     """
 
-    def __init__(self, controller: MpcController, n: int):
+    def __init__(self, controller: MpcController, n: int, alone: bool = False):
         self.controller, self.n = controller, n
         self.fast = controller.settings.solver in STATELESS_SOLVERS
+        self.alone = alone or not self.fast
         if n < 1 or not (self.fast or n == 1):
             raise ValueError(f"{n} lanes for solver {controller.settings.solver!r}: expected 1 "
                              f"lane, or any number >= 1 for one of {STATELESS_SOLVERS} (a "
@@ -75,6 +81,7 @@ class MpcLanes:
         self.first_acceleration = np.zeros((n, controller.n_av))
         self.failed = np.zeros(n, dtype=bool)
         self.hv_slack_m = np.zeros(n)
+        self.solve_s = np.full(n, np.nan)
         self._k = 0
 
     def start(self) -> None:
@@ -96,28 +103,36 @@ class MpcLanes:
                            c.settings.horizon_steps, step.lam_x[lane].copy(),
                            step.lam_g[lane].copy())
 
-    def step(self, measured: tuple[np.ndarray, ...], measurement) -> None:
-        """One step of every lane: ``measured`` holds the fields of every lane's
-        :class:`Measurement` as arrays (lane first, in the order of the fields; broadcast over
-        the lanes where the same), and ``measurement(lane)`` gives one lane's, asked for only
-        when the lane goes to :meth:`MpcController.solve`."""
-        for view, values in zip(self._measured, measured):
-            view[...] = values
+    def step(self, k: int, states) -> None:
+        """Step k of every lane, measured in ``states`` (the loop's
+        :class:`~mixedplatoon.simulation.PlatoonLanes`): ``states.measured(k)`` holds the fields
+        of every lane's :class:`Measurement` as arrays (lane first, in the order of the fields;
+        broadcast over the lanes where the same), read unless every lane goes alone;
+        ``states.measurement(k, lane)`` gives one lane's, asked for only when the lane goes to
+        :meth:`MpcController.solve`."""
         step, previous = self._steps[self._k % 2], self._steps[(self._k + 1) % 2]
-        if self._gp is not None:
-            self._set_gp_terms(previous if self._k > 0 else None)
         step.solved = {}
-        alone = self._solve_lanes(step) if self.fast else range(self.n)
+        if self.alone:
+            alone = range(self.n)
+        else:
+            for view, values in zip(self._measured, states.measured(k)):
+                view[...] = values
+            if self._gp is not None:
+                self._set_gp_terms(previous if self._k > 0 else None)
+            alone = self._solve_lanes(step)
+            N = self.controller.settings.horizon_steps
+            self.first_acceleration[:] = step.rollout.args["a"].reshape(self.n, -1, N)[:, :, 0]
+            self.failed[:] = False
+            self.hv_slack_m[:] = step.rollout.res["hv_shortfall"][:, 0]
+            self.solve_s[:] = np.nan
         self._k += 1
+        solve = self.controller.solve
         for lane in alone:
-            before = self.plan(lane, previous=True)
-            step.solved[lane] = self.controller.solve(
-                measurement(lane), None if before is None else before.gp_next, before)
-        N = self.controller.settings.horizon_steps
-        self.first_acceleration[:] = step.rollout.args["a"].reshape(self.n, -1, N)[:, :, 0]
-        self.failed[:] = False
-        self.hv_slack_m[:] = step.rollout.res["hv_shortfall"][:, 0]
-        for lane, plan in step.solved.items():
+            meas, before = states.measurement(k, lane), self.plan(lane, previous=True)
+            started = time.perf_counter()
+            plan = solve(meas, None if before is None else before.gp_next, before)
+            self.solve_s[lane] = time.perf_counter() - started
+            step.solved[lane] = plan
             self.first_acceleration[lane] = plan.a_av_mps2[:, 0]
             self.failed[lane] = plan.failed
             self.hv_slack_m[lane] = plan.hv_slack_m

@@ -13,8 +13,13 @@ next step's GP parameters.
 
 The loop's states, the measurement (:func:`measurement` defines it; the loop reads it as
 views) and the step's dynamics are :class:`PlatoonLanes`, for one run or for many stepped
-together: the Monte Carlo's loop (:class:`mixedplatoon.mc_loop.LeanLoop`) is the same
-states under the controller's lanes.
+together. The step itself is written once, :meth:`ClosedLoop.step` (the measurement, the
+controller's plan for each lane, :class:`~mixedplatoon.mpc_lanes.MpcLanes`, the plant's
+advance); what a loop keeps of it is the recorders it passes in (:class:`StepRecorder`): the
+trace (:class:`TraceRecorder`, here, one lane, each step one timed
+:meth:`MpcController.solve`), the Monte Carlo's lean counts
+(:class:`mixedplatoon.mc_loop.LeanCounts`, many lanes), the solver benchmark's problems
+(:class:`mixedplatoon.bench_mpc.ProblemRecorder`).
 
 The trace has one row per step (the state at the step and the acceleration applied in it); the
 state after the last step (the final positions at t = duration) is :meth:`Trace.final_state`.
@@ -24,8 +29,8 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Protocol
 
 import numpy as np
 import pandas as pd
@@ -34,6 +39,7 @@ from mixedplatoon.arx import ARX_ORDER, ArxModel, rounded
 from mixedplatoon.human import HumanModel, PlantLanes, start_lanes
 from mixedplatoon.hv_predictor import FreeArx
 from mixedplatoon.mpc import Measurement, MpcController, MpcSettings
+from mixedplatoon.mpc_lanes import MpcLanes
 from mixedplatoon.platoon import Scenario
 
 LOOP_KEYS = ("hv_velocity_delay_steps", "reference_preview", "plant_v_hv_min_mps",
@@ -235,45 +241,116 @@ class PlatoonLanes:
         return np.ascontiguousarray(getattr(self, name)[:, lane])
 
 
-def closed_loop_steps(scenario: Scenario, controller: MpcController, human: HumanModel,
-                      loop: LoopSettings, rng: np.random.Generator) -> Iterator[int]:
-    """One closed loop as a generator: each ``next()`` runs step k; its return value (the
-    ``StopIteration.value``) is the :class:`Trace`. A failed step applies the fallback the
-    controller returns; the human's random draws come from ``rng``. :func:`simulate` runs one
-    loop, :func:`simulate_lockstep` several.
+class StepRecorder(Protocol):
+    """What a loop keeps of its steps: :meth:`ClosedLoop.step` calls :meth:`record` once per
+    step, after the controller's plans and before the plant's advance."""
+
+    def record(self, k: int, run: ClosedLoop) -> None:
+        """Step k of ``run``: its states up to sample k in ``run.state``, the step's plans in
+        ``run.lanes`` (:attr:`~mixedplatoon.mpc_lanes.MpcLanes.first_acceleration`, ...,
+        :meth:`~mixedplatoon.mpc_lanes.MpcLanes.plan`, the solves' times ``solve_s``)."""
+
+
+class ClosedLoop:
+    """``n`` closed-loop runs of one scenario under one controller, stepped together (lanes):
+    the loop's one step (:meth:`step`: the measurement, the controller's plan for each lane,
+    the plant's advance), whatever is kept of it (the recorders passed in). One run with its
+    trace (:func:`closed_loop_steps`, :class:`TraceRecorder`), many seeds with their metrics
+    (:class:`mixedplatoon.mc_loop.LeanLoop`), the solver benchmark's problems
+    (:func:`mixedplatoon.bench_mpc.record_problems`) are this loop.
+
+    The states are :attr:`state` (:class:`PlatoonLanes`, allocated once), the controller's
+    lanes :attr:`lanes` (:class:`~mixedplatoon.mpc_lanes.MpcLanes`; ``alone``: every lane's
+    step is one timed :meth:`MpcController.solve`, as the closed-loop stage times it), the
+    human plants those of the last :meth:`start`.
     """
-    settings = controller.settings
-    if controller.n_av != scenario.n_av:
-        raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the controller "
-                         f"was built for {controller.n_av}")
-    # the controller's ARX for the free-run predictor (a wrapper of a controller need not have it)
-    state = PlatoonLanes(scenario, settings, loop, 1, controller.arx if settings.free_run else None)
-    K = state.K
-    state.start()
-    plant = start_lanes(human, scenario.v0_hv_mps, scenario.v0_av_mps[-1], [rng])
-    tightening, slack = np.full(K + 1, np.nan), np.full(K + 1, np.nan)
-    step_s = np.full(K + 1, np.nan)
-    status, solver_status = [], []
-    # Warm-up solve on the initial state (first-call allocations; part of building).
-    controller.solve(state.measurement(0, 0), None, None)
-    previous = None
-    for k in range(K):
-        meas = state.measurement(k, 0)
-        started = time.perf_counter()
-        plan = controller.solve(meas, None if previous is None else previous.gp_next, previous)
-        step_s[k] = time.perf_counter() - started
-        previous = plan
-        tightening[k] = plan.tightening_m[-1]
-        slack[k] = plan.slack_m
-        status.append(plan.status)
-        solver_status.append(plan.solver_status)
-        state.advance(k, plan.first_acceleration[None, :], plant)
+
+    def __init__(self, scenario: Scenario, controller: MpcController, loop: LoopSettings,
+                 n: int, alone: bool = False):
+        settings = controller.settings
+        if controller.n_av != scenario.n_av:
+            raise ValueError(f"scenario {scenario.name!r} has {scenario.n_av} AVs, the "
+                             f"controller was built for {controller.n_av}")
+        self.scenario = scenario
+        self.state = PlatoonLanes(scenario, settings, loop, n,
+                                  controller.arx if settings.free_run else None)
+        self.lanes = MpcLanes(controller, n, alone)
+        self.K = self.state.K
+        self._plants: PlantLanes | None = None
+
+    def start(self, human: HumanModel, rngs: Sequence[np.random.Generator]) -> None:
+        """New runs, lane i's human drawing from ``rngs[i]``, from the scenario's initial
+        state, without previous plans."""
+        sc = self.scenario
+        self._plants = start_lanes(human, sc.v0_hv_mps, sc.v0_av_mps[-1], rngs)
+        self.state.start()
+        self.lanes.start()
+
+    def warm_up(self) -> None:
+        """The controller's step on the initial state, kept by no one (its first-call
+        allocations, part of building); the runs then start without previous plans."""
+        self.lanes.step(0, self.state)
+        self.lanes.start()
+
+    def step(self, k: int, recorders: Sequence[StepRecorder]) -> None:
+        """Step k of every lane: the measurement at k, the controller's plans, each of
+        ``recorders`` told, the first planned accelerations applied and the plants advanced."""
+        state, lanes = self.state, self.lanes
+        lanes.step(k, state)
+        for recorder in recorders:
+            recorder.record(k, self)
+        state.advance(k, lanes.first_acceleration, self._plants)
+
+
+class TraceRecorder:
+    """The trace of lane ``lane``: per step its plan's largest tightening (horizon end, m), gap
+    shortfall (m), statuses and the solve's time (s; NaN for a lane solved with others);
+    :meth:`trace` makes the :class:`Trace` after the last step."""
+
+    def __init__(self, steps: int, lane: int = 0):
+        self.lane = lane
+        self.tightening_m, self.slack_m = np.full(steps + 1, np.nan), np.full(steps + 1, np.nan)
+        self.step_s = np.full(steps + 1, np.nan)
+        self.status: list[str] = []
+        self.solver_status: list[str] = []
+
+    def record(self, k: int, run: ClosedLoop) -> None:
+        plan = run.lanes.plan(self.lane)
+        self.step_s[k] = run.lanes.solve_s[self.lane]
+        self.tightening_m[k] = plan.tightening_m[-1]
+        self.slack_m[k] = plan.slack_m
+        self.status.append(plan.status)
+        self.solver_status.append(plan.solver_status)
+
+    def trace(self, state: PlatoonLanes) -> Trace:
+        """The :class:`Trace` of the recorded lane of ``state``, after its last step."""
+        K, lane = state.K, self.lane
+        a_av = np.full((K + 1, state.M), np.nan)
+        a_av[:K] = state.lane("a_av", lane)
+        return Trace(state.t_s, state.scenario.reference(state.t_s), state.lane("p_av", lane),
+                     state.lane("v_av", lane), a_av, state.lane("p_hv", lane),
+                     state.lane("v_hv", lane), self.tightening_m, self.slack_m, self.step_s,
+                     tuple(self.status), tuple(self.solver_status))
+
+
+def closed_loop_steps(scenario: Scenario, controller: MpcController, human: HumanModel,
+                      loop: LoopSettings, rng: np.random.Generator,
+                      recorders: Sequence[StepRecorder] = ()) -> Iterator[int]:
+    """One closed loop as a generator: each ``next()`` runs step k (:meth:`ClosedLoop.step`,
+    one lane, each step one timed :meth:`MpcController.solve`); its return value (the
+    ``StopIteration.value``) is the :class:`Trace`. A failed step applies the fallback the
+    controller returns; the human's random draws come from ``rng``; ``recorders`` see every
+    step after the trace's. :func:`simulate` runs one loop, :func:`simulate_lockstep` several.
+    """
+    run = ClosedLoop(scenario, controller, loop, 1, alone=True)
+    run.start(human, [rng])
+    run.warm_up()
+    trace = TraceRecorder(run.K)
+    everyone = (trace, *recorders)
+    for k in range(run.K):
+        run.step(k, everyone)
         yield k
-    a_av = np.full((K + 1, state.M), np.nan)
-    a_av[:K] = state.lane("a_av", 0)
-    return Trace(state.t_s, scenario.reference(state.t_s), state.lane("p_av", 0),
-                 state.lane("v_av", 0), a_av, state.lane("p_hv", 0), state.lane("v_hv", 0),
-                 tightening, slack, step_s, tuple(status), tuple(solver_status))
+    return trace.trace(run.state)
 
 
 def simulate_lockstep(loops: Mapping[str, Iterator[int]]) -> dict[str, Trace]:
@@ -306,9 +383,12 @@ def simulate_lockstep(loops: Mapping[str, Iterator[int]]) -> dict[str, Trace]:
 
 
 def simulate(scenario: Scenario, controller: MpcController, human: HumanModel,
-             loop: LoopSettings, seed: int = 0) -> Trace:
-    """Run one scenario in closed loop with one controller; the human's draws from ``seed``."""
-    steps = closed_loop_steps(scenario, controller, human, loop, np.random.default_rng(seed))
+             loop: LoopSettings, seed: int = 0,
+             recorders: Sequence[StepRecorder] = ()) -> Trace:
+    """Run one scenario in closed loop with one controller; the human's draws from ``seed``;
+    ``recorders`` (:class:`StepRecorder`) see every step besides the trace's."""
+    steps = closed_loop_steps(scenario, controller, human, loop, np.random.default_rng(seed),
+                              recorders)
     return simulate_lockstep({"run": steps})["run"]
 
 

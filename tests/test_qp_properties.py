@@ -39,7 +39,7 @@ from mixedplatoon.control.qp_active_set import INFEASIBLE, SOLVED, DualActiveSet
 from mixedplatoon.core.config import load_config, stage_params
 from mixedplatoon.sim.human import ArxGpHuman
 from mixedplatoon.sim.simulation import LoopSettings, simulate
-from mixedplatoon.studies.bench_mpc import RecordingController
+from mixedplatoon.studies.bench_mpc import ProblemRecorder
 from mixedplatoon.studies.scaling import case_params, cell_scenario
 from test_mpc import ARX, synthetic_gp
 
@@ -837,10 +837,13 @@ def mpc_cells():
         loop = LoopSettings.from_params(p)
         arx = loop.loop_arx(ARX)
         controller = MpcController(settings_, arx, n_av, checked_gp_function(sparse, settings_))
-        recorder = RecordingController(controller, [])
+        recorder = ProblemRecorder()
         scenario = cell_scenario({**params["scaling"]["scenario"], "duration_s": 1.5}, n_av)
-        simulate(scenario, recorder, ArxGpHuman(arx, exact, loop.plant_v_hv_min_mps), loop)
-        cells[(n_av, horizon)] = (controller, recorder.steps)
+        simulate(scenario, controller, ArxGpHuman(arx, exact, loop.plant_v_hv_min_mps), loop,
+                 recorders=(recorder,))
+        # step 0's problem twice: the warm-up solve's (the same problem), as the states drawn
+        # from these steps were drawn when the recording held the warm-up too
+        cells[(n_av, horizon)] = (controller, [recorder.steps[0], *recorder.steps])
     return cells
 
 

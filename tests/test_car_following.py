@@ -23,7 +23,9 @@ from mixedplatoon.car_following_fit import (
     CarFollowingError,
     CarFollowingSettings,
     fit_model,
+    fit_models,
     read_car_following,
+    simulate,
     spacing_convention,
 )
 from mixedplatoon.config import load_config, stage_params
@@ -145,6 +147,68 @@ def test_a_fitted_idm_improves_on_its_start_and_recovers_the_parameters():
     assert fit["rmse_spacing_m"] < 1e-3 * run["start_rmse_spacing_m"]
     for name in ("time_headway_s", "s0_m"):
         assert fit["parameters"][name] == pytest.approx(getattr(truth, name), rel=1e-2)
+
+
+def test_simulated_idm_is_the_formula_step_by_step():
+    """The lean kernel of simulate_idm gives the very numbers of idm_acceleration's formula
+    stepped ballistically, lane by lane (a lane that brakes to a stop included)."""
+    rng = np.random.default_rng(3)
+    lanes, steps, dt = 5, 400, 0.1
+    v_lead = np.clip(10.0 + np.cumsum(rng.normal(0.0, 0.4, (steps, lanes)), axis=0), 0.0, None)
+    p_lead = 30.0 + np.cumsum(v_lead, axis=0) * dt
+    v_lead[:, 4], p_lead[:, 4] = 0.0, 60.0          # a fast follower behind a stopped leader
+    p = IdmParameters(*(rng.uniform(lo, hi, lanes) for lo, hi in
+                        ((20, 40), (0.5, 2), (1, 5), (0.5, 3), (0.5, 6))))
+    v0 = np.array([0.0, 5.0, 10.0, 20.0, 25.0])
+    trace = simulate_idm(p_lead, v_lead, 0.0, v0, p, dt, 4.5, 0.01)
+    pos, vel = np.zeros(lanes), v0.copy()
+    stopped = False
+    for i in range(steps - 1):
+        acc = idm_acceleration(vel, v_lead[i], np.maximum(p_lead[i] - pos - 4.5, 0.01), p)
+        new_v = vel + acc * dt
+        moved = np.where(new_v < 0.0, vel**2 / (2.0 * np.where(new_v < 0.0, -acc, 1.0)),
+                         vel * dt + 0.5 * acc * dt**2)
+        stopped |= bool((new_v < 0.0).any())
+        pos, vel = pos + moved, np.maximum(new_v, 0.0)
+        assert np.array_equal(trace.p_m[i + 1], pos) and np.array_equal(trace.v_mps[i + 1], vel)
+    assert stopped
+
+
+@pytest.mark.parametrize("model", ["idm", "gipps"])
+def test_fits_side_by_side_are_the_fits_one_by_one_alone(model):
+    """fit_models runs every start of every group in one simulation a round; each run's result
+    is bit for bit a plain least_squares on separately simulated residuals and Jacobian."""
+    from scipy.optimize import least_squares
+
+    truth = IdmParameters(v0_mps=25.0, time_headway_s=1.2, s0_m=3.0, a_max_mps2=1.5,
+                          b_comf_mps2=2.0)
+    base = settings(max_nfev=6)
+    groups = [[idm_log("1_AA", truth, 40.0), idm_log("2_AA", truth, 25.0)],
+              [idm_log("1_BB", truth, 30.0)]]
+    fits = fit_models(model, groups, base)
+    assert [fit["logs"] for fit in fits] == [["1_AA", "2_AA"], ["1_BB"]]
+    names = list(fits[0]["starts"][0]["fitted"])
+    low = np.array([base.bounds[model][n][0] for n in names])
+    span = np.array([base.bounds[model][n][1] for n in names]) - low
+    for logs, fit in zip(groups, fits):
+        n = sum(len(log["t_s"]) for log in logs)
+
+        def fun(u, logs=logs, n=n):
+            params = base.parameters(model, dict(zip(names, low + u * span)))
+            return np.concatenate([p - log["p_hv"] for (p, _), log in
+                                   zip(simulate(model, params, logs, base), logs)]) * (1.0 / np.sqrt(n))
+
+        def jac(u):
+            h = np.where(u + 1e-4 <= 1.0, 1e-4, -1e-4)
+            return np.column_stack([fun(u + np.eye(len(u))[j] * h[j]) - fun(u)
+                                    for j in range(len(u))]) / h
+
+        for start, run in zip(base.starts[model], fit["starts"]):
+            u0 = (np.array([start[k] for k in names]) - low) / span
+            alone = least_squares(fun, u0, jac=jac, bounds=(0.0, 1.0), method="trf",
+                                  max_nfev=base.max_nfev, x_scale=1.0)
+            assert run["nfev"] == alone.nfev
+            assert list(run["fitted"].values()) == list(map(float, low + alone.x * span))
 
 
 def test_settings_refuse_a_start_outside_its_box():

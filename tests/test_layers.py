@@ -19,7 +19,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "mixedplatoon"
 #: Layer -> modules, from the bottom up.
 LAYERS: dict[str, tuple[str, ...]] = {
     "core": ("contract", "layout", "config", "provenance", "artifacts", "speed_index", "plotting",
-             "casadi_util", "kernels"),
+             "casadi_util", "kernels", "lockstep"),
     "data": ("logs", "ingest", "splits", "profiles"),
     "models": ("scoring", "arx", "identify", "gp", "gp_stage", "gp_settings", "gp_data",
                "gp_exact", "gp_sparse", "gp_reference", "gp_export", "gp_predict",

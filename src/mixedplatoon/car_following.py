@@ -124,6 +124,11 @@ def simulate_idm(p_lead_m, v_lead_mps, p0_m, v0_mps, p: IdmParameters, dt_s: flo
                  length_m: float, min_gap_m: float = 0.01) -> FollowerTrace:
     """The IDM follower along a leader, ballistic (module docstring).
 
+    The step is :func:`idm_acceleration`'s formula with the same floating-point operations in
+    the same order (so the same numbers), its per-lane constants computed once and every
+    intermediate in a preallocated buffer: the loop's cost is numpy's per-call overhead, not
+    the lanes (``tests/test_car_following.py`` checks the trace against the formula's).
+
     Parameters
     ----------
     p_lead_m, v_lead_mps : array-like, shape (n_steps + 1,) or (n_steps + 1, lanes)
@@ -137,24 +142,54 @@ def simulate_idm(p_lead_m, v_lead_mps, p0_m, v0_mps, p: IdmParameters, dt_s: flo
     length_m : float
         the leader's length: net gap = leader's position - follower's - ``length_m``.
     min_gap_m : float
-        floor of the net gap handed to the formula (m, > 0).
+        floor of the net gap handed to the formula (m, > 0; so the formula's refusal of a
+        net gap <= 0 cannot trigger here).
     """
     if dt_s <= 0.0 or min_gap_m <= 0.0:
         raise ValueError(f"simulate_idm: dt_s = {dt_s}, min_gap_m = {min_gap_m}: expected > 0")
     p_lead, v_lead, pos, vel = _lanes(p_lead_m, v_lead_mps, p0_m, v0_mps)
     out_p, out_v = np.empty_like(p_lead), np.empty_like(p_lead)
     out_p[0], out_v[0] = pos, vel
+    a_max, headway, s0, v0 = p.a_max_mps2, p.time_headway_s, p.s0_m, p.v0_mps
+    two_sqrt_ab = 2.0 * np.sqrt(p.a_max_mps2 * p.b_comf_mps2)
+    dt2 = dt_s**2
+    gap, term, desired, acc, new_v, moved = (np.empty_like(pos) for _ in range(6))
+    stops = np.empty(pos.shape, dtype=bool)
     for i in range(len(p_lead) - 1):
-        gap = np.maximum(p_lead[i] - pos - length_m, min_gap_m)
-        acc = idm_acceleration(vel, v_lead[i], gap, p)
-        new_v = vel + acc * dt_s
-        stops = new_v < 0.0
-        moved = vel * dt_s + 0.5 * acc * dt_s**2
+        # gap = max(p_lead - pos - length, min_gap)
+        np.subtract(p_lead[i], pos, out=gap)
+        np.subtract(gap, length_m, out=gap)
+        np.maximum(gap, min_gap_m, out=gap)
+        # desired = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a b)))
+        np.subtract(vel, v_lead[i], out=term)
+        np.multiply(vel, term, out=term)
+        np.divide(term, two_sqrt_ab, out=term)
+        np.multiply(vel, headway, out=desired)
+        np.add(desired, term, out=desired)
+        np.maximum(0.0, desired, out=desired)
+        np.add(s0, desired, out=desired)
+        # acc = a (1 - (max(v, 0) / v0)^delta - (desired / gap)^2)
+        np.maximum(vel, 0.0, out=acc)
+        np.divide(acc, v0, out=acc)
+        np.power(acc, p.delta, out=acc)
+        np.subtract(1.0, acc, out=acc)
+        np.divide(desired, gap, out=term)
+        np.multiply(term, term, out=term)
+        np.subtract(acc, term, out=acc)
+        np.multiply(a_max, acc, out=acc)
+        # ballistic step; a step reaching v < 0 stops where v = 0
+        np.multiply(acc, dt_s, out=new_v)
+        np.add(vel, new_v, out=new_v)
+        np.multiply(vel, dt_s, out=moved)
+        np.multiply(0.5, acc, out=term)
+        np.multiply(term, dt2, out=term)
+        np.add(moved, term, out=moved)
+        np.less(new_v, 0.0, out=stops)
         if stops.any():
             braking = np.where(stops, -acc, 1.0)
             moved = np.where(stops, vel**2 / (2.0 * braking), moved)
-        pos = pos + moved
-        vel = np.maximum(new_v, 0.0)
+        np.add(pos, moved, out=pos)
+        np.maximum(new_v, 0.0, out=vel)
         out_p[i + 1], out_v[i + 1] = pos, vel
     return FollowerTrace(float(dt_s), out_p, out_v)
 

@@ -21,9 +21,12 @@ reflective, bounded) on the residuals ``p_hv,sim(t_j) - p_hv,log(t_j)`` (= the s
 the leader being the log's) at every logged sample of the logs fitted, divided by the square
 root of their number, so the cost is half the squared spacing RMSE. The parameters are scaled
 to [0, 1] over their box; the Jacobian is a forward difference computed in one batched
-simulation (every perturbed parameter set a lane). Every start of the configured list runs;
-the lowest cost is kept. Fits are pooled over the training logs and per driver (a driver's
-training logs).
+simulation (every perturbed parameter set a lane), asked for with the point's own
+residuals. Every start of the configured list runs; the lowest cost is kept. Fits are pooled
+over the training logs and per driver (a driver's training logs). The simulation's cost is
+numpy's per-step overhead, not its lanes, so every start of every fit runs side by side
+(:func:`fit_models`, :mod:`mixedplatoon.lockstep`): one simulation a round for all their
+requests, each run getting the numbers it would get alone (lanes are computed independently).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from mixedplatoon.car_following import (
     simulate_gipps,
     simulate_idm,
 )
+from mixedplatoon.lockstep import Lockstep
 from mixedplatoon.logs import DriverLog
 from mixedplatoon.scoring import ScoredLog, scored_log
 
@@ -209,12 +213,19 @@ def simulate(model: str, params, logs: Sequence[DriverLog], settings: CarFollowi
 # --- calibration -------------------------------------------------------------------------------
 
 class _SpacingObjective:
-    """Residuals and their forward-difference Jacobian in the box-scaled parameters."""
+    """Residuals of one start's least-squares run and their forward-difference Jacobian in the
+    box-scaled parameters. A residual request goes to ``evaluate(objective, u_sets)`` (one
+    batched simulation, :func:`_evaluate_together`). ``fun`` asks for the Jacobian's parameter
+    sets as well (the simulation's cost is per step, not per lane) and keeps them, so the
+    ``jac`` that follows at the same point costs nothing: the numbers are those of separate
+    calls, every lane being computed on its own. ``n_evaluations`` counts the parameter sets
+    the run asked for (``fun`` 1, ``jac`` 1 + fields), not those simulated ahead."""
 
     STEP = 1e-4                 # forward-difference step, in units of each box
 
-    def __init__(self, model: str, logs: Sequence[DriverLog], settings: CarFollowingSettings):
-        self.model, self.settings = model, settings
+    def __init__(self, model: str, logs: Sequence[DriverLog], settings: CarFollowingSettings,
+                 evaluate):
+        self.model, self.settings, self.evaluate = model, settings, evaluate
         self.names = FITTED[model]
         self.low = np.array([settings.bounds[model][n][0] for n in self.names], dtype=float)
         self.high = np.array([settings.bounds[model][n][1] for n in self.names], dtype=float)
@@ -223,34 +234,104 @@ class _SpacingObjective:
         self.p_hv = [log["p_hv"] for log in logs]
         self.scale = 1.0 / np.sqrt(sum(len(t) for t in self.times))
         self.n_evaluations = 0
+        self._kept: tuple[bytes, np.ndarray] | None = None
 
     def values(self, u: np.ndarray) -> np.ndarray:
         """Parameter values (box units) of scaled ``u`` (n,) or (n, sets)."""
         return self.low[:, None] + np.atleast_2d(u.T).T * (self.high - self.low)[:, None]
 
-    def _residuals(self, u_sets: np.ndarray) -> np.ndarray:
-        """Residuals (n_samples, sets) of parameter sets ``u_sets`` (n, sets), one batch."""
-        sets = u_sets.shape[1]
+    def residuals_of(self, trace_p_m: np.ndarray, sets: int) -> np.ndarray:
+        """Residuals (n_samples, sets) from the simulated positions of ``sets`` blocks of this
+        objective's logs (columns ``s * n_logs + i``)."""
         n_logs = len(self.times)
-        values = np.repeat(self.values(u_sets), n_logs, axis=1)
-        params = self.settings.parameters(self.model, dict(zip(self.names, values)))
-        trace = simulate_grid(self.model, self.grid, params, self.settings, repeat=sets)
-        self.n_evaluations += sets
-        out = []
-        for s in range(sets):
-            parts = [at_times(trace.p_m[:, s * n_logs + i], self.grid.step_s, t) - p
-                     for i, (t, p) in enumerate(zip(self.times, self.p_hv))]
-            out.append(np.concatenate(parts) * self.scale)
-        return np.column_stack(out)
+        return np.column_stack([
+            np.concatenate([at_times(trace_p_m[:, s * n_logs + i], self.grid.step_s, t) - p
+                            for i, (t, p) in enumerate(zip(self.times, self.p_hv))])
+            * self.scale for s in range(sets)])
+
+    def _steps(self, u: np.ndarray) -> np.ndarray:
+        return np.where(u + self.STEP <= 1.0, self.STEP, -self.STEP)
+
+    def _point_and_jacobian_sets(self, u: np.ndarray) -> np.ndarray:
+        """Residuals (n_samples, 1 + n) at ``u`` and its forward-difference points (kept)."""
+        key = np.asarray(u, dtype=float).tobytes()
+        if self._kept is None or self._kept[0] != key:
+            h = self._steps(u)
+            sets = np.column_stack([u] + [u + np.eye(len(u))[j] * h[j] for j in range(len(u))])
+            self._kept = (key, self.evaluate(self, sets))
+        return self._kept[1]
 
     def fun(self, u: np.ndarray) -> np.ndarray:
-        return self._residuals(u[:, None])[:, 0]
+        self.n_evaluations += 1
+        return self._point_and_jacobian_sets(u)[:, 0].copy()
 
     def jac(self, u: np.ndarray) -> np.ndarray:
-        h = np.where(u + self.STEP <= 1.0, self.STEP, -self.STEP)
-        sets = np.column_stack([u] + [u + np.eye(len(u))[j] * h[j] for j in range(len(u))])
-        r = self._residuals(sets)
-        return (r[:, 1:] - r[:, :1]) / h
+        self.n_evaluations += 1 + len(u)
+        r = self._point_and_jacobian_sets(u)
+        return (r[:, 1:] - r[:, :1]) / self._steps(u)
+
+
+def _evaluate_together(requests: Sequence[tuple[_SpacingObjective, np.ndarray]]
+                       ) -> list[np.ndarray]:
+    """The residuals of several objectives' parameter sets (same model) in one simulation: the
+    lanes of every request side by side, the leader grids padded to the longest with their last
+    row (rows past an objective's own grid are never read)."""
+    first = requests[0][0]
+    rows = max(len(obj.grid.p_lead_m) for obj, _ in requests)
+
+    def padded(a: np.ndarray, sets: int) -> np.ndarray:
+        return np.pad(np.tile(a, (1, sets)), ((0, rows - len(a)), (0, 0)), mode="edge")
+
+    lead_p = np.hstack([padded(o.grid.p_lead_m, u.shape[1]) for o, u in requests])
+    lead_v = np.hstack([padded(o.grid.v_lead_mps, u.shape[1]) for o, u in requests])
+    p0 = np.concatenate([np.tile(o.grid.p0_m, u.shape[1]) for o, u in requests])
+    v0 = np.concatenate([np.tile(o.grid.v0_mps, u.shape[1]) for o, u in requests])
+    values = np.hstack([np.repeat(o.values(u), len(o.times), axis=1) for o, u in requests])
+    params = first.settings.parameters(first.model, dict(zip(first.names, values)))
+    grid = LeaderGrid((), first.grid.step_s, lead_p, lead_v, p0, v0)
+    trace = simulate_grid(first.model, grid, params, first.settings)
+    out, lane = [], 0
+    for obj, u in requests:
+        width = u.shape[1] * len(obj.times)
+        out.append(obj.residuals_of(trace.p_m[:, lane:lane + width], u.shape[1]))
+        lane += width
+    return out
+
+
+def fit_models(model: str, log_groups: Sequence[Sequence[DriverLog]],
+               settings: CarFollowingSettings) -> list[dict]:
+    """:func:`fit_model` of each group of logs, every group's starts run side by side
+    (:class:`mixedplatoon.lockstep.Lockstep`, one simulation per round for all of them); the
+    same records as one fit after the other."""
+    lockstep = Lockstep(_evaluate_together)
+    runs, tasks = [], []
+    for group in log_groups:
+        for start in settings.starts[model]:
+            objective = _SpacingObjective(model, group, settings,
+                                          lockstep.evaluator(len(tasks)))
+            runs.append((group, objective))
+            tasks.append(lambda o=objective, s=start: _least_squares_run(o, s))
+    results = lockstep.run(tasks)
+    fits, n_starts = [], len(settings.starts[model])
+    for g, group in enumerate(log_groups):
+        own = range(g * n_starts, (g + 1) * n_starts)
+        fits.append(_best_fit(model, group, settings, [results[i] for i in own],
+                              sum(runs[i][1].n_evaluations for i in own)))
+    return fits
+
+
+def _least_squares_run(objective: _SpacingObjective, start: Mapping[str, float]) -> dict:
+    """One start's least-squares run: its record in :func:`fit_model`'s ``starts``."""
+    span = objective.high - objective.low
+    u0 = (np.array([start[n] for n in objective.names], dtype=float) - objective.low) / span
+    r0 = objective.fun(u0)
+    result = least_squares(objective.fun, u0, jac=objective.jac, bounds=(0.0, 1.0),
+                           method="trf", max_nfev=objective.settings.max_nfev, x_scale=1.0)
+    values = objective.values(result.x)[:, 0]
+    return {"start": dict(start), "start_rmse_spacing_m": float(np.sqrt(np.sum(r0**2))),
+            "fitted": dict(zip(objective.names, map(float, values))),
+            "rmse_spacing_m": float(np.sqrt(2.0 * result.cost)),
+            "cost": float(result.cost), "nfev": int(result.nfev), "status": int(result.status)}
 
 
 def fit_model(model: str, logs: Sequence[DriverLog], settings: CarFollowingSettings) -> dict:
@@ -262,37 +343,30 @@ def fit_model(model: str, logs: Sequence[DriverLog], settings: CarFollowingSetti
         ``parameters`` (the best start's, every field of the record), ``rmse_spacing_m`` and
         ``rmse_velocity_mps`` on the logs fitted, ``at_bounds`` (the fitted fields on an edge of
         their box), ``cost`` (half the squared spacing RMSE),
-        ``best_start``, ``n_evaluations`` (parameter sets simulated), ``logs`` and ``starts``:
-        per start its values, ``start_rmse_spacing_m``, the fitted values, ``rmse_spacing_m``,
-        ``cost``, ``nfev`` and scipy's ``status``.
+        ``best_start``, ``n_evaluations`` (parameter sets the runs asked for), ``logs`` and
+        ``starts``: per start its values, ``start_rmse_spacing_m``, the fitted values,
+        ``rmse_spacing_m``, ``cost``, ``nfev`` and scipy's ``status``.
     """
-    objective = _SpacingObjective(model, logs, settings)
-    span = objective.high - objective.low
-    runs = []
-    for start in settings.starts[model]:
-        u0 = (np.array([start[n] for n in objective.names], dtype=float) - objective.low) / span
-        r0 = objective.fun(u0)
-        result = least_squares(objective.fun, u0, jac=objective.jac, bounds=(0.0, 1.0),
-                               method="trf", max_nfev=settings.max_nfev, x_scale=1.0)
-        values = objective.values(result.x)[:, 0]
-        runs.append({"start": dict(start),
-                     "start_rmse_spacing_m": float(np.sqrt(np.sum(r0**2))),
-                     "fitted": dict(zip(objective.names, map(float, values))),
-                     "rmse_spacing_m": float(np.sqrt(2.0 * result.cost)),
-                     "cost": float(result.cost), "nfev": int(result.nfev),
-                     "status": int(result.status)})
+    return fit_models(model, [logs], settings)[0]
+
+
+def _best_fit(model: str, logs: Sequence[DriverLog], settings: CarFollowingSettings,
+              runs: list[dict], n_evaluations: int) -> dict:
+    """:func:`fit_model`'s record from its starts' ``runs``: the lowest cost kept."""
     best = int(np.argmin([run["cost"] for run in runs]))
     params = settings.parameters(model, runs[best]["fitted"])
     simulated = simulate(model, params, logs, settings)
     dv = np.concatenate([v - log["v_hv"] for (_, v), log in zip(simulated, logs)])
-    at_bounds = [n for n in objective.names
+    low, high = (np.array([settings.bounds[model][n][k] for n in FITTED[model]], dtype=float)
+                 for k in (0, 1))
+    at_bounds = [n for n in FITTED[model]
                  if np.isclose(runs[best]["fitted"][n], settings.bounds[model][n], rtol=1e-6,
-                               atol=1e-6 * (objective.high - objective.low).max()).any()]
+                               atol=1e-6 * (high - low).max()).any()]
     return {"parameters": dataclasses.asdict(params), "at_bounds": at_bounds,
             "rmse_spacing_m": runs[best]["rmse_spacing_m"],
             "rmse_velocity_mps": float(np.sqrt(np.mean(dv**2))),
             "cost": runs[best]["cost"], "best_start": best,
-            "n_evaluations": objective.n_evaluations,
+            "n_evaluations": n_evaluations,
             "logs": [log.log_id for log in logs], "starts": runs}
 
 

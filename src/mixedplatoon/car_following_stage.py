@@ -36,7 +36,7 @@ from mixedplatoon.car_following_fit import (
     CarFollowingError,
     CarFollowingSettings,
     driver_of,
-    fit_model,
+    fit_models,
     idm_residual_data,
     spacing_convention,
 )
@@ -50,16 +50,18 @@ from mixedplatoon.scoring import GPTrainingError
 
 def fit_all(train_logs, settings: CarFollowingSettings) -> dict:
     """Both models fitted pooled over ``train_logs`` and per driver: ``{"pooled": {model:
-    fit}, "per_driver": {driver: {model: fit}}}`` (:func:`fit_model`'s records)."""
+    fit}, "per_driver": {driver: {model: fit}}}`` (:func:`fit_model`'s records; a model's
+    pooled and per-driver fits run side by side, :func:`fit_models`)."""
     fits = {"pooled": {}, "per_driver": {}}
     drivers = sorted({driver_of(log.log_id) for log in train_logs})
+    groups = [train_logs] + [[log for log in train_logs if driver_of(log.log_id) == driver]
+                             for driver in drivers]
     for model in MODELS:
         started = time.perf_counter()
-        fits["pooled"][model] = fit_model(model, train_logs, settings)
-        for driver in drivers:
-            own = [log for log in train_logs if driver_of(log.log_id) == driver]
-            fits["per_driver"].setdefault(driver, {})[model] = fit_model(model, own, settings)
-        pooled = fits["pooled"][model]
+        pooled, *own = fit_models(model, groups, settings)
+        fits["pooled"][model] = pooled
+        for driver, fit in zip(drivers, own):
+            fits["per_driver"].setdefault(driver, {})[model] = fit
         print(f"car_following: {model} pooled on {len(train_logs)} logs: spacing RMSE "
               f"{pooled['rmse_spacing_m']:.3f} m, velocity RMSE "
               f"{pooled['rmse_velocity_mps']:.3f} m/s, {pooled['parameters']}; with "

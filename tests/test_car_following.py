@@ -191,12 +191,12 @@ def test_fits_side_by_side_are_the_fits_one_by_one_alone(model):
     low = np.array([base.bounds[model][n][0] for n in names])
     span = np.array([base.bounds[model][n][1] for n in names]) - low
     for logs, fit in zip(groups, fits):
-        n = sum(len(log["t_s"]) for log in logs)
+        scale = 1.0 / np.sqrt(sum(len(log["t_s"]) for log in logs))
 
-        def fun(u, logs=logs, n=n):
+        def fun(u, logs=logs, scale=scale):
             params = base.parameters(model, dict(zip(names, low + u * span)))
             return np.concatenate([p - log["p_hv"] for (p, _), log in
-                                   zip(simulate(model, params, logs, base), logs)]) * (1.0 / np.sqrt(n))
+                                   zip(simulate(model, params, logs, base), logs)]) * scale
 
         def jac(u):
             h = np.where(u + 1e-4 <= 1.0, 1e-4, -1e-4)

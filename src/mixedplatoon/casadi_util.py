@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import os
+import platform
+import subprocess
 import tempfile
 from collections.abc import Mapping
 
@@ -81,9 +84,55 @@ def jit_work_dir() -> str:
     return path
 
 
+#: The C compiler of :func:`jit_compiled` (CasADi's shell compiler's default).
+JIT_COMPILER = "gcc"
+
+
+def jit_cache_dir() -> str:
+    """The folder of :func:`jit_compiled`'s compiled libraries (``cache`` in
+    :func:`jit_work_dir`): one file per (C code, flags, CasADi version, host), so a job whose
+    function another job compiled loads it instead of compiling. Deleting it is safe."""
+    path = os.path.join(jit_work_dir(), "cache")
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+def jit_library(function: ca.Function, flags: tuple[str, ...]) -> str:
+    """The shared library of ``function``'s generated C code compiled with ``flags`` (as
+    CasADi's JIT compiles it: ``gcc <flags> -fPIC -c``, then ``gcc -shared``), from
+    :func:`jit_cache_dir`, compiled there first if absent (written under a temporary name and
+    renamed, so jobs side by side never load half a file). Raises ``RuntimeError`` when the
+    compiler fails."""
+    generator = ca.CodeGenerator(f"{function.name()}.c")
+    generator.add(function)
+    source = generator.dump()
+    key = hashlib.sha256("\0".join([source, JIT_COMPILER, *flags, ca.__version__,
+                                     platform.node(), platform.machine()]).encode())
+    library = os.path.join(jit_cache_dir(), f"{function.name()}_{key.hexdigest()[:32]}.so")
+    if os.path.exists(library):
+        return library
+    with tempfile.TemporaryDirectory(dir=jit_cache_dir()) as work:
+        c_file, obj, lib = (os.path.join(work, f"f.{ext}") for ext in ("c", "o", "so"))
+        with open(c_file, "w") as handle:
+            handle.write(source)
+        for command in ([JIT_COMPILER, *flags, "-fPIC", "-c", c_file, "-o", obj],
+                        [JIT_COMPILER, obj, "-o", lib, "-shared"]):
+            try:
+                done = subprocess.run(command, capture_output=True, text=True)
+            except OSError as err:
+                raise RuntimeError(f"{JIT_COMPILER}: {err}") from None
+            if done.returncode:
+                raise RuntimeError(f"{' '.join(command[:3])}: {done.stderr.strip()[-200:]}")
+        os.replace(lib, library)
+    return library
+
+
 def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
-    """``function`` compiled to C by CasADi's JIT (the system C compiler), or, when that is not
-    possible, ``function`` itself; with ``"jit"`` or ``"interpreted (<why>)"``.
+    """``function`` compiled to C (the system C compiler, the code CasADi's JIT would
+    compile), or, when that is not possible, ``function`` itself; with ``"jit"`` or
+    ``"interpreted (<why>)"``. The library comes from :func:`jit_library`'s cache when a job
+    compiled the same code before (a Monte Carlo batch's or a closed loop's controller: about
+    0.5 s of compiler a job).
 
     The function is compiled as it is, not expanded to scalar operations: expanded, the GP's
     serial map over the N+1 points (:func:`mixedplatoon.gp_predict.gp_batch_function`) is
@@ -91,16 +140,14 @@ def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
     but, run once per control step with the caches cold, measured about 3x slower than the
     compiled loop.
     """
-    jit_work_dir()
     inputs = [ca.MX.sym(function.name_in(i), function.sparsity_in(i))
               for i in range(function.n_in())]
+    wrapped = ca.Function(f"{function.name()}_jit", inputs, function.call(inputs),
+                          function.name_in(), function.name_out())
     reason = "compilation failed"
     for flags in JIT_FLAG_SETS:
         try:
-            compiled = ca.Function(f"{function.name()}_jit", inputs, function(*inputs),
-                                   function.name_in(), function.name_out(),
-                                   {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
-                                    "jit_options": {"flags": list(flags), "verbose": False}})
+            compiled = ca.external(wrapped.name(), jit_library(wrapped, flags))
             compiled(*[np.zeros(function.sparsity_in(i).shape)
                        for i in range(function.n_in())])
         except RuntimeError as err:
@@ -108,4 +155,3 @@ def jit_compiled(function: ca.Function) -> tuple[ca.Function, str]:
             continue
         return compiled, "jit"
     return function, f"interpreted (JIT unavailable: {reason})"
-

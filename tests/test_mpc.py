@@ -454,7 +454,7 @@ def test_solver_recovers_after_a_failure_breaks_its_state(sparse_gp):
                                atol=1e-6)
 
 
-def test_jit_plan_function_gives_the_same_plan_or_falls_back(sparse_gp, monkeypatch):
+def test_jit_plan_function_gives_the_same_plan_or_falls_back(sparse_gp, monkeypatch, tmp_path):
     meas, gp = measurement(2, seed=5), GpTerms.of(np.full(7, 0.2), np.full(7, 0.3))
     plain = controller(settings(), 2, sparse_gp)
     jit = controller(settings(jit_plan_function=True), 2, sparse_gp)
@@ -463,16 +463,11 @@ def test_jit_plan_function_gives_the_same_plan_or_falls_back(sparse_gp, monkeypa
     if jit.plan_function_kind == "jit":                 # a C compiler is present
         np.testing.assert_allclose(b.p_hv_m, a.p_hv_m, atol=1e-9)
         np.testing.assert_allclose(b.gp_next.values, a.gp_next.values, atol=1e-9)
-    import casadi
+    import mixedplatoon.casadi_util as cu
 
-    real = casadi.Function
-
-    def no_compiler(*args, **kwargs):
-        if len(args) > 5 and isinstance(args[5], dict) and args[5].get("jit"):
-            raise RuntimeError("compiler not found")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(casadi, "Function", no_compiler)
+    # no compiler, and no library compiled before (an empty cache)
+    monkeypatch.setattr(cu, "JIT_COMPILER", "no-such-compiler-on-this-machine")
+    monkeypatch.setattr(cu, "jit_cache_dir", lambda: str(tmp_path))
     fallback = controller(settings(jit_plan_function=True), 2, sparse_gp)
     assert fallback.plan_function_kind.startswith("interpreted (JIT unavailable")
     np.testing.assert_allclose(fallback.solve(meas, gp, None).a_av_mps2, a.a_av_mps2, atol=1e-9)

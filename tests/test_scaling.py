@@ -112,6 +112,30 @@ def test_the_clock_decides_nothing(gps, monkeypatch):
     pd.testing.assert_frame_equal(fast.drop(columns=timing), slow.drop(columns=timing))
 
 
+def test_the_timed_cases_run_with_the_start_up_objects_frozen_and_unfrozen_after(gps,
+                                                                                monkeypatch):
+    """scaling_table freezes what exists before the cells (so each case's full collection is
+    cheap) and unfreezes it at the end, also when a cell raises."""
+    import gc
+
+    seen, time_case = [], scaling.time_case
+
+    def recording(*args, **kwargs):
+        seen.append(gc.get_freeze_count())
+        return time_case(*args, **kwargs)
+
+    monkeypatch.setattr(scaling, "time_case", recording)
+    scaling.scaling_table(params(n_av=[1], horizons=[3]), ARX, *gps, KERNEL_S,
+                          log=lambda _: None)
+    assert seen and min(seen) > 0
+    assert gc.get_freeze_count() == 0
+    monkeypatch.setattr(scaling, "record_problems", lambda *a: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        scaling.scaling_table(params(n_av=[1], horizons=[3]), ARX, *gps, KERNEL_S,
+                              log=lambda _: None)
+    assert gc.get_freeze_count() == 0
+
+
 def test_growth_exponents_are_log_log_slopes():
     rows = [{"n_av": m, "horizon": n, "formulation": "sparse", "solver": "piqp_native",
              "status": "ran", "median_step_s": 1e-4 * n**1.5 * m**2}

@@ -185,44 +185,52 @@ def scaling_table(params: Mapping[str, object], arx: ArxModel, exact_gp, sparse_
     cells = sorted(((int(m), int(n)) for m in scaling["n_av"] for n in scaling["horizons"]),
                    key=lambda c: (c[0] * c[1], c[0]))
     rows, started = [], time.perf_counter()
-    for n_av, horizon in cells:
-        n_acc = n_av * horizon
-        record_params = case_params(params, scaling, horizon, scaling["record_with"])
-        gp_function = checked_gp_function(sparse_gp, MpcSettings.from_params(record_params))
-        problems = record_problems(record_params, arx, exact_gp, gp_function, True,
-                                   cell_scenario(scaling["scenario"], n_av))
-        reference_plans: dict[int, tuple[np.ndarray, bool]] = {}   # problem -> (plan, failed)
-        for case in (c for c in cases if scaling_case_covers(c, n_av, horizon)):
-            key = case_name(case)
-            row = {"n_av": n_av, "horizon": horizon, "solver": case["solver"],
-                   "formulation": case["formulation"]}
-            index = timed_problems(case, n_acc, len(problems), int(scaling["sample_steps"]))
-            try:
-                result = time_case(case_params(params, scaling, horizon, case), arx, n_av,
-                                   gp_function, [problems[i] for i in index])
-            except RuntimeError as err:        # a solver that refuses the problem
-                lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
-                why = (lines[-1] if lines else type(err).__name__)[:160]
-                rows.append({**row, "steps": 0, "status": RowStatus.ERROR, "error": why,
-                             "reference": "none"})
-                log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} error: {why}")
-                continue
-            result["recorded"] = len(problems)
-            if key == reference:
-                reference_plans = {i: (plan, failed) for i, plan, failed
-                                   in zip(index, result["plans"], result["failed"])}
-            timed = case_row(result, index, reference_plans, kernel_s)
-            # "none" where no problem could be compared (the reference solved none of this
-            # cell's problems, e.g. DAQP at its iteration limit): no agreement to band
-            rows.append({**row, **timed,
-                         "reference": reference if timed["compared_steps"] else "none",
-                         "status": RowStatus.RAN, "error": ""})
-            last = rows[-1]
-            log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} median "
-                f"{last['median_step_s'] * 1e3:9.3f} ms  max {last['max_step_s'] * 1e3:9.2f} ms"
-                f"  build {last['build_s']:6.2f} s  {last['steps']:3d} steps  failed "
-                f"{last['failed_steps']}  diff {last['max_accel_diff']:.1e} on "
-                f"{last['compared_steps']}")
+    # The imports' and the GPs' objects live to the end: frozen, so the full collection before
+    # each timed case (time_case) scans only what the cells made (it took 36-60 ms a case);
+    # unfrozen at the end.
+    gc.collect()
+    gc.freeze()
+    try:
+        for n_av, horizon in cells:
+            n_acc = n_av * horizon
+            record_params = case_params(params, scaling, horizon, scaling["record_with"])
+            gp_function = checked_gp_function(sparse_gp, MpcSettings.from_params(record_params))
+            problems = record_problems(record_params, arx, exact_gp, gp_function, True,
+                                       cell_scenario(scaling["scenario"], n_av))
+            reference_plans: dict[int, tuple[np.ndarray, bool]] = {}   # problem -> (plan, failed)
+            for case in (c for c in cases if scaling_case_covers(c, n_av, horizon)):
+                key = case_name(case)
+                row = {"n_av": n_av, "horizon": horizon, "solver": case["solver"],
+                       "formulation": case["formulation"]}
+                index = timed_problems(case, n_acc, len(problems), int(scaling["sample_steps"]))
+                try:
+                    result = time_case(case_params(params, scaling, horizon, case), arx, n_av,
+                                       gp_function, [problems[i] for i in index])
+                except RuntimeError as err:        # a solver that refuses the problem
+                    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+                    why = (lines[-1] if lines else type(err).__name__)[:160]
+                    rows.append({**row, "steps": 0, "status": RowStatus.ERROR, "error": why,
+                                 "reference": "none"})
+                    log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} error: {why}")
+                    continue
+                result["recorded"] = len(problems)
+                if key == reference:
+                    reference_plans = {i: (plan, failed) for i, plan, failed
+                                       in zip(index, result["plans"], result["failed"])}
+                timed = case_row(result, index, reference_plans, kernel_s)
+                # "none" where no problem could be compared (the reference solved none of this
+                # cell's problems, e.g. DAQP at its iteration limit): no agreement to band
+                rows.append({**row, **timed,
+                             "reference": reference if timed["compared_steps"] else "none",
+                             "status": RowStatus.RAN, "error": ""})
+                last = rows[-1]
+                log(f"scaling: n_av {n_av:3d} N {horizon:3d} {key:16s} median "
+                    f"{last['median_step_s'] * 1e3:9.3f} ms  max {last['max_step_s'] * 1e3:9.2f} ms"
+                    f"  build {last['build_s']:6.2f} s  {last['steps']:3d} steps  failed "
+                    f"{last['failed_steps']}  diff {last['max_accel_diff']:.1e} on "
+                    f"{last['compared_steps']}")
+    finally:
+        gc.unfreeze()
     log(f"scaling: {time.perf_counter() - started:.1f} s in all")
     return pd.DataFrame(rows).reindex(columns=list(SCALING_COLUMNS))
 

@@ -36,3 +36,21 @@ def test_a_failing_run_raises_its_error_and_does_not_hold_up_the_others():
 
     with pytest.raises(RuntimeError, match="run 0 failed"):
         lockstep.run([failing, lambda: [ask1(i) for i in range(4)]])
+
+
+def test_an_error_of_the_batch_evaluation_ends_every_run_of_its_round():
+    def failing(requests):
+        raise ValueError(f"batch of {len(requests)}")
+
+    import threading
+    import time
+
+    threads = threading.active_count()
+    lockstep = Lockstep(failing)
+    asks = [lockstep.evaluator(i) for i in range(3)]
+    with pytest.raises(ValueError, match="batch of 3"):
+        lockstep.run([lambda ask=ask: ask(1) for ask in asks])
+    deadline = time.monotonic() + 5.0
+    while threading.active_count() > threads and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert threading.active_count() == threads      # no run left waiting for its answer

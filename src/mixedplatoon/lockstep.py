@@ -15,6 +15,13 @@ import threading
 from collections.abc import Callable, Sequence
 
 
+class _Failed:
+    """The answer of a round whose batch evaluation raised ``error``."""
+
+    def __init__(self, error: Exception):
+        self.error = error
+
+
 class Lockstep:
     """Rounds of batched evaluations for runs in threads (module docstring).
 
@@ -41,12 +48,16 @@ class Lockstep:
                 self._pending[key] = request
                 self._cond.notify_all()
                 self._cond.wait_for(lambda: key in self._answers)
-                return self._answers.pop(key)
+                answer = self._answers.pop(key)
+            if isinstance(answer, _Failed):
+                raise answer.error
+            return answer
         return evaluate
 
     def run(self, tasks: Sequence[Callable[[], object]]) -> list:
         """Call every ``task()`` in its own thread, answering their evaluators' requests in
-        rounds; the tasks' results in order (the first task's error raised again)."""
+        rounds; the tasks' results in order (the first task's error raised again; an error of
+        ``evaluate_batch`` is raised in every run of its round)."""
         results, errors = [None] * len(tasks), [None] * len(tasks)
 
         def worker(i: int) -> None:
@@ -70,7 +81,10 @@ class Lockstep:
                 if not self._live:
                     break
                 keys = sorted(self._pending)
-                answers = self._evaluate_batch([self._pending.pop(k) for k in keys])
+                try:
+                    answers = self._evaluate_batch([self._pending.pop(k) for k in keys])
+                except Exception as err:  # every waiting run raises it, so every thread ends
+                    answers = [_Failed(err)] * len(keys)
                 self._answers.update(zip(keys, answers))
                 self.rounds += 1
                 self._cond.notify_all()

@@ -10,7 +10,6 @@ Command lines (Snakemake rules ``fetch_raw_data`` and ``convert_raw_data``)::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import re
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.provenance import atomic_outputs, sha256_of, write_manifest
 from mixedplatoon.data.logs import (
     COLUMNS,
@@ -141,8 +141,7 @@ def convert(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.data.ingest",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_fetch = sub.add_parser("fetch", help="copy or download G1.mat and verify its sha256")
     p_fetch.add_argument("--out", type=Path, required=True)

@@ -19,14 +19,13 @@ Command line (Snakemake rule ``write_split_description``)::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import sys
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from mixedplatoon.core.cli import run_guarded, stage_parser
 from mixedplatoon.core.provenance import write_json_atomic, write_manifest
 from mixedplatoon.data.logs import (
     LogValidationError,
@@ -212,21 +211,16 @@ def write_split_description(dataset_dir: Path, split_json: Mapping[str, Any], ou
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.data.splits",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     commands = parser.add_subparsers(dest="command", required=True)
     write = commands.add_parser("write", help="write one split's dataset.json")
     write.add_argument("--dataset", type=Path, required=True, help="dataset folder")
     write.add_argument("--split", required=True, help="the split as JSON (name, train, test)")
     write.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
-    try:
-        path = write_split_description(args.dataset, json.loads(args.split), args.out)
-    except (LogValidationError, SplitError) as err:
-        print(f"splits: invalid input: {err}", file=sys.stderr)
-        return 2
-    print(f"splits: wrote {path}")
-    return 0
+    return run_guarded("splits: invalid input", lambda: print(
+        f"splits: wrote {write_split_description(args.dataset, json.loads(args.split), args.out)}"),
+        (LogValidationError, SplitError))
 
 
 if __name__ == "__main__":

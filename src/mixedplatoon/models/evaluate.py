@@ -31,10 +31,8 @@ deviations); ``comparison_log`` (test log of the sparse vs exact figure).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -42,6 +40,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.core.artifacts import ArtifactError, read_csv
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.contract import GP_TIMING_COLUMNS
 from mixedplatoon.core.layout import GP_TIMING_CSV, RMSE_CSV
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
@@ -447,35 +446,25 @@ def write_following(predictions: list[LogPrediction], table: pd.DataFrame, table
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.models.evaluate",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    parser.add_argument("--arx", type=Path, required=True, help="arx.json of the identify stage")
+    parser = stage_parser(__spec__.name, __doc__)
+    add_shared(parser, "--dataset", "--arx", "--gp-exact", "--gp-sparse", "--params")
     parser.add_argument("--arx-rmse", type=Path, required=True,
                         help="arx_rmse.csv of the identify stage (cross-check)")
-    parser.add_argument("--gp-exact", type=Path, required=True, help="exported exact GP (npz)")
-    parser.add_argument("--gp-sparse", type=Path, required=True, help="exported sparse GP (npz)")
-    parser.add_argument("--params", required=True, help="stage parameters as JSON")
     parser.add_argument("--tables-dir", type=Path, required=True)
-    parser.add_argument("--fig-dir", type=Path, required=True)
-    parser.add_argument("--manifest-dir", type=Path, required=True)
-    parser.add_argument("--description", type=Path,
-                        help="a dataset.json naming train/test logs of --dataset (a data split)")
+    add_shared(parser, "--fig-dir", "--manifest-dir", "--description",
+               manifest_dir={"required": True})
     parser.add_argument("--car-following", type=Path,
                         help="car_following.json of the car-following stage (with --idm-gp)")
     parser.add_argument("--idm-gp", type=Path, help="idm_exact.npz: the IDM's exported GP")
     args = parser.parse_args(argv)
     if (args.car_following is None) != (args.idm_gp is None):
         parser.error("--car-following and --idm-gp go together")
-    try:
-        run(args.dataset, args.arx, args.arx_rmse,
-            {"exact": args.gp_exact, "sparse": args.gp_sparse}, json.loads(args.params),
-            args.tables_dir, args.fig_dir, args.manifest_dir, args.description,
-            None if args.car_following is None else (args.car_following, args.idm_gp))
-    except (LogValidationError, EvaluationError, CarFollowingError, ArtifactError) as err:
-        print(f"evaluate: invalid input: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return run_guarded("evaluate: invalid input", lambda: run(
+        args.dataset, args.arx, args.arx_rmse, {"exact": args.gp_exact, "sparse": args.gp_sparse},
+        json.loads(args.params), args.tables_dir, args.fig_dir, args.manifest_dir,
+        args.description,
+        None if args.car_following is None else (args.car_following, args.idm_gp)),
+        (LogValidationError, EvaluationError, CarFollowingError, ArtifactError))
 
 
 if __name__ == "__main__":

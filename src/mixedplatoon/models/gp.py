@@ -39,11 +39,10 @@ refused). The stage's modules, one job each: :mod:`~mixedplatoon.models.gp_setti
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.data.logs import LogValidationError
 from mixedplatoon.models.gp_stage import identify_then_run, run
 from mixedplatoon.models.scoring import GPTrainingError
@@ -53,14 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the stage (:func:`~mixedplatoon.models.gp_stage.run`, or
     :func:`~mixedplatoon.models.gp_stage.identify_then_run` with ``--identify-params``); exit status
     2 on invalid input."""
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.models.gp",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    parser.add_argument("--arx", type=Path, required=True, help="arx.json of the identify stage")
-    parser.add_argument("--params", required=True, help="stage parameters as JSON")
+    parser = stage_parser(__spec__.name, __doc__)
+    add_shared(parser, "--dataset", "--arx", "--params", "--description")
     parser.add_argument("--out-dir", type=Path, required=True)
-    parser.add_argument("--description", type=Path,
-                        help="a dataset.json naming train/test logs of --dataset (a data split)")
     parser.add_argument("--calibration", type=Path,
                         help="plant_calibration.json (exact.hyperparameters: calibrated)")
     parser.add_argument("--identify-params",
@@ -70,18 +64,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if (args.identify_params is None) != (args.fig_dir is None):
         parser.error("--identify-params and --fig-dir go together")
-    try:
-        if args.identify_params is None:
+    if args.identify_params is None:
+        def work():
             run(args.dataset, args.arx, json.loads(args.params), args.out_dir,
                 args.description, args.calibration)
-        else:
+    else:
+        def work():
             identify_then_run(args.dataset, json.loads(args.identify_params), args.fig_dir,
                               args.arx, json.loads(args.params), args.out_dir,
                               args.description, args.calibration)
-    except (LogValidationError, GPTrainingError) as err:
-        print(f"gp: invalid input: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return run_guarded("gp: invalid input", work, (LogValidationError, GPTrainingError))
 
 
 if __name__ == "__main__":

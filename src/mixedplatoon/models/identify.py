@@ -12,10 +12,8 @@ Command line (Snakemake rule ``identify_driver_model``)::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -25,6 +23,7 @@ from scipy.interpolate import CubicSpline
 from scipy.optimize import least_squares
 from scipy.signal import cont2discrete, lfilter
 
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.layout import ARX_JSON, ARX_RMSE_CSV, TF_JSON
 from mixedplatoon.core.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.data.logs import (
@@ -247,21 +246,13 @@ def run(dataset_dir: Path, params: dict, out_dir: Path, fig_dir: Path,
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.models.identify",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    parser.add_argument("--params", required=True, help="stage parameters as JSON")
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--out-dir", type=Path, required=True)
-    parser.add_argument("--fig-dir", type=Path, required=True)
-    parser.add_argument("--description", type=Path,
-                        help="a dataset.json naming train/test logs of --dataset (a data split)")
+    add_shared(parser, "--dataset", "--params", "--fig-dir", "--description")
     args = parser.parse_args(argv)
-    try:
-        run(args.dataset, json.loads(args.params), args.out_dir, args.fig_dir, args.description)
-    except LogValidationError as err:
-        print(f"identify: invalid input: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return run_guarded("identify: invalid input", lambda: run(
+        args.dataset, json.loads(args.params), args.out_dir, args.fig_dir, args.description),
+        (LogValidationError,))
 
 
 if __name__ == "__main__":

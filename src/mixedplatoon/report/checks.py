@@ -18,7 +18,6 @@ is missed.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import itertools
 import json
@@ -32,6 +31,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.config import load_config, stage_params
 from mixedplatoon.core.contract import (
     CONTROLLERS,
@@ -446,8 +446,7 @@ def run(results: Path, config: Mapping[str, Any], expected_path: Path, out: Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.report.checks",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--results", type=Path, default=Path("results"))
     parser.add_argument("--config", type=Path, default=Path("workflow/config.yaml"))
     parser.add_argument("--config-json", default=None,

@@ -22,7 +22,6 @@ the stages they read: :mod:`~mixedplatoon.report.report_models` (identify, GP),
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Any
 
 import yaml
 
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.layout import MANIFEST, ResultsLayout, VariantLayout
 from mixedplatoon.core.provenance import write_manifest, write_text_atomic
 from mixedplatoon.report.report_control import (
@@ -130,8 +130,7 @@ def summary_markdown(results: Path, config: Mapping[str, Any], expected: Mapping
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.report.summary",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--results", type=Path, default=Path("results"))
     parser.add_argument("--config-json", required=True, help="the effective configuration")
     parser.add_argument("--expected", type=Path, default=Path("workflow/expected.yaml"))

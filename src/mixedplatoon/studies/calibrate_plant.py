@@ -21,7 +21,6 @@ far its mean is from the published one.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.provenance import write_json_atomic, write_manifest
 from mixedplatoon.data.logs import LogValidationError, description_file, log_path, read_dataset
 from mixedplatoon.models import constant_mean_gp as cmgp
@@ -72,8 +72,7 @@ def calibrate(runs: list[cal.PublishedRun], inputs: np.ndarray, targets: np.ndar
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.calibrate_plant",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--runs", type=Path, nargs="+", required=True,
                         help="the published runs (.mat)")
     parser.add_argument("--sha256", nargs="+", required=True, help="their pinned checksums")

@@ -20,13 +20,12 @@ other, SUMO being one simulation per process; :mod:`mixedplatoon.sim.sumo_human`
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import pandas as pd
 
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.contract import CONTROLLERS
 from mixedplatoon.core.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.core.speed_index import measure
@@ -77,17 +76,13 @@ def simulate_scenario(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.closed_loop",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--arx", type=Path, required=True)
-    parser.add_argument("--gp-exact", type=Path, required=True,
-                        help="exact GP of the simulated HV")
-    parser.add_argument("--gp-sparse", type=Path, required=True, help="sparse GP of the GP-MPC")
+    parser = stage_parser(__spec__.name, __doc__)
+    add_shared(parser, "--arx", "--gp-exact", "--gp-sparse",
+               gp_exact={"help": "exact GP of the simulated HV"},
+               gp_sparse={"help": "sparse GP of the GP-MPC"})
     parser.add_argument("--conformal", type=Path, required=True,
                         help="control/conformal.json: the quantiles of gpmpc_conformal")
-    parser.add_argument("--params", required=True, help="control parameters as JSON")
-    parser.add_argument("--scenario", required=True,
-                        help='{"name": ..., <scenario entry>} as JSON')
+    add_shared(parser, "--params", "--scenario")
     parser.add_argument("--human", default=None,
                         help="a scenario with a SUMO human: its entry as JSON (with `sumo`)")
     parser.add_argument("--car-following", type=Path, default=None,
@@ -96,11 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="writes <controller>.csv (trace) and <controller>.json per "
                              "controller, and manifest.json")
     args = parser.parse_args(argv)
-    try:
-        return simulate_scenario(args)
-    except ValueError as err:
-        print(f"closed_loop: {err}", file=sys.stderr)
-        return 2
+    return run_guarded("closed_loop", lambda: simulate_scenario(args))
 
 
 if __name__ == "__main__":

@@ -15,15 +15,14 @@ each run's three panels and the HV-gap overlay per scenario
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import pandas as pd
 
 from mixedplatoon.control.mpc import MpcSettings
 from mixedplatoon.core.artifacts import read_csv, read_json
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.contract import CONTROLLERS, trace_columns
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
 from mixedplatoon.sim.metrics import closed_loop_table, summarise
@@ -79,20 +78,12 @@ def tabulate(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.closed_loop_tables",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--params", required=True, help="control parameters as JSON")
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--scenarios", required=True, help="the config's scenarios as JSON")
     parser.add_argument("--run-dir", type=Path, required=True)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--fig-dir", type=Path, required=True)
-    parser.add_argument("--inputs", nargs="*", default=[], help="stage inputs for the manifest")
+    add_shared(parser, "--params", "--out", "--fig-dir", "--inputs")
     args = parser.parse_args(argv)
-    try:
-        return tabulate(args)
-    except ValueError as err:
-        print(f"closed_loop_tables: {err}", file=sys.stderr)
-        return 2
+    return run_guarded("closed_loop_tables", lambda: tabulate(args))
 
 
 if __name__ == "__main__":

@@ -20,11 +20,11 @@ infinite bounds and the mean finite ``q_N``.
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import numpy as np
 
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.layout import variant_layout
 from mixedplatoon.models.conformal import conformal_quantile
 
@@ -80,8 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         window_scores,
     )
 
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.conformal_adaptive",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--variant", required=True)
     parser.add_argument("--results", default="results")
     parser.add_argument("--dataset", default="data/raw/g1")

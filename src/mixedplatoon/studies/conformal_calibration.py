@@ -20,7 +20,6 @@ a log the Monte Carlo's ``residual_replay`` human replays (``--replayed-logs``) 
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Iterable, Mapping, Sequence
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mixedplatoon.control.hv_predictor import check_predictor
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
 from mixedplatoon.data.logs import DriverLog, log_path, read_dataset
 from mixedplatoon.models.arx import ArxModel
@@ -116,8 +116,7 @@ def calibrate(dataset: Path, description: Path | None, split: str, arx_path: Pat
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.conformal_calibration",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--dataset", type=Path, required=True)
     parser.add_argument("--description", type=Path, default=None,
                         help="a split's dataset.json (default: the dataset's own)")

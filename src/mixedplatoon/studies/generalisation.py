@@ -19,9 +19,7 @@ transfer) go to ``--split-dir``.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -30,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.core.artifacts import read_csv
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.contract import RMSE_MODELS
 from mixedplatoon.core.layout import VariantLayout
 from mixedplatoon.core.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -270,8 +269,7 @@ def run(splits: Sequence[Mapping], dataset: str, paper_rmse: Path, paper_profile
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.generalisation",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--splits", required=True, help="the run's splits as a JSON list")
     parser.add_argument("--dataset", required=True, help="the dataset's name")
     parser.add_argument("--paper-rmse", type=Path, required=True,
@@ -280,16 +278,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="profiles_from of the main run's identification")
     parser.add_argument("--split-dir", type=Path, required=True,
                         help="results/<v>/generalisation: <split>/tables/rmse.csv per split")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--fig-dir", type=Path, required=True)
+    add_shared(parser, "--out", "--fig-dir")
     args = parser.parse_args(argv)
-    try:
-        run(json.loads(args.splits), args.dataset, args.paper_rmse, args.paper_profiles_from,
-            args.split_dir, args.out, args.fig_dir)
-    except GeneralisationError as err:
-        print(f"generalisation: invalid input: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return run_guarded("generalisation: invalid input", lambda: run(
+        json.loads(args.splits), args.dataset, args.paper_rmse, args.paper_profiles_from,
+        args.split_dir, args.out, args.fig_dir), (GeneralisationError,))
 
 
 if __name__ == "__main__":

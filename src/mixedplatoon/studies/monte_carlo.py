@@ -47,6 +47,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.core.artifacts import read_csv, read_json
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.core.layout import BATCH_RECORD, BATCH_ROWS, HUMAN_DATA, HUMAN_INFO
 from mixedplatoon.core.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -249,8 +250,7 @@ def rerun(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.monte_carlo",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     commands = parser.add_subparsers(dest="command", required=True)
     prep = commands.add_parser("prepare", help="a human's data (std table or residuals)")
     prep.add_argument("--human", required=True, help='{"name": ..., <entry>} as JSON')

@@ -22,7 +22,6 @@ predictor, and ``prediction_coverage_by_step`` coverage against ``j`` at ``p_def
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Mapping, Sequence
@@ -33,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.control.hv_predictor import HV_PREDICTORS
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.contract import PREDICTION_COVERAGE_COLUMNS
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
 from mixedplatoon.data.logs import read_dataset
@@ -162,8 +162,7 @@ def plot_coverage(table: pd.DataFrame, horizon: int, fig_dir: Path) -> list[Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.prediction_coverage",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--dataset", type=Path, required=True)
     parser.add_argument("--arx", type=Path, required=True)
     parser.add_argument("--gp-sparse", type=Path, required=True)

@@ -21,7 +21,6 @@ over pipeline solid.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.core.artifacts import read_csv, read_json
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.contract import PUBLISHED_COMPARED, PUBLISHED_COMPARISON_COLUMNS
 from mixedplatoon.core.plotting import save_figure, subplots
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
@@ -129,8 +129,7 @@ def _pairs(values: list[str], what: str) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.published_comparison",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--run-dir", type=Path, required=True,
                         help="the pipeline's runs of the scenario (<controller>.csv, .json)")
     parser.add_argument("--published", nargs="+", required=True,

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.core.artifacts import read_csv, read_json
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.contract import SAFETY_COLUMNS, SAFETY_RUN_COLUMNS
 from mixedplatoon.core.layout import BATCH_RECORD, BATCH_ROWS, SafetyLayout
 from mixedplatoon.core.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -379,27 +379,25 @@ def tabulate(cells: list[Cell], safety_dir: Path, batch_size: int, base_seed: in
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.safety",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--cells", required=True, help="the cells as a JSON list")
     parser.add_argument("--headline", required=True, help="monte_carlo.headline as JSON")
     parser.add_argument("--batch-size", type=int, required=True)
     parser.add_argument("--base-seed", type=int, required=True)
     parser.add_argument("--safety-dir", type=Path, required=True)
     parser.add_argument("--gap-m", type=float, required=True, help="Delta (m)")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--fig-dir", type=Path, required=True)
-    parser.add_argument("--inputs", nargs="*", default=[], help="recorded in the manifest")
+    add_shared(parser, "--out", "--fig-dir", "--inputs")
     args = parser.parse_args(argv)
-    try:
-        cells = [Cell(**c) for c in json.loads(args.cells)]
-        headline = json.loads(args.headline)
-        headline["p_def"] = f"{float(headline['p_def']):g}"
-        table, written = tabulate(cells, args.safety_dir, args.batch_size, args.base_seed,
-                                  headline, args.gap_m, args.out, args.fig_dir)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"safety: {err}", file=sys.stderr)
-        return 2
+    return run_guarded("safety", lambda: collect(args), (ValueError, FileNotFoundError))
+
+
+def collect(args: argparse.Namespace) -> None:
+    """The stage: the table, figures and findings of the batches, then its manifest."""
+    cells = [Cell(**c) for c in json.loads(args.cells)]
+    headline = json.loads(args.headline)
+    headline["p_def"] = f"{float(headline['p_def']):g}"
+    table, written = tabulate(cells, args.safety_dir, args.batch_size, args.base_seed,
+                              headline, args.gap_m, args.out, args.fig_dir)
     batches = [batch_dir(args.safety_dir, c, i) / name for c in cells
                for i, _, _ in c.batches(args.batch_size, args.base_seed)
                for name in (BATCH_ROWS, BATCH_RECORD)]
@@ -411,7 +409,6 @@ def main(argv: list[str] | None = None) -> int:
         print(table[["scenario", "controller", "human", "p_def", "runs", "p_any_violation",
                      "ci_low", "ci_high", "max_step_violation_rate", "mean_min_gap_hv",
                      "mean_control_cost", "failed_steps"]].to_string(index=False))
-    return 0
 
 
 if __name__ == "__main__":

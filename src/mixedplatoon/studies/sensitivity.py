@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.core.artifacts import open_npz
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
 from mixedplatoon.core.speed_index import measure
 from mixedplatoon.models.arx import ArxModel
@@ -144,29 +144,24 @@ def read_residuals(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.sensitivity",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--arx", type=Path, required=True)
-    parser.add_argument("--gp-exact", type=Path, required=True)
-    parser.add_argument("--gp-sparse", type=Path, required=True)
+    parser = stage_parser(__spec__.name, __doc__)
+    add_shared(parser, "--arx", "--gp-exact", "--gp-sparse", "--params", "--scenario", "--out",
+               "--manifest-dir")
     parser.add_argument("--residuals", type=Path, help="the GP stage's residual data (npz)")
-    parser.add_argument("--params", required=True, help="control parameters as JSON")
     parser.add_argument("--sensitivity", required=True, help="control.sensitivity as JSON")
-    parser.add_argument("--scenario", required=True, help='{"name": ..., <entry>} as JSON')
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--manifest-dir", type=Path, help="writes this job's manifest.json")
     args = parser.parse_args(argv)
-    try:
-        params, spec = json.loads(args.params), json.loads(args.sensitivity)
-        entry = json.loads(args.scenario)
-        scenario = Scenario.from_config(entry.pop("name"), entry)
-        residuals = None if args.residuals is None else read_residuals(args.residuals)
-        table = sensitivity_table(ArxModel.read(args.arx), GPPredictor.from_npz(args.gp_exact),
-                                  GPPredictor.from_npz(args.gp_sparse), residuals, params,
-                                  scenario, spec["cases"], spec.get("timing_repeats"))
-    except ValueError as err:
-        print(f"sensitivity: {err}", file=sys.stderr)
-        return 2
+    return run_guarded("sensitivity", lambda: analyse(args))
+
+
+def analyse(args: argparse.Namespace) -> None:
+    """The stage: the sensitivity table of the configured cases, then its manifest."""
+    params, spec = json.loads(args.params), json.loads(args.sensitivity)
+    entry = json.loads(args.scenario)
+    scenario = Scenario.from_config(entry.pop("name"), entry)
+    residuals = None if args.residuals is None else read_residuals(args.residuals)
+    table = sensitivity_table(ArxModel.read(args.arx), GPPredictor.from_npz(args.gp_exact),
+                              GPPredictor.from_npz(args.gp_sparse), residuals, params,
+                              scenario, spec["cases"], spec.get("timing_repeats"))
     with atomic_outputs(args.out) as (tmp,):
         table.to_csv(tmp, index=False, float_format="%.6g")
     with pd.option_context("display.width", 250, "display.max_columns", 40):
@@ -177,7 +172,6 @@ def main(argv: list[str] | None = None) -> int:
         write_manifest(args.manifest_dir, "sensitivity", inputs, [args.out],
                        {"control": params, "sensitivity": spec, "scenario": scenario.name},
                        speed_index=measure())
-    return 0
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ Command line::
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mixedplatoon.core.artifacts import read_csv
+from mixedplatoon.core.cli import stage_parser
 from mixedplatoon.core.provenance import write_json_atomic, write_manifest
 from mixedplatoon.sim.idm_human import IdmHuman, follow_ballistic
 from mixedplatoon.sim.sumo_human import (
@@ -64,8 +64,7 @@ def cross_check(p_av_m: np.ndarray, v_av_mps: np.ndarray, p0_hv_m: float, v0_hv_
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.sumo_check",
-                                     description=__doc__.splitlines()[0])
+    parser = stage_parser(__spec__.name, __doc__)
     parser.add_argument("--trace", type=Path, required=True, help="a closed-loop trace (.csv)")
     parser.add_argument("--car-following", type=Path, required=True)
     parser.add_argument("--params", required=True, help="control parameters (JSON): dt_s")

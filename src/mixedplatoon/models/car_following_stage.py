@@ -22,14 +22,13 @@ scoring convention, as for the ARX's residuals).
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import torch
 
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.provenance import atomic_outputs, write_json_atomic, write_manifest
 from mixedplatoon.data.logs import LogValidationError, description_file, log_path, read_dataset
 from mixedplatoon.models.arx import ArxModel
@@ -157,28 +156,20 @@ def run(dataset_dir: Path, arx_path: Path, params: dict, gp_params: dict, out: P
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.models.car_following_stage",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    parser.add_argument("--arx", type=Path, required=True,
-                        help="arx.json of the run (names the GP's samples)")
-    parser.add_argument("--params", required=True, help="car_following parameters as JSON")
+    parser = stage_parser(__spec__.name, __doc__)
+    add_shared(parser, "--dataset", "--arx", "--params", "--description",
+               arx={"help": "arx.json of the run (names the GP's samples)"})
     parser.add_argument("--gp-params", required=True, help="gp stage parameters as JSON")
     parser.add_argument("--calibration", type=Path,
                         help="plant_calibration.json (gp exact.hyperparameters: calibrated)")
-    parser.add_argument("--description", type=Path,
-                        help="a dataset.json naming train/test logs of --dataset (a data split)")
-    parser.add_argument("--out", type=Path, required=True, help="car_following.json to write")
     parser.add_argument("--gp-out", type=Path, required=True, help="idm_exact.npz to write")
-    parser.add_argument("--manifest-dir", type=Path, required=True)
+    add_shared(parser, "--out", "--manifest-dir", out={"help": "car_following.json to write"},
+               manifest_dir={"required": True})
     args = parser.parse_args(argv)
-    try:
-        run(args.dataset, args.arx, json.loads(args.params), json.loads(args.gp_params),
-            args.out, args.gp_out, args.manifest_dir, args.description, args.calibration)
-    except (LogValidationError, CarFollowingError, GPTrainingError) as err:
-        print(f"car_following: invalid input: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return run_guarded("car_following: invalid input", lambda: run(
+        args.dataset, args.arx, json.loads(args.params), json.loads(args.gp_params), args.out,
+        args.gp_out, args.manifest_dir, args.description, args.calibration),
+        (LogValidationError, CarFollowingError, GPTrainingError))
 
 
 if __name__ == "__main__":

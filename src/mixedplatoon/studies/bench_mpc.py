@@ -27,10 +27,8 @@ import argparse
 import dataclasses
 import gc
 import json
-import sys
 import time
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -43,6 +41,7 @@ from mixedplatoon.control.mpc import (
     Plan,
     checked_gp_function,
 )
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.contract import SOLVER_BENCHMARK_COLUMNS
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
 from mixedplatoon.core.speed_index import measure
@@ -155,26 +154,20 @@ def benchmark_table(params: Mapping[str, object], arx: ArxModel, exact_gp, spars
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.bench_mpc",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--arx", type=Path, required=True)
-    parser.add_argument("--gp-exact", type=Path, required=True)
-    parser.add_argument("--gp-sparse", type=Path, required=True)
-    parser.add_argument("--params", required=True, help="control parameters as JSON")
-    parser.add_argument("--scenario", required=True, help='{"name": ..., <entry>} as JSON')
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--manifest-dir", type=Path, help="writes this job's manifest.json")
+    parser = stage_parser(__spec__.name, __doc__)
+    add_shared(parser, "--arx", "--gp-exact", "--gp-sparse", "--params", "--scenario", "--out",
+               "--manifest-dir")
     args = parser.parse_args(argv)
-    try:
-        params = json.loads(args.params)
-        entry = json.loads(args.scenario)
-        scenario = Scenario.from_config(entry.pop("name"), entry)
-        table = benchmark_table(params, ArxModel.read(args.arx),
-                                GPPredictor.from_npz(args.gp_exact),
-                                GPPredictor.from_npz(args.gp_sparse), scenario)
-    except (ValueError, KeyError) as err:
-        print(f"bench_mpc: {err!r}", file=sys.stderr)
-        return 2
+    return run_guarded("bench_mpc", lambda: benchmark(args), (ValueError, KeyError))
+
+
+def benchmark(args: argparse.Namespace) -> None:
+    """The stage: the solver table on the scenario's recorded problems, then its manifest."""
+    params = json.loads(args.params)
+    entry = json.loads(args.scenario)
+    scenario = Scenario.from_config(entry.pop("name"), entry)
+    table = benchmark_table(params, ArxModel.read(args.arx), GPPredictor.from_npz(args.gp_exact),
+                            GPPredictor.from_npz(args.gp_sparse), scenario)
     with atomic_outputs(args.out) as (tmp,):
         table.to_csv(tmp, index=False, float_format="%.6g")
     with pd.option_context("display.width", 200, "display.max_columns", 20):
@@ -183,7 +176,6 @@ def main(argv: list[str] | None = None) -> int:
         write_manifest(args.manifest_dir, "solver_benchmark",
                        [args.arx, args.gp_exact, args.gp_sparse], [args.out],
                        {"control": params, "scenario": scenario.name}, speed_index=measure())
-    return 0
 
 
 if __name__ == "__main__":

@@ -45,7 +45,6 @@ import argparse
 import gc
 import json
 import math
-import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -54,6 +53,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.control.mpc import MpcController, MpcSettings, checked_gp_function
+from mixedplatoon.core.cli import add_shared, run_guarded, stage_parser
 from mixedplatoon.core.contract import SCALING_COLUMNS, RowStatus, scaling_case_covers
 from mixedplatoon.core.provenance import atomic_outputs, write_manifest
 from mixedplatoon.core.speed_index import measure
@@ -346,26 +346,22 @@ def plt_colours(count: int) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mixedplatoon.studies.scaling",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--arx", type=Path, required=True)
-    parser.add_argument("--gp-exact", type=Path, required=True, help="exact GP of the plant")
-    parser.add_argument("--gp-sparse", type=Path, required=True, help="sparse GP of the GP-MPC")
-    parser.add_argument("--params", required=True, help="control parameters (with 'scaling')")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--fig-dir", type=Path, required=True)
-    parser.add_argument("--manifest-dir", type=Path, help="writes this job's manifest.json")
+    parser = stage_parser(__spec__.name, __doc__)
+    add_shared(parser, "--arx", "--gp-exact", "--gp-sparse", "--params", "--out", "--fig-dir",
+               "--manifest-dir", gp_exact={"help": "exact GP of the plant"},
+               gp_sparse={"help": "sparse GP of the GP-MPC"},
+               params={"help": "control parameters (with 'scaling')"})
     args = parser.parse_args(argv)
-    try:
-        params = json.loads(args.params)
-        speed = measure()
-        print(f"scaling: speed index {speed['speed']:.3f} (kernel {speed['kernel_s']:.4f} s)")
-        table = scaling_table(params, ArxModel.read(args.arx),
-                              GPPredictor.from_npz(args.gp_exact),
-                              GPPredictor.from_npz(args.gp_sparse), speed["kernel_s"])
-    except (ValueError, KeyError) as err:
-        print(f"scaling: {err!r}", file=sys.stderr)
-        return 2
+    return run_guarded("scaling", lambda: analyse(args), (ValueError, KeyError))
+
+
+def analyse(args: argparse.Namespace) -> None:
+    """The stage: the scaling table, its figure and growth exponents, then its manifest."""
+    params = json.loads(args.params)
+    speed = measure()
+    print(f"scaling: speed index {speed['speed']:.3f} (kernel {speed['kernel_s']:.4f} s)")
+    table = scaling_table(params, ArxModel.read(args.arx), GPPredictor.from_npz(args.gp_exact),
+                          GPPredictor.from_npz(args.gp_sparse), speed["kernel_s"])
     with atomic_outputs(args.out) as (tmp,):
         table.to_csv(tmp, index=False, float_format="%.6g")
     figures = plot_scaling(table, args.fig_dir / "scaling_step_time")
@@ -374,7 +370,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.manifest_dir is not None:
         write_manifest(args.manifest_dir, "scaling", [args.arx, args.gp_exact, args.gp_sparse],
                        [args.out, *figures], {"control": params}, speed_index=speed)
-    return 0
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from mixedplatoon.sim.mc_loop import LeanCounts, LeanLoop, parse_step_ranges, ru
 from mixedplatoon.sim.metrics import summarise
 from mixedplatoon.sim.platoon import Scenario
 from mixedplatoon.sim.simulation import ClosedLoop, LoopSettings, TraceRecorder, simulate
+from mixedplatoon.sim.sumo_human import SumoStartError
 from mixedplatoon.studies import mc_cells, monte_carlo
 from mixedplatoon.studies.mc_cells import configured_cells
 from test_mpc import ARX, CONTROL, synthetic_gp
@@ -435,3 +436,11 @@ def test_other_driver_needs_its_splits_and_the_headline_its_lists(config):
     last = len(bad["monte_carlo"]["scenarios"]) - 1
     with pytest.raises(ValueError, match=rf"monte_carlo\.scenarios\[{last}\]: 'nowhere'"):
         mc_cells.check_config(bad, None, splits)
+
+
+def test_a_sumo_that_cannot_start_is_a_message_not_a_traceback(monkeypatch, capsys, tmp_path):
+    def refuse(args):
+        raise SumoStartError("netconvert exited with 1: unknown option")
+    monkeypatch.setattr(monte_carlo, "prepare", refuse)
+    assert monte_carlo.main(["prepare", "--human", "{}", "--out-dir", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == "monte_carlo: netconvert exited with 1: unknown option\n"

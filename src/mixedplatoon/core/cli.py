@@ -21,7 +21,7 @@ SHARED: dict[str, dict[str, Any]] = {
     "--dataset": {"type": Path, "required": True, "help": "dataset folder (data/raw/<dataset>)"},
     "--description": {"type": Path, "default": None,
                       "help": "a split's dataset.json naming train/test logs of --dataset"},
-    "--arx": {"type": Path, "required": True, "help": "identify/arx.json"},
+    "--arx": {"type": Path, "required": True, "help": "the identify stage's ARX model (arx.json)"},
     "--gp-exact": {"type": Path, "required": True, "help": "gp/exact.npz (the exported exact GP)"},
     "--gp-sparse": {"type": Path, "required": True,
                     "help": "gp/sparse.npz (the exported sparse GP)"},

@@ -47,7 +47,7 @@ import numpy as np
 import pandas as pd
 
 from mixedplatoon.core.artifacts import read_csv, read_json
-from mixedplatoon.core.cli import stage_parser
+from mixedplatoon.core.cli import run_guarded, stage_parser
 from mixedplatoon.core.contract import CONTROLLERS, SAFETY_RUN_COLUMNS
 from mixedplatoon.core.layout import BATCH_RECORD, BATCH_ROWS, HUMAN_DATA, HUMAN_INFO
 from mixedplatoon.core.provenance import atomic_outputs, write_json_atomic, write_manifest
@@ -58,6 +58,7 @@ from mixedplatoon.sim.human import PredictiveStdGrid
 from mixedplatoon.sim.mc_loop import LeanLoop, run_seeds, write_rows
 from mixedplatoon.sim.platoon import Scenario
 from mixedplatoon.sim.simulation import LoopSettings
+from mixedplatoon.sim.sumo_human import SumoStartError
 from mixedplatoon.studies.mc_cells import GP_HUMANS, HUMANS, SUMO_HUMANS
 from mixedplatoon.studies.mc_humans import make_human, sumo_human, sumo_record
 from mixedplatoon.studies.mc_residuals import replay_residuals
@@ -284,11 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     again.add_argument("--seed", type=int, required=True)
     again.add_argument("--trace", type=Path, default=None, help="write the run's states here")
     args = parser.parse_args(argv)
-    try:
-        return {"prepare": prepare, "batch": batch, "rerun": rerun}[args.command](args)
-    except ValueError as err:
-        print(f"monte_carlo: {err}", file=sys.stderr)
-        return 2
+    command = {"prepare": prepare, "batch": batch, "rerun": rerun}[args.command]
+    # SUMO that cannot start (no netconvert, a bad vType) is a message, not a traceback
+    return run_guarded("monte_carlo", lambda: command(args), (ValueError, SumoStartError))
 
 
 if __name__ == "__main__":

@@ -49,6 +49,9 @@ DUAL_RATIO = 1e-8
 MAX_REPAIRS = 10
 #: Repairs mid-run of the same constraint's multiplier before the solve fails as cycling.
 MAX_CYCLE_REPAIRS = 3
+#: A step whose members' rates (zero in exact arithmetic) exceed this fraction of the added
+#: constraint's rate is computed again from the active set's KKT matrix.
+DIRECTION_RATIO = 1e-6
 
 
 @dataclasses.dataclass
@@ -105,20 +108,27 @@ class Solve(Refinement):
         self.stale = False              # the iterate is off the active set's KKT point
         self.accurate, self.residual = True, 0.0     # the last refinement's check
         self.repaired = collections.Counter()        # mid-run repairs per constraint id
+        self._kkt = None                # (key, solve) of the active set's KKT matrix
 
     # --- the constraints at the iterate ------------------------------------------------------
     def values(self) -> np.ndarray:
         """``n_a' x - beta_a`` of every constraint id (released slacks included)."""
-        qp, s = self.qp, self.s
-        v = qp.products(self.y[:qp.n_base])
-        v[qp.slack_bound_id:] = np.inf              # the bounds of slacks held at zero
+        v = self.change(self.y[:self.qp.n_base], self.s)
+        v[self.qp.slack_bound_id:][~self.released] = np.inf      # slacks held at zero
+        v -= self.bounds
+        return v
+
+    def change(self, x: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``n_a' x`` of every constraint id with the released slacks' terms of ``s`` (the
+        held slacks' are left out)."""
+        qp = self.qp
+        v = qp.products(x)
         if self.any_released:
             released = np.flatnonzero(self.released)
             rows = qp.soft.row[released]
             v[rows] += qp.kappa[released] * s[released]
             v[qp.m + rows] -= qp.kappa[released] * s[released]
             v[qp.slack_bound_id + released] = s[released]
-        v -= self.bounds
         return v
 
     def size(self) -> float:
@@ -325,8 +335,22 @@ class Solve(Refinement):
             if k_p >= 0 and self.released[k_p]:
                 ds[k_p] += coef_p / h[k_p]
         x = z[:qp.n_base]
-        index, coef = qp.normal(p)
-        rate = coef @ x[index] + (coef_p * ds[k_p] if k_p >= 0 else 0.0)
+        if W.size:
+            # the members' rates along the step are zero in exact arithmetic: where S's
+            # rounding leaves them off, the step is the active set's KKT matrix's (module doc,
+            # *Numerics*)
+            v = self.change(x, ds)
+            off = np.abs(v[W.ids[:W.size]]).max()
+            if off > DIRECTION_RATIO * max(abs(v[p]), NOISE * y_p_size):
+                step = self.direct_direction(p, k_p, coef_p)
+                if step is not None:
+                    z, ds, minus_r = step
+                    r, x = -minus_r, z[:qp.n_base]
+                    v = self.change(x, ds)
+            rate = v[p]
+        else:
+            index, coef = qp.normal(p)
+            rate = coef @ x[index] + (coef_p * ds[k_p] if k_p >= 0 else 0.0)
         size = y_p_size + np.abs(r) @ W.sizes[:W.size]
         if self.any_released:
             size += np.abs(ds).max(initial=0.0)

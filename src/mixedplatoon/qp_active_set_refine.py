@@ -1,6 +1,7 @@
 """The dual active-set QP solver's accuracy: the active set's KKT residuals at the iterate
 and their iterative refinement (with ``K0``'s factor and ``S``, or a factorised active-set KKT
-matrix), :mod:`mixedplatoon.qp_active_set`'s doc, *Numerics*. :class:`Refinement` is a part of
+matrix), and a step computed from that KKT matrix where ``S``'s rounding spoils it,
+:mod:`mixedplatoon.qp_active_set`'s doc, *Numerics*. :class:`Refinement` is a part of
 the solve (:class:`mixedplatoon.qp_active_set_iterations.Solve`), whose iterate, active set and
 constraint values it reads."""
 
@@ -11,7 +12,7 @@ import dataclasses
 import numpy as np
 import scipy.sparse as sp
 
-from mixedplatoon.qp_active_set_schur import kkt_matrix, solve_kkt
+from mixedplatoon.qp_active_set_schur import factor_kkt, kkt_matrix
 
 #: Residuals at most this fraction of their terms' scale (and active constraints within this
 #: fraction of their tolerance) need no refinement.
@@ -152,31 +153,65 @@ class Refinement:
         return d + self.responses_times(dlam), np.where(self.released, ds / h, 0.0), dlam
 
     def direct_correction(self, res: Residuals):
-        """The correction ``(dy, ds, dlam)`` from a sparse LU of the active set's KKT matrix
-        in the base variables, the released slacks, the equality and ``W``'s multipliers."""
+        """The correction ``(dy, ds, dlam)`` from a factorisation of the active set's KKT
+        matrix (:meth:`kkt_step`), or from ``S`` where that matrix is singular."""
+        step = self.kkt_step(res.stationarity, res.slack, res.equality, -res.active)
+        return self.schur_correction(res) if step is None else step
+
+    def kkt_solver(self):
+        """The factorised KKT matrix of the active set in the base variables, the released
+        slacks, the equality and ``W``'s multipliers (a solve function, None where it is
+        singular; kept while ``W`` and the released slacks stay the same)."""
         qp, W = self.qp, self.W
-        k, released = W.size, np.flatnonzero(self.released)
+        released = np.flatnonzero(self.released)
+        key = (W.ids[:W.size].tobytes(), released.tobytes())
+        if self._kkt is not None and self._kkt[0] == key:
+            return self._kkt[1]
         N = self.member_normals()                                   # (n_base, k)
         slack_column = {int(s): i for i, s in enumerate(released)}
         members = self.held_released()
         N_s = sp.csr_matrix((W.coef[members],
                              ([slack_column[int(s)] for s in W.slack[members]], members)),
-                            shape=(len(released), k))
+                            shape=(len(released), W.size))
         D = sp.diags(qp.soft.hessian[released])
         kkt = kkt_matrix([[qp.H_base, None, qp.A_base.T, -N],
                           [None, D, None, -N_s],
                           [qp.A_base, None, None, None],
-                          [-N.T, -N_s.T, None, None]], [qp.n_base, len(released), qp.p, k])
-        rhs = np.concatenate([res.stationarity, res.slack[released], res.equality, -res.active])
-        step = solve_kkt(kkt, rhs)
-        if step is None:                      # singular: keep the Schur complement's answer
-            return self.schur_correction(res)
+                          [-N.T, -N_s.T, None, None]], [qp.n_base, len(released), qp.p, W.size])
+        self._kkt = key, factor_kkt(kkt)
+        return self._kkt[1]
+
+    def kkt_step(self, base: np.ndarray, slack: np.ndarray, equality: np.ndarray,
+                 active: np.ndarray):
+        """``(dy, ds, dlam)`` from the active set's KKT matrix (:meth:`kkt_solver`) with the
+        right-hand side ``base`` (stationarity rows), ``slack`` (by slack; the released ones
+        read), ``equality`` and ``active`` (``-N_W' dx - coef ds`` per member): ``dy`` the
+        base variables and equality multipliers, ``ds`` the slacks; None where it is
+        singular."""
+        qp = self.qp
+        solve = self.kkt_solver()
+        released = np.flatnonzero(self.released)
+        step = None if solve is None else solve(
+            np.concatenate([base, slack[released], equality, active]))
+        if step is None:
+            return None
         nb, nr = qp.n_base, len(released)
         dx, ds_r = step[:nb], step[nb:nb + nr]
         dmu, dlam = step[nb + nr:nb + nr + qp.p], step[nb + nr + qp.p:]
         ds = np.zeros(len(self.s))
         ds[released] = ds_r
         return np.concatenate([dx, dmu]), ds, dlam
+
+    def direct_direction(self, p: int, k_p: int, coef_p: float):
+        """The step of adding ``p`` (its slack ``k_p`` with coefficient ``coef_p``, or -1)
+        from the active set's KKT matrix: ``(z, ds, -r)``, None where it is singular."""
+        qp = self.qp
+        index, coef = qp.normal(p)
+        rhs, slack_rhs = np.zeros(qp.n_base), np.zeros(len(self.s))
+        rhs[index] = coef
+        if k_p >= 0:
+            slack_rhs[k_p] = coef_p
+        return self.kkt_step(rhs, slack_rhs, np.zeros(qp.p), np.zeros(self.W.size))
 
     def member_normals(self) -> sp.csc_matrix:
         """The normals of ``W``'s members over the base variables, one column each."""

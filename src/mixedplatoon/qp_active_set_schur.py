@@ -4,7 +4,9 @@ with a factorised active-set KKT matrix (:mod:`mixedplatoon.qp_active_set`'s doc
 
 from __future__ import annotations
 
+import functools
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg as la
@@ -39,8 +41,9 @@ def kkt_matrix(blocks: list[list], sizes: list[int]) -> np.ndarray | sp.csc_matr
     return K
 
 
-def solve_kkt(kkt: np.ndarray | sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
-    """``kkt^-1 rhs`` by LU: dense for a dense array or where the sparse matrix is small and
+def factor_kkt(kkt: np.ndarray | sp.csc_matrix) -> Callable[[np.ndarray], np.ndarray] | None:
+    """A solve with ``kkt`` by LU (a function of the right-hand side, returning None where the
+    answer is not finite): dense for a dense array or where the sparse matrix is small and
     dense enough for that to be the faster (:data:`DENSE_KKT_DENSITY`), else sparse; None
     where it is singular."""
     dim = kkt.shape[0]
@@ -48,13 +51,24 @@ def solve_kkt(kkt: np.ndarray | sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | 
     if dense or (dim <= DENSE_KKT_MAX_DIMENSION and kkt.nnz >= DENSE_KKT_DENSITY * dim * dim):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", la.LinAlgWarning)
-            step = la.lu_solve(la.lu_factor(kkt if dense else kkt.toarray(), check_finite=False),
-                               rhs, check_finite=False)
+            factor = la.lu_factor(kkt if dense else kkt.toarray(), check_finite=False)
+        solve = functools.partial(la.lu_solve, factor, check_finite=False)
+    else:
+        try:
+            solve = spl.splu(kkt, permc_spec="COLAMD").solve
+        except RuntimeError:
+            return None
+
+    def finite_solve(rhs: np.ndarray) -> np.ndarray | None:
+        step = solve(rhs)
         return step if np.all(np.isfinite(step)) else None
-    try:
-        return spl.splu(kkt, permc_spec="COLAMD").solve(rhs)
-    except RuntimeError:
-        return None
+    return finite_solve
+
+
+def solve_kkt(kkt: np.ndarray | sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
+    """``kkt^-1 rhs`` by LU (:func:`factor_kkt`); None where it is singular."""
+    solve = factor_kkt(kkt)
+    return None if solve is None else solve(rhs)
 
 
 class ActiveSet:

@@ -50,7 +50,8 @@ MAX_REPAIRS = 10
 #: Repairs mid-run of the same constraint's multiplier before the solve fails as cycling.
 MAX_CYCLE_REPAIRS = 3
 #: A step whose members' rates (zero in exact arithmetic) exceed this fraction of the added
-#: constraint's rate is computed again from the active set's KKT matrix.
+#: constraint's rate, and rounding (:data:`NOISE` of the step's terms), is computed again from
+#: the active set's KKT matrix.
 DIRECTION_RATIO = 1e-6
 
 
@@ -341,7 +342,8 @@ class Solve(Refinement):
             # *Numerics*)
             v = self.change(x, ds)
             off = np.abs(v[W.ids[:W.size]]).max()
-            if off > DIRECTION_RATIO * max(abs(v[p]), NOISE * y_p_size):
+            noise = NOISE * (y_p_size + np.abs(r) @ W.sizes[:W.size])
+            if off > max(DIRECTION_RATIO * abs(v[p]), noise):
                 step = self.direct_direction(p, k_p, coef_p)
                 if step is not None:
                     z, ds, minus_r = step

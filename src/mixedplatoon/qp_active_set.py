@@ -62,9 +62,15 @@ problem's scale:
   backward stable where ``S`` is ill-conditioned); once an active constraint has drifted off
   its bound after a step, or an active one reads as violated, every later solve of that run
   is by LU of ``S`` (the inverse's rounding, times a long step, is what moves the iterate off
-  the active set). This does not make the hardest random problems (n 150-350 near a vertex,
-  condition numbers 1e5-1e7) reliable: whether they solve or cycle to the iteration limit
-  depends on rounding (the same problem solved in one process and failed in another).
+  the active set).
+- ``S`` is formed from the responses ``K0^-1 n_a``, so where ``H`` is ill-conditioned and
+  ``W`` nearly spans the space (condition numbers of ``S`` 1e10 and more), its rounding
+  decides the step: the multipliers' rates ``r`` and the added constraint's rate come out
+  wrong by far more than rounding, the ratio test drops the wrong member and the steps cycle.
+  A step is therefore checked where it is computed: the members' rates along it (zero in
+  exact arithmetic) beyond :data:`DIRECTION_RATIO` of the added constraint's rate and beyond
+  rounding make it be computed again from a factorisation of the active set's KKT matrix
+  (backward stable; the factor is kept while ``W`` and the released slacks stay the same).
 - A multiplier's rate counts as positive above :data:`RATE_RATIO` of its natural scale
   ``sqrt(n_p'K0^-1 n_p / S_ii)``; the step to a dropped constraint is a two-pass (Harris)
   ratio test: of the members within :data:`MULTIPLIER_RATIO` of the smallest ratio, the one

@@ -42,6 +42,7 @@ def test_shared_arguments_and_overrides():
     with pytest.raises(SystemExit):
         parser.parse_args(["--arx", "a.json"])          # the override made it required
     assert SHARED["--manifest-dir"]["default"] is None  # and left the table as it was
+    assert "required" not in SHARED["--manifest-dir"]
 
 
 def test_an_unknown_shared_argument_is_named():

@@ -49,14 +49,15 @@ def add_shared(parser: argparse.ArgumentParser, *flags: str,
         if flag not in SHARED:
             raise KeyError(f"{flag!r} is not a shared argument; expected one of {sorted(SHARED)}")
         dest = flag.lstrip("-").replace("-", "_")
-        parser.add_argument(flag, **{**SHARED[flag], **overrides.get(dest, {})})
+        parser.add_argument(flag, **SHARED[flag] | overrides.get(dest, {}))
 
 
 def run_guarded(stage: str, work: Callable[[], object],
                 errors: tuple[type[BaseException], ...] = (ValueError,)) -> int:
     """Run ``work``: the exit status it returns if that is an ``int``, else 0 (a stage function
     may return what it wrote); 2, with ``<stage>: <message>`` on stderr, when it raises one of
-    ``errors``."""
+    ``errors``. ``stage`` is the message's prefix: the stage's name, with the kind of problem
+    where the stage's messages have always said it (``"gp: invalid input"``)."""
     try:
         status = work()
     except errors as err:
